@@ -1,0 +1,85 @@
+"""Stable numeric codes shared by every peer: controller modes, status flags, error codes.
+
+Numbers here are part of the wire contract: never renumber, only append.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum, IntFlag
+
+__all__ = ["Mode", "StatusFlag", "ErrorCode", "BoardMode", "BoardFault", "FineController", "CoarseLaw"]
+
+
+class Mode(IntEnum):
+    """Firmware control mode (SPEC §3.4)."""
+
+    IDLE = 0  #: output held at 0 V, no control
+    FINE = 1  #: sub-step PI (or 2-DOF) loop on the DC output
+    COARSE = 2  #: stepping with a board-generated sawtooth (U/f or Breguet-Clavel)
+    AUTO = 3  #: supervised: coarse far from the target, fine near it
+    OPEN_LOOP = 4  #: direct DC volts or sawtooth from the host, for identification
+    FAULT = 5  #: latched fault; output ramped to 0 V; cleared only by CLEAR_FAULT
+
+
+class StatusFlag(IntFlag):
+    """Bits of the firmware status word."""
+
+    ON_TARGET = 1 << 0  #: |error| inside the on-target window for the settle time
+    MOVING = 1 << 1  #: a move is in progress
+    FAULT = 1 << 2  #: the firmware is latched in FAULT
+    SATURATED = 1 << 3  #: fine output at its voltage limit
+    LIMIT_MIN = 1 << 4  #: stopped at the lower soft travel limit
+    LIMIT_MAX = 1 << 5  #: stopped at the upper soft travel limit
+    HOST_WATCHDOG = 1 << 6  #: the host link went silent; position is being held
+    BOARD_WATCHDOG = 1 << 7  #: the board link went silent (fault)
+    ESTOP = 1 << 8  #: emergency stop latched
+    SENSOR_INVALID = 1 << 9  #: the interferometer reported an invalid sample
+    COARSE_ACTIVE = 1 << 10  #: the sawtooth generator is running
+
+
+class ErrorCode(IntEnum):
+    """Negative-acknowledgement codes. 0 is success."""
+
+    OK = 0
+    UNKNOWN_MESSAGE = 1  #: message id not in the table
+    BAD_LENGTH = 2  #: payload length does not match the message
+    OUT_OF_RANGE = 3  #: a field or parameter value outside its documented range
+    UNKNOWN_PARAM = 4  #: parameter id not in the parameter table
+    READ_ONLY = 5  #: parameter cannot be written
+    BAD_MODE = 6  #: command not allowed in the current mode
+    FAULT_ACTIVE = 7  #: refused until the fault is cleared
+    SOFT_LIMIT = 8  #: target outside the soft travel limits
+    SCHEMA_MISMATCH = 9  #: peer has another message table (handshake)
+    BUSY = 10  #: a conflicting operation is in progress
+    NOT_CONNECTED = 11  #: a required link (board) is not up
+    INTERNAL = 12  #: unexpected firmware error (a bug; reported, never silent)
+
+
+class BoardMode(IntEnum):
+    """What the board's amplifier is doing."""
+
+    DC = 0  #: holding or ramping a DC level
+    SAWTOOTH = 1  #: the board's sawtooth generator is running
+    SAFE_RAMP = 2  #: ramping to 0 V within the stick limit (stop or watchdog)
+
+
+class BoardFault(IntFlag):
+    """Board fault bits."""
+
+    WATCHDOG = 1 << 0  #: no valid command within the link watchdog timeout
+    CLAMPED = 1 << 1  #: a command beyond +-150 V was clamped (sticky until read)
+    SENSOR = 1 << 2  #: interferometer dropout or glitch injected
+
+
+class FineController(IntEnum):
+    """Selectable fine-mode controller."""
+
+    PI = 0  #: the chapter's PI with rate limiter
+    TWO_DOF = 1  #: model-based feedforward + PI on the residual
+
+
+class CoarseLaw(IntEnum):
+    """Selectable coarse-mode stepping law."""
+
+    UF = 0  #: amplitude and frequency both proportional to the error (U/f)
+    BC = 1  #: Breguet-Clavel: frequency proportional, amplitude constant

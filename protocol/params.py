@@ -1,0 +1,99 @@
+"""The firmware parameter table: the ids a host reads and writes with GET_PARAM/SET_PARAM.
+
+One row per parameter: stable id (u16 on the wire), dotted name, unit, kind, range,
+default and meaning. The firmware validates writes against this table (out of range ->
+nack OUT_OF_RANGE, unknown id -> UNKNOWN_PARAM, read-only -> READ_ONLY), the host CLI
+resolves names with it, and PROTOCOL.md is generated from it. Values travel as float32.
+
+Ids are part of the wire contract: never renumber, only append.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from types import MappingProxyType
+
+__all__ = ["Param", "PARAMS", "PARAMS_BY_NAME", "param", "validate_value"]
+
+
+@dataclass(frozen=True)
+class Param:
+    """One firmware parameter. ``kind`` is ``"float"``, ``"int"``, ``"bool"`` or ``"enum"``."""
+
+    id: int
+    name: str
+    unit: str
+    kind: str
+    minimum: float
+    maximum: float
+    default: float
+    doc: str
+    writable: bool = True
+    choices: tuple[str, ...] = ()  #: names of enum values 0..n-1 (kind == "enum")
+
+
+_ROWS: tuple[Param, ...] = (
+    # fine (sub-step) loop, SPEC §3.2; defaults are the chapter's gains (1.11)
+    Param(1, "fine.kp", "V/m", "float", 0.0, 5e9, 383_749_529.0, "PI proportional gain Kp"),
+    Param(2, "fine.ki", "1/s", "float", 0.0, 1e6, 7_940.0, "PI integral gain Ki = 1/Ti"),
+    Param(3, "fine.rate_limit", "V/s", "float", 1e3, 1.5e6, 1.0e6,
+          "fine-mode |dU/dt| limit; must stay below the board's stick limit (1.7e6 V/s)"),
+    Param(4, "fine.rate_limit_enabled", "", "bool", 0, 1, 1, "0 sends bare jumps (they slip: for study only)"),
+    Param(5, "fine.controller", "", "enum", 0, 1, 0, "fine controller", choices=("pi", "2dof")),
+    Param(6, "fine.voltage_limit", "V", "float", 0.0, 150.0, 150.0, "fine output clamp |U|"),
+    # coarse (stepping) loop, SPEC §3.3
+    Param(10, "coarse.law", "", "enum", 0, 1, 0, "stepping law", choices=("uf", "bc")),
+    Param(11, "coarse.ku", "V/m", "float", 1e6, 1e11, 3.2e8, "U/f amplitude gain K_U (U = sat(K_U e))"),
+    Param(12, "coarse.kf", "Hz/m", "float", 1e3, 1e12, 5.0e8, "frequency gain K_f (f = sat(K_f |e|))"),
+    Param(13, "coarse.f_max", "Hz", "float", 1.0, 20_000.0, 10_000.0, "sawtooth frequency limit"),
+    Param(14, "coarse.amplitude", "V", "float", 36.0, 150.0, 150.0, "Breguet-Clavel constant amplitude"),
+    Param(15, "coarse.rise_fraction", "", "float", 0.5, 0.98, 0.9, "fraction of each period spent rising"),
+    # supervisor hand-over, SPEC §3.4
+    Param(20, "handover.fine_enter", "m", "float", 1e-9, 1e-6, 120e-9, "auto: coarse -> fine when |e| below"),
+    Param(21, "handover.coarse_enter", "m", "float", 1e-9, 1e-3, 250e-9,
+          "auto: fine -> coarse when saturated and |e| above (hysteresis with fine_enter)"),
+    Param(22, "handover.saturation_time", "s", "float", 0.0, 1.0, 0.5e-3,
+          "fine output must stay saturated this long before handing back to coarse"),
+    # on-target definition, SPEC §6
+    Param(30, "ontarget.window", "m", "float", 0.0, 1e-3, 2.48e-9, "on-target window (+-), default 2 counts"),
+    Param(31, "ontarget.settle_time", "s", "float", 0.0, 10.0, 0.2e-3, "time inside the window to be on target"),
+    # soft limits and safety
+    Param(40, "limits.soft_min", "m", "float", -0.2, 0.2, -0.1, "lower soft travel limit"),
+    Param(41, "limits.soft_max", "m", "float", -0.2, 0.2, 0.1, "upper soft travel limit"),
+    Param(42, "safety.stop_ramp_rate", "V/s", "float", 1e3, 1.5e6, 1.0e6,
+          "ramp rate to 0 V on stop / emergency stop / board fault (below the stick limit)"),
+    Param(50, "watchdog.host_timeout", "s", "float", 0.0, 60.0, 0.0, "host link silence before hold (0 = off)"),
+    Param(51, "watchdog.board_timeout", "s", "float", 1e-3, 10.0, 0.05, "board link silence before fault"),
+    # read-only facts
+    Param(60, "info.tick_hz", "Hz", "float", 1.0, 1e6, 20_000.0, "firmware tick rate", writable=False),
+)
+
+PARAMS: MappingProxyType[int, Param] = MappingProxyType({p.id: p for p in _ROWS})
+PARAMS_BY_NAME: MappingProxyType[str, Param] = MappingProxyType({p.name: p for p in _ROWS})
+
+assert len(PARAMS) == len(_ROWS) and len(PARAMS_BY_NAME) == len(_ROWS), "duplicate parameter id or name"
+
+
+def param(key: int | str) -> Param:
+    """Look a parameter up by id or name; ``KeyError`` names what was asked for."""
+    table: MappingProxyType[int, Param] | MappingProxyType[str, Param]
+    table = PARAMS if isinstance(key, int) else PARAMS_BY_NAME
+    try:
+        return table[key]  # type: ignore[index]
+    except KeyError:
+        raise KeyError(f"unknown parameter {key!r}") from None
+
+
+def validate_value(p: Param, value: float) -> float:
+    """Return ``value`` checked against ``p`` (finite, in range, integral for int/bool/enum).
+
+    Raises ``ValueError`` with a one-line message naming the parameter.
+    """
+    if not math.isfinite(value):
+        raise ValueError(f"{p.name}: {value!r} is not finite")
+    if p.kind in ("int", "bool", "enum") and value != int(value):
+        raise ValueError(f"{p.name}: {value!r} must be an integer")
+    if not (p.minimum <= value <= p.maximum):
+        raise ValueError(f"{p.name}: {value!r} {p.unit} outside [{p.minimum:g}, {p.maximum:g}]")
+    return float(value)
