@@ -34,7 +34,7 @@ class DriveSawtooth:
 
     amplitude_v: float
     frequency_hz: float
-    rise_fraction: float = 0.9
+    rise_fraction: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)

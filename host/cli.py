@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from host.units import UnitError
 
@@ -34,6 +36,13 @@ class CliError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors, and negative quantities (``-150V``, ``-0.5mm``)
+    read as values rather than as unknown options."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?[a-zA-Zµ/]*$")
+
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"stickslip: error: {message}\n")
 

@@ -48,7 +48,8 @@ _ROWS: tuple[Param, ...] = (
     Param(12, "coarse.kf", "Hz/m", "float", 1e3, 1e12, 5.0e8, "frequency gain K_f (f = sat(K_f |e|))"),
     Param(13, "coarse.f_max", "Hz", "float", 1.0, 20_000.0, 10_000.0, "sawtooth frequency limit"),
     Param(14, "coarse.amplitude", "V", "float", 36.0, 150.0, 150.0, "Breguet-Clavel constant amplitude"),
-    Param(15, "coarse.rise_fraction", "", "float", 0.5, 0.98, 0.9, "fraction of each period spent rising"),
+    Param(15, "coarse.rise_fraction", "", "float", 0.5, 1.0, 1.0,
+          "fraction of each period spent rising; 1 = fall at the amplifier slew (fast edge slips)"),
     # supervisor hand-over, SPEC §3.4
     Param(20, "handover.fine_enter", "m", "float", 1e-9, 1e-6, 120e-9, "auto: coarse -> fine when |e| below"),
     Param(21, "handover.coarse_enter", "m", "float", 1e-9, 1e-3, 250e-9,

@@ -1,0 +1,781 @@
+"""The message table: the single source of truth of the stickslip wire protocol.
+
+Every message is declared once below (:data:`_TABLE`); the payload codecs, the CAN mapping
+(:mod:`protocol.can`), the DBC file (:mod:`protocol.dbc`), the schema hash checked at the
+handshake and the tables of ``PROTOCOL.md`` (:mod:`protocol.doc`) are all derived from it.
+
+Conventions (SPEC §4):
+
+* every payload fits one classic CAN frame (at most 8 bytes; reliable commands at most 7,
+  because CAN carries their sequence number in one extra byte), little endian;
+* each field has a wire type (``u8 i8 u16 i16 u32 i32 u64 i64 f32``, or a sub-byte bit field
+  ``b1`` / ``uN`` with N < 8, packed LSB first into one byte), an engineering unit, a scale
+  (engineering value = raw * scale), and an engineering range ``[minimum, maximum]``;
+* encoding refuses a value outside its range (no silent clamping) with an
+  :class:`~protocol.errors.EncodeError` naming message and field; decoding refuses a raw
+  value outside the range or an unknown enum value with a :class:`~protocol.errors.DecodeError`
+  whose ``code`` is the :class:`~protocol.enums.ErrorCode` a receiver answers with;
+* positions are i32 in units of 0.1 nm (range +-0.2 m of the +-214.7 mm the type allows).
+
+Ids 0..3 (IDENTIFY, IDENTIFY_REPLY, ACK, NACK) are frozen: their ids and layouts never
+change, so that two peers with different tables can still tell each other so.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import operator
+import re
+import struct
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from enum import Enum, IntEnum, IntFlag
+from types import MappingProxyType
+from typing import Any
+
+from protocol.enums import BoardFault, BoardMode, ErrorCode, Mode, StatusFlag
+from protocol.errors import DecodeError, EncodeError
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "MAX_PAYLOAD",
+    "MAX_MSG_ID",
+    "Role",
+    "Direction",
+    "Reliability",
+    "Field",
+    "MessageSpec",
+    "Message",
+    "MESSAGES",
+    "BY_ID",
+    "BY_NAME",
+    "SCHEMA_HASH",
+    "spec",
+    "make",
+    "encode",
+    "decode",
+    "schema_text",
+    "POSITION_SCALE_M",
+    "VOLT_SCALE_V",
+]
+
+#: bumped when the framing or the meaning of the frozen messages changes
+PROTOCOL_VERSION = 1
+#: classic CAN payload: the hard upper bound of every message
+MAX_PAYLOAD = 8
+#: message ids are 5 bits so that a CAN id is ``node_id << 5 | msg_id``
+MAX_MSG_ID = 31
+#: position fixed point: 0.1 nm per count, i32 -> +-214.7 mm
+POSITION_SCALE_M = 1e-10
+#: voltage fixed point of DC commands and samples
+VOLT_SCALE_V = 0.005
+
+Value = int | float | bool
+
+
+class Role(IntEnum):
+    """Who an endpoint is; carried by IDENTIFY / IDENTIFY_REPLY."""
+
+    HOST = 0  #: the host (CLI / Python client)
+    FIRMWARE = 1  #: the controller firmware
+    BOARD = 2  #: the (virtual) driver board
+
+
+class Direction(IntFlag):
+    """Which way a message travels. A message may be used on both links (e.g. ACK)."""
+
+    HOST_TO_FW = 1
+    FW_TO_HOST = 2
+    FW_TO_BOARD = 4
+    BOARD_TO_FW = 8
+
+    def describe(self) -> str:
+        """``"host->fw, fw->board"`` style text for docs."""
+        names = {
+            Direction.HOST_TO_FW: "host->fw",
+            Direction.FW_TO_HOST: "fw->host",
+            Direction.FW_TO_BOARD: "fw->board",
+            Direction.BOARD_TO_FW: "board->fw",
+        }
+        return ", ".join(text for bit, text in names.items() if self & bit)
+
+
+class Reliability(Enum):
+    """Delivery class of a message (see PROTOCOL.md, "Reliability")."""
+
+    #: acknowledged by ACK/NACK, retransmitted on timeout, executed once (sequence numbers)
+    COMMAND = "command"
+    #: answered by its reply message(s) (or a NACK); the requester repeats it on timeout;
+    #: it must therefore be idempotent
+    REQUEST = "request"
+    #: a setpoint stream: not acknowledged, repeated by the sender every control period,
+    #: latest wins
+    STREAM = "stream"
+    #: an answer (reply, ack, nack): never acknowledged, never retransmitted
+    REPLY = "reply"
+    #: periodic telemetry: unreliable, latest wins
+    TELEMETRY = "telemetry"
+
+
+_INT_TYPES: dict[str, tuple[str, int, int]] = {
+    "u8": ("B", 0, 0xFF),
+    "i8": ("b", -0x80, 0x7F),
+    "u16": ("H", 0, 0xFFFF),
+    "i16": ("h", -0x8000, 0x7FFF),
+    "u32": ("I", 0, 0xFFFF_FFFF),
+    "i32": ("i", -0x8000_0000, 0x7FFF_FFFF),
+    "u64": ("Q", 0, 0xFFFF_FFFF_FFFF_FFFF),
+    "i64": ("q", -0x8000_0000_0000_0000, 0x7FFF_FFFF_FFFF_FFFF),
+}
+_INTEGER_UNITS = frozenset({"", "count", "ns", "us"})
+_FLOAT32_MAX = 3.4028234663852886e38
+_BITS_RE = re.compile(r"^(?:b1|u([1-7]))$")
+
+
+@dataclass(frozen=True)
+class Field:
+    """One payload field.
+
+    ``type``: wire type; ``unit``: engineering unit of the decoded value; ``scale``: engineering
+    value per raw count (1 for plain integers); ``minimum``/``maximum``: engineering range
+    (default: what the wire type can carry); ``enum``: an ``IntEnum`` (value must be a member)
+    or ``IntFlag`` (only defined bits) the raw value is decoded to; ``doc``: meaning.
+    """
+
+    name: str
+    type: str
+    unit: str = ""
+    scale: float = 1.0
+    minimum: float | None = None
+    maximum: float | None = None
+    doc: str = ""
+    enum: type[IntEnum] | type[IntFlag] | None = None
+
+    # --- derived facts -------------------------------------------------------------
+    @property
+    def bits(self) -> int:
+        """Width on the wire in bits."""
+        if self.type == "f32":
+            return 32
+        if self.type in _INT_TYPES:
+            return int(self.type[1:])
+        m = _BITS_RE.match(self.type)
+        if not m:
+            raise ValueError(f"field {self.name}: unknown wire type {self.type!r}")
+        return 1 if self.type == "b1" else int(m.group(1))
+
+    @property
+    def is_bitfield(self) -> bool:
+        """Sub-byte field packed with its neighbours into one byte."""
+        return self.bits < 8
+
+    @property
+    def signed(self) -> bool:
+        return self.type.startswith("i") or self.type == "f32"
+
+    @property
+    def kind(self) -> str:
+        """``float`` (f32), ``scaled`` (fixed point), ``bool``, ``enum``, ``flags`` or ``int``."""
+        if self.type == "f32":
+            return "float"
+        if self.type == "b1":
+            return "bool"
+        if self.enum is not None:
+            return "flags" if issubclass(self.enum, IntFlag) else "enum"
+        # counts, ids, times in integer units are integers; any other quantity is a real
+        # number rounded to the nearest raw count (a ramp rate of 1e6 V/s need not be an int)
+        return "int" if self.scale == 1.0 and self.unit in _INTEGER_UNITS else "scaled"
+
+    def raw_limits(self) -> tuple[int, int]:
+        """Smallest and largest raw value the wire type can carry."""
+        if self.type in _INT_TYPES:
+            _, lo, hi = _INT_TYPES[self.type]
+            return lo, hi
+        return 0, (1 << self.bits) - 1
+
+    @property
+    def lo(self) -> float:
+        """Engineering minimum (explicit or the wire type's)."""
+        if self.minimum is not None:
+            return self.minimum
+        if self.type == "f32":
+            return -_FLOAT32_MAX
+        return self.raw_limits()[0] * self.scale
+
+    @property
+    def hi(self) -> float:
+        """Engineering maximum (explicit or the wire type's)."""
+        if self.maximum is not None:
+            return self.maximum
+        if self.type == "f32":
+            return _FLOAT32_MAX
+        if self.kind == "flags":
+            assert self.enum is not None
+            return float(_flag_mask(self.enum))
+        return self.raw_limits()[1] * self.scale
+
+    def raw_range(self) -> tuple[int, int]:
+        """Raw values a valid engineering value encodes to (integer types only)."""
+        return round(self.lo / self.scale), round(self.hi / self.scale)
+
+
+def _flag_mask(enum: type[IntEnum] | type[IntFlag]) -> int:
+    mask = 0
+    for member in enum:
+        mask |= int(member)
+    return mask
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    """One row of the message table.
+
+    ``replies``: for a REQUEST, the reply message names in the order they are sent.
+    """
+
+    id: int
+    name: str
+    direction: Direction
+    reliability: Reliability
+    fields: tuple[Field, ...]
+    doc: str
+    replies: tuple[str, ...] = ()
+    # compiled codec, filled in by _compile()
+    _struct: struct.Struct = field(init=False, repr=False, compare=False)
+    _encoders: tuple[Any, ...] = field(init=False, repr=False, compare=False)
+    _decoders: tuple[Any, ...] = field(init=False, repr=False, compare=False)
+    _names: frozenset[str] = field(init=False, repr=False, compare=False)
+    _offsets: tuple[int, ...] = field(init=False, repr=False, compare=False)
+
+    @property
+    def size(self) -> int:
+        """Payload length in bytes."""
+        return self._struct.size
+
+    @property
+    def field_names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.fields)
+
+    def bit_offsets(self) -> tuple[int, ...]:
+        """Start bit of every field (LSB of byte 0 is bit 0), in table order."""
+        return self._offsets
+
+    def encode(self, values: Mapping[str, Any]) -> bytes:
+        """Payload bytes of ``values`` (engineering units). Raises :class:`EncodeError`."""
+        if len(values) != len(self.fields) or not self._names.issuperset(values):
+            self._explain_keys(values)
+        raws: list[Any] = []
+        append = raws.append
+        for slot in self._encoders:
+            if type(slot) is list:  # a bit group sharing one byte
+                byte = 0
+                for name, conv, shift in slot:
+                    byte |= conv(values[name]) << shift
+                append(byte)
+            else:
+                append(slot[1](values[slot[0]]))
+        return self._struct.pack(*raws)
+
+    def decode(self, payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+        """Field values in engineering units. Raises :class:`DecodeError` (with ``code``)."""
+        if len(payload) != self._struct.size:
+            raise DecodeError(
+                f"{self.name}: payload is {len(payload)} bytes, expected {self._struct.size}",
+                ErrorCode.BAD_LENGTH,
+            )
+        out: dict[str, Any] = {}
+        for raw, slot in zip(self._struct.unpack(payload), self._decoders, strict=True):
+            if type(slot) is list:
+                for name, conv, shift, mask in slot:
+                    out[name] = conv((raw >> shift) & mask)
+            else:
+                name, conv = slot
+                out[name] = raw if conv is None else conv(raw)
+        return out
+
+    def _explain_keys(self, values: Mapping[str, Any]) -> None:
+        missing = [n for n in self.field_names if n not in values]
+        unknown = [k for k in values if k not in self._names]
+        parts = []
+        if missing:
+            parts.append("missing field(s) " + ", ".join(missing))
+        if unknown:
+            parts.append("unknown field(s) " + ", ".join(map(str, unknown)))
+        expected = ", ".join(self.field_names) or "none"
+        raise EncodeError(f"{self.name}: {'; '.join(parts)} (fields: {expected})")
+
+
+# --------------------------------------------------------------------------------------
+# field converters (closures keep the per-field work to one call each way)
+# --------------------------------------------------------------------------------------
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
+def _make_encoder(msg: str, f: Field, index: int) -> Callable[[Any], Any]:
+    where = f"{msg}.{f.name}"
+    unit = f" {f.unit}" if f.unit else ""
+    kind = f.kind
+    lo, hi = f.lo, f.hi
+
+    def refuse(value: Any, why: str) -> EncodeError:
+        err = EncodeError(f"{where}: {value!r} {why}")
+        err.field_index = index  # type: ignore[attr-defined]
+        return err
+
+    if kind == "scaled":
+        scale = f.scale
+
+        def enc_scaled(v: Any) -> int:
+            try:
+                x = float(v)
+            except (TypeError, ValueError) as exc:
+                raise refuse(v, "is not a number") from exc
+            if not lo <= x <= hi:  # also refuses NaN
+                raise refuse(v, f"{unit} outside [{_fmt(lo)}, {_fmt(hi)}]{unit}")
+            return round(x / scale)
+
+        return enc_scaled
+    if kind == "float":
+
+        def enc_float(v: Any) -> float:
+            try:
+                x = float(v)
+            except (TypeError, ValueError) as exc:
+                raise refuse(v, "is not a number") from exc
+            if not math.isfinite(x):
+                raise refuse(v, "is not finite")
+            if not lo <= x <= hi:
+                raise refuse(v, f"{unit} outside [{_fmt(lo)}, {_fmt(hi)}]{unit}")
+            return x
+
+        return enc_float
+    if kind == "bool":
+
+        def enc_bool(v: Any) -> int:
+            if v is True or v is False or v in (0, 1):
+                return 1 if v else 0
+            raise refuse(v, "is not a bool")
+
+        return enc_bool
+
+    ilo, ihi = int(lo), int(hi)
+    if kind == "enum":
+        assert f.enum is not None
+        enum = f.enum
+        allowed = frozenset(int(m) for m in enum)
+
+        def enc_enum(v: Any) -> int:
+            try:
+                i = operator.index(v)
+            except TypeError as exc:
+                raise refuse(v, f"is not a {enum.__name__} value") from exc
+            if i not in allowed:
+                raise refuse(v, f"is not a {enum.__name__} value")
+            return i
+
+        return enc_enum
+    if kind == "flags":
+        assert f.enum is not None
+        flags = f.enum
+        mask = _flag_mask(flags)
+
+        def enc_flags(v: Any) -> int:
+            try:
+                i = operator.index(v)
+            except TypeError as exc:
+                raise refuse(v, f"is not {flags.__name__} bits") from exc
+            if i < 0 or i & ~mask:
+                raise refuse(v, f"has bits outside {flags.__name__} (mask 0x{mask:x})")
+            return i
+
+        return enc_flags
+
+    def enc_int(v: Any) -> int:
+        try:
+            i = operator.index(v)
+        except TypeError as exc:
+            raise refuse(v, "is not an integer") from exc
+        if not ilo <= i <= ihi:
+            raise refuse(v, f"{unit} outside [{ilo}, {ihi}]{unit}")
+        return i
+
+    return enc_int
+
+
+def _make_decoder(msg: str, f: Field, index: int) -> Callable[[Any], Any] | None:
+    where = f"{msg}.{f.name}"
+    kind = f.kind
+
+    def refuse(raw: Any, why: str) -> DecodeError:
+        return DecodeError(f"{where}: raw value {raw!r} {why}", ErrorCode.OUT_OF_RANGE, index)
+
+    if kind == "float":
+        lo, hi = f.lo, f.hi
+
+        def dec_float(raw: float) -> float:
+            if not lo <= raw <= hi:  # also refuses NaN and inf
+                raise refuse(raw, f"outside [{_fmt(lo)}, {_fmt(hi)}]")
+            return raw
+
+        return dec_float
+    if kind == "bool":
+        return bool
+    rlo, rhi = f.raw_range()
+    if kind == "scaled":
+        scale = f.scale
+
+        def dec_scaled(raw: int) -> float:
+            if not rlo <= raw <= rhi:
+                raise refuse(raw, f"outside [{rlo}, {rhi}] (x {scale:g} {f.unit})")
+            return raw * scale  # the same operation cantools applies: bit-identical results
+
+        return dec_scaled
+    if kind in ("enum", "flags"):
+        assert f.enum is not None
+        enum = f.enum
+        if kind == "enum":
+            members = {int(m): m for m in enum}
+
+            def dec_enum(raw: int) -> Any:
+                try:
+                    return members[raw]
+                except KeyError:
+                    raise refuse(raw, f"is not a {enum.__name__} value") from None
+
+            return dec_enum
+        mask = _flag_mask(enum)
+
+        def dec_flags(raw: int) -> Any:
+            if raw & ~mask:
+                raise refuse(raw, f"has bits outside {enum.__name__}")
+            return enum(raw)
+
+        return dec_flags
+    if (rlo, rhi) == f.raw_limits():
+        return None  # the wire type itself is the range: nothing to check
+
+    def dec_int(raw: int) -> int:
+        if not rlo <= raw <= rhi:
+            raise refuse(raw, f"outside [{rlo}, {rhi}]")
+        return raw
+
+    return dec_int
+
+
+def _compile(m: MessageSpec) -> None:
+    fmt = ["<"]
+    encoders: list[Any] = []
+    decoders: list[Any] = []
+    offsets: list[int] = []
+    bit = 0
+    group_enc: list[tuple[str, Any, int]] = []
+    group_dec: list[tuple[str, Any, int, int]] = []
+    group_bits = 0
+    for index, f in enumerate(m.fields):
+        if f.kind != "float":
+            rlo, rhi = f.raw_range()
+            tlo, thi = f.raw_limits()
+            if not (tlo <= rlo <= rhi <= thi):
+                raise ValueError(f"{m.name}.{f.name}: range does not fit {f.type}")
+            if f.kind == "scaled" and not math.isclose(rhi * f.scale, f.hi, rel_tol=1e-9, abs_tol=f.scale * 1e-6):
+                raise ValueError(f"{m.name}.{f.name}: maximum is not a multiple of the scale")
+        enc = _make_encoder(m.name, f, index)
+        dec = _make_decoder(m.name, f, index)
+        offsets.append(bit)
+        if f.is_bitfield:
+            group_enc.append((f.name, enc, group_bits))
+            group_dec.append((f.name, dec if dec is not None else int, group_bits, (1 << f.bits) - 1))
+            group_bits += f.bits
+            bit += f.bits
+            if group_bits > 8:
+                raise ValueError(f"{m.name}.{f.name}: bit fields cross a byte boundary")
+            if group_bits == 8:
+                fmt.append("B")
+                encoders.append(list(group_enc))
+                decoders.append(list(group_dec))
+                group_enc, group_dec, group_bits = [], [], 0
+            continue
+        if group_bits:
+            raise ValueError(f"{m.name}.{f.name}: bit fields before it do not fill a byte")
+        fmt.append("f" if f.type == "f32" else _INT_TYPES[f.type][0])
+        encoders.append((f.name, enc))
+        decoders.append((f.name, dec))
+        bit += f.bits
+    if group_bits:
+        raise ValueError(f"{m.name}: trailing bit fields do not fill a byte")
+    st = struct.Struct("".join(fmt))
+    object.__setattr__(m, "_struct", st)
+    object.__setattr__(m, "_encoders", tuple(encoders))
+    object.__setattr__(m, "_decoders", tuple(decoders))
+    object.__setattr__(m, "_names", frozenset(m.field_names))
+    object.__setattr__(m, "_offsets", tuple(offsets))
+
+
+# --------------------------------------------------------------------------------------
+# the table
+# --------------------------------------------------------------------------------------
+H2F, F2H, F2B, B2F = Direction.HOST_TO_FW, Direction.FW_TO_HOST, Direction.FW_TO_BOARD, Direction.BOARD_TO_FW
+CMD, REQ, STREAM, REPLY, TLM = (
+    Reliability.COMMAND,
+    Reliability.REQUEST,
+    Reliability.STREAM,
+    Reliability.REPLY,
+    Reliability.TELEMETRY,
+)
+
+
+def _position(name: str, doc: str) -> Field:
+    return Field(name, "i32", "m", POSITION_SCALE_M, -0.2, 0.2, doc + " (0.1 nm per count)")
+
+
+def _identity_fields() -> tuple[Field, ...]:
+    return (
+        Field("protocol_version", "u8", doc="framing / frozen-message version, currently 1"),
+        Field("schema_hash", "u32", doc="first 4 bytes (big endian) of SHA-256 over the canonical message table"),
+        Field("role", "u8", enum=Role, doc="sender's role"),
+        Field("node_id", "u8", minimum=0, maximum=63, doc="sender's node id (CAN node; 0 on serial)"),
+    )
+
+
+_SAW_FIELDS = (
+    Field("amplitude", "i16", "V", 0.01, -300.0, 300.0,
+          "signed amplitude (sign = direction of the slow rise); the board clamps to +-150 V"),
+    Field("frequency", "u32", "Hz", 0.001, 0.0, 50_000.0, "sawtooth frequency; 0 holds at 0 V"),
+    Field("rise_fraction", "u8", "", 0.005, 0.0, 1.0, "share of each period spent rising"),
+)
+
+_TABLE: tuple[MessageSpec, ...] = (
+    # ---- frozen: handshake and acknowledgements ------------------------------------
+    MessageSpec(0, "IDENTIFY", H2F | F2B, REQ, _identity_fields(),
+                "Handshake request carrying the requester's identity; answered by IDENTIFY_REPLY "
+                "(and by NACK SCHEMA_MISMATCH if the hashes differ). Resets the receiver's "
+                "command sequence state.", replies=("IDENTIFY_REPLY",)),
+    MessageSpec(1, "IDENTIFY_REPLY", F2H | B2F, REPLY, _identity_fields(),
+                "Handshake answer: the responder's identity. The requester refuses a peer whose "
+                "protocol_version or schema_hash differs from its own."),
+    MessageSpec(2, "ACK", F2H | B2F, REPLY, (
+        Field("seq", "u8", doc="sequence number of the acknowledged command"),
+        Field("msg_id", "u8", maximum=MAX_MSG_ID, doc="message id of the acknowledged command"),
+    ), "Positive acknowledgement of a COMMAND: it was executed (or, for a duplicate, had been)."),
+    MessageSpec(3, "NACK", F2H | B2F, REPLY, (
+        Field("seq", "u8", doc="sequence number of the refused frame"),
+        Field("msg_id", "u8", doc="message id of the refused frame (any value: may be unknown)"),
+        Field("error", "u8", enum=ErrorCode, doc="why (stable ErrorCode)"),
+        Field("field_index", "u8", doc="index of the offending field in the message, 255 = none"),
+    ), "Negative acknowledgement of a COMMAND or REQUEST: refused, nothing was applied."),
+    # ---- liveness ---------------------------------------------------------------------
+    MessageSpec(4, "HEARTBEAT", F2H | B2F, TLM, (
+        Field("uptime", "u32", "s", 0.001, 0.0, 0xFFFF_FFFF * 0.001, "sender uptime (wraps after 49.7 days)"),
+        Field("mode", "u8", doc="firmware: Mode; board: BoardMode"),
+        Field("flags", "u16", doc="firmware: StatusFlag bits; board: BoardFault bits"),
+    ), "Periodic liveness message of a device (default every 100 ms)."),
+    # ---- board commands (firmware -> board) ---------------------------------------------
+    MessageSpec(5, "DRIVE_DC", F2B, STREAM, (
+        Field("volts", "i32", "V", VOLT_SCALE_V, -300.0, 300.0,
+              "target output; wider than +-150 V on purpose: the board clamps and counts"),
+        Field("ramp_time", "u32", "s", 1e-9, 0.0, 1.0, "reach the target linearly over this time; 0 = at the slew limit"),
+    ), "DC (fine) output command; also ends a running sawtooth at its next 0 V crossing."),
+    MessageSpec(6, "DRIVE_SAWTOOTH", F2B, STREAM, _SAW_FIELDS,
+                "Run the board's sawtooth generator; new parameters take effect at the next period boundary."),
+    MessageSpec(7, "DRIVE_STOP", F2B, CMD, (
+        Field("ramp_rate", "u32", "V/s", 1.0, 1.0, 1e8, "slope of the ramp of a DC level to 0 V"),
+    ), "Stop: a sawtooth ends its period at 0 V; a DC level ramps to 0 V at ramp_rate."),
+    MessageSpec(8, "ADVANCE", F2B, REQ, (
+        Field("time_ns", "u64", "ns", doc="board time to integrate the plant to (lock-step); ignored in wall-clock mode"),
+    ), "Advance the board to time_ns and sample the interferometer there; answered by BOARD_SAMPLE.",
+        replies=("BOARD_SAMPLE",)),
+    MessageSpec(9, "BOARD_SAMPLE", B2F, REPLY, (
+        Field("counts", "i32", "count", doc="interferometer position in counts of 1.24 nm"),
+        Field("voltage", "i16", "V", VOLT_SCALE_V, -160.0, 160.0, "amplifier output at the sample instant"),
+        Field("slip_events", "u8", doc="running count of contact slips, modulo 256"),
+        Field("valid", "b1", doc="false on an interferometer dropout"),
+        Field("sawtooth_active", "b1", doc="the sawtooth generator is running"),
+        Field("faults", "u6", enum=BoardFault, doc="BoardFault bits"),
+    ), "Interferometer sample at the time of the ADVANCE it answers."),
+    MessageSpec(10, "GET_BOARD_STATUS", F2B, REQ, (), "Ask for BOARD_STATUS.", replies=("BOARD_STATUS",)),
+    MessageSpec(11, "BOARD_STATUS", B2F, REPLY, (
+        Field("mode", "u8", enum=BoardMode, doc="what the amplifier is doing"),
+        Field("faults", "u8", enum=BoardFault, doc="BoardFault bits (CLAMPED is cleared by this read)"),
+        Field("clamp_count", "u16", doc="commands clamped to +-150 V, modulo 65536"),
+        Field("slip_count", "u32", doc="contact slips since power-up, modulo 2^32"),
+    ), "Board status."),
+    MessageSpec(12, "CLEAR_BOARD_FAULT", F2B, CMD, (), "Clear latched board faults (WATCHDOG, SENSOR)."),
+    # ---- firmware commands (host -> firmware) -------------------------------------------
+    MessageSpec(13, "MOVE_ABS", H2F, CMD, (_position("position", "absolute target"),),
+                "Move to an absolute position (modes FINE, COARSE, AUTO)."),
+    MessageSpec(14, "MOVE_REL", H2F, CMD, (_position("distance", "signed distance from the present target"),),
+                "Move by a distance relative to the present target."),
+    MessageSpec(15, "STOP", H2F, CMD, (), "Stop the move and hold the present position."),
+    MessageSpec(16, "ESTOP", H2F, CMD, (),
+                "Emergency stop: ramp the output to 0 V at safety.stop_ramp_rate and latch ESTOP/FAULT."),
+    MessageSpec(17, "CLEAR_FAULT", H2F, CMD, (), "Clear a latched fault or emergency stop; the mode becomes IDLE."),
+    MessageSpec(18, "SET_MODE", H2F, CMD, (Field("mode", "u8", enum=Mode, doc="requested mode"),),
+                "Change the control mode (FAULT cannot be requested)."),
+    MessageSpec(19, "OPEN_LOOP_DC", H2F, CMD, (
+        Field("volts", "i16", "V", VOLT_SCALE_V, -160.0, 160.0, "DC output; the firmware refuses beyond its voltage limit"),
+        Field("ramp_time", "u32", "s", 1e-9, 0.0, 1.0, "ramp time to the new level"),
+    ), "Open-loop DC output (mode OPEN_LOOP)."),
+    MessageSpec(20, "OPEN_LOOP_SAWTOOTH", H2F, CMD, _SAW_FIELDS, "Open-loop sawtooth (mode OPEN_LOOP)."),
+    MessageSpec(21, "GET_PARAM", H2F, REQ, (Field("param_id", "u16", doc="id from the parameter table"),),
+                "Read a parameter; answered by PARAM_VALUE, or NACK UNKNOWN_PARAM.", replies=("PARAM_VALUE",)),
+    MessageSpec(22, "PARAM_VALUE", F2H, REPLY, (
+        Field("param_id", "u16", doc="id from the parameter table"),
+        Field("value", "f32", doc="value in the parameter's unit"),
+    ), "A parameter's present value."),
+    MessageSpec(23, "SET_PARAM", H2F, CMD, (
+        Field("param_id", "u16", doc="id from the parameter table"),
+        Field("value", "f32", doc="new value in the parameter's unit"),
+    ), "Write a parameter; NACK UNKNOWN_PARAM / READ_ONLY / OUT_OF_RANGE leaves it unchanged."),
+    MessageSpec(24, "GET_STATUS", H2F, REQ, (), "Ask for STATUS, STATUS_TARGET and STATUS_COUNTERS (in this order).",
+                replies=("STATUS", "STATUS_TARGET", "STATUS_COUNTERS")),
+    MessageSpec(25, "STATUS", F2H, REPLY, (
+        _position("position", "measured position"),
+        Field("mode", "u8", enum=Mode, doc="control mode"),
+        Field("flags", "u16", enum=StatusFlag, doc="StatusFlag bits"),
+        Field("last_error", "u8", enum=ErrorCode, doc="code of the most recent NACK or fault, OK if none"),
+    ), "Firmware status, part 1."),
+    MessageSpec(26, "STATUS_TARGET", F2H, REPLY, (
+        _position("target", "present target"),
+        Field("voltage", "i16", "V", VOLT_SCALE_V, -160.0, 160.0, "commanded output (DC level or sawtooth amplitude)"),
+        Field("frequency", "u16", "Hz", doc="sawtooth frequency, 0 in DC"),
+    ), "Firmware status, part 2."),
+    MessageSpec(27, "STATUS_COUNTERS", F2H, REPLY, (
+        Field("slip_events", "u16", doc="contact slips reported by the board, modulo 65536"),
+        Field("faults", "u16", doc="faults latched since power-up, modulo 65536"),
+        Field("tick_overruns", "u16", doc="missed ticks, modulo 65536"),
+        Field("moves_done", "u16", doc="moves completed (on target), modulo 65536"),
+    ), "Firmware status, part 3: wrapping counters (compare differences modulo 2^16)."),
+    MessageSpec(28, "TELEMETRY", F2H, TLM, (
+        Field("time_us", "u32", "us", doc="firmware time of the sample, wraps every 71.6 min"),
+        _position("position", "measured position"),
+    ), "Telemetry sample, part 1 (followed immediately by TELEMETRY_AUX)."),
+    MessageSpec(29, "TELEMETRY_AUX", F2H, TLM, (
+        Field("time_tag", "u8", doc="time_us mod 256 of the TELEMETRY it completes"),
+        _position("target", "target"),
+        Field("voltage", "i16", "V", VOLT_SCALE_V, -160.0, 160.0, "commanded output"),
+        Field("mode", "u8", enum=Mode, doc="control mode"),
+    ), "Telemetry sample, part 2; pair it with the TELEMETRY whose time_us mod 256 equals time_tag."),
+)
+
+for _m in _TABLE:
+    _compile(_m)
+
+MESSAGES: tuple[MessageSpec, ...] = _TABLE
+BY_ID: MappingProxyType[int, MessageSpec] = MappingProxyType({m.id: m for m in _TABLE})
+BY_NAME: MappingProxyType[str, MessageSpec] = MappingProxyType({m.name: m for m in _TABLE})
+
+
+def _check_table() -> None:
+    assert len(BY_ID) == len(_TABLE) and len(BY_NAME) == len(_TABLE), "duplicate message id or name"
+    for m in _TABLE:
+        assert 0 <= m.id <= MAX_MSG_ID, m.name
+        assert re.fullmatch(r"[A-Z][A-Z0-9_]*", m.name), m.name
+        limit = MAX_PAYLOAD - 1 if m.reliability is Reliability.COMMAND else MAX_PAYLOAD
+        assert m.size <= limit, f"{m.name}: {m.size} bytes > {limit}"
+        for r in m.replies:
+            assert r in BY_NAME, f"{m.name}: unknown reply {r}"
+        assert bool(m.replies) == (m.reliability is Reliability.REQUEST), m.name
+
+
+_check_table()
+
+
+def schema_text(messages: Iterable[MessageSpec] = _TABLE) -> str:
+    """The canonical text the schema hash is computed over (one line per message and field).
+
+    It covers what two peers must agree on to decode each other: ids, names, direction,
+    reliability, and per field name, wire type, scale, range and the enum class name
+    (enum member lists are append-only and not hashed).
+    """
+    lines = []
+    for m in sorted(messages, key=lambda s: s.id):
+        lines.append(f"{m.id} {m.name} {int(m.direction)} {m.reliability.value} {','.join(m.replies)}")
+        for f in m.fields:
+            enum = f.enum.__name__ if f.enum else "-"
+            lines.append(f"  {f.name} {f.type} {f.scale!r} {f.lo!r} {f.hi!r} {enum}")
+    return "\n".join(lines) + "\n"
+
+
+def _schema_hash(text: str) -> int:
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "big")
+
+
+#: first 4 bytes of SHA-256 of :func:`schema_text`, as a big-endian u32
+SCHEMA_HASH: int = _schema_hash(schema_text())
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """A decoded (or to-be-encoded) message: name, engineering-unit field values, and the
+    link-level ``seq`` (serial frame sequence / CAN seq byte) and ``node`` (CAN node id)."""
+
+    name: str
+    values: Mapping[str, Any]
+    seq: int = 0
+    node: int = 0
+
+    @property
+    def spec(self) -> MessageSpec:
+        return BY_NAME[self.name]
+
+    @property
+    def id(self) -> int:
+        return BY_NAME[self.name].id
+
+    def __getitem__(self, key: str) -> Any:
+        return self.values[key]
+
+    def __getattr__(self, key: str) -> Any:
+        # field access as attributes (msg.position); only called for unknown attributes
+        if key.startswith("_"):
+            raise AttributeError(key)
+        try:
+            return object.__getattribute__(self, "values")[key]
+        except (KeyError, AttributeError):
+            raise AttributeError(f"{object.__getattribute__(self, 'name')} has no field {key!r}") from None
+
+    def with_seq(self, seq: int) -> Message:
+        return Message(self.name, self.values, seq, self.node)
+
+    def __str__(self) -> str:
+        body = ", ".join(f"{k}={_show(v)}" for k, v in self.values.items())
+        return f"{self.name}({body})"
+
+
+def _show(v: Any) -> str:
+    if isinstance(v, Enum):
+        return f"{type(v).__name__}.{v.name}" if v.name else f"{type(v).__name__}({int(v)})"
+    if isinstance(v, float):
+        return f"{v:.10g}"
+    return repr(v)
+
+
+def spec(key: str | int) -> MessageSpec:
+    """Look a message up by name or id; :class:`EncodeError` names what was asked for."""
+    try:
+        return BY_NAME[key] if isinstance(key, str) else BY_ID[key]
+    except KeyError:
+        raise EncodeError(f"unknown message {key!r}") from None
+
+
+def make(name: str, /, seq: int = 0, node: int = 0, **values: Any) -> Message:
+    """Build a :class:`Message`, validating the values now (raises :class:`EncodeError`)."""
+    spec(name).encode(values)
+    return Message(name, values, seq, node)
+
+
+def encode(msg: Message) -> tuple[int, bytes]:
+    """``(msg_id, payload)`` of a message. Raises :class:`EncodeError`."""
+    s = spec(msg.name)
+    return s.id, s.encode(msg.values)
+
+
+def decode(msg_id: int, payload: bytes | bytearray | memoryview, seq: int = 0, node: int = 0) -> Message:
+    """Decode a payload. Raises :class:`DecodeError` with ``code`` UNKNOWN_MESSAGE,
+    BAD_LENGTH or OUT_OF_RANGE (the NACK a receiver sends)."""
+    s = BY_ID.get(msg_id)
+    if s is None:
+        raise DecodeError(f"unknown message id {msg_id}", ErrorCode.UNKNOWN_MESSAGE)
+    return Message(s.name, s.decode(payload), seq, node)

@@ -1,0 +1,232 @@
+"""Piezo amplifier with a DAC, a slew limit, a +-150 V clamp and a sawtooth generator.
+
+The output is piecewise linear in time. :meth:`Amplifier.step` hands out the next linear
+piece (duration, start voltage, slope) and advances the amplifier by it, so the board can
+integrate the plant exactly over each piece and judge each piece's slope for slip.
+
+Drive modes (SPEC §2.3):
+
+* DC: a target voltage and a ramp time. The output moves linearly from where it is to
+  the (clamped, DAC-quantised) target over the ramp time, or at the slew limit if that is
+  slower or the ramp time is 0. A DC command takes effect at once, from the present
+  output, also while a sawtooth runs (the firmware stops the sawtooth first when it
+  wants a bumpless hand-over).
+* Sawtooth: signed amplitude U, frequency f and rise fraction R. Each period rises from
+  0 V to U in R/f and falls back to 0 V in (1-R)/f; the slew limit bounds both edges
+  (an edge never takes less than |U|/slew, and the period stretches if it must). A
+  period starts and ends at 0 V. New parameters, and a stop, take effect at the next
+  period boundary, so leaving sawtooth mode always ends at 0 V (bumpless). Started from
+  a DC level other than 0 V, the board first ramps to 0 V below the stick limit.
+  f = 0 or U = 0 parks the generator at 0 V.
+* Safe ramp: a ramp to 0 V at the board's safe slope (watchdog, stop), then DC hold.
+
+The clamp is absolute: every requested level beyond +-v_limit is clamped and counted,
+and no piece ever leaves [-v_limit, +v_limit].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from protocol.enums import BoardMode
+from virtual_board.config import BoardConfig
+
+__all__ = ["Amplifier", "SawtoothParams", "MAX_SAWTOOTH_HZ"]
+
+#: highest sawtooth frequency the generator accepts (Hz)
+MAX_SAWTOOTH_HZ = 50_000.0
+
+
+@dataclass(frozen=True, slots=True)
+class SawtoothParams:
+    """A validated sawtooth: amplitude (V, signed, clamped), frequency (Hz), rise fraction."""
+
+    amplitude_v: float
+    frequency_hz: float
+    rise_fraction: float
+
+    @property
+    def parked(self) -> bool:
+        return self.frequency_hz == 0.0 or self.amplitude_v == 0.0
+
+
+class Amplifier:
+    """See the module docstring. All times in s, voltages in V, slopes in V/s."""
+
+    def __init__(self, config: BoardConfig) -> None:
+        self._cfg = config
+        self._lsb = config.dac_lsb_v
+        self.v: float = 0.0
+        """Present output voltage (V)."""
+        self.mode: BoardMode = BoardMode.DC
+        self.clamp_count: int = 0
+        """Number of commands whose level was clamped to +-v_limit."""
+        self.max_abs_v: float = 0.0
+        """Largest |output| ever produced (V)."""
+        self.periods_completed: int = 0
+        """Sawtooth periods run to their end (back at 0 V)."""
+        # DC ramp
+        self._target = 0.0
+        self._rate = 0.0
+        # sawtooth
+        self._saw: SawtoothParams | None = None
+        self._pending: SawtoothParams | None = None
+        self._stop_requested = False
+        self._tau = 0.0  # time into the present period
+        self._rise = 0.0
+        self._fall = 0.0
+        # safe ramp: sawtooth to start when the ramp reaches 0 V
+        self._after_ramp: SawtoothParams | None = None
+
+    # ----------------------------------------------------------------- commands
+    def _level(self, volts: float) -> float:
+        if not math.isfinite(volts):
+            raise ValueError(f"voltage {volts!r} is not finite")
+        lim = self._cfg.v_limit_v
+        if abs(volts) > lim:
+            self.clamp_count += 1
+            volts = math.copysign(lim, volts)
+        q = round(volts / self._lsb) * self._lsb
+        return max(-lim, min(lim, q))
+
+    def command_dc(self, volts: float, ramp_s: float = 0.0) -> None:
+        """Go to ``volts`` over ``ramp_s`` s (0 or too short: at the slew limit)."""
+        if not (math.isfinite(ramp_s) and ramp_s >= 0.0):
+            raise ValueError(f"ramp time {ramp_s!r} must be >= 0")
+        target = self._level(volts)
+        self._saw = self._pending = self._after_ramp = None
+        self._stop_requested = False
+        self._ramp_to(target, abs(target - self.v) / ramp_s if ramp_s > 0.0 else math.inf)
+        self.mode = BoardMode.DC
+
+    def command_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None) -> None:
+        """Run the sawtooth generator (parameters apply at the next period boundary)."""
+        if rise_fraction is None:
+            rise_fraction = self._cfg.default_rise_fraction
+        if not (math.isfinite(rise_fraction) and 0.0 <= rise_fraction <= 1.0):
+            raise ValueError(f"rise fraction {rise_fraction!r} outside [0, 1]")
+        if not (math.isfinite(frequency_hz) and 0.0 <= frequency_hz <= MAX_SAWTOOTH_HZ):
+            raise ValueError(f"sawtooth frequency {frequency_hz!r} Hz outside [0, {MAX_SAWTOOTH_HZ:g}]")
+        params = SawtoothParams(self._level(amplitude_v), float(frequency_hz), float(rise_fraction))
+        self._stop_requested = False
+        if self.mode == BoardMode.SAWTOOTH:
+            if self._saw is None or self._saw.parked:
+                self._start_period(params)
+            else:
+                self._pending = params
+        elif self.v == 0.0:
+            self._start_period(params)
+        else:
+            self._after_ramp = params
+            self._ramp_to(0.0, self._cfg.safe_ramp_v_per_s)
+            self.mode = BoardMode.SAFE_RAMP
+
+    def command_stop(self, ramp_rate_v_per_s: float | None = None) -> None:
+        """Stop: a sawtooth ends its period at 0 V; a DC level ramps to 0 V at the given
+        slope (default: the board's safe slope; never faster than the slew limit)."""
+        rate = self._cfg.safe_ramp_v_per_s if ramp_rate_v_per_s is None else ramp_rate_v_per_s
+        if not (math.isfinite(rate) and rate > 0.0):
+            raise ValueError(f"stop ramp rate {rate!r} must be > 0")
+        self._pending = self._after_ramp = None
+        if self.mode == BoardMode.SAWTOOTH and self._saw is not None and not self._saw.parked:
+            self._stop_requested = True
+            return
+        self._saw = None
+        self._ramp_to(0.0, rate)
+        self.mode = BoardMode.DC
+
+    def safe_ramp(self) -> None:
+        """Abandon whatever runs and ramp to 0 V at the safe slope (watchdog)."""
+        self._saw = self._pending = self._after_ramp = None
+        self._stop_requested = False
+        self._ramp_to(0.0, self._cfg.safe_ramp_v_per_s)
+        self.mode = BoardMode.SAFE_RAMP
+
+    @property
+    def sawtooth_active(self) -> bool:
+        """True while the generator runs or is about to start (False once ended at 0 V)."""
+        if self.mode == BoardMode.SAWTOOTH:
+            return self._saw is not None and not self._saw.parked
+        return self._after_ramp is not None
+
+    # ----------------------------------------------------------------- waveform
+    def _ramp_to(self, target: float, rate: float) -> None:
+        rate = min(rate, self._cfg.slew_v_per_s)
+        self._target = target
+        self._rate = math.copysign(rate, target - self.v) if target != self.v else 0.0
+
+    def _start_period(self, params: SawtoothParams) -> None:
+        self.mode = BoardMode.SAWTOOTH
+        self._saw = params
+        self._pending = None
+        self._tau = 0.0
+        if params.parked:
+            self._rise = self._fall = 0.0
+            return
+        period = 1.0 / params.frequency_hz
+        edge_min = abs(params.amplitude_v) / self._cfg.slew_v_per_s
+        self._fall = max((1.0 - params.rise_fraction) * period, edge_min)
+        self._rise = max(period - self._fall, edge_min)
+
+    def step(self, max_h: float) -> tuple[float, float, float]:
+        """Next linear piece, at most ``max_h`` long: (duration s, start V, slope V/s)."""
+        u0 = self.v
+        if self.mode == BoardMode.SAWTOOTH and self._saw is not None and not self._saw.parked:
+            amp = self._saw.amplitude_v
+            if self._tau < self._rise:
+                left = self._rise - self._tau
+                rate = amp / self._rise
+                h = min(max_h, left)
+                self._tau = self._rise if h == left else self._tau + h
+                self.v = amp if h == left else u0 + rate * h
+            else:
+                left = self._rise + self._fall - self._tau
+                rate = -amp / self._fall
+                h = min(max_h, left)
+                if h == left:
+                    self.v = 0.0
+                    self._end_period()
+                else:
+                    self._tau += h
+                    self.v = u0 + rate * h
+            self._track()
+            return h, u0, rate
+        if self.mode == BoardMode.SAWTOOTH:  # parked at 0 V
+            return max_h, 0.0, 0.0
+        # DC or safe ramp
+        if self._rate == 0.0:
+            return max_h, u0, 0.0
+        left = (self._target - u0) / self._rate
+        h = min(max_h, left)
+        rate = self._rate
+        if h == left:
+            self.v = self._target
+            self._rate = 0.0
+            if self.mode == BoardMode.SAFE_RAMP:
+                if self._after_ramp is not None:
+                    params, self._after_ramp = self._after_ramp, None
+                    self._start_period(params)
+                else:
+                    self.mode = BoardMode.DC
+        else:
+            self.v = u0 + rate * h
+        self._track()
+        return h, u0, rate
+
+    def _end_period(self) -> None:
+        self.periods_completed += 1
+        if self._stop_requested:
+            self._stop_requested = False
+            self._saw = None
+            self._target, self._rate = 0.0, 0.0
+            self.mode = BoardMode.DC
+        elif self._pending is not None:
+            self._start_period(self._pending)
+        else:
+            self._tau = 0.0
+
+    def _track(self) -> None:
+        a = abs(self.v)
+        if a > self.max_abs_v:
+            self.max_abs_v = a
