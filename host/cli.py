@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from host.cli_common import CliError
 from host.units import UnitError
 
 __all__ = ["main", "CliError"]
@@ -25,14 +26,6 @@ _COMMAND_MODULES = (
     "host.cli_protocol",
     "host.cli_design",
 )
-
-
-class CliError(Exception):
-    """A user error: printed as one line, exit status ``code``."""
-
-    def __init__(self, message: str, code: int = 2) -> None:
-        super().__init__(message)
-        self.code = code
 
 
 class _Parser(argparse.ArgumentParser):

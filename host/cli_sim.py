@@ -8,39 +8,17 @@ with a one-line message naming the option.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from typing import Any
 
 from host import openloop
+from host.cli_common import CliError, emit, seed_type
 from host.units import parse_quantity
 
 __all__ = ["register"]
 
 
-def _emit(args: argparse.Namespace, data: dict[str, Any], table: list[tuple[str, str]]) -> int:
-    if args.json:
-        json.dump(data, sys.stdout, sort_keys=True)
-        sys.stdout.write("\n")
-    else:
-        width = max(len(k) for k, _ in table)
-        for key, value in table:
-            print(f"{key:<{width}}  {value}")
-    return 0
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text, 0)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be an integer, got {text!r}") from None
-    if not 0 <= value < 2**63:
-        raise argparse.ArgumentTypeError(f"seed {value} outside [0, 2^63)")
-    return value
-
-
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=_seed, default=0, help="seed of friction map and noise (default 0)")
+    p.add_argument("--seed", type=seed_type, default=0, help="seed of friction map and noise (default 0)")
     p.add_argument("--noise-nm", default="1nm", help="interferometer noise RMS (default 1nm; 0 allowed)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -49,14 +27,8 @@ def _noise(args: argparse.Namespace) -> float:
     value = parse_quantity(args.noise_nm if any(c.isalpha() for c in args.noise_nm) else args.noise_nm + "nm",
                            "length", name="--noise-nm")
     if not 0.0 <= value <= 1e-6:
-        raise ValueError_("--noise-nm", f"{args.noise_nm!r} outside [0, 1000] nm")
+        raise CliError(f"--noise-nm: {args.noise_nm!r} outside [0, 1000] nm")
     return value
-
-
-def ValueError_(option: str, message: str) -> Exception:  # noqa: N802 - reads as a raise
-    from host.cli import CliError
-
-    return CliError(f"{option}: {message}")
 
 
 def _result_table(r: openloop.OpenLoopResult) -> list[tuple[str, str]]:
@@ -80,30 +52,30 @@ def _cmd_sawtooth(args: argparse.Namespace) -> int:
     freq = parse_quantity(args.frequency, "frequency", name="--frequency")
     dur = parse_quantity(args.duration, "time", name="--duration")
     if not 0.0 < freq <= 50e3:
-        raise ValueError_("--frequency", f"{args.frequency!r} outside (0, 50 kHz]")
+        raise CliError(f"--frequency: {args.frequency!r} outside (0, 50 kHz]")
     if not 0.0 < dur <= 10.0:
-        raise ValueError_("--duration", f"{args.duration!r} outside (0, 10 s]")
+        raise CliError(f"--duration: {args.duration!r} outside (0, 10 s]")
     if args.rise_fraction is not None and not 0.0 <= args.rise_fraction <= 1.0:
-        raise ValueError_("--rise-fraction", f"{args.rise_fraction!r} outside [0, 1]")
+        raise CliError(f"--rise-fraction: {args.rise_fraction!r} outside [0, 1]")
     r = openloop.run_sawtooth(amp, freq, dur, rise_fraction=args.rise_fraction, seed=args.seed,
                               noise_m=_noise(args))
     data = r.as_dict() | {"amplitude_v": amp, "frequency_hz": freq, "seed": args.seed}
-    return _emit(args, data, _result_table(r))
+    return emit(args, data, _result_table(r))
 
 
 def _cmd_ramp(args: argparse.Namespace) -> int:
     to = parse_quantity(args.to, "voltage", name="--to")
     rate = parse_quantity(args.rate, "rate", name="--rate")
     if not rate > 0.0:
-        raise ValueError_("--rate", f"{args.rate!r} must be > 0 V/s")
+        raise CliError(f"--rate: {args.rate!r} must be > 0 V/s")
     r = openloop.run_ramp(to, rate, seed=args.seed, noise_m=_noise(args))
-    return _emit(args, r.as_dict() | {"to_v": to, "rate_v_per_s": rate}, _result_table(r))
+    return emit(args, r.as_dict() | {"to_v": to, "rate_v_per_s": rate}, _result_table(r))
 
 
 def _cmd_vstep(args: argparse.Namespace) -> int:
     to = parse_quantity(args.to, "voltage", name="--to")
     r = openloop.run_vstep(to, seed=args.seed, noise_m=_noise(args))
-    return _emit(args, r.as_dict() | {"to_v": to}, _result_table(r))
+    return emit(args, r.as_dict() | {"to_v": to}, _result_table(r))
 
 
 def _cmd_speedmap(args: argparse.Namespace) -> int:
@@ -115,7 +87,7 @@ def _cmd_speedmap(args: argparse.Namespace) -> int:
     rows = [(f"{p['amplitude_v']:5.0f} V {p['frequency_hz']:7.0f} Hz",
              f"{p['speed_mm_s']:.4f} mm/s  (1.18): {p['predicted_mm_s']:.4f}")
             for p in data["vs_amplitude"] + data["vs_frequency"]]
-    return _emit(args, data, rows)
+    return emit(args, data, rows)
 
 
 def _cmd_freqresp(args: argparse.Namespace) -> int:
@@ -128,7 +100,7 @@ def _cmd_freqresp(args: argparse.Namespace) -> int:
              f"{p['gain_nm_per_v']:.4f} nm/V {p['phase_deg']:8.2f} deg   (1.10): "
              f"{p['gain_110_nm_per_v']:.4f} nm/V {p['phase_110_deg']:8.2f} deg")
             for p in data["points"]]
-    return _emit(args, data, rows)
+    return emit(args, data, rows)
 
 
 def register(sub: Any) -> None:

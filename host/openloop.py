@@ -131,8 +131,11 @@ def run_vstep(to_v: float, *, seed: int = 0, noise_m: float = 1e-9) -> OpenLoopR
     return _finish(board, start)
 
 
+_AMPLITUDES_V: tuple[float, ...] = tuple(float(u) for u in range(0, 151, 10))
+
+
 def speedmap(
-    amplitudes_v: tuple[float, ...] = tuple(float(u) for u in range(0, 151, 10)),
+    amplitudes_v: tuple[float, ...] = _AMPLITUDES_V,
     amplitude_freqs_hz: tuple[float, ...] = (1_000.0, 5_000.0, 10_000.0),
     frequencies_hz: tuple[float, ...] = (100.0, 500.0, 1e3, 2e3, 4e3, 6e3, 8e3, 10e3, 11e3,
                                          12e3, 13e3, 14e3, 15e3, 17e3, 20e3),

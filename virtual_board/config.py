@@ -9,6 +9,7 @@ in the field's comment and in ``virtual_board/contact.py``.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 
 __all__ = ["BoardConfig"]
@@ -116,7 +117,7 @@ class BoardConfig:
         return 2.0 * self.v_limit_v / (2 ** int(self.dac_bits) - 1)
 
     @classmethod
-    def from_mapping(cls, values: dict[str, object]) -> BoardConfig:
+    def from_mapping(cls, values: Mapping[str, object]) -> BoardConfig:
         """Build from a mapping (a config file section); an unknown key is refused by name."""
         known = {f.name for f in fields(cls)}
         for key in values:

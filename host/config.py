@@ -1,0 +1,176 @@
+"""The TOML configuration file (``--config FILE``): ports, tick rate, gains and limits.
+
+Layout (every section and key optional; anything not listed is refused by name)::
+
+    [host]
+    port = "socket://127.0.0.1:7700"      # where the CLI/client reaches the firmware
+
+    [firmware]
+    tick_hz = 2000                         # wall-clock tick rate (Hz)
+    board = "/dev/pts/5"                   # link URL to the board
+    listen = "socket://127.0.0.1:7700"     # link URL the host connects to
+    node_id = 1                            # CAN node id of this axis
+
+    [firmware.params]                      # any name of protocol/params.py
+    "fine.kp" = 2.0e8
+    "ontarget.window" = 5e-9
+
+    [board]
+    seed = 0
+    listen = "socket://127.0.0.1:7701"
+    [board.physics]                        # any field of virtual_board.BoardConfig
+    noise_rms_m = 1e-9
+
+Values are SI numbers, or strings with unit suffixes where a quantity is expected
+(``"1nm"``, ``"2kHz"``). Validation is complete before anything is used: a bad file is
+one :class:`ConfigError` naming the key, and nothing is half-applied.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from host.units import UnitError, parse_quantity
+from protocol.params import PARAMS_BY_NAME, validate_value
+from virtual_board.config import BoardConfig
+
+__all__ = ["ConfigError", "StackConfig", "load_config", "parse_config", "UNIT_DIMENSIONS"]
+
+#: parameter unit -> dimension understood by :func:`host.units.parse_quantity`
+UNIT_DIMENSIONS = {"m": "length", "V": "voltage", "Hz": "frequency", "s": "time", "V/s": "rate"}
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be used; the message names the key."""
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    """A validated configuration. ``None`` means: use the command-line value or default."""
+
+    host_port: str | None = None
+    firmware_tick_hz: float | None = None
+    firmware_board: str | None = None
+    firmware_listen: str | None = None
+    firmware_node_id: int | None = None
+    firmware_params: dict[str, float] = field(default_factory=dict)
+    board_seed: int | None = None
+    board_listen: str | None = None
+    board_physics: dict[str, float] = field(default_factory=dict)
+
+    def board_config(self, **overrides: Any) -> BoardConfig:
+        """The board's physics with this file's values (and ``overrides``) applied."""
+        return BoardConfig.from_mapping({**self.board_physics, **overrides})
+
+
+_SECTIONS: dict[str, set[str]] = {
+    "host": {"port"},
+    "firmware": {"tick_hz", "board", "listen", "node_id", "params"},
+    "board": {"seed", "listen", "physics"},
+}
+
+
+def _refuse_unknown(table: dict[str, Any], allowed: set[str], where: str) -> None:
+    for key in table:
+        if key not in allowed:
+            choices = ", ".join(sorted(allowed))
+            raise ConfigError(f"unknown key {where}{key!r} (allowed: {choices})")
+
+
+def _string(value: Any, key: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"{key}: expected a non-empty string, got {value!r}")
+    return value
+
+
+def _number(value: Any, key: str, lo: float, hi: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(f"{key}: expected a number, got {value!r}")
+    if not lo <= value <= hi:
+        raise ConfigError(f"{key}: {value!r} outside [{lo:g}, {hi:g}]")
+    return float(value)
+
+
+def parse_config(data: dict[str, Any]) -> StackConfig:
+    """Validate a parsed TOML document."""
+    _refuse_unknown(data, set(_SECTIONS), "")
+    for name, allowed in _SECTIONS.items():
+        section = data.get(name, {})
+        if not isinstance(section, dict):
+            raise ConfigError(f"[{name}] must be a table")
+        _refuse_unknown(section, allowed, f"{name}.")
+    host = data.get("host", {})
+    fw = data.get("firmware", {})
+    board = data.get("board", {})
+
+    params: dict[str, float] = {}
+    raw_params = fw.get("params", {})
+    if not isinstance(raw_params, dict):
+        raise ConfigError("[firmware.params] must be a table")
+    for name, value in raw_params.items():
+        p = PARAMS_BY_NAME.get(name)
+        if p is None:
+            raise ConfigError(f"unknown key firmware.params.{name!r} (not a firmware parameter)")
+        if not p.writable:
+            raise ConfigError(f"firmware.params.{name}: read-only parameter")
+        if isinstance(value, str) and p.kind == "enum" and value in p.choices:
+            value = p.choices.index(value)
+        elif isinstance(value, str) and p.unit in UNIT_DIMENSIONS:
+            try:
+                value = parse_quantity(value, UNIT_DIMENSIONS[p.unit], name=f"firmware.params.{name}")
+            except UnitError as exc:
+                raise ConfigError(str(exc)) from None
+        number = _number(value, f"firmware.params.{name}", -math.inf, math.inf)
+        try:
+            params[name] = validate_value(p, number)
+        except ValueError as exc:
+            raise ConfigError(f"firmware.params.{exc}") from None
+
+    physics: dict[str, float] = {}
+    raw_physics = board.get("physics", {})
+    if not isinstance(raw_physics, dict):
+        raise ConfigError("[board.physics] must be a table")
+    known = {f.name for f in fields(BoardConfig)}
+    for name, value in raw_physics.items():
+        if name not in known:
+            raise ConfigError(f"unknown key board.physics.{name!r} (not a board parameter)")
+        physics[name] = _number(value, f"board.physics.{name}", -math.inf, math.inf)
+    try:
+        BoardConfig.from_mapping(physics)
+    except ValueError as exc:
+        raise ConfigError(f"board.physics: {exc}") from None
+
+    seed = board.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63):
+        raise ConfigError(f"board.seed: expected an integer in [0, 2^63), got {seed!r}")
+    node = fw.get("node_id")
+    if node is not None and (isinstance(node, bool) or not isinstance(node, int) or not 0 <= node <= 63):
+        raise ConfigError(f"firmware.node_id: expected an integer in [0, 63], got {node!r}")
+    tick = fw.get("tick_hz")
+    return StackConfig(
+        host_port=_string(host["port"], "host.port") if "port" in host else None,
+        firmware_tick_hz=_number(tick, "firmware.tick_hz", 100.0, 100_000.0) if tick is not None else None,
+        firmware_board=_string(fw["board"], "firmware.board") if "board" in fw else None,
+        firmware_listen=_string(fw["listen"], "firmware.listen") if "listen" in fw else None,
+        firmware_node_id=node,
+        firmware_params=params,
+        board_seed=seed,
+        board_listen=_string(board["listen"], "board.listen") if "listen" in board else None,
+        board_physics=physics,
+    )
+
+
+def load_config(path: str | Path) -> StackConfig:
+    """Read and validate a TOML file."""
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {str(path)!r}: {exc}") from None
+    return parse_config(data)
