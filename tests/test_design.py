@@ -1,0 +1,221 @@
+"""host.design and ``stickslip design``: margins checked against python-control, the sampled
+loop against scipy's first-order hold, the proposals against the closed-loop poles."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+import scipy.signal as sg
+
+from host import design as d
+from host.cli import main
+from virtual_board.plant import state_space
+
+ct = pytest.importorskip("control")
+
+KP, KI = d.CHAPTER_KP, d.CHAPTER_KI
+
+
+def _ct_loop_continuous(kp: float, ki: float) -> Any:
+    a, b, c, dd = state_space()
+    return ct.tf([kp, kp * ki], [1.0, 0.0]) * ct.tf(ct.ss(a, b, c, dd))
+
+
+def _ct_loop_discrete(kp: float, ki: float, tick_hz: float) -> Any:
+    """Independent sampled loop: python-control's FOH (triangle hold, scipy's expm) delayed
+    by one tick = the ramp over the next tick; Tustin PI as a transfer function."""
+    a, b, c, dd = state_space()
+    t = 1.0 / tick_hz
+    p_foh = ct.sample_system(ct.ss(a, b, c, dd), t, method="foh")
+    delay = ct.tf([1.0], [1.0, 0.0], dt=t)
+    k = kp * ki * t / 2.0
+    pi = ct.tf([kp + k, k - kp], [1.0, -1.0], dt=t)
+    return pi * delay * p_foh
+
+
+def test_continuous_margins_match_python_control() -> None:
+    m = d.continuous_margins(KP, KI)
+    gm, pm, wpc, wgc = ct.margin(_ct_loop_continuous(KP, KI))
+    assert m.stable
+    assert m.phase_margin_deg == pytest.approx(pm, abs=0.05)
+    assert m.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=0.05)
+    assert m.crossover_rad_s == pytest.approx(wgc, rel=1e-3)
+    assert m.phase_crossover_rad_s == pytest.approx(wpc, rel=1e-3)
+    # the numbers themselves, and that they are not the chapter's 60 deg / 50 dB
+    assert m.phase_margin_deg == pytest.approx(80.24, abs=0.05)
+    assert m.gain_margin_db == pytest.approx(41.83, abs=0.05)
+    assert m.crossover_rad_s == pytest.approx(2697.3, rel=1e-3)
+    assert m.phase_crossover_rad_s == pytest.approx(1.2565e6, rel=1e-3)
+
+
+def test_ramp_discretisation_is_delayed_foh() -> None:
+    a, b, c, dd = state_space()
+    for tick in (1e3, 20e3, 200e3):
+        t = 1.0 / tick
+        ad, bd, cd, ddd, _ = sg.cont2discrete((a, b, c, dd), t, method="foh")
+        w = np.array([10.0, 1e3, 5e3, 3e4, 0.9 * math.pi * tick])
+        z = np.exp(1j * w * t)
+        foh = np.array([(cd @ np.linalg.solve(zz * np.eye(4) - ad, bd))[0, 0] + ddd[0, 0] for zz in z])
+        np.testing.assert_allclose(d.discretise_plant(tick).response(w), foh / z, rtol=1e-9)
+    # static gain of the sampled plant is the plant's
+    dp = d.discretise_plant(20e3)
+    f, g, h = dp.augmented()
+    dc = h @ np.linalg.solve(np.eye(5) - f, g)
+    assert dc == pytest.approx(d.plant_dc_gain(), rel=1e-9)
+
+
+@pytest.mark.parametrize("tick", [20e3, 2e3])
+def test_discrete_margins_match_python_control(tick: float) -> None:
+    m = d.discrete_margins(KP, KI, tick, "tustin")
+    gm, pm, wpc, wgc = ct.margin(_ct_loop_discrete(KP, KI, tick))
+    assert m.phase_margin_deg == pytest.approx(pm, abs=0.05)
+    assert m.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=0.05)
+    assert m.crossover_rad_s == pytest.approx(wgc, rel=1e-3)
+
+
+def test_chapter_gains_at_20khz() -> None:
+    m = d.discrete_margins(KP, KI, 20e3, "tustin")
+    assert m.stable
+    assert m.phase_margin_deg == pytest.approx(72.58, abs=0.05)
+    assert m.gain_margin_db == pytest.approx(24.79, abs=0.05)
+    assert m.crossover_rad_s == pytest.approx(2690.3, rel=1e-3)
+    assert m.phase_crossover_rad_s == pytest.approx(27301, rel=1e-3)
+
+
+def test_gain_margin_agrees_with_closed_loop_poles() -> None:
+    m = d.discrete_margins(KP, KI, 20e3, "tustin")
+    k = 10 ** (m.gain_margin_db / 20)
+    # scaling the whole loop gain (Kp, Ki fixed ratio) by the GM reaches the stability edge
+    assert np.max(np.abs(d.discrete_closed_loop_poles(KP * k * 0.98, KI, 20e3, "tustin"))) < 1.0
+    assert np.max(np.abs(d.discrete_closed_loop_poles(KP * k * 1.02, KI, 20e3, "tustin"))) > 1.0
+
+
+def test_discrete_converges_to_continuous() -> None:
+    c = d.continuous_margins(KP, KI)
+    m = d.discrete_margins(KP, KI, 200e3, "tustin")
+    assert m.phase_margin_deg == pytest.approx(c.phase_margin_deg, abs=1.0)
+    assert m.crossover_rad_s == pytest.approx(c.crossover_rad_s, rel=5e-3)
+    # the PM error is ~ w_c T: it shrinks with the tick
+    errs = [c.phase_margin_deg - d.discrete_margins(KP, KI, f, "tustin").phase_margin_deg for f in (5e3, 20e3, 200e3)]
+    assert errs[0] > errs[1] > errs[2] > 0.0
+    # the GM sits on the resonance flank, where even 0.1 us of delay moves the -180 deg
+    # crossing; it only returns to the continuous value at GHz rates
+    g = d.discrete_margins(KP, KI, 1e9, "tustin")
+    assert g.gain_margin_db == pytest.approx(c.gain_margin_db, abs=0.3)
+    assert g.phase_crossover_rad_s == pytest.approx(c.phase_crossover_rad_s, rel=1e-3)
+
+
+def test_chapter_gains_slow_ticks() -> None:
+    # 1 kHz: unstable with every integrator discretisation (the one-tick ramp delay)
+    methods: tuple[d.PiMethod, ...] = ("tustin", "backward", "forward")
+    for method in methods:
+        m = d.discrete_margins(KP, KI, 1e3, method)
+        assert not m.stable
+        assert np.max(np.abs(d.discrete_closed_loop_poles(KP, KI, 1e3, method))) > 1.0
+    # 2 kHz: Tustin (the firmware's) is stable but with little margin; forward Euler is unstable
+    m = d.discrete_margins(KP, KI, 2e3, "tustin")
+    assert m.stable and 15.0 < m.phase_margin_deg < 25.0 and 3.0 < m.gain_margin_db < 6.0
+    assert not d.discrete_margins(KP, KI, 2e3, "forward").stable
+
+
+@pytest.fixture(scope="module")
+def proposals() -> dict[float, tuple[float, float, d.Margins]]:
+    return {f: d.propose_fine_gains(f) for f in (1e3, 2e3)}
+
+
+@pytest.mark.parametrize(
+    ("tick", "kp", "ki", "pm", "gm"),
+    [(1e3, 2.675e8, 2085.0, 68.7, 16.3), (2e3, 3.729e8, 2850.0, 69.7, 15.6)],
+)
+def test_proposed_gains_slow_ticks(
+    proposals: dict[float, tuple[float, float, d.Margins]], tick: float, kp: float, ki: float, pm: float, gm: float
+) -> None:
+    p_kp, p_ki, m = proposals[tick]
+    assert p_kp == pytest.approx(kp, rel=5e-3)
+    assert p_ki == pytest.approx(ki, rel=5e-3)
+    assert m.stable and m.n_gain_crossovers == 1
+    assert np.max(np.abs(d.discrete_closed_loop_poles(p_kp, p_ki, tick))) < 1.0
+    assert m.phase_margin_deg >= 60.0 and m.gain_margin_db >= 10.0
+    assert m.phase_margin_deg == pytest.approx(pm, abs=0.1)
+    assert m.gain_margin_db == pytest.approx(gm, abs=0.1)
+    # independent phase margin of the proposed loop (python-control ignores a phase
+    # crossover exactly at Nyquist, where the 1 kHz GM sits: check the GM with the poles)
+    _, pm_ct, _, _ = ct.margin(_ct_loop_discrete(p_kp, p_ki, tick))
+    assert pm_ct == pytest.approx(m.phase_margin_deg, abs=0.1)
+    k = 10 ** (m.gain_margin_db / 20)
+    assert np.max(np.abs(d.discrete_closed_loop_poles(p_kp * k * 0.98, p_ki, tick))) < 1.0
+    assert np.max(np.abs(d.discrete_closed_loop_poles(p_kp * k * 1.02, p_ki, tick))) > 1.0
+    # and its 100 nm step settles without overshooting the on-target window
+    s = d.simulate_step(p_kp, p_ki, tick, duration_s=0.1)
+    assert s.settle_time_s is not None and s.settle_time_s < 2.5e-3
+    assert s.overshoot_m <= d.ON_TARGET_M
+
+
+def test_chapter_step_at_20khz_meets_issue_limits() -> None:
+    s = d.simulate_step(KP, KI, 20e3)
+    assert s.settle_time_s is not None and s.settle_time_s <= 1.5e-3
+    assert s.overshoot_m <= 5e-9
+    assert s.max_slew_v_per_s <= d.RATE_LIMIT_V_PER_S * (1 + 1e-9)
+    assert s.max_abs_voltage_v <= 150.0
+    assert abs(s.final_error_m) < 1e-12
+
+
+def test_feedforward_profile_respects_limits() -> None:
+    ff = d.feedforward_profile(100e-9, 20e3)
+    u = np.concatenate([[0.0], ff.u_v])
+    assert np.max(np.abs(np.diff(u))) <= 0.9 * d.RATE_LIMIT_V_PER_S / 20e3 * (1 + 1e-9)
+    assert np.max(np.abs(u)) <= d.FF_V_LIMIT_V + 1e-9
+    assert ff.u_final_v == pytest.approx(100e-9 / d.plant_dc_gain())
+    # the model arrives within a count at the end of the profile and settles on the target
+    assert ff.y_ref_m[-1] == pytest.approx(100e-9, abs=d.COUNT_M)
+    assert d.feedforward_profile(100e-9, 20e3, n_ticks=400).y_ref_m[-1] == pytest.approx(100e-9, abs=1e-12)
+
+
+def test_two_dof_at_20khz() -> None:
+    # feedback loop of the 2-DOF controller (the chapter's PI on the residual)
+    m = d.discrete_margins(KP, KI, 20e3)
+    assert m.phase_margin_deg >= 45.0
+    s = d.simulate_step(KP, KI, 20e3, feedforward=True)
+    assert s.settle_time_s is not None and s.settle_time_s <= 0.5e-3
+    assert s.max_slew_v_per_s <= d.RATE_LIMIT_V_PER_S * (1 + 1e-9)
+    fw = d.simulate_firmware_step(KP, KI, 20e3)
+    if fw is not None:  # the firmware's own 2-DOF loop on the same linear plant
+        assert fw.settle_time_s is not None and fw.settle_time_s <= 0.5e-3
+        assert fw.max_slew_v_per_s <= d.RATE_LIMIT_V_PER_S * (1 + 1e-9)
+
+
+def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["design", "--tick-hz", "2kHz", "--json"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1
+    r = json.loads(out)
+    assert set(r) == {"tick_hz", "pi_discretisation", "reconstruction", "plant", "chapter", "proposed",
+                      "two_dof", "limits"}
+    assert r["tick_hz"] == 2000.0
+    margin_keys = {"phase_margin_deg", "gain_margin_db", "crossover_rad_s", "phase_crossover_rad_s",
+                   "crossover_hz", "phase_crossover_hz", "stable", "tick_hz", "n_gain_crossovers"}
+    ch = r["chapter"]
+    assert ch["claimed"] == {"phase_margin_deg": 60.0, "gain_margin_db": 50.0}
+    assert margin_keys <= set(ch["continuous"]) and margin_keys <= set(ch["discrete"])
+    assert len(ch["why_different"]) == 3
+    assert {"kp_v_per_m", "ki_per_s", "discrete", "continuous", "step_100nm", "rule"} <= set(r["proposed"])
+    assert {"settle_time_ms", "overshoot_nm", "final_error_nm", "max_slew_v_per_s", "max_abs_voltage_v"} \
+        == set(r["proposed"]["step_100nm"])
+    for key in ("chapter_gains", "proposed_gains"):
+        e = r["two_dof"][key]
+        assert {"kp_v_per_m", "ki_per_s", "feedback_margins", "step_100nm", "step_100nm_firmware"} <= set(e)
+    assert r["proposed"]["kp_v_per_m"] == pytest.approx(3.729e8, rel=5e-3)
+
+
+def test_cli_table_and_errors(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["design", "--tick-hz", "5kHz"]) == 0
+    out = capsys.readouterr().out
+    assert "claimed" in out and "proposed @ 5000 Hz" in out and "2-DOF" in out
+    assert main(["design", "--tick-hz", "3V"]) == 2
+    assert main(["design", "--tick-hz", "100Hz"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 2 and "Traceback" not in err
