@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import numbers
 import operator
 import re
 import struct
@@ -133,6 +134,9 @@ _FLOAT32_MAX = 3.4028234663852886e38
 _BITS_RE = re.compile(r"^(?:b1|u([1-7]))$")
 
 
+_EnumClass = type[IntEnum] | type[IntFlag]
+
+
 @dataclass(frozen=True)
 class Field:
     """One payload field.
@@ -150,7 +154,7 @@ class Field:
     minimum: float | None = None
     maximum: float | None = None
     doc: str = ""
-    enum: type[IntEnum] | type[IntFlag] | None = None
+    enum: _EnumClass | None = None
 
     # --- derived facts -------------------------------------------------------------
     @property
@@ -217,7 +221,15 @@ class Field:
 
     def raw_range(self) -> tuple[int, int]:
         """Raw values a valid engineering value encodes to (integer types only)."""
-        return round(self.lo / self.scale), round(self.hi / self.scale)
+        tlo, thi = self.raw_limits()
+        # exact integers where no explicit bound is given: u64 does not survive a float
+        rlo = tlo if self.minimum is None else round(self.minimum / self.scale)
+        if self.kind == "flags":
+            assert self.enum is not None
+            rhi = _flag_mask(self.enum)
+        else:
+            rhi = thi if self.maximum is None else round(self.maximum / self.scale)
+        return rlo, rhi
 
 
 def _flag_mask(enum: type[IntEnum] | type[IntFlag]) -> int:
@@ -285,7 +297,7 @@ class MessageSpec:
                 ErrorCode.BAD_LENGTH,
             )
         out: dict[str, Any] = {}
-        for raw, slot in zip(self._struct.unpack(payload), self._decoders, strict=True):
+        for raw, slot in zip(self._struct.unpack(payload), self._decoders):  # noqa: B905 - sizes match by construction
             if type(slot) is list:
                 for name, conv, shift, mask in slot:
                     out[name] = conv((raw >> shift) & mask)
@@ -328,39 +340,45 @@ def _make_encoder(msg: str, f: Field, index: int) -> Callable[[Any], Any]:
         scale = f.scale
 
         def enc_scaled(v: Any) -> int:
-            try:
+            t = type(v)
+            if t is float or t is int or isinstance(v, numbers.Real) and not isinstance(v, bool):
                 x = float(v)
-            except (TypeError, ValueError) as exc:
-                raise refuse(v, "is not a number") from exc
+            else:
+                raise refuse(v, "is not a number")
             if not lo <= x <= hi:  # also refuses NaN
-                raise refuse(v, f"{unit} outside [{_fmt(lo)}, {_fmt(hi)}]{unit}")
+                raise refuse(v, f"outside [{_fmt(lo)}, {_fmt(hi)}]{unit}")
             return round(x / scale)
 
         return enc_scaled
     if kind == "float":
 
         def enc_float(v: Any) -> float:
-            try:
+            t = type(v)
+            if t is float or t is int or isinstance(v, numbers.Real) and not isinstance(v, bool):
                 x = float(v)
-            except (TypeError, ValueError) as exc:
-                raise refuse(v, "is not a number") from exc
+            else:
+                raise refuse(v, "is not a number")
             if not math.isfinite(x):
                 raise refuse(v, "is not finite")
             if not lo <= x <= hi:
-                raise refuse(v, f"{unit} outside [{_fmt(lo)}, {_fmt(hi)}]{unit}")
+                raise refuse(v, f"outside [{_fmt(lo)}, {_fmt(hi)}]{unit}")
             return x
 
         return enc_float
     if kind == "bool":
 
         def enc_bool(v: Any) -> int:
-            if v is True or v is False or v in (0, 1):
+            if v is True:
+                return 1
+            if v is False:
+                return 0
+            if type(v) is not str and v in (0, 1):  # ints 0/1, numpy bools
                 return 1 if v else 0
             raise refuse(v, "is not a bool")
 
         return enc_bool
 
-    ilo, ihi = int(lo), int(hi)
+    ilo, ihi = f.raw_range()
     if kind == "enum":
         assert f.enum is not None
         enum = f.enum
@@ -398,7 +416,7 @@ def _make_encoder(msg: str, f: Field, index: int) -> Callable[[Any], Any]:
         except TypeError as exc:
             raise refuse(v, "is not an integer") from exc
         if not ilo <= i <= ihi:
-            raise refuse(v, f"{unit} outside [{ilo}, {ihi}]{unit}")
+            raise refuse(v, f"outside [{ilo}, {ihi}]{unit}")
         return i
 
     return enc_int
@@ -445,12 +463,14 @@ def _make_decoder(msg: str, f: Field, index: int) -> Callable[[Any], Any] | None
                     raise refuse(raw, f"is not a {enum.__name__} value") from None
 
             return dec_enum
-        mask = _flag_mask(enum)
+        # every valid combination built once: constructing an IntFlag costs about 1 us
+        table = {v: enum(v) for v in range(_flag_mask(enum) + 1) if not v & ~_flag_mask(enum)}
 
         def dec_flags(raw: int) -> Any:
-            if raw & ~mask:
-                raise refuse(raw, f"has bits outside {enum.__name__}")
-            return enum(raw)
+            try:
+                return table[raw]
+            except KeyError:
+                raise refuse(raw, f"has bits outside {enum.__name__}") from None
 
         return dec_flags
     if (rlo, rhi) == f.raw_limits():
@@ -556,12 +576,12 @@ _TABLE: tuple[MessageSpec, ...] = (
                 "Handshake answer: the responder's identity. The requester refuses a peer whose "
                 "protocol_version or schema_hash differs from its own."),
     MessageSpec(2, "ACK", F2H | B2F, REPLY, (
-        Field("seq", "u8", doc="sequence number of the acknowledged command"),
-        Field("msg_id", "u8", maximum=MAX_MSG_ID, doc="message id of the acknowledged command"),
+        Field("ref_seq", "u8", doc="sequence number of the acknowledged command"),
+        Field("ref_id", "u8", maximum=MAX_MSG_ID, doc="message id of the acknowledged command"),
     ), "Positive acknowledgement of a COMMAND: it was executed (or, for a duplicate, had been)."),
     MessageSpec(3, "NACK", F2H | B2F, REPLY, (
-        Field("seq", "u8", doc="sequence number of the refused frame"),
-        Field("msg_id", "u8", doc="message id of the refused frame (any value: may be unknown)"),
+        Field("ref_seq", "u8", doc="sequence number of the refused frame"),
+        Field("ref_id", "u8", doc="message id of the refused frame (any value: may be unknown)"),
         Field("error", "u8", enum=ErrorCode, doc="why (stable ErrorCode)"),
         Field("field_index", "u8", doc="index of the offending field in the message, 255 = none"),
     ), "Negative acknowledgement of a COMMAND or REQUEST: refused, nothing was applied."),
@@ -706,10 +726,13 @@ def _schema_hash(text: str) -> int:
 SCHEMA_HASH: int = _schema_hash(schema_text())
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Message:
     """A decoded (or to-be-encoded) message: name, engineering-unit field values, and the
-    link-level ``seq`` (serial frame sequence / CAN seq byte) and ``node`` (CAN node id)."""
+    link-level ``seq`` (serial frame sequence / CAN seq byte) and ``node`` (CAN node id).
+
+    Treat it as immutable (it is not frozen only because frozen dataclasses construct
+    several times slower, and the lock-step loop builds a few per 50 us tick)."""
 
     name: str
     values: Mapping[str, Any]
@@ -746,7 +769,7 @@ class Message:
 
 def _show(v: Any) -> str:
     if isinstance(v, Enum):
-        return f"{type(v).__name__}.{v.name}" if v.name else f"{type(v).__name__}({int(v)})"
+        return f"{type(v).__name__}.{v.name}" if v.name else f"{type(v).__name__}({v.value})"
     if isinstance(v, float):
         return f"{v:.10g}"
     return repr(v)

@@ -1,0 +1,351 @@
+"""Generate ``PROTOCOL.md`` from the message table, the stable codes and the parameter table.
+
+Everything a second client needs is here, with worked hex examples computed by the codec
+itself, so the document cannot drift from the code (a test compares the committed file).
+"""
+
+from __future__ import annotations
+
+import inspect
+import re
+from enum import Enum, IntEnum, IntFlag
+from pathlib import Path
+
+from protocol import enums
+from protocol.can import can_dlc, encode_can
+from protocol.framing import CRC_CHECK, CRC_VARIANT, MAX_FRAME, MIN_FRAME, encode_frame
+from protocol.messages import (
+    MAX_MSG_ID,
+    MESSAGES,
+    PROTOCOL_VERSION,
+    SCHEMA_HASH,
+    Field,
+    Message,
+    MessageSpec,
+    Reliability,
+    Role,
+    make,
+    schema_text,
+)
+from protocol.params import PARAMS
+from protocol.reliable import ReliableReceiver, RetransmitPolicy
+
+__all__ = ["generate_protocol_md", "PROTOCOL_MD_PATH"]
+
+PROTOCOL_MD_PATH = Path(__file__).resolve().parent.parent / "PROTOCOL.md"
+
+
+def _member_docs(enum: type[Enum]) -> dict[str, str]:
+    """The ``#:`` comments of an enum's members, read from its source."""
+    try:
+        src = inspect.getsource(enum)
+    except (OSError, TypeError):
+        return {}
+    docs = {}
+    for m in re.finditer(r"^\s+([A-Z_][A-Z0-9_]*)\s*=\s*[^#\n]+#:\s*(.*)$", src, re.M):
+        docs[m.group(1)] = m.group(2).strip()
+    return docs
+
+
+def _enum_table(enum: type[Enum]) -> list[str]:
+    docs = _member_docs(enum)
+    flag = issubclass(enum, IntFlag)
+    head = "| bit value | name | meaning |" if flag else "| value | name | meaning |"
+    rows = [head, "|---:|---|---|"]
+    for m in enum:
+        assert isinstance(m, IntEnum | IntFlag)
+        value = f"0x{int(m):04x}" if flag else str(int(m))
+        rows.append(f"| {value} | `{m.name}` | {docs.get(str(m.name), '')} |")
+    return rows
+
+
+def _g(x: float) -> str:
+    if x == int(x) and abs(x) < 1e16:
+        return str(int(x))
+    return f"{x:.10g}"
+
+
+def _range(f: Field) -> tuple[str, str]:
+    if f.kind == "float":
+        if f.minimum is None and f.maximum is None:
+            return "finite", "finite"
+        return _g(f.lo), _g(f.hi)
+    if f.kind in ("scaled",):
+        return _g(f.lo), _g(f.hi)
+    if f.kind == "bool":
+        return "0", "1"
+    if f.kind == "enum":
+        assert f.enum is not None
+        return "", f"`{f.enum.__name__}`"
+    if f.kind == "flags":
+        assert f.enum is not None
+        return "0", f"`{f.enum.__name__}` bits (mask 0x{f.raw_range()[1]:x})"
+    lo, hi = f.raw_range()
+    return str(lo), str(hi)
+
+
+def _hex(data: bytes) -> str:
+    return data.hex(" ")
+
+
+def _message_section(m: MessageSpec) -> list[str]:
+    out = [f"### {m.id} `{m.name}`", ""]
+    facts = [
+        f"direction: {m.direction.describe()}",
+        f"class: {m.reliability.value}",
+        f"payload: {m.size} bytes",
+        f"CAN data length: {can_dlc(m.id)}",
+    ]
+    if m.replies:
+        facts.append("replies: " + ", ".join(f"`{r}`" for r in m.replies))
+    out.append(m.doc)
+    out.append("")
+    out.append("; ".join(facts) + ".")
+    out.append("")
+    if not m.fields:
+        out.append("No fields (empty payload).")
+        out.append("")
+        return out
+    out.append("| byte.bit | field | type | unit | scale | min | max | meaning |")
+    out.append("|---|---|---|---|---|---|---|---|")
+    for f, bit in zip(m.fields, m.bit_offsets(), strict=True):
+        lo, hi = _range(f)
+        pos = f"{bit // 8}" if bit % 8 == 0 and not f.is_bitfield else f"{bit // 8}.{bit % 8}"
+        scale = "" if f.kind not in ("scaled",) else f"{f.scale:g}"
+        out.append(f"| {pos} | `{f.name}` | {f.type} | {f.unit} | {scale} | {lo} | {hi} | {f.doc} |")
+    out.append("")
+    return out
+
+
+def _examples() -> list[str]:
+    me = make("IDENTIFY", protocol_version=PROTOCOL_VERSION, schema_hash=SCHEMA_HASH, role=Role.HOST, node_id=0)
+    cases: list[tuple[str, Message]] = [
+        ("host -> firmware: IDENTIFY (request seq 1)", me.with_seq(1)),
+        ("host -> firmware: MOVE_ABS to +100 nm (command seq 0)", make("MOVE_ABS", position=100e-9)),
+        ("firmware -> host: ACK of that command", make("ACK", ref_seq=0, ref_id=13)),
+        ("host -> firmware: STOP (command seq 1, empty payload)", make("STOP", seq=1)),
+        ("host -> firmware: SET_PARAM fine.kp = 383749529 V/m (command seq 2)",
+         make("SET_PARAM", seq=2, param_id=1, value=383_749_529.0)),
+        ("firmware -> host: NACK of seq 2, READ_ONLY (field 1)",
+         make("NACK", seq=2, ref_seq=2, ref_id=23, error=enums.ErrorCode.READ_ONLY, field_index=1)),
+        ("firmware -> board: DRIVE_DC -12.5 V over 50 us (stream seq 7)",
+         make("DRIVE_DC", seq=7, volts=-12.5, ramp_time=50e-6)),
+        ("firmware -> board: ADVANCE to t = 1 ms (request seq 3)", make("ADVANCE", seq=3, time_ns=1_000_000)),
+        ("board -> firmware: BOARD_SAMPLE, 81 counts, 12.345 V, 3 slips, valid (reply seq 3)",
+         make("BOARD_SAMPLE", seq=3, counts=81, voltage=12.345, slip_events=3, valid=True, sawtooth_active=False,
+              faults=0)),
+    ]
+    out = [
+        "Each example gives the message, then the serial frame (`7E LEN SEQ ID payload CRC_lo CRC_hi`),",
+        "then the CAN frame for node 1 (`id#data`).",
+        "",
+    ]
+    for title, msg in cases:
+        s = msg.spec
+        payload = s.encode(msg.values)
+        frame = encode_frame(msg.seq, s.id, payload)
+        arb, data = encode_can(msg, node=1)
+        out += [
+            f"* {title}: `{msg}`",
+            f"  * payload: `{_hex(payload) or '(empty)'}`",
+            f"  * serial: `{_hex(frame)}`",
+            f"  * CAN: `{arb:03X}#{data.hex().upper()}`",
+        ]
+    out.append("")
+    return out
+
+
+def _param_table() -> list[str]:
+    rows = [
+        "| id | name | unit | kind | min | max | default | writable | meaning |",
+        "|---:|---|---|---|---|---|---|---|---|",
+    ]
+    for p in sorted(PARAMS.values(), key=lambda p: p.id):
+        doc = p.doc + (f" (choices: {', '.join(f'{i}={c}' for i, c in enumerate(p.choices))})" if p.choices else "")
+        rows.append(
+            f"| {p.id} | `{p.name}` | {p.unit} | {p.kind} | {_g(p.minimum)} | {_g(p.maximum)} | "
+            f"{_g(p.default)} | {'yes' if p.writable else 'no'} | {doc} |"
+        )
+    return rows
+
+
+def generate_protocol_md() -> str:
+    """The complete PROTOCOL.md text (deterministic)."""
+    pol = RetransmitPolicy()
+    hist = ReliableReceiver().history
+    summary = ["| id | name | direction | class | bytes | replies |", "|---:|---|---|---|---:|---|"]
+    for m in MESSAGES:
+        summary.append(
+            f"| {m.id} | [`{m.name}`](#{m.id}-{m.name.lower()}) | {m.direction.describe()} | "
+            f"{m.reliability.value} | {m.size} | {', '.join(m.replies)} |"
+        )
+    lines = [
+        "# stickslip wire protocol",
+        "",
+        "<!-- Generated by `stickslip protocol doc` from protocol/messages.py, protocol/enums.py and",
+        "     protocol/params.py. Do not edit: a test fails when this file is stale. -->",
+        "",
+        f"Protocol version **{PROTOCOL_VERSION}**, schema hash **0x{SCHEMA_HASH:08x}**.",
+        "",
+        "Three parties talk: the **host** (CLI, Python client), the **firmware** (the controller) and",
+        "the **board** (the driver board: amplifier, sawtooth generator, interferometer). The host",
+        "commands the firmware; the firmware commands the board. Each pair talks over its own link:",
+        "a byte stream (serial port, pty, TCP) with the framing below, or a CAN bus with one message",
+        "per frame. The *commander* is the host (towards the firmware) or the firmware (towards the",
+        "board); the *device* is the other end.",
+        "",
+        "## 1. Encoding of fields",
+        "",
+        "* All multi-byte values are **little endian**; fields follow each other without padding.",
+        "* Integer types `u8 i8 u16 i16 u32 i32 u64 i64` (two's complement), `f32` (IEEE 754 binary32),",
+        "  and bit fields `b1` (bool) / `uN` (N < 8 bits, unsigned) packed from the least significant",
+        "  bit of one byte upwards (byte.bit positions in the tables).",
+        "* A fixed-point field carries `raw = round(value / scale)`; the receiver computes",
+        "  `value = raw * scale`. Positions are `i32` with scale 1e-10 m (0.1 nm), range +-0.2 m.",
+        "* Ranges are part of the contract: a sender must not send, and a receiver refuses with",
+        "  NACK `OUT_OF_RANGE` (and the field index), a value outside `[min, max]`, an enum value",
+        "  not listed, or flag bits not defined. Nothing of a refused command is applied.",
+        "* Every payload is at most 8 bytes (one classic CAN frame); COMMAND payloads at most 7.",
+        "",
+        "## 2. Serial framing",
+        "",
+        "```",
+        "+------+-----+-----+--------+-----------------+--------+--------+",
+        "| 0x7E | LEN | SEQ | MSG_ID | PAYLOAD (LEN B) | CRC lo | CRC hi |",
+        "+------+-----+-----+--------+-----------------+--------+--------+",
+        "```",
+        "",
+        "* `0x7E` starts a frame. It is **not** escaped: payload and CRC bytes may equal 0x7E.",
+        f"* `LEN` is the payload length, 0..8; a frame is therefore {MIN_FRAME}..{MAX_FRAME} bytes"
+        f" (maximum frame size {MAX_FRAME}).",
+        "* `SEQ` is the sequence number (section 4), `MSG_ID` the message id (0..31).",
+        f"* `CRC` is **CRC-16/MCRF4XX** (crcmod name `'{CRC_VARIANT}'`): polynomial 0x1021 reflected,",
+        f"  initial value 0xFFFF, no final XOR, check value 0x{CRC_CHECK:04X} for the ASCII bytes",
+        "  `123456789`. It covers `LEN`, `SEQ`, `MSG_ID` and the payload (not the 0x7E), and is sent",
+        "  low byte first. It is the CRC of MAVLink and of Klipper.",
+        "* **Receiving:** look at the first buffered byte. Not 0x7E: drop bytes up to the next 0x7E.",
+        "  0x7E: wait for `LEN`; `LEN` > 8: bad; wait for the whole frame; CRC mismatch: bad. For a",
+        "  bad candidate drop the 0x7E and everything up to the next 0x7E *after* it, and retry",
+        "  there (never skip past the candidate's claimed end: a real frame may start inside it).",
+        "  A valid frame is then decoded: unknown `MSG_ID` -> NACK `UNKNOWN_MESSAGE`, `LEN` not the",
+        "  message's payload size -> NACK `BAD_LENGTH`.",
+        "* Write each frame with one write call (TCP: one segment; set TCP_NODELAY on both ends).",
+        "  Put ptys in raw mode before any traffic.",
+        "",
+        "## 3. CAN mapping",
+        "",
+        "* Classic CAN, standard 11-bit identifiers: `id = node_id << 5 | msg_id` (node 0..63).",
+        "  The node id is always the device's: the commander addresses device N with N's ids and",
+        "  device N answers with its own. Every message has a fixed direction, so each identifier",
+        "  has exactly one transmitter.",
+        "* Data = the payload, then for **COMMAND** messages one sequence byte (data length =",
+        "  payload + 1). Other messages carry no sequence number on CAN: their replies are",
+        "  matched by message id, and the device's ACK/NACK echo the command's sequence byte.",
+        "* `protocol/stickslip.dbc` describes every message for node 0 (frame id = message id);",
+        "  OR in `node << 5` for other nodes.",
+        "",
+        "## 4. Reliability and sequence numbers",
+        "",
+        "| class | acknowledged | retransmitted | `SEQ` |",
+        "|---|---|---|---|",
+        "| command | ACK / NACK | yes, by the commander | command counter: 0, 1, ... 255, 0, ... without gaps |",
+        "| request | by its replies (or NACK) | repeated by the requester | requester's choice; replies and NACK echo it |",
+        "| stream | no (a refused one is NACKed) | no: sent every control period, latest wins | free-running, informative |",
+        "| reply | no | no | echoes the request's or command's `SEQ` |",
+        "| telemetry | no | no | free-running, informative |",
+        "",
+        "Commands (go-back-N, as Klipper):",
+        "",
+        f"* The commander keeps at most {pol.window} commands unacknowledged. When the oldest has",
+        "  waited the retransmission timeout (RTO) it resends every unacknowledged command, in",
+        "  order, and doubles the RTO (up to 64x). After",
+        f"  {pol.max_retries} resends of one command it declares the link dead.",
+        "* RTO: as TCP (RFC 6298): `srtt`, `rttvar` with gains 1/8 and 1/4, `rto = srtt + 4 rttvar`",
+        f"  clamped to [{pol.rto_min * 1e3:g} ms, {pol.rto_max:g} s], {pol.rto_initial * 1e3:g} ms before the"
+        " first measurement;",
+        "  round trips of retransmitted commands are not measured (Karn).",
+        "* The device executes only the next expected `SEQ`. A command whose `SEQ` is one of the",
+        f"  last {hist} executed is a duplicate (its ACK was lost): the device resends the stored",
+        "  ACK/NACK and does **not** execute it again. Any other `SEQ` (a gap) is dropped; the",
+        "  commander will go back. Before the first command of a session (after IDENTIFY) any",
+        "  `SEQ` is accepted as the start.",
+        "* ACK/NACK payloads carry the command's `SEQ` and message id.",
+        "",
+        "Requests must be idempotent (ADVANCE advances *to* a time, GET_* read). A requester",
+        "repeats a request whose replies have not all arrived within its timeout (default 250 ms,",
+        "3 repeats). A NACK (same `SEQ` and message id) ends the request with its error.",
+        "",
+        "## 5. Handshake",
+        "",
+        "1. The commander sends `IDENTIFY` with its protocol version, schema hash, role and node id.",
+        "2. The device answers `IDENTIFY_REPLY` with its own. If the version or hash differs it",
+        "   also sends `NACK SCHEMA_MISMATCH` for message id 0 and refuses every command and",
+        "   request with `NACK SCHEMA_MISMATCH` until an `IDENTIFY` with matching values arrives.",
+        "   Otherwise it resets its command sequence state (a new session).",
+        "3. The commander refuses a device whose version or hash differs from its own",
+        "   (\"peer has schema hash 0x..., ours is 0x...\").",
+        "",
+        "Messages 0..3 (`IDENTIFY`, `IDENTIFY_REPLY`, `ACK`, `NACK`) never change id or layout.",
+        "",
+        "**Schema hash:** the first 4 bytes, read big endian, of SHA-256 over the canonical text",
+        "of the table: per message in id order the line `ID NAME DIRECTION_BITS CLASS REPLIES`",
+        "(replies comma separated), then per field `  NAME TYPE SCALE MIN MAX ENUM` (Python",
+        "`repr` of the float scale and bounds, `-` if no enum), each line ending in `\\n`.",
+        "The canonical text of this table begins:",
+        "",
+        "```",
+        *schema_text().splitlines()[:6],
+        "...",
+        "```",
+        "",
+        "Direction bits: host->fw 1, fw->host 2, fw->board 4, board->fw 8.",
+        "",
+        "## 6. Timing rules",
+        "",
+        f"* Command retransmission: RTO {pol.rto_initial * 1e3:g} ms initially, adaptive within"
+        f" [{pol.rto_min * 1e3:g} ms, {pol.rto_max:g} s],",
+        f"  doubling per timeout, at most {pol.window} in flight, {pol.max_retries} resends.",
+        "* Host link watchdog: if parameter 50 `watchdog.host_timeout` is non-zero and no valid",
+        "  frame from the host arrives for that long, the firmware holds position and sets",
+        "  `HOST_WATCHDOG`. Any valid frame feeds it; a host that has nothing to say polls",
+        "  `GET_STATUS`.",
+        "* Board link watchdog (firmware side): no `BOARD_SAMPLE` for parameter 51",
+        "  `watchdog.board_timeout` -> fault `BOARD_WATCHDOG`, output ramped to 0 V.",
+        "* Board watchdog (board side): no valid command for the board's documented timeout -> the",
+        "  board ramps to 0 V within the stick limit and sets `BoardFault.WATCHDOG`. The firmware",
+        "  sends at least one board command (`ADVANCE`) every tick.",
+        "* `HEARTBEAT`: a device sends one every 100 ms.",
+        "* Telemetry: `TELEMETRY` immediately followed by `TELEMETRY_AUX` per sample, at the",
+        "  firmware's telemetry rate; pair them by `time_tag == time_us mod 256`. Unreliable:",
+        "  a receiver keeps the latest and counts gaps.",
+        "* Wrapping counters (`slip_events`, `clamp_count`, ...) are compared modulo their width.",
+        "",
+        "## 7. Messages",
+        "",
+        *summary,
+        "",
+    ]
+    for m in MESSAGES:
+        lines += _message_section(m)
+    lines += ["## 8. Worked examples", "", *_examples()]
+    lines += ["## 9. Error codes (`ErrorCode`)", "", *_enum_table(enums.ErrorCode), ""]
+    lines += ["## 10. Enumerations", ""]
+    for enum in (Role, enums.Mode, enums.StatusFlag, enums.BoardMode, enums.BoardFault):
+        lines += [f"### `{enum.__name__}`", "", (enum.__doc__ or "").strip().splitlines()[0], ""]
+        lines += _enum_table(enum)
+        lines.append("")
+    lines += [
+        "## 11. Parameters (GET_PARAM / SET_PARAM)",
+        "",
+        "Values travel as f32 in the unit shown. Writes are validated against this table:",
+        "unknown id -> NACK `UNKNOWN_PARAM`, not writable -> `READ_ONLY`, outside [min, max] or",
+        "not an integer for int/bool/enum kinds -> `OUT_OF_RANGE`.",
+        "",
+        *_param_table(),
+        "",
+        f"Message ids 0..{MAX_MSG_ID} are available; "
+        f"{', '.join(str(i) for i in range(MAX_MSG_ID + 1) if i not in {m.id for m in MESSAGES})} are free.",
+        "",
+    ]
+    assert all(m.reliability in Reliability for m in MESSAGES)
+    return "\n".join(lines)

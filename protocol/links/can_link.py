@@ -1,0 +1,71 @@
+"""A link over a python-can bus: one message = one classic CAN frame (:mod:`protocol.can`)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from protocol.can import MAX_NODE, MSG_BITS, decode_can, encode_can
+from protocol.errors import DecodeError, LinkError
+from protocol.links.base import InvalidFrame, Link
+from protocol.messages import Message
+
+__all__ = ["CanLink"]
+
+
+class CanLink(Link[Any]):
+    """Messages to and from CAN node ``node`` on a python-can bus.
+
+    Only standard-id data frames of that node pass (a hardware filter where the interface
+    has one, else python-can's software filter); error, remote, extended and FD frames are
+    counted in ``stats.rx_ignored``. ``own_bus``: shut the bus down on :meth:`close`.
+    """
+
+    carries_seq = False
+
+    def __init__(self, bus: Any, node: int, *, own_bus: bool = True, name: str | None = None) -> None:
+        if not 0 <= node <= MAX_NODE:
+            raise ValueError(f"CAN node id {node!r} outside [0, {MAX_NODE}]")
+        super().__init__(name or f"can:{bus.channel_info}:node{node}")
+        self.bus = bus
+        self.node = node
+        self._own_bus = own_bus
+        bus.set_filters([{"can_id": node << MSG_BITS, "can_mask": MAX_NODE << MSG_BITS, "extended": False}])
+
+    def _encode(self, msg: Message) -> Any:
+        import can  # lazily: python-can is needed only for CAN links
+
+        arb, data = encode_can(msg, self.node)
+        return can.Message(arbitration_id=arb, data=data, is_extended_id=False, is_fd=False)
+
+    def _decode(self, unit: Any) -> Message | InvalidFrame:
+        try:
+            return decode_can(unit.arbitration_id, bytes(unit.data))
+        except DecodeError as exc:
+            return InvalidFrame(0, unit.arbitration_id & 0x1F, unit.arbitration_id >> MSG_BITS, exc)
+
+    def _send_internal(self, unit: Any) -> None:
+        import can
+
+        try:
+            self.bus.send(unit, timeout=1.0)
+        except can.CanError as exc:
+            raise LinkError(f"{self.name}: CAN send failed: {exc}") from exc
+        self.stats.tx_bytes += len(unit.data)
+
+    def _recv_internal(self, timeout: float | None) -> list[Any]:
+        import can
+
+        try:
+            frame = self.bus.recv(timeout)
+        except can.CanError as exc:
+            raise LinkError(f"{self.name}: CAN receive failed: {exc}") from exc
+        if frame is None:
+            return []
+        if frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id or frame.is_fd:
+            self.stats.rx_ignored += 1
+            return []
+        return [frame]
+
+    def _close_internal(self) -> None:
+        if self._own_bus:
+            self.bus.shutdown()

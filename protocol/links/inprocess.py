@@ -1,0 +1,102 @@
+"""In-process links: two connected ends in one process, for tests and lock-step runs.
+
+Messages are still encoded and decoded (so range checks and float32 rounding are the same
+as on a wire); the unit is ``(seq, msg_id, payload)``. Two delivery modes per end:
+
+* queued (default): :meth:`send` puts the unit into the peer's thread-safe queue, and the
+  peer's :meth:`recv` takes it, in any thread;
+* synchronous: after ``peer.set_handler(fn)``, :meth:`send` decodes the unit and calls
+  ``fn(message)`` in the sender's thread before returning, which is deterministic
+  lock-step: a firmware tick sends ADVANCE, the board's handler runs and sends
+  BOARD_SAMPLE back, and the firmware's next ``recv(0)`` has it.
+"""
+
+from __future__ import annotations
+
+import queue
+from collections.abc import Callable
+
+from protocol.errors import DecodeError, LinkClosed
+from protocol.links.base import InvalidFrame, Link
+from protocol.messages import Message, decode, spec
+
+__all__ = ["InProcessLink"]
+
+_Unit = tuple[int, int, bytes]
+_CLOSED = (-1, -1, b"")  # sentinel put into the peer's queue when an end closes
+
+
+class InProcessLink(Link[_Unit]):
+    """One end of an in-process pair; make both with :meth:`pair`."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        self._queue: queue.SimpleQueue[_Unit] = queue.SimpleQueue()
+        self._peer: InProcessLink | None = None
+        self._handler: Callable[[Message], None] | None = None
+        self._peer_closed = False
+
+    @classmethod
+    def pair(cls, name: str = "inproc") -> tuple[InProcessLink, InProcessLink]:
+        """Two connected ends ``name.a`` and ``name.b``."""
+        a, b = cls(f"{name}.a"), cls(f"{name}.b")
+        a._peer, b._peer = b, a
+        return a, b
+
+    def set_handler(self, handler: Callable[[Message], None] | None) -> None:
+        """Deliver messages sent by the peer synchronously to ``handler`` (None: queue them)."""
+        self._handler = handler
+
+    def _encode(self, msg: Message) -> _Unit:
+        s = spec(msg.name)
+        return (msg.seq & 0xFF, s.id, s.encode(msg.values))
+
+    def _decode(self, unit: _Unit) -> Message | InvalidFrame:
+        try:
+            return decode(unit[1], unit[2], unit[0])
+        except DecodeError as exc:
+            return InvalidFrame(unit[0], unit[1], 0, exc)
+
+    def _send_internal(self, unit: _Unit) -> None:
+        peer = self._peer
+        if peer is None or peer._closed:
+            raise LinkClosed(f"{self.name}: the other end is closed")
+        self.stats.tx_bytes += len(unit[2])
+        handler = peer._handler
+        if handler is None:
+            peer._queue.put(unit)
+            return
+        m = peer._decode(unit)
+        if isinstance(m, InvalidFrame):
+            peer._invalid(m)
+            return
+        peer.stats.rx_messages += 1
+        handler(m)
+
+    def _recv_internal(self, timeout: float | None) -> list[_Unit]:
+        if self._peer_closed:
+            raise LinkClosed(f"{self.name}: the other end is closed")
+        try:
+            unit = self._queue.get(timeout=timeout) if timeout != 0 else self._queue.get_nowait()
+        except queue.Empty:
+            return []
+        if unit is _CLOSED:
+            self._peer_closed = True
+            raise LinkClosed(f"{self.name}: the other end is closed")
+        units = [unit]
+        while True:  # drain what is already there: one wake-up, many messages
+            try:
+                unit = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if unit is _CLOSED:
+                self._peer_closed = True
+                break
+            units.append(unit)
+        return units
+
+    def _close_internal(self) -> None:
+        peer = self._peer
+        if peer is not None and not peer._closed:
+            peer._queue.put(_CLOSED)
+        self._handler = None

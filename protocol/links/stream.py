@@ -1,0 +1,152 @@
+"""Byte-stream links: serial ports and ptys (pyserial), TCP sockets, pyserial URLs.
+
+Every message travels as one frame of :mod:`protocol.framing`, written with one write call
+(so TCP sends one segment per frame). Reading feeds whatever bytes arrived into a
+:class:`~protocol.framing.Deframer`, which drops garbage and resynchronises.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import select
+import socket
+import termios
+import tty
+from typing import Any
+
+from protocol.errors import DecodeError, LinkClosed
+from protocol.framing import Deframer, Frame, encode_frame
+from protocol.links.base import InvalidFrame, Link
+from protocol.messages import Message, decode, spec
+
+__all__ = ["StreamLink", "SerialLink", "SocketLink", "set_raw"]
+
+_READ_CHUNK = 4096
+
+
+def set_raw(fd: int) -> None:
+    """Put a tty (pty) in raw mode: no echo, no signals, no line editing, no CR/LF mapping,
+    8 bits, reads return what is there (VMIN = VTIME = 0). A cooked pty corrupts binary
+    frames (0x03 raises SIGINT, echo sends bytes back), so this runs before any traffic."""
+    tty.setraw(fd, termios.TCSANOW)
+    attrs = termios.tcgetattr(fd)
+    attrs[3] &= ~(termios.ECHO | termios.ECHONL | termios.ICANON | termios.ISIG | termios.IEXTEN)
+    attrs[6][termios.VMIN] = 0
+    attrs[6][termios.VTIME] = 0
+    termios.tcsetattr(fd, termios.TCSANOW, attrs)
+
+
+class StreamLink(Link[Any]):
+    """A link over a byte stream. Backends implement :meth:`_write` and :meth:`_read`."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        self.deframer = Deframer()
+
+    def _encode(self, msg: Message) -> bytes:
+        s = spec(msg.name)
+        return encode_frame(msg.seq & 0xFF, s.id, s.encode(msg.values))
+
+    def _decode(self, unit: Frame) -> Message | InvalidFrame:
+        try:
+            return decode(unit.msg_id, unit.payload, unit.seq)
+        except DecodeError as exc:
+            return InvalidFrame(unit.seq, unit.msg_id, 0, exc)
+
+    def _send_internal(self, unit: bytes) -> None:
+        self._write(unit)
+        self.stats.tx_bytes += len(unit)
+
+    def _recv_internal(self, timeout: float | None) -> list[Frame]:
+        data = self._read(timeout)
+        return self.deframer.feed(data) if data else []
+
+    def write_raw(self, data: bytes) -> None:
+        """Write bytes that are not a frame (tests inject garbage with this)."""
+        self._write(data)
+
+    def _write(self, data: bytes) -> None:
+        raise NotImplementedError  # pragma: no cover - every backend overrides
+
+    def _read(self, timeout: float | None) -> bytes:
+        raise NotImplementedError  # pragma: no cover - every backend overrides
+
+
+class SerialLink(StreamLink):
+    """A pyserial port or URL (``/dev/pts/N``, ``socket://host:port``, ``loop://``, ``spy://``).
+
+    The port is used non-blocking (``timeout=0``) and waited on with ``select`` where it has
+    a file descriptor, because pyserial's blocking ``read(n)`` waits for all ``n`` bytes.
+    """
+
+    def __init__(self, port: Any, name: str | None = None) -> None:
+        super().__init__(name or str(port.port))
+        self.port = port
+        port.timeout = 0
+        port.write_timeout = 2.0  # a stuck peer surfaces as an error, not a hang
+        try:
+            self._fd: int | None = port.fileno()
+        except Exception:  # loop:// has no descriptor
+            self._fd = None
+
+    def _write(self, data: bytes) -> None:
+        self.port.write(data)
+
+    def _read(self, timeout: float | None) -> bytes:
+        port = self.port
+        if self._fd is not None:
+            data = port.read(_READ_CHUNK)
+            if data or timeout == 0:
+                return bytes(data)
+            ready, _, _ = select.select([self._fd], [], [], timeout)
+            return bytes(port.read(_READ_CHUNK)) if ready else b""
+        n = port.in_waiting
+        if n or timeout == 0:
+            return bytes(port.read(n))
+        port.timeout = timeout
+        try:
+            data = port.read(1)
+        finally:
+            port.timeout = 0
+        n = port.in_waiting
+        return bytes(data) + (bytes(port.read(n)) if n else b"")
+
+    def _close_internal(self) -> None:
+        self.port.close()
+
+
+class SocketLink(StreamLink):
+    """A connected TCP socket (the server end of a ``socket://`` link), TCP_NODELAY set."""
+
+    def __init__(self, sock: socket.socket, name: str | None = None) -> None:
+        super().__init__(name or "tcp:{}:{}".format(*sock.getpeername()[:2]))
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.setblocking(False)
+        self.sock = sock
+
+    def _write(self, data: bytes) -> None:
+        self.sock.setblocking(True)
+        try:
+            self.sock.sendall(data)
+        finally:
+            self.sock.setblocking(False)
+
+    def _read(self, timeout: float | None) -> bytes:
+        try:
+            data = self.sock.recv(_READ_CHUNK)
+        except BlockingIOError:
+            if timeout == 0:
+                return b""
+            ready, _, _ = select.select([self.sock], [], [], timeout)
+            if not ready:
+                return b""
+            data = self.sock.recv(_READ_CHUNK)
+        if not data:
+            raise LinkClosed(f"{self.name}: peer closed the connection")
+        return data
+
+    def _close_internal(self) -> None:
+        with contextlib.suppress(OSError):  # already disconnected
+            self.sock.shutdown(socket.SHUT_RDWR)
+        self.sock.close()
+

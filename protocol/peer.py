@@ -1,0 +1,368 @@
+"""A protocol endpoint on a link: handshake, reliable commands, requests, dispatch.
+
+:class:`Peer` joins a :class:`~protocol.links.Link` with the pure reliability logic of
+:mod:`protocol.reliable` and the handshake of :mod:`protocol.handshake`. The same class
+serves both ends:
+
+* a *commander* (host, or firmware towards the board) calls :meth:`Peer.handshake`,
+  :meth:`Peer.command` (COMMAND: waits for ACK, retransmits, raises :class:`NackError`),
+  :meth:`Peer.request` (REQUEST: waits for the replies, repeats on timeout) and
+  :meth:`Peer.send` (STREAM / TELEMETRY / REPLY: fire and forget);
+* a *device* (firmware towards the host, board) passes a ``handler`` and calls
+  :meth:`Peer.poll` / :meth:`Peer.serve`: IDENTIFY is answered automatically, COMMANDs run
+  through duplicate suppression (executed once, a retransmission gets the stored answer)
+  and are ACKed or NACKed from the handler's result, REQUESTs are answered with the
+  handler's reply messages, and undecodable frames are NACKed with their ErrorCode.
+
+Handler contract: ``handler(msg)`` returns ``None`` / ``ErrorCode.OK`` (ACK), another
+``ErrorCode`` (NACK), a message or a sequence of messages (the replies of a REQUEST), or
+raises :class:`NackError` (NACK with its code and field index). Any other exception is
+answered with NACK INTERNAL and then re-raised: a bug is reported, never silent.
+
+The clock is injected (``clock``, default ``time.monotonic``) and only read here, at the
+I/O boundary; the retransmission logic itself takes ``now`` arguments.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from protocol.enums import ErrorCode
+from protocol.errors import LinkTimeout, NackError, ProtocolError, SchemaMismatch
+from protocol.handshake import Identity, check_peer, identity_message
+from protocol.links.base import InvalidFrame, Link
+from protocol.messages import BY_ID, SCHEMA_HASH, Message, Reliability, Role, make, spec
+from protocol.reliable import ReliableReceiver, ReliableSender, RetransmitPolicy
+
+__all__ = ["Peer", "Handler", "HandlerResult"]
+
+log = logging.getLogger("protocol.peer")
+
+HandlerResult = ErrorCode | Message | Sequence[Message] | None
+Handler = Callable[[Message], HandlerResult]
+
+_INBOX_LIMIT = 4096  # unsolicited messages kept for poll(); oldest dropped (telemetry: latest wins)
+
+
+class Peer:
+    """One protocol endpoint on ``link`` (see the module doc)."""
+
+    def __init__(
+        self,
+        link: Link[Any],
+        *,
+        role: Role,
+        node_id: int = 0,
+        handler: Handler | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        policy: RetransmitPolicy | None = None,
+        schema_hash: int = SCHEMA_HASH,
+    ) -> None:
+        self.link = link
+        self.identity = Identity(role, node_id, schema_hash=schema_hash)
+        self.handler = handler
+        self.clock = clock
+        self.sender = ReliableSender(policy)
+        self.receiver = ReliableReceiver()
+        self.peer_identity: Identity | None = None
+        self._refused: str | None = None  # set while the peer's schema is wrong
+        self._answers: dict[int, Message] = {}  # seq -> ACK/NACK of our in-flight commands
+        self._replies: list[Message] = []  # collected for the request in progress
+        self._request: tuple[int, int] | None = None  # (seq, msg id) of the request in progress
+        self._request_seq = 0
+        self._stream_seq = 0
+        self.inbox: deque[Message] = deque(maxlen=_INBOX_LIMIT)
+        link.on_invalid = self._on_invalid
+
+    # --- commander side ------------------------------------------------------------------
+    def send(self, name: str, /, **values: Any) -> None:
+        """Send a STREAM, TELEMETRY or REPLY message (unreliable, no answer expected)."""
+        rel = spec(name).reliability
+        if rel in (Reliability.COMMAND, Reliability.REQUEST):
+            raise ProtocolError(f"{name} is a {rel.value}: use command() or request()")
+        self._stream_seq = (self._stream_seq + 1) & 0xFF
+        self.link.send(make(name, seq=self._stream_seq, node=self.identity.node_id, **values))
+
+    def command_nowait(self, name: str, /, **values: Any) -> int:
+        """Send a COMMAND without waiting; returns its sequence number (see :meth:`result`)."""
+        if spec(name).reliability is not Reliability.COMMAND:
+            raise ProtocolError(f"{name} is not a command")
+        msg = self.sender.submit(make(name, node=self.identity.node_id, **values), self.clock())
+        self.link.send(msg)
+        return msg.seq
+
+    def result(self, seq: int) -> Message | None:
+        """The ACK/NACK of command ``seq`` if it has arrived (consumed by this call)."""
+        return self._answers.pop(seq, None)
+
+    def command(self, name: str, /, *, timeout: float = 2.0, **values: Any) -> Message:
+        """Send a COMMAND and wait for its ACK (returned). Retransmits on the RTO; raises
+        :class:`NackError` on a NACK and :class:`LinkTimeout` when out of retries or time."""
+        seq = self.command_nowait(name, **values)
+        deadline = self.clock() + timeout
+        while True:
+            answer = self._answers.pop(seq, None)
+            if answer is not None:
+                if answer.name == "NACK":
+                    code = ErrorCode(answer["error"])
+                    raise NackError(f"{name} refused: {code.name}", code, answer["field_index"])
+                return answer
+            now = self.clock()
+            if now >= deadline:
+                self.sender.reset()
+                raise LinkTimeout(f"{name} (seq {seq}) not acknowledged within {timeout} s")
+            self._retransmit(now)
+            wake = self.sender.next_deadline()
+            wait = deadline - now if wake is None else min(deadline, wake) - now
+            self._wait(max(0.0, wait))
+
+    def pump(self) -> None:
+        """Retransmit what is due and process what has arrived, without waiting."""
+        self._retransmit(self.clock())
+        while True:
+            before = self.link.stats.rx_messages
+            self._wait(0.0)
+            if self.link.stats.rx_messages == before:
+                return
+
+    def _retransmit(self, now: float) -> None:
+        try:
+            due = self.sender.poll(now)
+        except LinkTimeout:
+            self.sender.reset()
+            raise
+        for msg in due:
+            log.info("%s: retransmitting %s seq %d", self.link.name, msg.name, msg.seq)
+            self.link.send(msg)
+
+    def request(self, name: str, /, *, timeout: float = 0.25, retries: int = 3, **values: Any) -> list[Message]:
+        """Send a REQUEST and return its replies (in the table's order). The request is
+        repeated up to ``retries`` times when a reply is missing after ``timeout`` seconds.
+        Raises :class:`NackError` or :class:`LinkTimeout`."""
+        s = spec(name)
+        if s.reliability is not Reliability.REQUEST:
+            raise ProtocolError(f"{name} is not a request")
+        msg = make(name, node=self.identity.node_id, **values)
+        for attempt in range(retries + 1):
+            self._request_seq = (self._request_seq + 1) & 0xFF
+            self._request = (self._request_seq, s.id)
+            self._replies = []
+            try:
+                self.link.send(msg.with_seq(self._request_seq))
+                deadline = self.clock() + timeout
+                while len(self._replies) < len(s.replies):
+                    now = self.clock()
+                    if now >= deadline:
+                        break
+                    self._retransmit(now)
+                    self._wait(deadline - now)
+                else:
+                    return self._replies
+            finally:
+                self._request = None
+            log.info("%s: %s attempt %d got %d/%d replies", self.link.name, name, attempt + 1,
+                     len(self._replies), len(s.replies))
+        raise LinkTimeout(f"{name}: no complete reply after {retries + 1} attempts of {timeout} s")
+
+    def handshake(self, *, timeout: float = 0.5, retries: int = 3, expected_role: Role | None = None) -> Identity:
+        """IDENTIFY the peer; return its identity or raise :class:`SchemaMismatch`."""
+        me = self.identity
+        try:
+            (reply,) = self.request(
+                "IDENTIFY",
+                timeout=timeout,
+                retries=retries,
+                protocol_version=me.protocol_version,
+                schema_hash=me.schema_hash,
+                role=me.role,
+                node_id=me.node_id,
+            )
+        except NackError as exc:
+            if exc.code is ErrorCode.SCHEMA_MISMATCH:
+                raise SchemaMismatch(f"{ErrorCode.SCHEMA_MISMATCH.name}: the peer refused our schema hash "
+                                     f"0x{me.schema_hash:08x}") from exc
+            raise
+        self.peer_identity = check_peer(me, Identity.from_message(reply), expected_role)
+        return self.peer_identity
+
+    # --- receiving / device side ------------------------------------------------------------
+    def poll(self, timeout: float = 0.0) -> Message | None:
+        """Receive and dispatch one arrival; return it if nothing here consumed it
+        (telemetry, stream messages without a handler, unsolicited replies)."""
+        if self.inbox:
+            return self.inbox.popleft()
+        return self._receive(timeout)
+
+    def serve(self, duration: float, *, stop: Callable[[], bool] | None = None) -> int:
+        """Dispatch arrivals for ``duration`` seconds (or until ``stop()``); returns how many
+        arrived. Unconsumed ones are kept for :meth:`poll`."""
+        end = self.clock() + duration
+        count = 0
+        while (stop is None or not stop()) and (now := self.clock()) < end:
+            before = self.link.stats.rx_messages
+            self._wait(min(0.05, end - now))
+            count += self.link.stats.rx_messages - before
+        return count
+
+    def _receive(self, timeout: float) -> Message | None:
+        msg = self.link.recv(timeout)
+        return None if msg is None else self._dispatch(msg)
+
+    def _wait(self, timeout: float) -> None:
+        """Receive while a command or request is in progress: keep what is not ours."""
+        out = self._receive(timeout)
+        if out is not None:
+            self.inbox.append(out)
+
+    def handle(self, msg: Message) -> Message | None:
+        """Dispatch one message received by other means (e.g. an in-process synchronous
+        handler); returns it if it was not consumed."""
+        return self._dispatch(msg)
+
+    def _dispatch(self, msg: Message) -> Message | None:
+        s = spec(msg.name)
+        name = msg.name
+        if name in ("ACK", "NACK"):
+            self._on_answer(msg)
+            return None
+        if name == "IDENTIFY":
+            self._on_identify(msg)
+            return None
+        if s.reliability is Reliability.COMMAND:
+            if self._refused is not None:
+                self._reply(self._nack(msg.seq, s.id, ErrorCode.SCHEMA_MISMATCH))
+                return None
+            answer = self.receiver.handle(msg, self._execute)
+            if answer is not None:
+                self._reply(answer)
+            return None
+        if s.reliability is Reliability.REQUEST:
+            self._on_request(msg)
+            return None
+        req = self._request
+        if req is not None and s.reliability is Reliability.REPLY and self._is_reply_to(msg, req):
+            self._replies.append(msg)
+            return None
+        if s.reliability is Reliability.STREAM and self.handler is not None:
+            try:
+                result = self._call(msg)
+            except NackError as exc:
+                result = exc.code
+            if isinstance(result, ErrorCode) and result is not ErrorCode.OK:
+                self._reply(self._nack(msg.seq, s.id, result))
+            return None
+        return msg
+
+    def _is_reply_to(self, msg: Message, req: tuple[int, int]) -> bool:
+        seq, req_id = req
+        if msg.name not in BY_ID[req_id].replies:
+            return False
+        # replies echo the request's seq; CAN carries no seq for replies
+        return msg.seq == seq or not self.link.carries_seq
+
+    def _on_answer(self, msg: Message) -> None:
+        target = BY_ID.get(msg["ref_id"])
+        req = self._request
+        if target is not None and target.reliability is Reliability.REQUEST:
+            if req is not None and msg.name == "NACK" and target.id == req[1] and (
+                msg["ref_seq"] == req[0] or not self.link.carries_seq
+            ):
+                code = ErrorCode(msg["error"])
+                self._request = None
+                raise NackError(f"{target.name} refused: {code.name}", code, msg["field_index"])
+            return
+        if self.sender.on_answer(msg["ref_seq"], self.clock()) is not None:
+            self._answers[msg["ref_seq"]] = msg
+
+    def _on_identify(self, msg: Message) -> None:
+        peer = Identity.from_message(msg)
+        self._reply(identity_message(self.identity, reply=True, seq=msg.seq))
+        try:
+            self.peer_identity = check_peer(self.identity, peer)
+        except SchemaMismatch as exc:
+            self._refused = str(exc)
+            log.warning("%s: %s", self.link.name, exc)
+            self._reply(self._nack(msg.seq, 0, ErrorCode.SCHEMA_MISMATCH))
+            return
+        self._refused = None
+        self.receiver.reset()  # a new session: accept the requester's next command seq
+
+    def _on_request(self, msg: Message) -> None:
+        s = spec(msg.name)
+        if self._refused is not None:
+            self._reply(self._nack(msg.seq, s.id, ErrorCode.SCHEMA_MISMATCH))
+            return
+        if self.handler is None:
+            self._reply(self._nack(msg.seq, s.id, ErrorCode.UNKNOWN_MESSAGE))
+            return
+        try:
+            result = self._call(msg)
+        except NackError as exc:
+            self._reply(self._nack(msg.seq, s.id, exc.code, exc.field_index))
+            return
+        if isinstance(result, ErrorCode):
+            self._reply(self._nack(msg.seq, s.id, ErrorCode.INTERNAL if result is ErrorCode.OK else result))
+            return
+        replies = [result] if isinstance(result, Message) else list(result or ())
+        for r in replies:
+            self._reply(r.with_seq(msg.seq))
+
+    def _execute(self, msg: Message) -> Message:
+        s = spec(msg.name)
+        if self.handler is None:
+            return self._nack(msg.seq, s.id, ErrorCode.UNKNOWN_MESSAGE)
+        try:
+            result = self._call(msg)
+        except NackError as exc:
+            return self._nack(msg.seq, s.id, exc.code, exc.field_index)
+        if result is None or result is ErrorCode.OK or not isinstance(result, ErrorCode):
+            return Message("ACK", {"ref_seq": msg.seq, "ref_id": s.id}, msg.seq, self.identity.node_id)
+        return self._nack(msg.seq, s.id, result)
+
+    def _call(self, msg: Message) -> HandlerResult:
+        assert self.handler is not None
+        try:
+            return self.handler(msg)
+        except NackError:
+            raise
+        except Exception:
+            log.exception("%s: handler failed on %s", self.link.name, msg)
+            self._reply(self._nack(msg.seq, spec(msg.name).id, ErrorCode.INTERNAL))
+            raise
+
+    def _nack(self, seq: int, msg_id: int, code: ErrorCode, field_index: int = 255) -> Message:
+        return Message(
+            "NACK",
+            {"ref_seq": seq, "ref_id": msg_id, "error": code, "field_index": field_index},
+            seq,
+            self.identity.node_id,
+        )
+
+    def _reply(self, msg: Message) -> None:
+        if msg.node != self.identity.node_id:
+            msg = Message(msg.name, msg.values, msg.seq, self.identity.node_id)
+        self.link.send(msg)
+
+    def _on_invalid(self, bad: InvalidFrame) -> None:
+        # only a device answers (a commander never transmits ACK/NACK: one transmitter per
+        # CAN id), and only for frames it could have been meant to execute
+        if self.handler is None:
+            return
+        s = BY_ID.get(bad.msg_id)
+        if s is not None and s.reliability in (Reliability.REPLY, Reliability.TELEMETRY):
+            return
+        self._reply(self._nack(bad.seq, bad.msg_id, bad.error.code, bad.error.field_index))
+
+    def close(self) -> None:
+        """Close the link (idempotent)."""
+        self.link.close()
+
+    def __enter__(self) -> Peer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,374 @@
+"""One link test suite, run over every transport (STYLE item 11): a real pty pair, a
+loopback TCP socket, python-can ``virtual`` and the in-process pair."""
+
+from __future__ import annotations
+
+import os
+import socket
+import termios
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import pytest
+
+from protocol.enums import ErrorCode
+from protocol.errors import EncodeError, LinkClosed, LinkError, NackError, SchemaMismatch
+from protocol.framing import encode_frame
+from protocol.links import InProcessLink, Link, open_link, parse_can_url
+from protocol.links.pty import PtyPair, open_pty
+from protocol.links.stream import SerialLink, StreamLink
+from protocol.links.tcp import TcpServer
+from protocol.messages import MESSAGES, SCHEMA_HASH, Message, Role, make
+from protocol.peer import Peer
+from protocol.reliable import RetransmitPolicy
+from protocol.samples import example_message
+
+TRANSPORTS = ["pty", "tcp", "can", "inprocess"]
+_can_counter = iter(range(10**6))
+
+
+@contextmanager
+def link_pair(kind: str) -> Iterator[tuple[Link[Any], Link[Any]]]:
+    """(commander end, device end) of a fresh link of ``kind``; everything closed after."""
+    closers: list[Any] = []
+    try:
+        if kind == "pty":
+            pair = PtyPair()
+            closers.append(pair)
+            a = open_link(pair.names[0])
+            closers.append(a)
+            b = open_link(pair.names[1])
+            closers.append(b)
+        elif kind == "tcp":
+            server = TcpServer()
+            closers.append(server)
+            a = open_link(server.url)
+            closers.append(a)
+            b = server.accept(timeout=5)
+            closers.append(b)
+        elif kind == "can":
+            channel = f"stickslip-test-{os.getpid()}-{next(_can_counter)}"
+            a = open_link(f"can:virtual:{channel}?node=5")
+            closers.append(a)
+            b = open_link(f"can:virtual:{channel}?node=5")
+            closers.append(b)
+        elif kind == "inprocess":
+            a, b = InProcessLink.pair()
+            closers += [a, b]
+        else:  # pragma: no cover
+            raise ValueError(kind)
+        yield a, b
+    finally:
+        for c in reversed(closers):
+            c.close()
+
+
+@pytest.fixture(params=TRANSPORTS)
+def links(request: pytest.FixtureRequest) -> Iterator[tuple[Link[Any], Link[Any]]]:
+    with link_pair(request.param) as pair:
+        yield pair
+
+
+@contextmanager
+def serving(peer: Peer) -> Iterator[Peer]:
+    """Run a device peer in a thread for the duration of the block."""
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            peer.serve(60.0, stop=stop.is_set)
+        except LinkClosed:
+            pass
+        except BaseException as exc:  # surfaced in the test thread
+            errors.append(exc)
+
+    t = threading.Thread(target=run, name="device-peer")
+    t.start()
+    try:
+        yield peer
+    finally:
+        stop.set()
+        t.join(timeout=5)
+        assert not t.is_alive()
+    if errors:
+        raise errors[0]
+
+
+def _recv(link: Link[Any], timeout: float = 2.0) -> Message:
+    m = link.recv(timeout)
+    assert m is not None, f"{link}: nothing received within {timeout} s"
+    return m
+
+
+def _same(sent: Message, got: Message, link: Link[Any]) -> None:
+    assert got.name == sent.name
+    assert got.values == sent.values
+    if link.carries_seq or sent.spec.reliability.value == "command":
+        assert got.seq == sent.seq
+
+
+# --- the shared suite ----------------------------------------------------------------------
+def test_every_message_crosses_in_both_directions(links: tuple[Link[Any], Link[Any]]) -> None:
+    a, b = links
+    for which in range(3):
+        for s in MESSAGES:
+            msg = example_message(s, which, seq=(s.id + which * 50) % 256, node=5)
+            a.send(msg)
+            _same(msg, _recv(b), b)
+            b.send(msg)
+            _same(msg, _recv(a), a)
+    assert a.stats.tx_messages == b.stats.rx_messages == 3 * len(MESSAGES)
+
+
+def test_bursts_arrive_complete_and_in_order(links: tuple[Link[Any], Link[Any]]) -> None:
+    a, b = links
+    sent = [make("MOVE_ABS", position=i * 1e-9, seq=i % 256) for i in range(500)]
+    for m in sent:
+        a.send(m)
+    got = [_recv(b) for _ in sent]
+    assert [g.seq for g in got] == [m.seq for m in sent]
+    assert [g["position"] for g in got] == pytest.approx([m["position"] for m in sent], abs=1e-12)
+
+
+def test_recv_timeout_returns_none_promptly(links: tuple[Link[Any], Link[Any]]) -> None:
+    a, b = links
+    assert b.recv(0) is None
+    t0 = time.monotonic()
+    assert b.recv(0.05) is None
+    elapsed = time.monotonic() - t0
+    assert 0.04 <= elapsed < 1.0
+
+
+def test_bad_values_are_refused_before_anything_is_sent(links: tuple[Link[Any], Link[Any]]) -> None:
+    a, b = links
+    with pytest.raises(EncodeError, match="MOVE_ABS.position"):
+        a.send(Message("MOVE_ABS", {"position": 1.0}))
+    assert a.stats.tx_messages == 0
+    assert b.recv(0.05) is None
+
+
+def test_close_is_idempotent_and_final(links: tuple[Link[Any], Link[Any]]) -> None:
+    a, b = links
+    with a:
+        pass
+    assert a.closed
+    a.close()
+    with pytest.raises(LinkClosed):
+        a.send(make("STOP"))
+    with pytest.raises(LinkClosed):
+        a.recv(0)
+
+
+def test_commands_requests_and_handshake(links: tuple[Link[Any], Link[Any]]) -> None:
+    a, b = links
+    params = {1: 383_749_529.0}
+
+    def handler(m: Message) -> object:
+        if m.name == "SET_PARAM":
+            if m["param_id"] not in params:
+                return ErrorCode.UNKNOWN_PARAM
+            params[m["param_id"]] = m["value"]
+            return None
+        if m.name == "GET_PARAM":
+            if m["param_id"] not in params:
+                raise NackError("no such parameter", ErrorCode.UNKNOWN_PARAM, 0)
+            return make("PARAM_VALUE", param_id=m["param_id"], value=params[m["param_id"]])
+        if m.name == "GET_STATUS":
+            return [
+                make("STATUS", position=1e-6, mode=1, flags=1, last_error=0),
+                make("STATUS_TARGET", target=1e-6, voltage=1.0, frequency=0),
+                make("STATUS_COUNTERS", slip_events=0, faults=0, tick_overruns=0, moves_done=1),
+            ]
+        return None
+
+    host = Peer(a, role=Role.HOST, node_id=5)
+    device = Peer(b, role=Role.FIRMWARE, node_id=5, handler=handler)
+    with serving(device):
+        assert host.handshake(expected_role=Role.FIRMWARE).node_id == 5
+        assert host.command("SET_PARAM", param_id=1, value=1e8).name == "ACK"
+        (reply,) = host.request("GET_PARAM", param_id=1)
+        assert reply["value"] == 1e8
+        with pytest.raises(NackError, match="UNKNOWN_PARAM") as exc:
+            host.command("SET_PARAM", param_id=99, value=0.0)
+        assert exc.value.code is ErrorCode.UNKNOWN_PARAM
+        with pytest.raises(NackError, match="UNKNOWN_PARAM"):
+            host.request("GET_PARAM", param_id=99)
+        names = [m.name for m in host.request("GET_STATUS")]
+        assert names == ["STATUS", "STATUS_TARGET", "STATUS_COUNTERS"]
+    assert device.receiver.executed == 2
+
+
+def test_lost_ack_is_retransmitted_and_executed_once(links: tuple[Link[Any], Link[Any]]) -> None:
+    a, b = links
+    executed: list[Message] = []
+    host = Peer(a, role=Role.HOST, node_id=5, policy=RetransmitPolicy(rto_initial=0.03, rto_min=0.02))
+    device = Peer(b, role=Role.FIRMWARE, node_id=5, handler=lambda m: executed.append(m))
+    real_send = b.send
+    dropped: list[Message] = []
+
+    def lossy_send(msg: Message) -> None:
+        if msg.name == "ACK" and not dropped:
+            dropped.append(msg)  # the first ACK never arrives
+            return
+        real_send(msg)
+
+    b.send = lossy_send  # type: ignore[method-assign]
+    with serving(device):
+        host.handshake()
+        ack = host.command("MOVE_REL", distance=5e-9, timeout=2.0)
+        assert ack.name == "ACK"
+        host.command("STOP")
+    assert len(dropped) == 1
+    assert [m.name for m in executed] == ["MOVE_REL", "STOP"]  # exactly one execution each
+    assert host.sender.stats.retransmissions >= 1
+    assert device.receiver.duplicates >= 1
+
+
+def test_schema_mismatch_is_refused_over_the_link(links: tuple[Link[Any], Link[Any]]) -> None:
+    a, b = links
+    host = Peer(a, role=Role.HOST, node_id=5)
+    device = Peer(b, role=Role.FIRMWARE, node_id=5, handler=lambda m: None, schema_hash=SCHEMA_HASH ^ 0x5A5A)
+    with serving(device), pytest.raises(SchemaMismatch, match=r"schema hash 0x[0-9a-f]{8}, ours is"):
+        host.handshake()
+
+
+# --- transport specifics ------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["pty", "tcp"])
+def test_stream_links_resynchronise_after_garbage(kind: str) -> None:
+    with link_pair(kind) as (a, b):
+        assert isinstance(a, StreamLink)
+        good = make("MOVE_ABS", position=2e-9, seq=7)
+        a.write_raw(b"\x7e\x08garbage\x03\x0d\x0a\x7e\x7e")
+        a.send(good)
+        got = _recv(b)
+        assert got == Message("MOVE_ABS", {"position": 2e-9}, 7)
+        assert b.deframer.stats.skipped_bytes > 0  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("kind", ["pty", "tcp"])
+def test_device_nacks_intact_but_undecodable_frames(kind: str) -> None:
+    with link_pair(kind) as (a, b):
+        device = Peer(b, role=Role.FIRMWARE, handler=lambda m: None)
+        assert isinstance(a, StreamLink)
+        with serving(device):
+            a.write_raw(encode_frame(3, 31, b""))  # unknown message id
+            a.write_raw(encode_frame(4, 13, b"\x00"))  # MOVE_ABS with 1 byte
+            nacks = [_recv(a), _recv(a)]
+        assert [(n["ref_seq"], n["ref_id"], n["error"]) for n in nacks] == [
+            (3, 31, ErrorCode.UNKNOWN_MESSAGE),
+            (4, 13, ErrorCode.BAD_LENGTH),
+        ]
+
+
+def test_pty_is_raw_so_control_bytes_survive() -> None:
+    with PtyPair() as pair:
+        for name in pair.names:
+            fd = os.open(name, os.O_RDWR | os.O_NOCTTY)
+            try:
+                lflag = termios.tcgetattr(fd)[3]
+                assert not lflag & (termios.ECHO | termios.ICANON | termios.ISIG)
+            finally:
+                os.close(fd)
+        with open_link(pair.names[0]) as a, open_link(pair.names[1]) as b:
+            # 0x03 (^C), 0x0d, 0x0a, 0x11/0x13 (XON/XOFF) in the payload
+            msg = Message("SET_PARAM", {"param_id": 0x0D03, "value": 1.2611686178923354e-13}, 0x0A)
+            a.send(msg)
+            got = _recv(b)
+            assert got.values["param_id"] == 0x0D03 and got.seq == 0x0A
+
+
+def test_open_pty_gives_raw_ends_and_a_name() -> None:
+    p = open_pty()
+    try:
+        assert p.name.startswith("/dev/")
+        assert not termios.tcgetattr(p.slave_fd)[3] & termios.ICANON
+    finally:
+        p.close()
+        p.close()
+
+
+def test_tcp_sets_nodelay_on_both_ends() -> None:
+    with TcpServer() as server:
+        assert server.sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+        assert server.url.startswith("socket://127.0.0.1:")
+        with open_link(server.url) as client, server.accept() as conn:
+            assert isinstance(client, SerialLink)
+            assert client.port._socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+            assert conn.sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)  # type: ignore[attr-defined]
+            client.close()
+            with pytest.raises(LinkClosed):
+                conn.recv(1.0)
+
+
+def test_loop_and_spy_urls() -> None:
+    with open_link("loop://") as loop:
+        msg = make("ESTOP", seq=3)
+        loop.send(msg)
+        assert _recv(loop) == msg
+    with PtyPair() as pair, open_link(f"spy://{pair.names[0]}") as spy, open_link(pair.names[1]) as other:
+        spy.send(msg)  # spy:// wraps a device port and hexdumps the traffic to stderr
+        assert _recv(other) == msg
+        other.send(msg)
+        assert _recv(spy) == msg
+
+
+def test_in_process_synchronous_delivery() -> None:
+    a, b = InProcessLink.pair()
+    with a, b:
+        got: list[Message] = []
+
+        def board(m: Message) -> None:  # answers in the sender's thread, before send() returns
+            got.append(m)
+            b.send(make("BOARD_SAMPLE", counts=1, voltage=0.0, slip_events=0, valid=True,
+                        sawtooth_active=False, faults=0, seq=m.seq))
+
+        b.set_handler(board)
+        a.send(make("ADVANCE", time_ns=50_000, seq=1))
+        assert [m.name for m in got] == ["ADVANCE"]
+        reply = a.recv(0)
+        assert reply is not None and reply.name == "BOARD_SAMPLE" and reply.seq == 1
+        b.set_handler(None)
+        a.send(make("STOP"))
+        assert _recv(b).name == "STOP"
+        b.close()
+        with pytest.raises(LinkClosed):
+            a.send(make("STOP"))
+        with pytest.raises(LinkClosed):
+            a.recv(0.1)
+
+
+def test_can_link_uses_standard_ids_and_filters_other_nodes() -> None:
+    import can
+
+    channel = f"stickslip-test-{os.getpid()}-filters"
+    with open_link(f"can:virtual:{channel}?node=2") as a, open_link(f"can:virtual:{channel}?node=2") as b, \
+            can.Bus(interface="virtual", channel=channel) as raw:
+        a.send(make("MOVE_ABS", position=1e-9, seq=4))
+        frame = raw.recv(1.0)
+        assert frame is not None and not frame.is_extended_id and frame.arbitration_id == 2 << 5 | 13
+        assert bytes(frame.data) == bytes([10, 0, 0, 0, 4])
+        raw.send(can.Message(arbitration_id=3 << 5 | 15, data=b"\x00", is_extended_id=False))  # node 3
+        raw.send(can.Message(arbitration_id=2 << 5 | 15, data=b"\x00", is_extended_id=True))  # extended
+        raw.send(can.Message(arbitration_id=2 << 5 | 15, data=b"\x09", is_extended_id=False))
+        assert _recv(b).name == "MOVE_ABS"  # from a
+        got = _recv(b)
+        assert got.name == "STOP" and got.seq == 9 and got.node == 2
+        assert b.recv(0.05) is None  # node 3's and the extended frame never arrive
+
+
+def test_open_link_refuses_bad_urls_and_options() -> None:
+    assert parse_can_url("can:virtual:bus0?node=3") == ("virtual", "bus0", {"node": 3})
+    with pytest.raises(ValueError, match="unknown option 'bitrat'"):
+        open_link("can:virtual:x?bitrat=5")
+    with pytest.raises(ValueError, match="can:INTERFACE:CHANNEL"):
+        open_link("can:virtual")
+    with pytest.raises(ValueError, match="InProcessLink.pair"):
+        open_link("inproc://x")
+    with pytest.raises(LinkError, match="cannot open"):
+        open_link("/dev/does-not-exist-stickslip")
+    with pytest.raises(LinkError, match="cannot open"):
+        open_link("can:no_such_interface_xyz:0")

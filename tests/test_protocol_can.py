@@ -1,0 +1,96 @@
+"""CAN mapping and DBC parity with cantools (both directions, every message)."""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Any
+
+import cantools
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from test_protocol_messages import values_strategy
+
+from protocol.can import MAX_NODE, can_dlc, can_id, decode_can, encode_can, split_can_id
+from protocol.dbc import DBC_PATH, generate_dbc
+from protocol.errors import DecodeError, EncodeError
+from protocol.messages import BY_NAME, MESSAGES, Message, Reliability, make
+from protocol.samples import example_message
+
+DB = cantools.database.load_file(str(DBC_PATH), strict=True)
+IDS = [m.name for m in MESSAGES]
+
+
+def _plain(values: dict[str, Any]) -> dict[str, Any]:
+    return {k: int(v) if isinstance(v, (Enum, bool)) else v for k, v in values.items()}
+
+
+def test_ids_carry_node_and_message() -> None:
+    assert can_id(0, 0) == 0 and can_id(MAX_NODE, 31) == 0x7FF
+    assert can_id(1, 13) == 0x2D
+    assert split_can_id(0x2D) == (1, 13)
+    with pytest.raises(EncodeError):
+        can_id(64, 1)
+    with pytest.raises(EncodeError):
+        can_id(0, 32)
+
+
+def test_dlc_and_seq_byte() -> None:
+    for s in MESSAGES:
+        assert can_dlc(s.id) <= 8
+    arb, data = encode_can(make("MOVE_ABS", position=1e-7, seq=9, node=3))
+    assert arb == 3 << 5 | 13 and data == bytes([0xE8, 3, 0, 0, 9])
+    back = decode_can(arb, data)
+    assert back.seq == 9 and back.node == 3 and back["position"] == pytest.approx(1e-7)
+    with pytest.raises(DecodeError, match="expected 5"):
+        decode_can(arb, data[:-1])
+    with pytest.raises(DecodeError, match="unknown message id 31"):
+        decode_can(31, b"")
+
+
+def test_dbc_loads_and_lists_every_message() -> None:
+    assert len(DB.messages) == len(MESSAGES)
+    for s in MESSAGES:
+        m = DB.get_message_by_frame_id(s.id)
+        assert m.name == s.name and m.length == can_dlc(s.id) and not m.is_extended_frame
+        names = [sig.name for sig in m.signals]
+        expected = [f.name for f in s.fields] + (["seq"] if s.reliability is Reliability.COMMAND else [])
+        assert names == expected
+
+
+def test_dbc_expands_nodes_on_request() -> None:
+    db = cantools.database.load_string(generate_dbc(nodes=(1, 2)), "dbc")
+    assert db.get_message_by_frame_id(can_id(2, 13)).name == "N2_MOVE_ABS"
+
+
+def _check_parity(msg: Message) -> None:
+    s = msg.spec
+    arb, data = encode_can(msg)
+    dbm = DB.get_message_by_frame_id(arb & 0x1F)
+    # ours -> cantools
+    decoded = dbm.decode(data, decode_choices=False, scaling=True)
+    expected = _plain(dict(msg.values))
+    if s.reliability is Reliability.COMMAND:
+        expected["seq"] = msg.seq
+    assert decoded == expected
+    # cantools -> ours
+    encoded = dbm.encode(expected, scaling=True, strict=True)
+    assert bytes(encoded) == data
+    back = decode_can(arb, bytes(encoded))
+    assert back.values == msg.values
+
+
+@pytest.mark.parametrize("name", IDS)
+def test_cantools_parity_at_the_edges(name: str) -> None:
+    for which in range(3):
+        _check_parity(example_message(BY_NAME[name], which, seq=200 + which, node=5))
+
+
+@pytest.mark.parametrize("name", IDS)
+@given(data=st.data())
+def test_cantools_parity_over_full_ranges(name: str, data: st.DataObject) -> None:
+    s = BY_NAME[name]
+    values = data.draw(values_strategy(s))
+    seq = data.draw(st.integers(0, 255))
+    node = data.draw(st.integers(0, MAX_NODE))
+    _check_parity(Message(name, values, seq, node))
