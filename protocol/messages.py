@@ -596,7 +596,7 @@ _TABLE: tuple[MessageSpec, ...] = (
         Field("volts", "i32", "V", VOLT_SCALE_V, -300.0, 300.0,
               "target output; wider than +-150 V on purpose: the board clamps and counts"),
         Field("ramp_time", "u32", "s", 1e-9, 0.0, 1.0, "reach the target linearly over this time; 0 = at the slew limit"),
-    ), "DC (fine) output command; also ends a running sawtooth at its next 0 V crossing."),
+    ), "DC (fine) output command; takes effect at once from the present output, also while a sawtooth runs (stop the sawtooth first for a bumpless hand-over)."),
     MessageSpec(6, "DRIVE_SAWTOOTH", F2B, STREAM, _SAW_FIELDS,
                 "Run the board's sawtooth generator; new parameters take effect at the next period boundary."),
     MessageSpec(7, "DRIVE_STOP", F2B, CMD, (

@@ -8,7 +8,7 @@ from host.metrics import V_MAX_M_PER_S, SegmentTracker, segment_timeout_s
 
 
 def test_v_max_and_timeout() -> None:
-    assert V_MAX_M_PER_S == pytest.approx(1.79975e-3)
+    assert pytest.approx(1.79975e-3) == V_MAX_M_PER_S
     assert segment_timeout_s(1e-3) == pytest.approx(2e-3 / 1.79975e-3 + 0.05)
 
 

@@ -1,0 +1,108 @@
+"""Tick sources for the executive: a lock-step virtual clock and a real-time wall clock.
+
+Both count integer nanoseconds from their own origin (t = 0 at construction). The executive
+asks a source to ``wait_until(deadline_ns)`` and reads back the instant the tick actually
+started; the difference is the tick's lateness (SPEC §6).
+
+* :class:`VirtualClock` -- lock-step simulation. Waiting costs no wall time: the clock jumps
+  to the deadline, optionally plus a seeded, uniform lateness in ``[0, jitter * period)``
+  (``--jitter``), so tick instants are perturbed but never early and never reordered.
+  Work done by tasks takes zero virtual time unless a task calls :meth:`VirtualClock.consume`
+  (used to emulate a slow task when testing the missed-tick policy). Bit-for-bit
+  deterministic for a given seed.
+* :class:`WallClock` -- real time on ``time.perf_counter_ns``: sleeps until shortly before
+  the deadline, then spins, so lateness is the machine's true scheduling jitter. Hold
+  1-2 kHz on a laptop; 20 kHz is a lock-step rate.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from abc import ABC, abstractmethod
+
+__all__ = ["TickSource", "VirtualClock", "WallClock"]
+
+
+def _period_ns(tick_hz: float) -> int:
+    if not (tick_hz > 0.0) or tick_hz > 1e7:
+        raise ValueError(f"tick_hz {tick_hz!r} outside (0, 1e7] Hz")
+    return round(1e9 / tick_hz)
+
+
+class TickSource(ABC):
+    """A monotonic time base with a nominal tick period."""
+
+    def __init__(self, tick_hz: float) -> None:
+        self.period_ns: int = _period_ns(tick_hz)
+        self.tick_hz: float = float(tick_hz)
+
+    @property
+    def period_s(self) -> float:
+        """Nominal tick period, s."""
+        return self.period_ns * 1e-9
+
+    @abstractmethod
+    def now_ns(self) -> int:
+        """Present time, ns since the source's origin."""
+
+    @abstractmethod
+    def wait_until(self, deadline_ns: int) -> int:
+        """Return no earlier than ``deadline_ns``; the result is the actual start instant, ns."""
+
+
+class VirtualClock(TickSource):
+    """Lock-step time: each wait lands exactly on the deadline (plus optional jitter).
+
+    ``jitter``: lateness of each tick as a fraction of the period, uniform in
+    ``[0, jitter)``, drawn from ``random.Random(seed)``; ``0 <= jitter < 1``.
+    """
+
+    def __init__(self, tick_hz: float = 20_000.0, jitter: float = 0.0, seed: int = 0) -> None:
+        super().__init__(tick_hz)
+        if not (0.0 <= jitter < 1.0):
+            raise ValueError(f"jitter {jitter!r} outside [0, 1) of a period")
+        self.jitter = float(jitter)
+        self._rng = random.Random(seed)
+        self._now_ns = 0
+
+    def now_ns(self) -> int:
+        return self._now_ns
+
+    def wait_until(self, deadline_ns: int) -> int:
+        late = int(self._rng.random() * self.jitter * self.period_ns) if self.jitter > 0.0 else 0
+        self._now_ns = max(self._now_ns, deadline_ns + late)
+        return self._now_ns
+
+    def consume(self, ns: int) -> None:
+        """Advance virtual time by ``ns`` >= 0 (a task pretending to take that long)."""
+        if ns < 0:
+            raise ValueError("cannot consume negative time")
+        self._now_ns += int(ns)
+
+
+class WallClock(TickSource):
+    """Real time: hybrid sleep + spin on ``time.perf_counter_ns``.
+
+    ``spin_ns``: the final stretch before a deadline is spun rather than slept (OS sleep
+    granularity is ~50-100 us on Linux); default 200 us.
+    """
+
+    def __init__(self, tick_hz: float = 1_000.0, spin_ns: int = 200_000) -> None:
+        super().__init__(tick_hz)
+        if spin_ns < 0:
+            raise ValueError("spin_ns must be >= 0")
+        self.spin_ns = int(spin_ns)
+        self._origin = time.perf_counter_ns()
+
+    def now_ns(self) -> int:
+        return time.perf_counter_ns() - self._origin
+
+    def wait_until(self, deadline_ns: int) -> int:
+        remaining = deadline_ns - self.now_ns()
+        if remaining > self.spin_ns:
+            time.sleep((remaining - self.spin_ns) * 1e-9)
+        now = self.now_ns()
+        while now < deadline_ns:
+            now = self.now_ns()
+        return now

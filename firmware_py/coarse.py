@@ -1,0 +1,80 @@
+"""Coarse (stepping) laws: U/f and Breguet-Clavel (SPEC §3.3). Gains, the convergence
+band and the stability argument are written out in ``docs/coarse_control.md``.
+
+Both map the position error e (m, target - rest position) to the board-generated
+sawtooth's signed amplitude (V; the sign is the direction of the slow edge, i.e. of the
+motion) and frequency (Hz):
+
+* U/f:  U = sat(K_U e, +-U_max),  f = sat(K_f |e|, f_min, f_max)
+* Breguet-Clavel:  U = sgn(e) A,  f = sat(K_f |e|, f_min, f_max)
+
+With the step law (1.18) each period moves the contact alpha (|U| - U0) (alpha =
+1.565 nm/V, U0 = 35 V). Defaults: K_U = 4e8 V/m (alpha K_U = 0.63 < 1: a step never
+overshoots; band U0/K_U = 87.5 nm, inside the 120 nm hand-over window), K_f = 1e10 Hz/m
+(f_max = 10 kHz from |e| >= 1 um), A = 150 V.
+``f_min`` floors the frequency while stepping so a parameter update (latched by the board
+at the next period boundary) never waits longer than 1/f_min.
+
+The laws are pure functions of the error: they hold no state and read no clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from protocol.enums import CoarseLaw
+
+__all__ = ["SawtoothCommand", "CoarseConfig", "uf_law", "bc_law", "coarse_command", "step_prediction"]
+
+
+@dataclass(frozen=True, slots=True)
+class SawtoothCommand:
+    """Signed amplitude (V) and frequency (Hz) for the board's sawtooth generator."""
+
+    amplitude_v: float
+    frequency_hz: float
+
+
+@dataclass(frozen=True, slots=True)
+class CoarseConfig:
+    """Coarse-loop settings, from the parameter table (units as there)."""
+
+    law: CoarseLaw = CoarseLaw.UF
+    ku_v_per_m: float = 4.0e8
+    kf_hz_per_m: float = 1.0e10
+    f_min_hz: float = 200.0
+    f_max_hz: float = 10_000.0
+    bc_amplitude_v: float = 150.0
+    u_max_v: float = 150.0
+    rise_fraction: float = 1.0
+    u0_v: float = 35.0
+    alpha_m_per_v: float = 1.565e-9
+
+
+def _frequency(error_m: float, cfg: CoarseConfig) -> float:
+    return min(cfg.f_max_hz, max(cfg.f_min_hz, cfg.kf_hz_per_m * abs(error_m)))
+
+
+def uf_law(error_m: float, cfg: CoarseConfig) -> SawtoothCommand:
+    """U/f: amplitude and frequency both proportional to the error, saturated."""
+    u = max(-cfg.u_max_v, min(cfg.u_max_v, cfg.ku_v_per_m * error_m))
+    return SawtoothCommand(u, _frequency(error_m, cfg) if u != 0.0 else 0.0)
+
+
+def bc_law(error_m: float, cfg: CoarseConfig) -> SawtoothCommand:
+    """Breguet-Clavel: frequency proportional to the error, amplitude constant."""
+    if error_m == 0.0:
+        return SawtoothCommand(0.0, 0.0)
+    amp = min(cfg.bc_amplitude_v, cfg.u_max_v)
+    return SawtoothCommand(math.copysign(amp, error_m), _frequency(error_m, cfg))
+
+
+def coarse_command(error_m: float, cfg: CoarseConfig) -> SawtoothCommand:
+    """The selected law's command for ``error_m``."""
+    return bc_law(error_m, cfg) if cfg.law == CoarseLaw.BC else uf_law(error_m, cfg)
+
+
+def step_prediction(command: SawtoothCommand, alpha_m_per_v: float, u0_v: float) -> float:
+    """Nominal signed step of one period of ``command`` by (1.18), m (0 inside the dead zone)."""
+    return math.copysign(alpha_m_per_v * max(abs(command.amplitude_v) - u0_v, 0.0), command.amplitude_v)

@@ -1,0 +1,238 @@
+"""Fine (sub-step) mode: discrete PI with anti-windup, clamp and rate limiter, and the
+selectable 2-DOF controller (model feedforward + the same PI on the residual). SPEC §3.2.
+
+Discretisation. K_PI(s) = Kp (1 + Ki/s) (chapter (1.11): Kp = 383,749,529 V/m,
+Ki = 7,940 1/s). The proportional path is direct; the integrator is trapezoidal (Tustin):
+
+    I_k = I_{k-1} + Kp Ki dt_k (e_k + e_{k-1}) / 2,     u_k = FF_k + Kp e_k + I_k
+
+with dt_k the measured interval between the samples (time is an argument; under jitter
+the integrator integrates the time that actually passed). Tustin keeps the continuous
+design's phase at the crossover (~2.7e3 rad/s, where Ki T/2 ~ 0.2 rad adds < 1 deg of
+error), unlike forward Euler.
+
+Output path (in this order): clamp |u| <= ``fine.voltage_limit`` (150 V), then the rate
+limiter |u_k - v_k| <= R T, where v_k is the *board's reported output* at the sample and
+T the nominal tick: the command is sent as ``DriveDC(u_k, ramp_s=T)``, which the board
+ramps from its present output, so the slope the contact sees is (u_k - v_k)/T <= R
+(``fine.rate_limit``, default 1e6 V/s, below the 1.7e6 V/s stick limit) even when jitter
+cuts a ramp short. R carries a 0.1 % margin for DAC quantisation. With
+``fine.rate_limit_enabled`` = 0 the command is a bare jump (ramp_s = 0): it slips beyond
+~35 V (for study only).
+
+Anti-windup: conditional integration (clamping). The tick's integrator increment is
+discarded whenever the applied output differs from the unlimited command (clamp *or*
+rate limiter active) and the increment would push the command further the same way.
+The integrator state is also bounded to +-``fine.voltage_limit``. Saturation (``saturated``)
+means the clamp is active; the supervisor hands back to coarse mode on persistent
+saturation.
+
+2-DOF. On a setpoint change the feedforward planner (:mod:`firmware_py.feedforward`)
+produces a voltage profile that brings the model's x_sub to the target at rest; the
+reference is the model's response r(t) = x0 + m(t) (x0: the rest position the model
+frame is anchored to), so the PI only sees the residual e = r - x (model error,
+disturbances, noise) and the step itself never excites it. Once the profile ends r
+equals the target. Components (P, I, FF in V) are exposed for telemetry.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from firmware_py.feedforward import SubStepModel, plan_profile
+from protocol.enums import FineController
+
+__all__ = ["FineConfig", "FineOutput", "PIController", "FineLoop", "rate_limit"]
+
+#: the rate limiter uses this share of fine.rate_limit (DAC-quantisation margin)
+RATE_MARGIN = 0.999
+
+
+def rate_limit(command_v: float, present_v: float, max_step_v: float) -> float:
+    """``command_v`` moved no further than ``max_step_v`` (>= 0) from ``present_v``."""
+    return min(present_v + max_step_v, max(present_v - max_step_v, command_v))
+
+
+@dataclass(frozen=True, slots=True)
+class FineConfig:
+    """Fine-loop settings, from the parameter table (units as there)."""
+
+    kp_v_per_m: float = 383_749_529.0
+    ki_per_s: float = 7_940.0
+    rate_limit_v_per_s: float = 1.0e6
+    rate_limit_enabled: bool = True
+    voltage_limit_v: float = 150.0
+    controller: FineController = FineController.PI
+    model_gain_m_per_v: float = 0.947e-9
+    model_pole_rad_s: float = 5_132.0
+    ff_rate_fraction: float = 0.9
+    ff_voltage_limit_v: float = 145.0
+
+
+@dataclass(frozen=True, slots=True)
+class FineOutput:
+    """One fine-loop step: the DC command and its parts (V), the error (m) and flags."""
+
+    volts: float  #: command sent (clamped, rate-limited)
+    ramp_s: float  #: ramp time for the DriveDC command
+    p_v: float
+    i_v: float
+    ff_v: float
+    error_m: float  #: reference - measured position
+    reference_m: float
+    saturated: bool  #: the +-voltage_limit clamp is active
+    rate_limited: bool
+
+
+class PIController:
+    """Kp (1 + Ki/s), Tustin integrator, conditional-integration anti-windup (see module)."""
+
+    def __init__(self, kp_v_per_m: float, ki_per_s: float, integrator_limit_v: float = 150.0) -> None:
+        self.kp = kp_v_per_m
+        self.ki = ki_per_s
+        self.integrator_limit_v = integrator_limit_v
+        self.integrator_v = 0.0
+        self._e_prev: float | None = None
+
+    def reset(self, integrator_v: float = 0.0, error_m: float | None = None) -> None:
+        """Set the integrator (bumpless transfer) and forget the previous error."""
+        lim = self.integrator_limit_v
+        self.integrator_v = max(-lim, min(lim, integrator_v))
+        self._e_prev = error_m
+
+    def increment(self, error_m: float, dt_s: float) -> float:
+        """The integrator increment this tick would add (V)."""
+        e_prev = error_m if self._e_prev is None else self._e_prev
+        return self.kp * self.ki * max(dt_s, 0.0) * 0.5 * (error_m + e_prev)
+
+    def commit(self, error_m: float, increment_v: float) -> None:
+        """Accept (possibly a zero) increment and remember the error."""
+        lim = self.integrator_limit_v
+        self.integrator_v = max(-lim, min(lim, self.integrator_v + increment_v))
+        self._e_prev = error_m
+
+
+class FineLoop:
+    """The fine-mode loop on the DC output. One :meth:`update` per tick.
+
+    Lifecycle: :meth:`start` (bumpless, from the board's present output, holding a
+    position) -> :meth:`set_target` on every setpoint change -> :meth:`update` each tick.
+    """
+
+    def __init__(self, config: FineConfig, tick_s: float) -> None:
+        if not tick_s > 0.0:
+            raise ValueError("tick_s must be > 0")
+        self.tick_s = tick_s
+        self.config = config
+        self.pi = PIController(config.kp_v_per_m, config.ki_per_s, config.voltage_limit_v)
+        self.kind = config.controller
+        self.target_m = 0.0
+        self._t_prev: float | None = None
+        self._last_volts = 0.0
+        # 2-DOF state: model x_sub (m) in a frame anchored at rest position x0, ff voltage
+        self._model = SubStepModel(config.model_gain_m_per_v, config.model_pole_rad_s)
+        self._x0 = 0.0
+        self._m = 0.0
+        self._ff_v = 0.0  # feedforward voltage reached at the present instant
+        self._ff_cmd = 0.0  # feedforward voltage being ramped to
+        self._profile: list[float] = []
+        self._offset_m = 0.0  # unreachable remainder left to the feedback (fallback profile)
+
+    def configure(self, config: FineConfig) -> None:
+        """Take new gains/limits; a changed controller kind takes effect at the next start."""
+        self.config = config
+        self.pi.kp, self.pi.ki = config.kp_v_per_m, config.ki_per_s
+        self.pi.integrator_limit_v = config.voltage_limit_v
+        self._model = SubStepModel(config.model_gain_m_per_v, config.model_pole_rad_s)
+
+    @property
+    def last_volts(self) -> float:
+        return self._last_volts
+
+    @property
+    def profile_active(self) -> bool:
+        """A 2-DOF feedforward profile is still playing."""
+        return bool(self._profile)
+
+    @property
+    def reference_m(self) -> float:
+        if self.kind == FineController.TWO_DOF:
+            return self._x0 + self._m + self._offset_m
+        return self.target_m
+
+    def start(self, t_s: float, hold_m: float, position_m: float, board_v: float) -> None:
+        """Begin fine control at ``t_s`` holding ``hold_m`` with the board at ``board_v``
+        and the sensor at ``position_m``; the first output equals ``board_v`` (bumpless)."""
+        cfg = self.config
+        self.kind = cfg.controller
+        self.target_m = hold_m
+        self._t_prev = t_s
+        self._last_volts = board_v
+        self._profile = []
+        self._offset_m = 0.0
+        if self.kind == FineController.TWO_DOF:
+            # model at rest at the present voltage, anchored so that r = hold_m now
+            self._m = self._model.gain_m_per_v * board_v
+            self._x0 = hold_m - self._m
+            self._ff_v = self._ff_cmd = board_v
+            self.pi.reset(0.0, hold_m - position_m)
+        else:
+            e = hold_m - position_m
+            self.pi.reset(board_v - self.pi.kp * e, e)
+
+    def set_target(self, target_m: float) -> None:
+        """New setpoint (m, interferometer frame). 2-DOF: plans the feedforward profile."""
+        self.target_m = target_m
+        if self.kind != FineController.TWO_DOF:
+            return
+        cfg = self.config
+        samples, exact = plan_profile(
+            self._model,
+            self._ff_cmd,
+            self._m,
+            target_m - self._x0,
+            self.tick_s,
+            cfg.ff_rate_fraction * cfg.rate_limit_v_per_s * RATE_MARGIN,
+            min(cfg.ff_voltage_limit_v, cfg.voltage_limit_v),
+            max_ticks=max(2, min(200, math.ceil(5e-3 / self.tick_s))),
+        )
+        self._profile = list(samples)
+        final_v = samples[-1] if samples else self._ff_cmd
+        self._offset_m = 0.0 if exact else (target_m - self._x0) - self._model.gain_m_per_v * final_v
+
+    def update(self, t_s: float, position_m: float, board_v: float) -> FineOutput:
+        """One tick: sample ``position_m`` (m) and board output ``board_v`` (V) at ``t_s``."""
+        cfg = self.config
+        dt = self.tick_s if self._t_prev is None else t_s - self._t_prev
+        self._t_prev = t_s
+        ramp_s = self.tick_s if cfg.rate_limit_enabled else 0.0
+        ff = 0.0
+        if self.kind == FineController.TWO_DOF:
+            # the model followed last tick's feedforward ramp for dt
+            self._m, self._ff_v = self._model.advance(self._m, self._ff_v, self._ff_cmd, ramp_s, dt)
+            if self._profile:
+                self._ff_cmd = self._profile.pop(0)
+            ff = self._ff_cmd
+        ref = self.reference_m
+        e = ref - position_m
+        p_v = self.pi.kp * e
+        inc = self.pi.increment(e, dt)
+        lim = cfg.voltage_limit_v
+        step = cfg.rate_limit_v_per_s * RATE_MARGIN * self.tick_s
+        u_free = ff + p_v + self.pi.integrator_v + inc
+        u = self._limit(u_free, board_v, lim, step, cfg.rate_limit_enabled)
+        if u != u_free and inc != 0.0 and (inc > 0.0) == (u_free > u):
+            inc = 0.0  # conditional integration: do not wind up against a limit
+            u_free = ff + p_v + self.pi.integrator_v
+            u = self._limit(u_free, board_v, lim, step, cfg.rate_limit_enabled)
+        self.pi.commit(e, inc)
+        saturated = abs(u_free) > lim
+        rate_limited = cfg.rate_limit_enabled and abs(max(-lim, min(lim, u_free)) - u) > 1e-12
+        self._last_volts = u
+        return FineOutput(u, ramp_s, p_v, self.pi.integrator_v, ff, e, ref, saturated, rate_limited)
+
+    @staticmethod
+    def _limit(u: float, board_v: float, lim: float, step: float, enabled: bool) -> float:
+        u = max(-lim, min(lim, u))
+        return rate_limit(u, board_v, step) if enabled else u

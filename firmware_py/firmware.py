@@ -1,0 +1,740 @@
+"""The firmware: supervisor, safety and command API composed over the fine and coarse
+loops (SPEC §3.4). A protocol adapter calls the command methods; the executive calls
+:meth:`Firmware.tick` once per tick.
+
+Tick (``tick(t_s)``): exchange the drive computed last tick for the sample at ``t_s``
+(``BoardPort.exchange``), run the watchdogs, the supervisor phase and the on-target
+test, and compute the drive for the next tick. A drive is sent on *every* tick (the
+board's link watchdog sees traffic); repeated drives are idempotent on the board (DC
+commands ramp from the present output, sawtooth parameters latch at period boundaries,
+stop is a state). Everything is a function of the sample stream and the commands: same
+inputs, same outputs.
+
+Modes and phases. ``Mode`` is what the host chose; the *phase* is what the supervisor
+is doing for it:
+
+* ``off``: output to 0 V (``DriveStop``, ``safety.stop_ramp_rate``). IDLE, OPEN_LOOP
+  before a command, COARSE when not stepping.
+* ``fine_wait``: a sawtooth is still running; ``DriveStop`` ends it at 0 V at the end of
+  its period, then ``fine`` starts bumplessly from the board's output (FINE, AUTO).
+* ``fine``: the fine loop (:class:`firmware_py.fine.FineLoop`) on the DC output.
+* ``coarse``: the coarse law (:mod:`firmware_py.coarse`) on the rest-position error.
+* ``coarse_stopping``: ``DriveStop`` sent, waiting for ``sawtooth_active`` False.
+* ``open_dc`` / ``open_sawtooth``: open-loop commands (OPEN_LOOP).
+* FAULT: ramp to 0 V at ``safety.stop_ramp_rate`` (a DC ramp from the present output,
+  also if a sawtooth was running: a ``DriveStop`` would finish the period with its fast,
+  slipping edge), latched until :meth:`Firmware.clear_fault`.
+
+Coarse latency compensation. The board latches sawtooth parameters at the period
+boundary, which (rise fraction 1) is the instant of the slip, so the period in progress
+was commanded before the last step was seen. The supervisor therefore works on the
+*predicted* error e_pred = e_rest - s_hat, s_hat = alpha (|U_p| - U0) the step of the
+period in progress (amplitude U_p: the command sent before the board's output was seen
+to fall back, i.e. a new period start; ``coarse.alpha``, ``coarse.u0``).
+
+AUTO hand-over (hysteresis, no hunting). Coarse -> fine when |e_pred| <=
+``handover.fine_enter``, or when the next step would not reduce |e_pred| (U/f dead zone;
+Breguet-Clavel within half a step): stop the sawtooth (the period in progress completes,
+hence the prediction), wait until it has ended at 0 V, start fine bumplessly, plan the
+move to the target. The fine loop thus starts within its reach (docs/coarse_control.md).
+Fine -> coarse
+only when the fine output has stayed clamped for ``handover.saturation_time`` with
+|e| > ``handover.coarse_enter``: the target is outside the fine reach. A new target in
+AUTO stays in fine if the fine loop can reach it (|e_rest| <= reach =
+min(fine.ff_voltage_limit, fine.voltage_limit) x fine.model_gain), else goes coarse.
+
+Safety. Soft travel limits refuse targets outside (``SOFT_LIMIT``) and stop stepping or
+open-loop sawtooth that crosses a limit outward (``LIMIT_MIN``/``LIMIT_MAX``, cleared by
+the next accepted move). Board watchdog: no valid sample (``exchange`` raising
+``TimeoutError`` or ``valid`` False) for ``watchdog.board_timeout`` -> FAULT
+(``BOARD_WATCHDOG``) and the safe ramp; shorter gaps hold the last output
+(``SENSOR_INVALID``). Host watchdog: no command for ``watchdog.host_timeout`` (0 = off)
+-> ``HOST_WATCHDOG`` and a stop that holds the position; the next command clears it.
+
+Commands validate everything first and return an :class:`~protocol.enums.ErrorCode`;
+a refused command changes nothing except ``last_error`` and the nack counter. Accepted
+commands act from the next tick.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from enum import Enum
+
+from firmware_py.board_port import COUNT_M, BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
+from firmware_py.clocks import TickSource
+from firmware_py.coarse import CoarseConfig, SawtoothCommand, coarse_command, step_prediction
+from firmware_py.executive import Executive, ExecutiveStats, OverrunEvent
+from firmware_py.feedforward import SubStepModel
+from firmware_py.fine import FineConfig, FineLoop, FineOutput
+from firmware_py.monitors import OnTargetDetector, RestPositionEstimator
+from firmware_py.param_store import ParamStore
+from firmware_py.status import Counters, FirmwareStatus, Telemetry
+from protocol.enums import CoarseLaw, ErrorCode, FineController, Mode, StatusFlag
+from protocol.params import PARAMS, param
+
+__all__ = ["Firmware", "Phase", "MAX_SAWTOOTH_HZ", "MAX_RAMP_S"]
+
+#: open-loop sawtooth frequency limit (the coarse.f_max parameter's range)
+MAX_SAWTOOTH_HZ = PARAMS[param("coarse.f_max").id].maximum
+#: longest open-loop DC ramp accepted, s
+MAX_RAMP_S = 10.0
+
+_MODE_FLAGS_CLEARED_ON_MOVE = StatusFlag.LIMIT_MIN | StatusFlag.LIMIT_MAX
+_STRUCTURAL = {param("fine.controller").id}  # not writable while a move is in progress
+
+
+class Phase(Enum):
+    """What the supervisor is doing (see the module docstring)."""
+
+    OFF = "off"
+    FINE_WAIT = "fine_wait"
+    FINE = "fine"
+    COARSE = "coarse"
+    COARSE_STOPPING = "coarse_stopping"
+    OPEN_DC = "open_dc"
+    OPEN_SAWTOOTH = "open_sawtooth"
+
+
+class Firmware:
+    """The positioner firmware for one axis.
+
+    ``board``: the driver board port. ``tick_hz``: control rate (lock-step default
+    20 kHz; wall clock 1-2 kHz). ``params``: overrides by parameter name or id (unknown
+    keys raise ``KeyError``, bad values ``ValueError``). Starts in IDLE at 0 V.
+    """
+
+    def __init__(
+        self, board: BoardPort, tick_hz: float = 20_000.0, params: Mapping[str | int, float] | None = None
+    ) -> None:
+        if not (math.isfinite(tick_hz) and 1.0 <= tick_hz <= 1e6):
+            raise ValueError(f"tick_hz {tick_hz!r} outside [1, 1e6] Hz")
+        self.board = board
+        self.tick_hz = float(tick_hz)
+        self.tick_s = 1.0 / self.tick_hz
+        self.params = ParamStore(self.tick_hz, params)
+        self._fine = FineLoop(self._fine_config(), self.tick_s)
+        self._coarse_cfg = self._coarse_config()
+        self._estimator = RestPositionEstimator(self._model())
+        self._ontarget = OnTargetDetector(
+            self.params["ontarget.window"], self.params["ontarget.settle_time"], self.params["ontarget.filter_time"]
+        )
+        self._executive: Executive | None = None
+        # state
+        self._mode = Mode.IDLE
+        self._phase = Phase.OFF
+        self._target: float | None = None
+        self._move_pending = False
+        self._flags = StatusFlag(0)
+        self._fault_reason = ""
+        self._last_error = ErrorCode.OK
+        self._t: float | None = None
+        self._t_first: float | None = None
+        self._position: float | None = None
+        self._board_v = 0.0
+        self._sawtooth_active = False
+        self._last_valid_t: float | None = None
+        self._last_host_t: float | None = None
+        self._host_activity = True
+        self._drive: Drive | None = None
+        self._last_fine: FineOutput | None = None
+        self._last_saw: SawtoothCommand | None = None
+        self._sat_since: float | None = None
+        self._open_dc: tuple[float, float] = (0.0, 0.0)
+        self._open_dc_t0: float | None = None
+        self._open_saw = DriveSawtooth(0.0, 0.0, 1.0)
+        self._slips_prev: int | None = None
+        self._v_prev = 0.0
+        self._active_prev = False
+        self._saw_sent: SawtoothCommand | None = None  # sawtooth sent on the previous tick
+        self._saw_running: SawtoothCommand | None = None  # the period in progress (estimated)
+        self._c: dict[str, int] = {name: 0 for name in Counters.__dataclass_fields__}
+
+    # ================================================================ parameters
+    def _model(self) -> SubStepModel:
+        return SubStepModel(self.params["fine.model_gain"], self.params["fine.model_pole"])
+
+    def _fine_config(self) -> FineConfig:
+        p = self.params
+        return FineConfig(
+            kp_v_per_m=p["fine.kp"],
+            ki_per_s=p["fine.ki"],
+            rate_limit_v_per_s=p["fine.rate_limit"],
+            rate_limit_enabled=bool(p["fine.rate_limit_enabled"]),
+            voltage_limit_v=p["fine.voltage_limit"],
+            controller=FineController(int(p["fine.controller"])),
+            model_gain_m_per_v=p["fine.model_gain"],
+            model_pole_rad_s=p["fine.model_pole"],
+            ff_rate_fraction=p["fine.ff_rate_fraction"],
+            ff_voltage_limit_v=p["fine.ff_voltage_limit"],
+        )
+
+    def _coarse_config(self) -> CoarseConfig:
+        p = self.params
+        return CoarseConfig(
+            law=CoarseLaw(int(p["coarse.law"])),
+            ku_v_per_m=p["coarse.ku"],
+            kf_hz_per_m=p["coarse.kf"],
+            f_min_hz=min(p["coarse.f_min"], p["coarse.f_max"]),
+            f_max_hz=p["coarse.f_max"],
+            bc_amplitude_v=p["coarse.amplitude"],
+            u_max_v=p["fine.voltage_limit"],
+            rise_fraction=p["coarse.rise_fraction"],
+            u0_v=p["coarse.u0"],
+            alpha_m_per_v=p["coarse.alpha"],
+        )
+
+    def _apply_params(self) -> None:
+        self._fine.configure(self._fine_config())
+        self._coarse_cfg = self._coarse_config()
+        self._estimator.model = self._model()
+        od = self._ontarget
+        od.window_m = self.params["ontarget.window"]
+        od.settle_s = self.params["ontarget.settle_time"]
+        od.filter_s = self.params["ontarget.filter_time"]
+
+    @property
+    def fine_reach_m(self) -> float:
+        """How far from the rest position the fine loop can hold (m)."""
+        p = self.params
+        return min(p["fine.ff_voltage_limit"], p["fine.voltage_limit"]) * p["fine.model_gain"]
+
+    # ================================================================ commands
+    def _nack(self, code: ErrorCode) -> ErrorCode:
+        if code != ErrorCode.OK:
+            self._last_error = code
+            self._c["nacks"] += 1
+        return code
+
+    def host_heartbeat(self) -> ErrorCode:
+        """Any valid host frame: feeds the host watchdog (commands do this themselves)."""
+        self._host_activity = True
+        self._flags &= ~StatusFlag.HOST_WATCHDOG
+        return ErrorCode.OK
+
+    def _check_target(self, target_m: float) -> ErrorCode:
+        if self._mode == Mode.FAULT:
+            return ErrorCode.FAULT_ACTIVE
+        if not math.isfinite(target_m):
+            return ErrorCode.OUT_OF_RANGE
+        if self._mode not in (Mode.FINE, Mode.COARSE, Mode.AUTO):
+            return ErrorCode.BAD_MODE
+        if not (self.params["limits.soft_min"] <= target_m <= self.params["limits.soft_max"]):
+            return ErrorCode.SOFT_LIMIT
+        if self._mode == Mode.FINE:
+            if self._position is None:
+                return ErrorCode.NOT_CONNECTED
+            rest = self._estimator.rest_position(self._position)
+            if abs(target_m - rest) > self.params["fine.voltage_limit"] * self.params["fine.model_gain"]:
+                return ErrorCode.OUT_OF_RANGE  # beyond the fine stroke around the present rest position
+        return ErrorCode.OK
+
+    def move_abs(self, target_m: float) -> ErrorCode:
+        """Move to ``target_m`` (m, interferometer frame). FINE, COARSE or AUTO mode."""
+        self.host_heartbeat()
+        target_m = float(target_m)
+        code = self._check_target(target_m)
+        if code != ErrorCode.OK:
+            return self._nack(code)
+        self._start_move(target_m)
+        return ErrorCode.OK
+
+    def move_rel(self, distance_m: float) -> ErrorCode:
+        """Move by ``distance_m`` (m) from the present target (or position if none)."""
+        self.host_heartbeat()
+        distance_m = float(distance_m)
+        if self._mode == Mode.FAULT:
+            return self._nack(ErrorCode.FAULT_ACTIVE)
+        if not math.isfinite(distance_m):
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        base = self._target if self._target is not None else self._position
+        if base is None:
+            return self._nack(ErrorCode.NOT_CONNECTED)
+        target = base + distance_m
+        code = self._check_target(target)
+        if code != ErrorCode.OK:
+            return self._nack(code)
+        self._start_move(target)
+        return ErrorCode.OK
+
+    def _start_move(self, target_m: float) -> None:
+        self._target = target_m
+        self._move_pending = True
+        self._flags = (self._flags | StatusFlag.MOVING) & ~(StatusFlag.ON_TARGET | _MODE_FLAGS_CLEARED_ON_MOVE)
+        self._ontarget.reset()
+
+    def stop(self) -> ErrorCode:
+        """Halt: a sawtooth ends its period at 0 V; the fine loop holds the present position;
+        open-loop output ramps to 0 V. Always accepted."""
+        self.host_heartbeat()
+        self._halt()
+        return ErrorCode.OK
+
+    def _halt(self) -> None:
+        self._move_pending = False
+        self._flags &= ~StatusFlag.MOVING
+        if self._phase == Phase.FINE:
+            if self._position is not None:
+                self._target = self._position
+                self._fine.set_target(self._position)
+                self._ontarget.reset()
+        elif self._phase in (Phase.COARSE, Phase.COARSE_STOPPING, Phase.FINE_WAIT):
+            self._target = None
+            if self._phase == Phase.COARSE:
+                self._phase = Phase.COARSE_STOPPING
+        elif self._phase in (Phase.OPEN_DC, Phase.OPEN_SAWTOOTH):
+            self._phase = Phase.OFF
+
+    def estop(self) -> ErrorCode:
+        """Emergency stop: FAULT + ESTOP, output to 0 V at safety.stop_ramp_rate (no slip),
+        moves refused with FAULT_ACTIVE until :meth:`clear_fault`. Always accepted."""
+        self.host_heartbeat()
+        self._enter_fault("estop", StatusFlag.ESTOP)
+        return ErrorCode.OK
+
+    def clear_fault(self) -> ErrorCode:
+        """Leave FAULT for IDLE (no-op if not faulted). NOT_CONNECTED while the board link
+        is still down."""
+        self.host_heartbeat()
+        if self._mode != Mode.FAULT:
+            return ErrorCode.OK
+        if self._board_link_down(self._t):
+            return self._nack(ErrorCode.NOT_CONNECTED)
+        self._mode = Mode.IDLE
+        self._phase = Phase.OFF
+        self._fault_reason = ""
+        self._flags &= ~(StatusFlag.FAULT | StatusFlag.ESTOP | StatusFlag.BOARD_WATCHDOG)
+        return ErrorCode.OK
+
+    def set_mode(self, mode: Mode | int) -> ErrorCode:
+        """Select IDLE, FINE, COARSE, AUTO or OPEN_LOOP (FAULT only via estop/faults).
+        A move in progress is abandoned; FINE and AUTO hold the present position."""
+        self.host_heartbeat()
+        try:
+            m = Mode(int(mode))
+        except (ValueError, TypeError):
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        if self._mode == Mode.FAULT:
+            return self._nack(ErrorCode.FAULT_ACTIVE)
+        if m == Mode.FAULT:
+            return self._nack(ErrorCode.BAD_MODE)
+        if m == self._mode:
+            return ErrorCode.OK
+        self._move_pending = False
+        self._flags &= ~(StatusFlag.MOVING | StatusFlag.ON_TARGET)
+        self._mode = m
+        if m in (Mode.FINE, Mode.AUTO):
+            if self._phase != Phase.FINE:
+                self._target = None
+                self._phase = Phase.FINE_WAIT
+        else:
+            self._target = None
+            if self._phase in (Phase.COARSE, Phase.COARSE_STOPPING):
+                self._phase = Phase.COARSE_STOPPING
+            else:
+                self._phase = Phase.OFF
+        return ErrorCode.OK
+
+    def open_loop_dc(self, volts: float, ramp_s: float = 0.0) -> ErrorCode:
+        """OPEN_LOOP: DC output ``volts`` (|V| <= fine.voltage_limit) reached over ``ramp_s``
+        (0 = amplifier slew: jumps beyond ~35 V slip). BUSY while a sawtooth runs."""
+        self.host_heartbeat()
+        volts, ramp_s = float(volts), float(ramp_s)
+        if self._mode == Mode.FAULT:
+            return self._nack(ErrorCode.FAULT_ACTIVE)
+        if self._mode != Mode.OPEN_LOOP:
+            return self._nack(ErrorCode.BAD_MODE)
+        if not (math.isfinite(volts) and abs(volts) <= self.params["fine.voltage_limit"]):
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        if not (math.isfinite(ramp_s) and 0.0 <= ramp_s <= MAX_RAMP_S):
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        if self._sawtooth_active or self._phase == Phase.OPEN_SAWTOOTH:
+            return self._nack(ErrorCode.BUSY)
+        self._open_dc = (volts, ramp_s)
+        self._open_dc_t0 = None
+        self._phase = Phase.OPEN_DC
+        return ErrorCode.OK
+
+    def open_loop_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float = 1.0) -> ErrorCode:
+        """OPEN_LOOP: board sawtooth (signed amplitude V, frequency Hz in [0, 20 kHz], rise
+        fraction in the coarse.rise_fraction range). Refused (SOFT_LIMIT) outward of a limit."""
+        self.host_heartbeat()
+        amplitude_v, frequency_hz, rise_fraction = float(amplitude_v), float(frequency_hz), float(rise_fraction)
+        if self._mode == Mode.FAULT:
+            return self._nack(ErrorCode.FAULT_ACTIVE)
+        if self._mode != Mode.OPEN_LOOP:
+            return self._nack(ErrorCode.BAD_MODE)
+        rp = PARAMS[param("coarse.rise_fraction").id]
+        if not (math.isfinite(amplitude_v) and abs(amplitude_v) <= self.params["fine.voltage_limit"]):
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        if not (math.isfinite(frequency_hz) and 0.0 <= frequency_hz <= MAX_SAWTOOTH_HZ):
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        if not (math.isfinite(rise_fraction) and rp.minimum <= rise_fraction <= rp.maximum):
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        if self._position is not None and self._outward_of_limit(self._position, amplitude_v):
+            return self._nack(ErrorCode.SOFT_LIMIT)
+        self._open_saw = DriveSawtooth(amplitude_v, frequency_hz, rise_fraction)
+        self._phase = Phase.OPEN_SAWTOOTH
+        self._flags &= ~_MODE_FLAGS_CLEARED_ON_MOVE
+        return ErrorCode.OK
+
+    def get_param(self, pid: int) -> tuple[ErrorCode, float]:
+        """(OK, value) or (UNKNOWN_PARAM, nan)."""
+        self.host_heartbeat()
+        code, value = self.params.get(int(pid))
+        self._nack(code)
+        return code, value
+
+    def set_param(self, pid: int, value: float) -> ErrorCode:
+        """Write a parameter: UNKNOWN_PARAM, READ_ONLY, OUT_OF_RANGE (range or a
+        cross-parameter rule), BUSY (fine.controller during a move), else OK."""
+        self.host_heartbeat()
+        pid = int(pid)
+        code = self.params.check(pid, value)
+        if code == ErrorCode.OK and pid in _STRUCTURAL and self._flags & StatusFlag.MOVING:
+            code = ErrorCode.BUSY
+        if code != ErrorCode.OK:
+            return self._nack(code)
+        self.params.set(pid, value)
+        self._apply_params()
+        return ErrorCode.OK
+
+    # ================================================================ snapshots
+    def status(self) -> FirmwareStatus:
+        """The status word and counters (no side effects)."""
+        c = dict(self._c)
+        if self._executive is not None:
+            c["overruns"] = self._executive.overruns
+            c["missed_ticks"] = self._executive.missed_ticks
+        return FirmwareStatus(
+            t_s=math.nan if self._t is None else self._t,
+            position_m=math.nan if self._position is None else self._position,
+            target_m=math.nan if self._target is None else self._target,
+            mode=self._mode,
+            flags=self._flags,
+            last_error=self._last_error,
+            phase=self._phase.value,
+            fault_reason=self._fault_reason,
+            counters=Counters(**c),
+        )
+
+    def telemetry(self) -> Telemetry:
+        """This tick's signals (no side effects)."""
+        nan = math.nan
+        fo = self._last_fine if self._phase == Phase.FINE else None
+        saw = self._last_saw if self._phase == Phase.COARSE else None
+        pos = nan if self._position is None else self._position
+        if fo is not None:
+            volts = fo.volts
+        elif saw is not None:
+            volts = saw.amplitude_v
+        elif isinstance(self._drive, DriveDC):
+            volts = self._drive.volts
+        elif isinstance(self._drive, DriveSawtooth):
+            volts = self._drive.amplitude_v
+        else:
+            volts = 0.0
+        freq = saw.frequency_hz if saw is not None else (
+            self._drive.frequency_hz if isinstance(self._drive, DriveSawtooth) else 0.0)
+        return Telemetry(
+            t_s=nan if self._t is None else self._t,
+            position_m=pos,
+            target_m=nan if self._target is None else self._target,
+            reference_m=fo.reference_m if fo is not None else nan,
+            rest_position_m=self._estimator.rest_position(pos),
+            voltage_v=volts,
+            board_voltage_v=self._board_v,
+            frequency_hz=freq,
+            p_v=fo.p_v if fo is not None else 0.0,
+            i_v=fo.i_v if fo is not None else 0.0,
+            ff_v=fo.ff_v if fo is not None else 0.0,
+            mode=self._mode,
+            phase=self._phase.value,
+            flags=self._flags,
+        )
+
+    # ================================================================ running
+    def run_for(self, clock: TickSource, n_ticks: int) -> ExecutiveStats:
+        """Run ``n_ticks`` executive slots on ``clock`` (its rate must equal ``tick_hz``);
+        the control tick is the executive's only task (period 1, priority 0)."""
+        if self._executive is None or self._executive.clock is not clock:
+            if abs(clock.period_ns - round(1e9 / self.tick_hz)) > 0:
+                raise ValueError(f"clock at {clock.tick_hz:g} Hz, firmware at {self.tick_hz:g} Hz")
+            self._executive = Executive(clock, on_overrun=self._on_overrun)
+            self._executive.add_task("control", self.tick, period_ticks=1, priority=0)
+        return self._executive.run(n_ticks)
+
+    @property
+    def executive(self) -> Executive | None:
+        """The executive :meth:`run_for` created (None before)."""
+        return self._executive
+
+    def _on_overrun(self, event: OverrunEvent) -> None:
+        # counted by the executive; a late fine tick only lengthens a ramp (no slip), so
+        # the firmware keeps running -- the counters make every miss visible
+        del event
+
+    def tick(self, t_s: float) -> None:
+        """One control tick at ``t_s`` (s, non-decreasing)."""
+        if self._t_first is None:
+            self._t_first = t_s
+            self._last_valid_t = t_s
+            self._last_host_t = t_s
+        self._t = t_s
+        self._c["ticks"] += 1
+        sample: BoardSample | None
+        try:
+            sample = self.board.exchange(t_s, self._drive)
+        except TimeoutError:
+            sample = None
+            self._c["board_timeouts"] += 1
+        valid = sample is not None and sample.valid
+        if sample is not None:
+            self._v_prev, self._active_prev = self._board_v, self._sawtooth_active
+            self._board_v = sample.voltage_v
+            self._sawtooth_active = sample.sawtooth_active
+            self._estimator.update(t_s, sample.voltage_v)
+            if sample.sawtooth_active:
+                self._flags |= StatusFlag.COARSE_ACTIVE
+            else:
+                self._flags &= ~StatusFlag.COARSE_ACTIVE
+        if sample is not None and not sample.valid:
+            self._c["invalid_samples"] += 1
+        if valid:
+            assert sample is not None
+            self._last_valid_t = t_s
+            self._position = sample.counts * COUNT_M
+            self._flags &= ~StatusFlag.SENSOR_INVALID
+            self._count_slips(sample.slip_events)
+        else:
+            self._flags |= StatusFlag.SENSOR_INVALID
+        self._host_watchdog(t_s)
+        if self._mode != Mode.FAULT and self._board_link_down(t_s):
+            self._enter_fault("board_watchdog", StatusFlag.BOARD_WATCHDOG)
+        if self._mode == Mode.FAULT:
+            self._drive = self._safe_ramp_drive()
+            return
+        if not valid or self._position is None:
+            self._flags &= ~StatusFlag.SATURATED
+            if self._drive is None:
+                self._drive = DriveStop(self.params["safety.stop_ramp_rate"])
+            return  # hold the last output
+        self._track_period()
+        self._drive = self._supervise(t_s, self._position)
+        self._saw_sent = self._last_saw if self._phase == Phase.COARSE else None
+        self._update_on_target(t_s)
+
+    # ================================================================ internals
+    def _board_link_down(self, t_s: float | None) -> bool:
+        if t_s is None or self._last_valid_t is None:
+            return False
+        return t_s - self._last_valid_t > self.params["watchdog.board_timeout"]
+
+    def _host_watchdog(self, t_s: float) -> None:
+        if self._host_activity:
+            self._host_activity = False
+            self._last_host_t = t_s
+            return
+        timeout = self.params["watchdog.host_timeout"]
+        if timeout <= 0.0 or self._last_host_t is None or self._flags & StatusFlag.HOST_WATCHDOG:
+            return
+        if t_s - self._last_host_t > timeout:
+            self._flags |= StatusFlag.HOST_WATCHDOG
+            if self._flags & StatusFlag.MOVING or self._phase in (Phase.COARSE, Phase.OPEN_SAWTOOTH):
+                self._halt()
+
+    def _count_slips(self, slips: int) -> None:
+        if self._slips_prev is not None and slips > self._slips_prev and self._phase == Phase.FINE:
+            self._c["fine_slip_events"] += slips - self._slips_prev
+        self._slips_prev = slips
+        self._c["slip_events"] = slips
+
+    def _enter_fault(self, reason: str, flag: StatusFlag) -> None:
+        self._mode = Mode.FAULT
+        self._phase = Phase.OFF
+        self._target = None
+        self._move_pending = False
+        self._fault_reason = reason
+        self._flags = (self._flags | StatusFlag.FAULT | flag) & ~(
+            StatusFlag.MOVING | StatusFlag.ON_TARGET | StatusFlag.SATURATED)
+        self._c["faults"] += 1
+        if self._t is not None:  # act at once: the next exchange carries the ramp
+            self._drive = self._safe_ramp_drive()
+
+    def _safe_ramp_drive(self) -> Drive:
+        # a DC ramp from the present output to 0 V at stop_ramp_rate: also abandons a
+        # running sawtooth without its final fast (slipping) edge
+        rate = self.params["safety.stop_ramp_rate"]
+        return DriveDC(0.0, abs(self._board_v) / rate)
+
+    def _outward_of_limit(self, position_m: float, direction: float) -> bool:
+        p = self.params
+        return (direction > 0.0 and position_m >= p["limits.soft_max"]) or (
+            direction < 0.0 and position_m <= p["limits.soft_min"])
+
+    def _limit_stop(self, position_m: float, direction: float) -> bool:
+        """Stop outward motion at a soft limit; returns True if it did."""
+        if not self._outward_of_limit(position_m, direction):
+            return False
+        self._flags |= StatusFlag.LIMIT_MAX if direction > 0.0 else StatusFlag.LIMIT_MIN
+        self._halt()
+        return True
+
+    def _supervise(self, t_s: float, x: float) -> Drive:
+        stop = DriveStop(self.params["safety.stop_ramp_rate"])
+        rest = self._estimator.rest_position(x)
+        if self._move_pending:
+            self._move_pending = False
+            self._route_move(rest)
+        ph = self._phase
+        if ph == Phase.FINE_WAIT:
+            if self._sawtooth_active:
+                return stop
+            self._start_fine(t_s, x)
+            ph = self._phase
+        if ph == Phase.COARSE:
+            return self._coarse_tick(t_s, x, rest, stop)
+        if ph == Phase.COARSE_STOPPING:
+            if self._sawtooth_active:
+                return stop
+            return self._after_coarse(t_s, x, stop)
+        if ph == Phase.FINE:
+            return self._fine_tick(t_s, x)
+        if ph == Phase.OPEN_DC:
+            volts, ramp = self._open_dc
+            if self._open_dc_t0 is None:
+                self._open_dc_t0 = t_s
+            return DriveDC(volts, max(0.0, self._open_dc_t0 + ramp - t_s))
+        if ph == Phase.OPEN_SAWTOOTH:
+            if self._limit_stop(x, self._open_saw.amplitude_v):
+                return stop
+            return self._open_saw
+        return stop
+
+    def _route_move(self, rest: float) -> None:
+        """Decide how a newly accepted target is reached."""
+        assert self._target is not None
+        e_rest = self._target - rest
+        fine_enter = self.params["handover.fine_enter"]
+        if self._mode == Mode.FINE:
+            if self._phase == Phase.FINE:
+                self._fine.set_target(self._target)
+            return  # FINE_WAIT: the target is planned when fine starts
+        if self._mode == Mode.COARSE:
+            if abs(e_rest) <= fine_enter and self._phase not in (Phase.COARSE, Phase.COARSE_STOPPING):
+                self._complete_move()
+            else:
+                self._phase = Phase.COARSE
+            return
+        # AUTO
+        if self._phase == Phase.FINE and abs(e_rest) <= self.fine_reach_m:
+            self._fine.set_target(self._target)
+        elif self._phase in (Phase.OFF, Phase.FINE_WAIT) and abs(e_rest) <= fine_enter:
+            self._phase = Phase.FINE_WAIT
+        elif self._phase == Phase.COARSE_STOPPING and abs(e_rest) <= fine_enter:
+            pass  # already stopping next to it: fine takes over when the sawtooth has ended
+        else:
+            self._phase = Phase.COARSE
+
+    def _start_fine(self, t_s: float, x: float) -> None:
+        self._fine.configure(self._fine_config())
+        self._fine.start(t_s, x, x, self._board_v)
+        self._sat_since = None
+        self._phase = Phase.FINE
+        if self._target is None:
+            self._target = x  # hold where we are
+        else:
+            self._fine.set_target(self._target)
+
+    def _fine_tick(self, t_s: float, x: float) -> Drive:
+        out = self._fine.update(t_s, x, self._board_v)
+        self._last_fine = out
+        if out.saturated:
+            self._flags |= StatusFlag.SATURATED
+            if self._sat_since is None:
+                self._sat_since = t_s
+        else:
+            self._flags &= ~StatusFlag.SATURATED
+            self._sat_since = None
+        if (
+            self._mode == Mode.AUTO
+            and self._target is not None
+            and self._sat_since is not None
+            and t_s - self._sat_since >= self.params["handover.saturation_time"]
+            and abs(self._target - x) > self.params["handover.coarse_enter"]
+        ):
+            self._flags &= ~StatusFlag.SATURATED
+            self._sat_since = None
+            self._phase = Phase.COARSE
+            self._c["handovers_to_coarse"] += 1
+            return self._coarse_tick(t_s, x, self._estimator.rest_position(x),
+                                     DriveStop(self.params["safety.stop_ramp_rate"]))
+        return DriveDC(out.volts, out.ramp_s)
+
+    def _track_period(self) -> None:
+        """Which sawtooth period is the board running? A new one starts when the generator
+        becomes active or its output falls back (|v| drops: the fast edge at a boundary);
+        it runs the parameters sent on the tick before (the board latches at boundaries)."""
+        if not self._sawtooth_active:
+            self._saw_running = None
+        elif not self._active_prev or abs(self._board_v) < abs(self._v_prev) - 0.5:
+            self._saw_running = self._saw_sent
+
+    def _coarse_tick(self, t_s: float, x: float, rest: float, stop: Drive) -> Drive:
+        if self._target is None:
+            self._phase = Phase.COARSE_STOPPING
+            return stop
+        cfg = self._coarse_cfg
+        committed = 0.0
+        if self._saw_running is not None:
+            committed = step_prediction(self._saw_running, cfg.alpha_m_per_v, cfg.u0_v)
+        e_pred = self._target - rest - committed
+        cmd = coarse_command(e_pred, cfg)
+        if self._limit_stop(x, cmd.amplitude_v):
+            return stop
+        nxt = step_prediction(cmd, cfg.alpha_m_per_v, cfg.u0_v)
+        # arrived: inside the hand-over window, or a further step would not reduce |e|
+        arrived = abs(e_pred) <= self.params["handover.fine_enter"] or abs(e_pred - nxt) >= abs(e_pred)
+        if arrived:
+            self._phase = Phase.COARSE_STOPPING
+            self._last_saw = None
+            return stop
+        self._last_saw = cmd
+        return DriveSawtooth(cmd.amplitude_v, cmd.frequency_hz, cfg.rise_fraction)
+
+    def _after_coarse(self, t_s: float, x: float, stop: Drive) -> Drive:
+        """The sawtooth has ended at 0 V."""
+        if self._mode == Mode.AUTO:
+            handover = self._target is not None
+            self._start_fine(t_s, x)
+            if handover:
+                self._c["handovers_to_fine"] += 1
+            return self._fine_tick(t_s, x)
+        if self._mode == Mode.FINE:
+            self._start_fine(t_s, x)
+            return self._fine_tick(t_s, x)
+        self._phase = Phase.OFF
+        if self._mode == Mode.COARSE and self._target is not None:
+            self._complete_move()
+        return stop
+
+    def _complete_move(self) -> None:
+        if self._flags & StatusFlag.MOVING:
+            self._flags &= ~StatusFlag.MOVING
+            self._c["moves_completed"] += 1
+
+    def _update_on_target(self, t_s: float) -> None:
+        if self._target is None or self._position is None:
+            self._flags &= ~StatusFlag.ON_TARGET
+            return
+        if self._phase in (Phase.COARSE, Phase.COARSE_STOPPING, Phase.FINE_WAIT):
+            self._ontarget.reset()
+            self._flags &= ~StatusFlag.ON_TARGET
+            return
+        if self._ontarget.update(t_s, self._target - self._position):
+            self._flags |= StatusFlag.ON_TARGET
+            if self._flags & StatusFlag.MOVING and self._phase == Phase.FINE:
+                self._complete_move()
+        else:
+            self._flags &= ~StatusFlag.ON_TARGET

@@ -1,0 +1,211 @@
+"""Fine mode: PI discretisation, anti-windup, clamp, rate limiter, 2-DOF feedforward."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_firmware_fakes import FakeBoard
+
+from firmware_py.board_port import COUNT_M, DriveDC
+from firmware_py.feedforward import SubStepModel, plan_profile
+from firmware_py.fine import RATE_MARGIN, FineConfig, FineLoop, FineOutput
+from protocol.enums import FineController
+
+TS = 50e-6
+KP, KI = 383_749_529.0, 7_940.0
+WINDOW = 2.48e-9
+
+
+def closed_loop(loop: FineLoop, board: FakeBoard, target: float, n: int) -> tuple[np.ndarray, np.ndarray, list[FineOutput]]:
+    """Run ``n`` ticks: tick k exchanges the drive computed at k-1 (the BoardPort contract)."""
+    s = board.exchange(0.0, None)
+    loop.start(0.0, 0.0, s.counts * COUNT_M, s.voltage_v)
+    loop.set_target(target)
+    drive: DriveDC | None = None
+    ts, xs, outs = [], [], []
+    for k in range(1, n + 1):
+        t = k * TS
+        s = board.exchange(t, drive)
+        out = loop.update(t, s.counts * COUNT_M, s.voltage_v)
+        drive = DriveDC(out.volts, out.ramp_s)
+        ts.append(t)
+        xs.append(board.position)
+        outs.append(out)
+    return np.array(ts), np.array(xs), outs
+
+
+def settle_time(ts: np.ndarray, xs: np.ndarray, target: float) -> float:
+    outside = np.nonzero(np.abs(xs - target) > WINDOW)[0]
+    return 0.0 if len(outside) == 0 else float(ts[outside[-1] + 1])
+
+
+def test_pi_discretisation_numbers() -> None:
+    """u_k = Kp e_k + I_k, I_k = I_{k-1} + Kp Ki T (e_k + e_{k-1})/2 (Tustin)."""
+    loop = FineLoop(FineConfig(), TS)
+    loop.start(0.0, 0.0, 0.0, 0.0)  # e_{-1} = 0
+    loop.set_target(1e-9)
+    u = 0.0
+    expected_i = 0.0
+    e_prev = 0.0
+    for k in range(1, 6):
+        out = loop.update(k * TS, 0.0, u)  # position frozen: open-loop integrator check
+        expected_i += KP * KI * TS * (1e-9 + e_prev) / 2
+        e_prev = 1e-9
+        assert out.p_v == pytest.approx(KP * 1e-9, rel=1e-12)
+        assert out.i_v == pytest.approx(expected_i, rel=1e-12)
+        assert out.volts == pytest.approx(KP * 1e-9 + expected_i, rel=1e-12)
+        u = out.volts
+    # first increment is half a sample (trapezoid from e = 0), then full samples
+    assert expected_i == pytest.approx(KP * KI * TS * 1e-9 * 4.5)
+
+
+def test_pi_uses_measured_interval() -> None:
+    loop = FineLoop(FineConfig(), TS)
+    loop.start(0.0, 1e-9, 0.0, 0.0)
+    # bumpless start: I = v - Kp e; then a late tick integrates 1.5 T
+    loop.update(1.5 * TS, 0.0, 0.0)
+    assert loop.pi.integrator_v == pytest.approx(-KP * 1e-9 + KP * KI * 1.5 * TS * 1e-9)
+
+
+def test_pi_step_100nm_chapter_gains() -> None:
+    ts, xs, outs = closed_loop(FineLoop(FineConfig(), TS), FakeBoard(), 100e-9, 80)
+    # first command: Kp * 100 nm + half a trapezoid step
+    assert outs[0].volts == pytest.approx(KP * 100e-9 + KP * KI * TS * 50e-9, rel=1e-9)
+    st_ = settle_time(ts, xs, 100e-9)
+    assert 0.8e-3 <= st_ <= 1.1e-3  # measured 0.95 ms; acceptance is <= 1.5 ms
+    assert xs.max() - 100e-9 < 2e-9  # overshoot
+    assert abs(xs[-1] - 100e-9) < 0.5e-9
+    assert max(abs(o.volts) for o in outs) < 110.0
+
+
+def test_two_dof_step_100nm_settles_within_half_a_millisecond_without_slip() -> None:
+    board = FakeBoard()
+    cfg = FineConfig(controller=FineController.TWO_DOF)
+    ts, xs, outs = closed_loop(FineLoop(cfg, TS), board, 100e-9, 40)
+    assert settle_time(ts, xs, 100e-9) <= 0.5e-3
+    assert xs.max() - 100e-9 < 1e-9
+    assert board.slips == 0
+    assert max(abs(o.volts) for o in outs) <= 145.0 + 1e-9
+    # with an exact model the feedback only sees the 1.24 nm quantisation (Kp x 0.62 nm = 0.24 V)
+    assert max(abs(o.p_v) + abs(o.i_v) for o in outs) < 1.0
+    assert outs[-1].ff_v == pytest.approx(100e-9 / 0.947e-9)
+
+
+def test_two_dof_residual_with_model_error() -> None:
+    """10 % model gain error: the PI on the residual still converges, no slip."""
+    board = FakeBoard()
+    cfg = FineConfig(controller=FineController.TWO_DOF, model_gain_m_per_v=1.04e-9)
+    ts, xs, _ = closed_loop(FineLoop(cfg, TS), board, 100e-9, 60)
+    assert abs(xs[-1] - 100e-9) < 1e-9
+    assert board.slips == 0
+
+
+def test_rate_limit_disabled_sends_bare_jumps_that_slip() -> None:
+    board = FakeBoard()
+    cfg = FineConfig(rate_limit_enabled=False)
+    _, _, outs = closed_loop(FineLoop(cfg, TS), board, 100e-9, 5)
+    assert outs[0].ramp_s == 0.0 and outs[0].volts > 35.0
+    assert board.slips >= 1
+
+
+def test_clamp_and_anti_windup() -> None:
+    """Unreachable target: clamped at the limit; the integrator stops (conditional
+    integration), so the output leaves saturation as soon as the error reverses."""
+    loop = FineLoop(FineConfig(voltage_limit_v=100.0), TS)
+    board = FakeBoard()
+    ts, xs, outs = closed_loop(loop, board, 1e-6, 200)
+    assert max(abs(o.volts) for o in outs) == pytest.approx(100.0)
+    assert outs[-1].saturated
+    i_end = outs[-1].i_v
+    assert abs(i_end) <= 100.0
+    # integrator frozen while clamped against a growing demand
+    assert outs[-1].i_v == pytest.approx(outs[-50].i_v)
+    # now ask for a reachable point: output leaves the clamp at once
+    loop.set_target(50e-9)
+    s = board.exchange(201 * TS, DriveDC(outs[-1].volts, TS))
+    out = loop.update(201 * TS, s.counts * COUNT_M, s.voltage_v)
+    assert out.volts < 100.0 and not out.saturated
+
+
+def test_fine_loop_start_is_bumpless() -> None:
+    for kind in FineController:
+        loop = FineLoop(FineConfig(controller=kind), TS)
+        loop.start(0.0, 40e-9, 40e-9, 42.0)
+        out = loop.update(TS, 40e-9, 42.0)
+        assert out.volts == pytest.approx(42.0, abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    kind=st.sampled_from(list(FineController)),
+    rate=st.floats(1e4, 1.5e6),
+    targets=st.lists(st.floats(-200e-9, 200e-9), min_size=1, max_size=4),
+    noise=st.floats(0.0, 20e-9),
+    seed=st.integers(0, 1000),
+)
+def test_rate_limit_never_exceeded(kind: FineController, rate: float, targets: list[float], noise: float,
+                                   seed: int) -> None:
+    """|u_k - v_k| <= R T for every command, whatever the targets and the sensor do."""
+    rng = np.random.default_rng(seed)
+    loop = FineLoop(FineConfig(controller=kind, rate_limit_v_per_s=rate), TS)
+    board = FakeBoard()
+    s = board.exchange(0.0, None)
+    loop.start(0.0, 0.0, 0.0, 0.0)
+    drive: DriveDC | None = None
+    k = 0
+    for tgt in targets:
+        loop.set_target(tgt)
+        for _ in range(15):
+            k += 1
+            t = k * TS * (1.0 + 0.2 * rng.random() - 0.1)  # jittered instants
+            t = max(t, board.t + 1e-9)
+            s = board.exchange(t, drive)
+            x = s.counts * COUNT_M + noise * rng.standard_normal()
+            out = loop.update(t, x, s.voltage_v)
+            assert abs(out.volts) <= 150.0
+            assert abs(out.volts - s.voltage_v) <= rate * TS * RATE_MARGIN * (1 + 1e-12)
+            drive = DriveDC(out.volts, out.ramp_s)
+    # the board saw no piece steeper than the limit
+    assert all(abs(r) <= rate * (1 + 1e-9) for _, h, _, r in board.pieces if h > 0)
+    assert board.slips == 0
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    u0=st.floats(-140.0, 140.0),
+    target=st.floats(-145e-9, 145e-9),
+    rate=st.floats(1e5, 1.5e6),
+)
+def test_profile_respects_limits_and_lands_exactly(u0: float, target: float, rate: float) -> None:
+    model = SubStepModel(0.947e-9, 5_132.0)
+    m0 = model.gain_m_per_v * u0  # at rest
+    samples, exact = plan_profile(model, u0, m0, target, TS, rate, 145.0, max_ticks=100)
+    prev = u0
+    m, v = m0, u0
+    for u in samples:
+        assert abs(u) <= 145.0 + 1e-9
+        assert abs(u - prev) <= rate * TS * (1 + 1e-9) + 1e-12
+        m, v = model.advance(m, v, u, TS, TS)
+        prev = u
+    if exact:
+        assert m == pytest.approx(target, abs=1e-13)
+        assert (samples[-1] if samples else u0) == pytest.approx(target / 0.947e-9, abs=1e-6)
+    else:
+        assert abs(target / 0.947e-9) > 145.0 or len(samples) >= 1
+
+
+def test_substep_model_is_exact_for_ramps() -> None:
+    model = SubStepModel(0.947e-9, 5_132.0)
+    m, _ = model.advance(0.0, 0.0, 100.0, 100e-6, 300e-6)
+    # fine explicit integration as the reference
+    x, dt = 0.0, 1e-8
+    for i in range(30_000):
+        t = (i + 0.5) * dt
+        u = min(100.0, 1e6 * t)
+        x += dt * 5_132.0 * (0.947e-9 * u - x)
+    assert m == pytest.approx(x, rel=1e-5)
+    assert math.isclose(model.advance(1e-9, 5.0, 5.0, 0.0, 0.0)[0], 1e-9)
