@@ -195,6 +195,16 @@ class Firmware:
         od.filter_s = self.params["ontarget.filter_time"]
 
     @property
+    def phase(self) -> Phase:
+        """What the supervisor is doing now (cheap: no snapshot is built)."""
+        return self._phase
+
+    @property
+    def mode(self) -> Mode:
+        """The present control mode."""
+        return self._mode
+
+    @property
     def fine_reach_m(self) -> float:
         """How far from the rest position the fine loop can hold (m)."""
         p = self.params

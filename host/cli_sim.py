@@ -103,6 +103,59 @@ def _cmd_freqresp(args: argparse.Namespace) -> int:
     return emit(args, data, rows)
 
 
+def _cmd_move(args: argparse.Namespace) -> int:
+    from host.lockstep import run_moves
+
+    targets = [parse_quantity(t, "length", name="--target") for t in args.target]
+    for text, value in zip(args.target, targets, strict=True):
+        if abs(value) > 0.2:
+            raise CliError(f"--target: {text!r} outside +-200 mm (the protocol's position range)")
+    tick = parse_quantity(args.tick_hz, "frequency", name="--tick-hz")
+    if not 1_000.0 <= tick <= 200_000.0:
+        raise CliError(f"--tick-hz: {args.tick_hz!r} outside [1 kHz, 200 kHz]")
+    if not 0.0 <= args.jitter < 1.0:
+        raise CliError(f"--jitter: {args.jitter!r} outside [0, 1) of a tick period")
+    dwell = parse_quantity(args.dwell, "time", name="--dwell")
+    if not 0.0 < dwell <= 1.0:
+        raise CliError(f"--dwell: {args.dwell!r} outside (0, 1 s]")
+    total = 0.0
+    position = 0.0
+    for t in targets:
+        total += abs(t - position)
+        position = t
+    trace_every = None
+    if args.plot:
+        # about 20k points per plot whatever the run's length
+        trace_every = max(1, int(total / 1.8e-3 * tick / 20_000) + 1)
+    report, trace = run_moves(
+        targets, controller=args.controller, fine_controller=args.fine, tick_hz=tick, noise_m=_noise(args),
+        jitter=args.jitter, rate_limit=not args.no_rate_limit, seed=args.seed, dwell_s=dwell,
+        trace_every=trace_every,
+    )
+    if args.plot and trace is not None:
+        from host.plots import plot_trace
+
+        plot_trace(trace.t_s, trace.position_m, trace.target_m, trace.voltage_v, args.plot,
+                   title=f"stickslip sim move ({args.controller}, fine {args.fine}, {tick / 1e3:g} kHz)")
+    rows = []
+    for r in report["targets"]:
+        if "refused" in r:
+            rows.append((f"{r['target_nm']:.1f} nm", f"refused: {r['refused']}"))
+            continue
+        settle = "not reached" if not r["reached"] else f"settled {r['settle_time_ms']:.3f} ms"
+        eff = "" if r["efficiency"] is None else f", efficiency {r['efficiency']:.3f}"
+        rows.append((f"{r['target_nm']:.1f} nm", f"{settle}, overshoot {r['overshoot_nm']:.2f} nm, "
+                     f"final error {r['final_error_nm']:.2f} nm{eff}"))
+    rows += [
+        ("max |U|", f"{report['max_abs_voltage_v']:.2f} V"),
+        ("max fine slew", f"{report['max_fine_slew_v_per_s']:.3g} V/s"),
+        ("fine slip events", str(report["fine_slip_events"])),
+        ("faults", str(report["faults"])),
+    ]
+    emit(args, report, rows)
+    return 0 if all(r.get("reached") for r in report["targets"]) else 1
+
+
 def register(sub: Any) -> None:
     """Add the ``sim`` command group."""
     sim = sub.add_parser("sim", help="in-process simulations (open loop and closed loop)")
@@ -127,6 +180,22 @@ def register(sub: Any) -> None:
     p.add_argument("--to", required=True, help="final voltage, e.g. 38V")
     _common(p)
     p.set_defaults(func=_cmd_vstep)
+
+    p = simsub.add_parser("move", help="closed loop: firmware + board in deterministic lock-step")
+    p.add_argument("--target", action="append", required=True,
+                   help="absolute target, e.g. 100nm or -3mm; repeat for a sequence")
+    p.add_argument("--controller", choices=("uf", "bc"), default="uf",
+                   help="coarse law: uf (U/f, default) or bc (Breguet-Clavel)")
+    p.add_argument("--fine", choices=("pi", "2dof"), default="pi",
+                   help="fine controller: pi (chapter's PI, default) or 2dof (feedforward + PI)")
+    p.add_argument("--tick-hz", default="20000", help="firmware tick rate (default 20 kHz)")
+    p.add_argument("--jitter", type=float, default=0.0,
+                   help="tick-instant jitter as a fraction of the period, uniform and seeded (default 0)")
+    p.add_argument("--no-rate-limit", action="store_true", help="disable the fine-mode rate limiter (slips)")
+    p.add_argument("--dwell", default="5ms", help="time on target that ends a segment (default 5 ms)")
+    p.add_argument("--plot", metavar="PNG", help="draw position, target and voltage (Fig. 1.12a)")
+    _common(p)
+    p.set_defaults(func=_cmd_move)
 
     p = simsub.add_parser("speedmap", help="speed vs amplitude and frequency beside (1.18) (Fig. 1.14)")
     p.add_argument("--plot", metavar="PNG", help="also draw the map (needs matplotlib)")

@@ -66,6 +66,8 @@ class Amplifier:
         """Largest |output| ever produced (V)."""
         self.periods_completed: int = 0
         """Sawtooth periods run to their end (back at 0 V)."""
+        self.max_abs_rate: float = 0.0
+        """Steepest |dU/dt| of any piece produced since the last :meth:`take_max_rate` (V/s)."""
         # DC ramp
         self._target = 0.0
         self._rate = 0.0
@@ -191,6 +193,7 @@ class Amplifier:
                     self._tau += h
                     self.v = u0 + rate * h
             self._track()
+            self._track_rate(h, rate)
             return h, u0, rate
         if self.mode == BoardMode.SAWTOOTH:  # parked at 0 V
             return max_h, 0.0, 0.0
@@ -212,7 +215,12 @@ class Amplifier:
         else:
             self.v = u0 + rate * h
         self._track()
+        self._track_rate(h, rate)
         return h, u0, rate
+
+    def _track_rate(self, h: float, rate: float) -> None:
+        if h > 0.0 and abs(rate) > self.max_abs_rate:
+            self.max_abs_rate = abs(rate)
 
     def _end_period(self) -> None:
         self.periods_completed += 1
@@ -225,6 +233,11 @@ class Amplifier:
             self._start_period(self._pending)
         else:
             self._tau = 0.0
+
+    def take_max_rate(self) -> float:
+        """Return and reset :attr:`max_abs_rate` (an instrument for slew measurements)."""
+        rate, self.max_abs_rate = self.max_abs_rate, 0.0
+        return rate
 
     def _track(self) -> None:
         a = abs(self.v)

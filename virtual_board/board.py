@@ -151,6 +151,10 @@ class VirtualBoard:
         self.note_command()
         self._faults = BoardFault(0)
 
+    def clear_clamped(self) -> None:
+        """Clear the sticky CLAMPED bit (the protocol clears it when status is read)."""
+        self._faults &= ~BoardFault.CLAMPED
+
     def _note_clamp(self, before: int) -> None:
         if self.amplifier.clamp_count != before:
             self._faults |= BoardFault.CLAMPED

@@ -1,0 +1,73 @@
+"""A :class:`~firmware_py.board_port.BoardPort` that speaks the protocol over a link.
+
+Each tick sends the drive as a stream message (DRIVE_DC / DRIVE_SAWTOOTH: latest wins,
+resent every tick) or the acknowledged DRIVE_STOP command, then the ADVANCE request whose
+BOARD_SAMPLE reply is the tick's sample. A missing reply surfaces as ``TimeoutError``,
+which the firmware's board watchdog counts. The 8-bit slip counter of BOARD_SAMPLE is
+unwrapped into a running count here.
+"""
+
+from __future__ import annotations
+
+from protocol.errors import LinkTimeout, NackError
+from protocol.messages import Role
+from protocol.peer import Peer
+
+from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
+
+__all__ = ["LinkBoardPort"]
+
+
+class LinkBoardPort(BoardPort):
+    """The board behind ``peer`` (a commander-side :class:`protocol.peer.Peer`).
+
+    ``timeout_s``: how long one ADVANCE may take before it is repeated; ``retries``: how
+    often. Lock-step in-process links answer at once; serial links within a tick.
+    """
+
+    def __init__(self, peer: Peer, *, timeout_s: float = 0.02, retries: int = 1) -> None:
+        self.peer = peer
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self._slips = 0
+        self._slip_raw: int | None = None
+
+    def handshake(self, timeout_s: float = 0.5) -> None:
+        """Check the board's identity and schema (raises ``SchemaMismatch``)."""
+        self.peer.handshake(timeout=timeout_s, expected_role=Role.BOARD)
+
+    def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
+        peer = self.peer
+        try:
+            if isinstance(drive, DriveDC):
+                peer.send("DRIVE_DC", volts=max(-300.0, min(300.0, drive.volts)),
+                          ramp_time=min(1.0, max(0.0, drive.ramp_s)))
+            elif isinstance(drive, DriveSawtooth):
+                peer.send("DRIVE_SAWTOOTH", amplitude=max(-300.0, min(300.0, drive.amplitude_v)),
+                          frequency=min(50_000.0, max(0.0, drive.frequency_hz)),
+                          rise_fraction=drive.rise_fraction)
+            elif isinstance(drive, DriveStop):
+                peer.command("DRIVE_STOP", timeout=max(self.timeout_s * (self.retries + 1), 0.05),
+                             ramp_rate=int(min(1e8, max(1.0, drive.ramp_rate_v_per_s))))
+            (reply,) = peer.request("ADVANCE", time_ns=max(0, round(t_s * 1e9)),
+                                    timeout=self.timeout_s, retries=self.retries)
+        except (LinkTimeout, NackError) as exc:
+            raise TimeoutError(f"board did not answer: {exc}") from exc
+        raw = int(reply["slip_events"])
+        if self._slip_raw is not None:
+            self._slips += (raw - self._slip_raw) & 0xFF
+        else:
+            self._slips = raw
+        self._slip_raw = raw
+        return BoardSample(
+            t_s=t_s,
+            counts=int(reply["counts"]),
+            valid=bool(reply["valid"]),
+            voltage_v=float(reply["voltage"]),
+            slip_events=self._slips,
+            sawtooth_active=bool(reply["sawtooth_active"]),
+            faults=int(reply["faults"]),
+        )
+
+    def close(self) -> None:
+        self.peer.close()

@@ -1,0 +1,234 @@
+"""In-process, deterministic lock-step composition of firmware and virtual board.
+
+The firmware and the board still meet only on a link: an in-process link pair with
+synchronous delivery carries the same encoded protocol messages as a serial port
+(DRIVE_*, ADVANCE -> BOARD_SAMPLE). The firmware's :class:`~firmware_py.clocks.VirtualClock`
+drives the board's time, so a run is bit-for-bit reproducible for a seed.
+
+The host also holds the board object itself, as a logic analyser would, to compute
+SPEC §6 figures on the true body position and to measure what the wire does not carry
+(the amplifier's steepest slope while the fine loop drives it).
+
+:func:`run_moves` is the engine of ``stickslip sim move``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from firmware_py.board_link import LinkBoardPort
+from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
+from firmware_py.clocks import VirtualClock
+from firmware_py.executive import Executive
+from firmware_py.firmware import Firmware, Phase
+from host.metrics import DEFAULT_DWELL_S, SegmentTracker, TargetResult
+from protocol.enums import ErrorCode, Mode
+from protocol.links.inprocess import InProcessLink
+from protocol.messages import Role
+from protocol.peer import Peer
+from virtual_board import BoardConfig, VirtualBoard
+from virtual_board.server import BoardServer
+
+__all__ = ["LockstepStack", "build_lockstep", "run_moves", "DirectBoardPort", "Trace"]
+
+
+class DirectBoardPort(BoardPort):
+    """The board called directly, without the protocol: the benchmark baseline only."""
+
+    def __init__(self, board: VirtualBoard) -> None:
+        self.board = board
+
+    def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
+        b = self.board
+        if isinstance(drive, DriveDC):
+            b.drive_dc(drive.volts, drive.ramp_s)
+        elif isinstance(drive, DriveSawtooth):
+            b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction)
+        elif isinstance(drive, DriveStop):
+            b.drive_stop(drive.ramp_rate_v_per_s)
+        s = b.advance_to(t_s)
+        return BoardSample(t_s, s.counts, s.valid, s.voltage_v, s.slip_events, s.sawtooth_active, s.faults)
+
+
+@dataclass
+class LockstepStack:
+    """Firmware + board wired in one process. Close it (or use ``with``) when done."""
+
+    board: VirtualBoard
+    firmware: Firmware
+    clock: VirtualClock
+    executive: Executive
+    port: BoardPort
+    server: BoardServer | None = None
+
+    def close(self) -> None:
+        self.port.close()
+        if self.server is not None:
+            self.server.close()
+
+    def __enter__(self) -> LockstepStack:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def build_lockstep(
+    *,
+    tick_hz: float = 20_000.0,
+    seed: int = 0,
+    noise_m: float = 1e-9,
+    jitter: float = 0.0,
+    params: Mapping[str | int, float] | None = None,
+    board_config: BoardConfig | None = None,
+    via_protocol: bool = True,
+) -> LockstepStack:
+    """A lock-step stack. ``via_protocol=False`` bypasses the link (benchmark baseline)."""
+    cfg = replace(board_config or BoardConfig(), noise_rms_m=noise_m)
+    board = VirtualBoard(cfg, seed=seed)
+    server: BoardServer | None = None
+    port: BoardPort
+    if via_protocol:
+        fw_end, board_end = InProcessLink.pair("board")
+        server = BoardServer(board, board_end)
+        board_end.set_handler(server.peer.handle)
+        link_port = LinkBoardPort(Peer(fw_end, role=Role.FIRMWARE))
+        link_port.handshake()
+        port = link_port
+    else:
+        port = DirectBoardPort(board)
+    firmware = Firmware(port, tick_hz=tick_hz, params=params)
+    clock = VirtualClock(tick_hz, jitter=jitter, seed=seed ^ 0x5EED)
+    executive = Executive(clock)
+    executive.add_task("control", firmware.tick, period_ticks=1, priority=0)
+    return LockstepStack(board, firmware, clock, executive, port, server)
+
+
+@dataclass
+class Trace:
+    """Signals recorded every ``every`` ticks: time s, true position m, target m, board volts."""
+
+    every: int = 1
+    t_s: list[float] = field(default_factory=list)
+    position_m: list[float] = field(default_factory=list)
+    target_m: list[float] = field(default_factory=list)
+    voltage_v: list[float] = field(default_factory=list)
+
+
+class _Monitor:
+    """The host's probe on the board, run after the control task every tick."""
+
+    def __init__(self, stack: LockstepStack, trace: Trace | None) -> None:
+        self.stack = stack
+        self.trace = trace
+        self.tracker: SegmentTracker | None = None
+        self.target = math.nan
+        self.max_fine_slew = 0.0
+        self.fine_slips = 0
+        self._fine_prev = False
+        self._slips_prev = stack.board.contact.slip_events
+        self._n = 0
+        stack.board.amplifier.take_max_rate()
+
+    def __call__(self, t_s: float) -> None:
+        board = self.stack.board
+        rate = board.amplifier.take_max_rate()
+        slips = board.contact.slip_events
+        if self._fine_prev:  # what happened since the last tick was driven by the fine loop
+            self.max_fine_slew = max(self.max_fine_slew, rate)
+            self.fine_slips += slips - self._slips_prev
+        self._slips_prev = slips
+        self._fine_prev = self.stack.firmware.phase == Phase.FINE
+        position = board.contact.w + board.plant.x_sub()
+        if self.tracker is not None:
+            self.tracker.update(board.t_s, position)
+        tr = self.trace
+        if tr is not None:
+            self._n += 1
+            if self._n % tr.every == 0:
+                tr.t_s.append(board.t_s)
+                tr.position_m.append(position)
+                tr.target_m.append(self.target)
+                tr.voltage_v.append(board.amplifier.v)
+
+
+def run_moves(
+    targets_m: Sequence[float],
+    *,
+    controller: str = "uf",
+    fine_controller: str = "pi",
+    tick_hz: float = 20_000.0,
+    noise_m: float = 1e-9,
+    jitter: float = 0.0,
+    rate_limit: bool = True,
+    seed: int = 0,
+    dwell_s: float = DEFAULT_DWELL_S,
+    params: Mapping[str, float] | None = None,
+    trace_every: int | None = None,
+) -> tuple[dict[str, Any], Trace | None]:
+    """Run absolute targets in sequence in AUTO mode; return (report, trace).
+
+    The report is what ``stickslip sim move --json`` prints (SPEC §6 figures per target,
+    run-wide voltage, fine-mode slew and slips, faults), and is identical for identical
+    arguments.
+    """
+    if controller not in ("uf", "bc"):
+        raise ValueError(f"controller {controller!r} is not 'uf' or 'bc'")
+    if fine_controller not in ("pi", "2dof"):
+        raise ValueError(f"fine controller {fine_controller!r} is not 'pi' or '2dof'")
+    merged: dict[str | int, float] = {
+        "coarse.law": 0.0 if controller == "uf" else 1.0,
+        "fine.controller": 0.0 if fine_controller == "pi" else 1.0,
+        "fine.rate_limit_enabled": 1.0 if rate_limit else 0.0,
+    }
+    merged.update(params or {})
+    trace = Trace(every=trace_every) if trace_every else None
+    with build_lockstep(tick_hz=tick_hz, seed=seed, noise_m=noise_m, jitter=jitter, params=merged) as stack:
+        fw, board = stack.firmware, stack.board
+        monitor = _Monitor(stack, trace)
+        stack.executive.add_task("host-monitor", monitor, period_ticks=1, priority=100)
+        code = fw.set_mode(Mode.AUTO)
+        if code is not ErrorCode.OK:
+            raise RuntimeError(f"firmware refused AUTO mode: {code.name}")
+        stack.executive.run(int(round(tick_hz * 1e-3)))  # 1 ms at rest: first samples, filters primed
+        window = fw.params["ontarget.window"]
+        results: list[TargetResult | dict[str, Any]] = []
+        for target in targets_m:
+            position = board.contact.w + board.plant.x_sub()
+            code = fw.move_abs(target)
+            if code is not ErrorCode.OK:
+                results.append({"target_nm": target * 1e9, "reached": False, "refused": code.name})
+                continue
+            monitor.target = target
+            tracker = SegmentTracker(board.t_s, position, target, window_m=window, dwell_s=dwell_s)
+            monitor.tracker = tracker
+            chunk = max(1, int(tick_hz * 1e-3))
+            while not tracker.done:
+                stack.executive.run(chunk)
+            results.append(tracker.result())
+            monitor.tracker = None
+        status = fw.status()
+        bstatus = board.status()
+        report: dict[str, Any] = {
+            "targets": [r.as_dict() if isinstance(r, TargetResult) else r for r in results],
+            "max_abs_voltage_v": bstatus.max_abs_voltage_v,
+            "max_fine_slew_v_per_s": monitor.max_fine_slew,
+            "fine_slip_events": monitor.fine_slips,
+            "slip_events": bstatus.slip_events,
+            "faults": status.counters.faults,
+            "fault_reason": status.fault_reason,
+            "handovers_to_fine": status.counters.handovers_to_fine,
+            "handovers_to_coarse": status.counters.handovers_to_coarse,
+            "board_clamp_count": bstatus.clamp_count,
+            "sim_time_s": board.t_s,
+            "ticks": status.counters.ticks,
+            "config": {
+                "controller": controller, "fine_controller": fine_controller, "tick_hz": tick_hz,
+                "noise_nm": noise_m * 1e9, "jitter": jitter, "rate_limit": rate_limit, "seed": seed,
+                "dwell_ms": dwell_s * 1e3,
+            },
+        }
+    return report, trace

@@ -1,0 +1,140 @@
+"""Closed-loop acceptance (issue 4) in deterministic lock-step: firmware and board over the
+in-process protocol link, default noise 1 nm RMS, figures on the true position (SPEC §6)."""
+
+from __future__ import annotations
+
+import json
+import random
+
+import pytest
+
+from firmware_py.firmware import Phase
+from host.lockstep import build_lockstep, run_moves
+from protocol.enums import ErrorCode, Mode, StatusFlag
+from virtual_board import BoardConfig
+
+LIMITER_V_PER_S = 1.0e6  # the firmware's default fine.rate_limit
+
+
+def _check_fine_step(report: dict, settle_ms: float = 1.5) -> None:
+    (r,) = report["targets"]
+    assert r["reached"]
+    assert r["settle_time_ms"] <= settle_ms
+    assert r["overshoot_nm"] <= 5.0
+    assert abs(r["final_error_nm"]) <= 2.5
+    assert report["fine_slip_events"] == 0
+    assert report["max_abs_voltage_v"] <= 150.0
+    assert 0.0 < report["max_fine_slew_v_per_s"] <= LIMITER_V_PER_S
+
+
+def test_100nm_step_with_the_chapters_gains() -> None:
+    report, _ = run_moves([100e-9], seed=1)
+    _check_fine_step(report)
+    # the chapter's PI settles in ~0.9 ms (Fig. 1.12a is "quasi-instantaneous")
+    assert report["targets"][0]["settle_time_ms"] == pytest.approx(0.9, abs=0.15)
+
+
+def test_without_the_rate_limiter_the_board_slips() -> None:
+    report, _ = run_moves([100e-9], seed=1, rate_limit=False)
+    assert report["fine_slip_events"] > 0
+    assert report["max_fine_slew_v_per_s"] > BoardConfig().stick_limit_v_per_s
+
+
+def test_100nm_step_with_tick_jitter() -> None:
+    report, _ = run_moves([100e-9], seed=2, jitter=0.2)
+    _check_fine_step(report)
+
+
+def test_two_dof_fine_controller_settles_in_half_a_millisecond() -> None:
+    report, _ = run_moves([100e-9], seed=1, fine_controller="2dof")
+    _check_fine_step(report, settle_ms=0.5)
+
+
+@pytest.mark.parametrize("controller", ["uf", "bc"])
+def test_coarse_moves_1mm_and_minus_3mm(controller: str, record_property: pytest.RecordProperty) -> None:
+    report, _ = run_moves([1e-3, -3e-3], controller=controller, seed=3)
+    for r in report["targets"]:
+        assert r["reached"]
+        assert abs(r["final_error_nm"]) <= 2.5
+        assert r["efficiency"] >= 0.8
+    # exactly one coarse -> fine hand-over per arrival, never back: no hunting
+    assert report["handovers_to_fine"] == 2
+    assert report["handovers_to_coarse"] == 0
+    assert report["fine_slip_events"] == 0
+    assert report["max_abs_voltage_v"] <= 150.0
+    for r in report["targets"]:
+        record_property(f"{controller}_{r['target_nm']:.0f}nm_settle_ms", r["settle_time_ms"])
+        record_property(f"{controller}_{r['target_nm']:.0f}nm_final_error_nm", r["final_error_nm"])
+
+
+def test_breguet_clavel_compared_with_uf() -> None:
+    """Both laws reach 1 mm; B-C steps full size to the end, U/f shrinks its steps. We record
+    the comparison: with the firmware's step prediction both arrive within 1 % of each other."""
+    uf, _ = run_moves([1e-3], controller="uf", seed=4)
+    bc, _ = run_moves([1e-3], controller="bc", seed=4)
+    a, b = uf["targets"][0], bc["targets"][0]
+    assert a["reached"] and b["reached"]
+    assert b["settle_time_ms"] == pytest.approx(a["settle_time_ms"], rel=0.01)
+    assert abs(b["final_error_nm"]) <= 2.5 and abs(a["final_error_nm"]) <= 2.5
+
+
+@pytest.mark.slow
+def test_ten_seeded_random_targets_within_5mm_all_reached() -> None:
+    rng = random.Random(2026)
+    targets = [rng.uniform(-5e-3, 5e-3) for _ in range(10)]
+    report, _ = run_moves(targets, seed=5)
+    assert [r["reached"] for r in report["targets"]] == [True] * 10
+    assert max(abs(r["final_error_nm"]) for r in report["targets"]) <= 2.5
+    assert report["handovers_to_coarse"] == 0 and report["fine_slip_events"] == 0
+
+
+def test_same_seed_gives_identical_json() -> None:
+    a, _ = run_moves([100e-9, 20e-6], seed=7, jitter=0.1)
+    b, _ = run_moves([100e-9, 20e-6], seed=7, jitter=0.1)
+    c, _ = run_moves([100e-9, 20e-6], seed=8, jitter=0.1)
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    assert json.dumps(a, sort_keys=True) != json.dumps(c, sort_keys=True)
+
+
+@pytest.mark.parametrize("when_ms", [0.3, 150.0])  # mid fine step / mid coarse move
+def test_emergency_stop_mid_move(when_ms: float) -> None:
+    target = 100e-9 if when_ms < 1 else 1e-3
+    with build_lockstep(seed=9) as stack:
+        fw, board, ex = stack.firmware, stack.board, stack.executive
+        assert fw.set_mode(Mode.AUTO) is ErrorCode.OK
+        ex.run(20)
+        assert fw.move_abs(target) is ErrorCode.OK
+        ex.run(int(when_ms * 20))
+        assert abs(board.amplifier.v) > 10.0  # the stop really starts from a driven output
+        slips_before = board.contact.slip_events
+        board.amplifier.take_max_rate()
+        assert fw.estop() is ErrorCode.OK
+        ex.run(400)  # 20 ms
+        assert board.amplifier.v == 0.0
+        assert board.amplifier.take_max_rate() <= board.config.stick_limit_v_per_s
+        assert board.contact.slip_events == slips_before
+        st = fw.status()
+        assert st.mode is Mode.FAULT and st.flags & StatusFlag.FAULT and st.flags & StatusFlag.ESTOP
+        assert fw.move_abs(0.0) is ErrorCode.FAULT_ACTIVE
+        assert fw.status().mode is Mode.FAULT  # nothing half-applied
+        assert fw.clear_fault() is ErrorCode.OK
+        assert fw.set_mode(Mode.AUTO) is ErrorCode.OK
+        assert fw.move_abs(board.contact.w + 50e-9) is ErrorCode.OK
+        ex.run(100)
+        assert fw.phase in (Phase.FINE, Phase.FINE_WAIT)
+
+
+def test_sim_move_cli_json_and_plot(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]
+    from host.cli import main
+
+    png = tmp_path / "step.png"
+    assert main(["sim", "move", "--target", "100nm", "--seed", "1", "--json", "--plot", str(png)]) == 0
+    data = json.loads(capsys.readouterr().out)
+    (r,) = data["targets"]
+    assert set(r) >= {"target_nm", "reached", "settle_time_ms", "overshoot_nm", "final_error_nm",
+                      "move_time_ms", "efficiency"}
+    assert set(data) >= {"max_abs_voltage_v", "max_fine_slew_v_per_s", "fine_slip_events", "faults"}
+    assert r["target_nm"] == 100.0 and r["reached"]
+    assert png.stat().st_size > 10_000
+    assert main(["sim", "move", "--target", "300mm"]) == 2
+    assert "outside" in capsys.readouterr().err
