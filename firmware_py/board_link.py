@@ -9,11 +9,10 @@ unwrapped into a running count here.
 
 from __future__ import annotations
 
+from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
 from protocol.errors import LinkTimeout, NackError
 from protocol.messages import Role
 from protocol.peer import Peer
-
-from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
 
 __all__ = ["LinkBoardPort"]
 

@@ -45,8 +45,11 @@ def _open_fds() -> set[int]:
         fd = int(name)
         try:
             os.fstat(fd)
+            target = os.readlink(f"/proc/self/fd/{fd}")
         except OSError:
             continue  # the descriptor listdir itself used
+        if "/mpl-data/fonts/" in target:
+            continue  # matplotlib keeps its font files open in a process-wide cache, by design
         fds.add(fd)
     return fds
 

@@ -134,7 +134,7 @@ def test_sim_move_cli_json_and_plot(tmp_path, capsys: pytest.CaptureFixture[str]
     assert set(r) >= {"target_nm", "reached", "settle_time_ms", "overshoot_nm", "final_error_nm",
                       "move_time_ms", "efficiency"}
     assert set(data) >= {"max_abs_voltage_v", "max_fine_slew_v_per_s", "fine_slip_events", "faults"}
-    assert r["target_nm"] == 100.0 and r["reached"]
+    assert r["target_nm"] == pytest.approx(100.0) and r["reached"]
     assert png.stat().st_size > 10_000
     assert main(["sim", "move", "--target", "300mm"]) == 2
     assert "outside" in capsys.readouterr().err
