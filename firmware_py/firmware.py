@@ -85,6 +85,10 @@ _MODE_FLAGS_CLEARED_ON_MOVE = StatusFlag.LIMIT_MIN | StatusFlag.LIMIT_MAX
 _STRUCTURAL = {param("fine.controller").id}  # not writable while a move is in progress
 
 
+#: at most this share of the predicted error is travelled between two ticks in coarse mode
+_TICK_TRAVEL_FRACTION = 0.5
+
+
 class Phase(Enum):
     """What the supervisor is doing (see the module docstring)."""
 
@@ -704,6 +708,13 @@ class Firmware:
         if self._limit_stop(x, cmd.amplitude_v):
             return stop
         nxt = step_prediction(cmd, cfg.alpha_m_per_v, cfg.u0_v)
+        if nxt != 0.0 and cmd.frequency_hz > 0.0:
+            # The board runs f / f_tick periods before the next tick can change anything:
+            # at a slow tick (wall clock, 1-2 kHz) a 10 kHz sawtooth would run 5-10 steps
+            # blind. Cap f so one tick travels at most half the predicted error.
+            f_cap = _TICK_TRAVEL_FRACTION * abs(e_pred) / (abs(nxt) * self.tick_s)
+            if cmd.frequency_hz > f_cap:
+                cmd = SawtoothCommand(cmd.amplitude_v, f_cap)
         # arrived: inside the hand-over window, or a further step would not reduce |e|
         arrived = abs(e_pred) <= self.params["handover.fine_enter"] or abs(e_pred - nxt) >= abs(e_pred)
         if arrived:

@@ -86,6 +86,10 @@ _ROWS: tuple[Param, ...] = (
           "ramp rate to 0 V on stop / emergency stop / board fault (below the stick limit)"),
     Param(50, "watchdog.host_timeout", "s", "float", 0.0, 60.0, 0.0, "host link silence before hold (0 = off)"),
     Param(51, "watchdog.board_timeout", "s", "float", 1e-3, 10.0, 0.05, "board link silence before fault"),
+    # host link
+    Param(80, "telemetry.rate_hz", "Hz", "float", 0.0, 20_000.0, 0.0,
+          "TELEMETRY + TELEMETRY_AUX pairs per second to the host (0 = off; at most the tick rate)"),
+    Param(81, "telemetry.heartbeat_hz", "Hz", "float", 0.0, 100.0, 10.0, "HEARTBEAT messages per second (0 = off)"),
     # read-only facts
     Param(60, "info.tick_hz", "Hz", "float", 1.0, 1e6, 20_000.0, "firmware tick rate", writable=False),
 )

@@ -8,18 +8,20 @@ Every message travels as one frame of :mod:`protocol.framing`, written with one 
 from __future__ import annotations
 
 import contextlib
+import os
 import select
 import socket
 import termios
 import tty
+from abc import abstractmethod
 from typing import Any
 
-from protocol.errors import DecodeError, LinkClosed
+from protocol.errors import DecodeError, LinkClosed, LinkError
 from protocol.framing import Deframer, Frame, encode_frame
 from protocol.links.base import InvalidFrame, Link
 from protocol.messages import Message, decode, spec
 
-__all__ = ["StreamLink", "SerialLink", "SocketLink", "set_raw"]
+__all__ = ["StreamLink", "SerialLink", "SocketLink", "PtyMasterLink", "set_raw"]
 
 _READ_CHUNK = 4096
 
@@ -65,11 +67,13 @@ class StreamLink(Link[Any]):
         """Write bytes that are not a frame (tests inject garbage with this)."""
         self._write(data)
 
+    @abstractmethod
     def _write(self, data: bytes) -> None:
-        raise NotImplementedError  # pragma: no cover - every backend overrides
+        """Write all of ``data`` (one frame)."""
 
+    @abstractmethod
     def _read(self, timeout: float | None) -> bytes:
-        raise NotImplementedError  # pragma: no cover - every backend overrides
+        """Return the bytes available, waiting up to ``timeout`` s for the first (None: forever)."""
 
 
 class SerialLink(StreamLink):
@@ -150,3 +154,48 @@ class SocketLink(StreamLink):
             self.sock.shutdown(socket.SHUT_RDWR)
         self.sock.close()
 
+
+
+class PtyMasterLink(StreamLink):
+    """The master end of a raw pty this process created (:func:`protocol.links.pty.open_pty`).
+
+    The device side of a virtual serial port, as Klipper's Linux MCU does it: the process
+    serves on the master and prints the slave's path (``pty.name``) for the peer to open
+    with pyserial. The slave fd stays open here, so the master never sees EIO while no
+    peer is connected. Closing the link closes the pty.
+    """
+
+    def __init__(self, pty: Any, name: str | None = None) -> None:
+        super().__init__(name or pty.name)
+        self.pty = pty
+        os.set_blocking(pty.master_fd, False)
+
+    def _write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.pty.master_fd, view)
+            except BlockingIOError:
+                select.select([], [self.pty.master_fd], [], 1.0)
+                continue
+            except OSError as exc:
+                raise LinkError(f"{self.name}: write failed: {exc}") from exc
+            view = view[n:]
+
+    def _read(self, timeout: float | None) -> bytes:
+        fd = self.pty.master_fd
+        try:
+            return os.read(fd, _READ_CHUNK)
+        except BlockingIOError:
+            if timeout == 0:
+                return b""
+        ready, _, _ = select.select([fd], [], [], timeout)
+        if not ready:
+            return b""
+        try:
+            return os.read(fd, _READ_CHUNK)
+        except BlockingIOError:
+            return b""
+
+    def _close_internal(self) -> None:
+        self.pty.close()
