@@ -17,13 +17,12 @@ import logging
 import math
 from typing import Any
 
+from firmware_py.firmware import Firmware
 from protocol.enums import ErrorCode, Mode
 from protocol.errors import LinkClosed, LinkError, NackError
 from protocol.links.base import Link
 from protocol.messages import Message, Role, make
 from protocol.peer import HandlerResult, Peer
-
-from firmware_py.firmware import Firmware
 
 __all__ = ["FirmwareServer"]
 

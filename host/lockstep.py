@@ -27,7 +27,7 @@ from firmware_py.firmware import Firmware, Phase
 from host.metrics import DEFAULT_DWELL_S, SegmentTracker, TargetResult
 from protocol.enums import ErrorCode, Mode
 from protocol.links.inprocess import InProcessLink
-from protocol.messages import Role
+from protocol.messages import Message, Role
 from protocol.peer import Peer
 from virtual_board import BoardConfig, VirtualBoard
 from virtual_board.server import BoardServer
@@ -94,7 +94,12 @@ def build_lockstep(
     if via_protocol:
         fw_end, board_end = InProcessLink.pair("board")
         server = BoardServer(board, board_end)
-        board_end.set_handler(server.peer.handle)
+        board_peer = server.peer
+
+        def deliver(msg: Message) -> None:
+            board_peer.handle(msg)
+
+        board_end.set_handler(deliver)
         link_port = LinkBoardPort(Peer(fw_end, role=Role.FIRMWARE))
         link_port.handshake()
         port = link_port
