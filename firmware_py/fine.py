@@ -20,9 +20,12 @@ cuts a ramp short. R carries a 0.1 % margin for DAC quantisation. With
 ``fine.rate_limit_enabled`` = 0 the command is a bare jump (ramp_s = 0): it slips beyond
 ~35 V (for study only).
 
-Anti-windup: conditional integration (clamping). The tick's integrator increment is
-discarded whenever the applied output differs from the unlimited command (clamp *or*
-rate limiter active) and the increment would push the command further the same way.
+Anti-windup: conditional integration (clamping). Whenever the applied output differs
+from the unlimited command (clamp *or* rate limiter active) and the tick's integrator
+increment would push the command further the same way, only the part of the increment
+that brings the command exactly to the applied output is kept (none if it points the
+other way). Dropping the whole increment instead freezes the integrator short of the
+limit when one tick's increment is large (1-2 kHz ticks), a standing error.
 The integrator state is also bounded to +-``fine.voltage_limit``. Saturation (``saturated``)
 means the clamp is active; the supervisor hands back to coarse mode on persistent
 saturation.
@@ -220,14 +223,20 @@ class FineLoop:
         inc = self.pi.increment(e, dt)
         lim = cfg.voltage_limit_v
         step = cfg.rate_limit_v_per_s * RATE_MARGIN * self.tick_s
-        u_free = ff + p_v + self.pi.integrator_v + inc
+        base = ff + p_v + self.pi.integrator_v
+        u_free = base + inc
         u = self._limit(u_free, board_v, lim, step, cfg.rate_limit_enabled)
+        saturated = abs(u_free) > lim
         if u != u_free and inc != 0.0 and (inc > 0.0) == (u_free > u):
-            inc = 0.0  # conditional integration: do not wind up against a limit
-            u_free = ff + p_v + self.pi.integrator_v
+            # Conditional integration: never wind up against a limit. Keep the part of
+            # the increment that brings the output exactly to the limit: dropping it all
+            # would freeze the integrator short of the limit whenever one tick's
+            # increment is large (slow ticks), leaving a standing error.
+            room = u - base
+            inc = room if room * inc > 0.0 and abs(room) < abs(inc) else 0.0
+            u_free = base + inc
             u = self._limit(u_free, board_v, lim, step, cfg.rate_limit_enabled)
         self.pi.commit(e, inc)
-        saturated = abs(u_free) > lim
         rate_limited = cfg.rate_limit_enabled and abs(max(-lim, min(lim, u_free)) - u) > 1e-12
         self._last_volts = u
         return FineOutput(u, ramp_s, p_v, self.pi.integrator_v, ff, e, ref, saturated, rate_limited)

@@ -479,6 +479,11 @@ class Firmware:
             self._executive.add_task("control", self.tick, period_ticks=1, priority=0)
         return self._executive.run(n_ticks)
 
+    def use_executive(self, executive: Executive) -> None:
+        """Report ``executive``'s overrun and missed-tick counts in :meth:`status` (for
+        runners that build their own executive with more tasks than the control tick)."""
+        self._executive = executive
+
     @property
     def executive(self) -> Executive | None:
         """The executive :meth:`run_for` created (None before)."""

@@ -25,6 +25,9 @@ _COMMAND_MODULES = (
     "host.cli_sim",
     "host.cli_protocol",
     "host.cli_design",
+    "host.cli_stack",
+    "host.cli_host",
+    "host.cli_demo",
 )
 
 

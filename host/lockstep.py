@@ -108,6 +108,7 @@ def build_lockstep(
     firmware = Firmware(port, tick_hz=tick_hz, params=params)
     clock = VirtualClock(tick_hz, jitter=jitter, seed=seed ^ 0x5EED)
     executive = Executive(clock)
+    firmware.use_executive(executive)
     executive.add_task("control", firmware.tick, period_ticks=1, priority=0)
     return LockstepStack(board, firmware, clock, executive, port, server)
 

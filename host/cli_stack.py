@@ -1,0 +1,315 @@
+"""``stickslip board``, ``stickslip firmware`` and ``stickslip up``: the stack as processes.
+
+* ``board``: the virtual driver board serving the protocol on a pty it creates (default;
+  its path is printed), a loopback TCP port, or a CAN bus. Wall clock by default;
+  ``--lockstep``: board time moves only with the firmware's ADVANCE messages.
+* ``firmware``: the controller at a fixed tick on the wall clock (default 2 kHz, which
+  this machine holds; fine gains designed for that rate by ``stickslip design``), or on
+  a virtual clock with ``--lockstep`` (default 20 kHz, the chapter's gains).
+* ``up``: both, connected by a pty; prints the host URL, advertises it for the other
+  commands, and stops everything on Ctrl-C or SIGTERM.
+
+Each server prints one ready line (``BOARD_READY url=...``, ``FIRMWARE_READY host=...``) on
+stdout, then logs to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from dataclasses import replace
+from typing import Any
+
+from host.cli_common import CliError, seed_type
+from host.units import parse_quantity
+
+__all__ = ["register", "WALL_TICK_HZ", "LOCKSTEP_TICK_HZ", "firmware_gains"]
+
+#: default firmware tick on the wall clock: held by this 2-core machine with margin
+WALL_TICK_HZ = 2_000.0
+#: default firmware tick in lock-step (SPEC §3.1)
+LOCKSTEP_TICK_HZ = 20_000.0
+#: below this tick rate the chapter's gains are replaced by gains designed for the rate
+_CHAPTER_GAINS_MIN_HZ = 10_000.0
+
+
+class _Stop:
+    """SIGINT / SIGTERM set a flag; servers poll it between work items."""
+
+    def __init__(self) -> None:
+        self.flag = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._set)
+
+    def _set(self, signum: int, frame: Any) -> None:
+        self.flag = True
+
+    def __call__(self) -> bool:
+        return self.flag
+
+
+def _ready(line: str) -> None:
+    print(line, flush=True)
+
+
+def _load_config(args: argparse.Namespace) -> Any:
+    from host.config import ConfigError, StackConfig, load_config
+
+    if not getattr(args, "config", None):
+        return StackConfig()
+    try:
+        return load_config(args.config)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+
+
+def firmware_gains(tick_hz: float) -> dict[str, float]:
+    """Fine-loop gains for a tick rate: the chapter's at >= 10 kHz, else designed ones
+    (``stickslip design --tick-hz N``; the chapter's go unstable at 1 kHz with the
+    loop's delays)."""
+    if tick_hz >= _CHAPTER_GAINS_MIN_HZ:
+        return {}
+    from host.design import propose_fine_gains
+
+    kp, ki, _ = propose_fine_gains(tick_hz)
+    return {"fine.kp": kp, "fine.ki": ki}
+
+
+# ---------------------------------------------------------------------- board
+def _cmd_board(args: argparse.Namespace) -> int:
+    from protocol.links import open_link
+    from protocol.links.pty import open_pty
+    from protocol.links.stream import PtyMasterLink
+    from protocol.links.tcp import TcpServer
+    from virtual_board import VirtualBoard
+    from virtual_board.server import BoardServer, wall_clock
+
+    cfg = _load_config(args)
+    overrides: dict[str, float] = {}
+    if args.noise_nm is not None:
+        overrides["noise_rms_m"] = parse_quantity(args.noise_nm, "length", name="--noise-nm")
+    if args.watchdog is not None:
+        overrides["watchdog_timeout_s"] = parse_quantity(args.watchdog, "time", name="--watchdog")
+    try:
+        board_cfg = cfg.board_config(**overrides)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    seed = args.seed if args.seed is not None else (cfg.board_seed or 0)
+    board = VirtualBoard(board_cfg, seed=seed)
+    clock = None if args.lockstep else wall_clock()
+    stop = _Stop()
+    listen = args.listen or cfg.board_listen or "pty"
+    logging.basicConfig(level=logging.WARNING, format="board: %(message)s", stream=sys.stderr)
+    if listen == "pty":
+        pty = open_pty()
+        link = PtyMasterLink(pty)
+        _ready(f"BOARD_READY url={pty.name} lockstep={int(args.lockstep)}")
+        server = BoardServer(board, link, clock=clock, node_id=args.node_id)
+        try:
+            server.serve(stop)
+        finally:
+            server.close()
+        return 0
+    if listen.startswith("socket://"):
+        host, _, port = listen[len("socket://"):].rpartition(":")
+        if host not in ("127.0.0.1", "localhost"):
+            raise CliError(f"--listen: {listen!r}: the board binds 127.0.0.1 only")
+        try:
+            tcp = TcpServer("127.0.0.1", int(port))
+        except (ValueError, OSError) as exc:
+            raise CliError(f"--listen: cannot listen on {listen!r}: {exc}") from None
+        _ready(f"BOARD_READY url={tcp.url} lockstep={int(args.lockstep)}")
+        try:
+            while not stop():
+                try:
+                    link = tcp.accept(timeout=0.2)
+                except Exception:  # noqa: BLE001 - timeout or a failed accept: keep listening
+                    if clock is not None:
+                        board.advance_to(max(board.t_s, clock()))
+                    continue
+                server = BoardServer(board, link, clock=clock, node_id=args.node_id)
+                try:
+                    server.serve(lambda: stop() or server.peer.link.closed)
+                except OSError:
+                    pass  # the firmware went away: wait for the next one
+                finally:
+                    server.close()
+        finally:
+            tcp.close()
+        return 0
+    if listen.startswith("can:"):
+        try:
+            link = open_link(listen)
+        except (ValueError, OSError) as exc:
+            raise CliError(f"--listen: {exc}") from None
+        _ready(f"BOARD_READY url={listen} lockstep={int(args.lockstep)}")
+        server = BoardServer(board, link, clock=clock, node_id=args.node_id)
+        try:
+            server.serve(stop)
+        finally:
+            server.close()
+        return 0
+    raise CliError(f"--listen: {listen!r} is not pty, socket://127.0.0.1:PORT or can:IFACE:CHANNEL?node=N")
+
+
+# ---------------------------------------------------------------------- firmware
+def _connect_board(url: str, timeout_s: float) -> Any:
+    from firmware_py.board_link import LinkBoardPort
+    from protocol.errors import LinkError, ProtocolError, SchemaMismatch
+    from protocol.links import open_link
+    from protocol.messages import Role
+    from protocol.peer import Peer
+
+    deadline = time.monotonic() + timeout_s
+    last = ""
+    while time.monotonic() < deadline:
+        try:
+            link = open_link(url)
+        except (LinkError, ValueError, OSError) as exc:
+            last = str(exc)
+            time.sleep(0.1)
+            continue
+        port = LinkBoardPort(Peer(link, role=Role.FIRMWARE), timeout_s=0.05, retries=2)
+        try:
+            port.handshake(timeout_s=0.3)
+            return port
+        except SchemaMismatch as exc:
+            port.close()
+            raise CliError(f"--board: {exc}") from None
+        except (ProtocolError, OSError) as exc:
+            last = str(exc)
+            port.close()
+    raise CliError(f"--board: no board answered on {url!r} within {timeout_s:g} s ({last})", code=3)
+
+
+def _cmd_firmware(args: argparse.Namespace) -> int:
+    from firmware_py.clocks import VirtualClock, WallClock
+    from firmware_py.firmware import Firmware
+    from firmware_py.runtime import FirmwareRuntime, HostListener
+    from protocol.links import open_link
+    from protocol.links.pty import open_pty
+    from protocol.links.stream import PtyMasterLink
+    from protocol.links.tcp import TcpServer
+
+    cfg = _load_config(args)
+    tick_text = args.tick_hz or (f"{cfg.firmware_tick_hz:g}" if cfg.firmware_tick_hz else None)
+    tick = parse_quantity(tick_text, "frequency", name="--tick-hz") if tick_text else (
+        LOCKSTEP_TICK_HZ if args.lockstep else WALL_TICK_HZ)
+    if not 100.0 <= tick <= 100_000.0:
+        raise CliError(f"--tick-hz: {tick:g} Hz outside [100 Hz, 100 kHz]")
+    board_url = args.board or cfg.firmware_board
+    if not board_url:
+        raise CliError("--board URL is required (the board's pty path, socket:// or can: URL)")
+    listen = args.listen or cfg.firmware_listen or "socket://127.0.0.1:0"
+    node_id = args.node_id if args.node_id is not None else (cfg.firmware_node_id or 0)
+    params: dict[str | int, float] = dict(firmware_gains(tick))
+    params.update(cfg.firmware_params)
+    logging.basicConfig(level=logging.WARNING, format="firmware: %(message)s", stream=sys.stderr)
+    # host side first, so a bad --listen fails before the board is touched
+    if listen.startswith("socket://"):
+        host, _, port_text = listen[len("socket://"):].rpartition(":")
+        if host not in ("127.0.0.1", "localhost"):
+            raise CliError(f"--listen: {listen!r}: the firmware binds 127.0.0.1 only")
+        try:
+            listener = HostListener(tcp=TcpServer("127.0.0.1", int(port_text)))
+        except (ValueError, OSError) as exc:
+            raise CliError(f"--listen: cannot listen on {listen!r}: {exc}") from None
+    elif listen == "pty":
+        listener = HostListener(link=PtyMasterLink(open_pty()))
+    elif listen.startswith("can:"):
+        try:
+            listener = HostListener(link=open_link(listen))
+        except (ValueError, OSError) as exc:
+            raise CliError(f"--listen: {exc}") from None
+    else:
+        raise CliError(f"--listen: {listen!r} is not socket://127.0.0.1:PORT, pty or can:IFACE:CHANNEL?node=N")
+    try:
+        port = _connect_board(board_url, args.board_timeout)
+        try:
+            firmware = Firmware(port, tick_hz=tick, params=params)
+        except (KeyError, ValueError) as exc:
+            port.close()
+            raise CliError(f"firmware parameters: {exc}") from None
+    except BaseException:
+        listener.close()
+        raise
+    clock = VirtualClock(tick) if args.lockstep else WallClock(tick, spin_ns=100_000)
+    runtime = FirmwareRuntime(firmware, clock, listener, node_id=node_id)
+    stop = _Stop()
+    kp, ki = firmware.params["fine.kp"], firmware.params["fine.ki"]
+    _ready(f"FIRMWARE_READY host={listener.url} tick_hz={tick:g} lockstep={int(args.lockstep)} "
+           f"kp={kp:.6g} ki={ki:.6g}")
+    try:
+        stats = runtime.run(stop)
+    finally:
+        runtime.shutdown()
+    print(f"firmware: {stats.ticks_run} ticks, {stats.missed_ticks} missed, {stats.overruns} overruns, "
+          f"lateness p50 {stats.lateness_p50_ns / 1e3:.1f} us p99 {stats.lateness_p99_ns / 1e3:.1f} us "
+          f"max {stats.lateness_max_ns / 1e3:.1f} us", file=sys.stderr)
+    return 0
+
+
+# ---------------------------------------------------------------------- up
+def _cmd_up(args: argparse.Namespace) -> int:
+    import os
+
+    from host.stack import Stack, StackError
+    from host.state import clear_state, write_state
+
+    tick = parse_quantity(args.tick_hz, "frequency", name="--tick-hz") if args.tick_hz else None
+    if not 0 <= args.host_port <= 65535:
+        raise CliError(f"--host-port: {args.host_port} outside [0, 65535]")
+    stop = _Stop()
+    stack = Stack(lockstep=args.lockstep, tick_hz=tick, seed=args.seed or 0, host_port=args.host_port,
+                  config=args.config)
+    try:
+        stack.start()
+    except StackError as exc:
+        raise CliError(str(exc), code=3) from None
+    try:
+        info = stack.info() | {"pid": os.getpid()}
+        write_state(info)
+        print(f"stickslip up: host {stack.host_url}  (board {stack.board_url}, tick {info.get('tick_hz')} Hz, "
+              f"{'lock-step' if args.lockstep else 'wall clock'}); Ctrl-C stops", flush=True)
+        while not stop() and stack.alive():
+            time.sleep(0.1)
+        if not stack.alive():
+            print("stickslip up: a process exited; stopping", file=sys.stderr)
+            return 1
+        return 0
+    finally:
+        stack.stop()
+        clear_state(os.getpid())
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("board", help="run the virtual driver board as a server process")
+    p.add_argument("--listen", help="pty (default), socket://127.0.0.1:PORT or can:IFACE:CHANNEL?node=N")
+    p.add_argument("--seed", type=seed_type, default=None, help="friction map and noise seed (default 0)")
+    p.add_argument("--noise-nm", default=None, help="interferometer noise RMS, e.g. 1nm")
+    p.add_argument("--watchdog", default=None, help="board link watchdog timeout (default 100ms; 0 = off)")
+    p.add_argument("--lockstep", action="store_true", help="board time moves only with ADVANCE")
+    p.add_argument("--node-id", type=int, default=0, help="CAN node id of the board (default 0)")
+    p.add_argument("--config", help="TOML config file")
+    p.set_defaults(func=_cmd_board)
+
+    p = sub.add_parser("firmware", help="run the controller firmware as a process")
+    p.add_argument("--board", help="the board's link URL (pty path, socket://, can:)")
+    p.add_argument("--listen", help="host link: socket://127.0.0.1:PORT (default port: any), pty or can:...")
+    p.add_argument("--tick-hz", default=None, help="tick rate (default 2 kHz wall clock, 20 kHz lock-step)")
+    p.add_argument("--lockstep", action="store_true", help="virtual clock: the firmware drives the board's time")
+    p.add_argument("--node-id", type=int, default=None, help="CAN node id of this axis (default 0)")
+    p.add_argument("--board-timeout", type=float, default=10.0, help="seconds to wait for the board (default 10)")
+    p.add_argument("--config", help="TOML config file")
+    p.set_defaults(func=_cmd_firmware)
+
+    p = sub.add_parser("up", help="start board and firmware connected by a pty; Ctrl-C stops")
+    p.add_argument("--tick-hz", default=None, help="firmware tick rate")
+    p.add_argument("--lockstep", action="store_true", help="cross-process lock-step")
+    p.add_argument("--seed", type=seed_type, default=0)
+    p.add_argument("--host-port", type=int, default=7700, help="TCP port on 127.0.0.1 for hosts (default 7700)")
+    p.add_argument("--config", help="TOML config file")
+    p.set_defaults(func=_cmd_up)

@@ -1,0 +1,391 @@
+"""The Python client: ``with Positioner(url) as p: p.move_to("100nm").wait(timeout=2)``.
+
+What users of pipython, pylablib and ophyd expect: a context manager that connects and
+checks the firmware's identity and schema; ``move_to`` / ``move_by`` that return at once
+with a :class:`MoveStatus` whose ``wait(timeout)`` blocks until the move has ended (on
+target, refused, stopped, or failed); ``position``, ``status()``, ``stop()``, ``estop()``,
+``clear()``, parameters by name with unit suffixes, and live telemetry. Errors form a
+small tree on builtins, chained with ``from``:
+
+* :class:`PositionerError` (base)
+  * :class:`ConnectionFailed` (also ``ConnectionError``): no link, no answer, wrong schema
+  * :class:`CommandRefused`: the firmware nacked; ``.code`` is the stable ErrorCode
+  * :class:`MoveFailed`: a move ended without reaching its target (fault, stop, limit)
+  * :class:`MoveTimeout` (also ``TimeoutError``): ``wait`` ran out of time
+
+Values are SI floats (m, V, Hz, s) or strings with unit suffixes (``"1.5um"``).
+A move in IDLE first switches the firmware to AUTO (coarse far away, fine near the
+target), so a fresh stack moves without vendor-specific set-up.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from host.config import UNIT_DIMENSIONS
+from host.metrics import V_MAX_M_PER_S
+from host.units import UnitError, parse_quantity
+from protocol.enums import ErrorCode, Mode, StatusFlag
+from protocol.errors import LinkError, LinkTimeout, NackError, ProtocolError, SchemaMismatch
+from protocol.links import open_link
+from protocol.links.base import Link
+from protocol.messages import Role
+from protocol.params import PARAMS_BY_NAME, Param, validate_value
+from protocol.peer import Peer
+from protocol.telemetry import TelemetryJoiner, TelemetrySample
+
+__all__ = [
+    "Positioner", "MoveStatus", "Status", "PositionerError", "ConnectionFailed", "CommandRefused",
+    "MoveFailed", "MoveTimeout", "TelemetrySample",
+]
+
+
+class PositionerError(Exception):
+    """Base of every error the client raises."""
+
+
+class ConnectionFailed(PositionerError, ConnectionError):
+    """The firmware cannot be reached, stopped answering, or has another schema."""
+
+
+class CommandRefused(PositionerError):
+    """The firmware refused a command; ``code`` is its :class:`ErrorCode`."""
+
+    def __init__(self, message: str, code: ErrorCode) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class MoveFailed(PositionerError):
+    """A move ended without reaching its target; ``status`` is the final status."""
+
+    def __init__(self, message: str, status: Status) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+class MoveTimeout(PositionerError, TimeoutError):
+    """A move did not end within the time allowed."""
+
+
+@dataclass(frozen=True)
+class Status:
+    """A decoded status snapshot (GET_STATUS). Lengths m, voltage V, frequency Hz."""
+
+    position_m: float
+    target_m: float
+    mode: Mode
+    flags: StatusFlag
+    last_error: ErrorCode
+    voltage_v: float
+    frequency_hz: float
+    slip_events: int
+    faults: int
+    tick_overruns: int
+    moves_done: int
+
+    @property
+    def on_target(self) -> bool:
+        return bool(self.flags & StatusFlag.ON_TARGET)
+
+    @property
+    def moving(self) -> bool:
+        return bool(self.flags & StatusFlag.MOVING)
+
+    @property
+    def fault(self) -> bool:
+        return bool(self.flags & StatusFlag.FAULT)
+
+    @property
+    def state(self) -> str:
+        """One word, like AMC100's combined status: fault, estop, moving, on-target,
+        holding, saturated, open-loop or idle."""
+        f = self.flags
+        if f & StatusFlag.ESTOP:
+            return "estop"
+        if f & StatusFlag.FAULT:
+            return "fault"
+        if f & StatusFlag.MOVING:
+            return "moving"
+        if self.mode == Mode.OPEN_LOOP:
+            return "open-loop"
+        if self.mode == Mode.IDLE:
+            return "idle"
+        if f & StatusFlag.SATURATED:
+            return "saturated"
+        if f & StatusFlag.ON_TARGET:
+            return "on-target"
+        return "holding"
+
+    @property
+    def flag_names(self) -> list[str]:
+        return [f.name.lower() for f in StatusFlag if f.name and self.flags & f]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "state": self.state, "position_m": self.position_m, "target_m": self.target_m,
+            "mode": self.mode.name.lower(), "flags": self.flag_names, "last_error": self.last_error.name,
+            "voltage_v": self.voltage_v, "frequency_hz": self.frequency_hz, "slip_events": self.slip_events,
+            "faults": self.faults, "tick_overruns": self.tick_overruns, "moves_done": self.moves_done,
+        }
+
+
+def _length(value: float | str, name: str) -> float:
+    try:
+        return parse_quantity(value, "length", name=name)
+    except UnitError as exc:
+        raise ValueError(str(exc)) from None
+
+
+class MoveStatus:
+    """A move in progress (ophyd's Status idea). ``wait`` returns the final :class:`Status`."""
+
+    def __init__(self, positioner: Positioner, target_m: float, distance_m: float, moves_done: int) -> None:
+        self.positioner = positioner
+        self.target_m = target_m
+        self.distance_m = distance_m
+        self._moves_done = moves_done
+        self.final: Status | None = None
+
+    @property
+    def expected_time_s(self) -> float:
+        """Nominal move time at the chapter's speed limit plus settling (s)."""
+        return abs(self.distance_m) / V_MAX_M_PER_S + 0.05
+
+    def poll(self) -> Status | None:
+        """One status read: the final status if the move has ended well, else None.
+        Raises :class:`MoveFailed` if it ended badly."""
+        st = self.positioner.status()
+        if st.fault:
+            self.final = st
+            raise MoveFailed(f"move to {self.target_m * 1e9:.1f} nm failed: {st.state} "
+                             f"(last error {st.last_error.name})", st)
+        # done = the firmware says the move completed (MOVING cleared by reaching the
+        # target): never a momentary flag alone (odemis #2473)
+        if not st.moving and (st.moves_done - self._moves_done) & 0xFFFF >= 1 and st.on_target:
+            self.final = st
+            return st
+        if not st.moving and st.mode in (Mode.IDLE, Mode.OPEN_LOOP):
+            self.final = st
+            raise MoveFailed(f"move to {self.target_m * 1e9:.1f} nm ended in mode {st.mode.name}", st)
+        if not st.moving and abs(st.target_m - self.target_m) > 1e-9 and not st.on_target:
+            self.final = st
+            raise MoveFailed(f"move to {self.target_m * 1e9:.1f} nm was stopped at "
+                             f"{st.position_m * 1e9:.1f} nm", st)
+        return None
+
+    @property
+    def done(self) -> bool:
+        return self.final is not None
+
+    def wait(self, timeout: float | None = None, *, poll_s: float = 0.01,
+             on_progress: Callable[[Status], None] | None = None) -> Status:
+        """Block until the move ends; ``timeout`` defaults to 2 x the nominal time + 2 s."""
+        limit = timeout if timeout is not None else 2.0 * self.expected_time_s + 2.0
+        deadline = time.monotonic() + limit
+        while True:
+            st = self.poll()
+            if st is not None:
+                return st
+            if on_progress is not None and self.positioner.last_status is not None:
+                on_progress(self.positioner.last_status)
+            if time.monotonic() >= deadline:
+                raise MoveTimeout(f"move to {self.target_m * 1e9:.1f} nm not done within {limit:.3g} s")
+            time.sleep(poll_s)
+
+
+class Positioner:
+    """A connection to one axis' firmware.
+
+    ``url``: any link URL (``socket://127.0.0.1:7700``, a pty path, ``can:virtual:bus0?node=1``)
+    or give an open ``link``. ``node_id``: the axis' CAN node id (must match the
+    firmware's). ``timeout``: seconds per command before :class:`ConnectionFailed`.
+    """
+
+    def __init__(self, url: str | None = None, *, link: Link[Any] | None = None, node_id: int = 0,
+                 timeout: float = 2.0) -> None:
+        if (url is None) == (link is None):
+            raise ValueError("give exactly one of url or link")
+        self.url = url or (link.name if link is not None else "")
+        self.timeout = timeout
+        self.last_status: Status | None = None
+        try:
+            self._link = link if link is not None else open_link(url)  # type: ignore[arg-type]
+        except (ValueError, LinkError, OSError) as exc:
+            raise ConnectionFailed(f"cannot open {self.url!r}: {exc}") from exc
+        self._peer = Peer(self._link, role=Role.HOST, node_id=node_id)
+        self._joiner = TelemetryJoiner()
+        try:
+            self.identity = self._peer.handshake(timeout=min(0.5, timeout), retries=max(1, int(timeout / 0.5)),
+                                                 expected_role=Role.FIRMWARE)
+        except SchemaMismatch as exc:
+            self.close()
+            raise ConnectionFailed(str(exc)) from exc
+        except (ProtocolError, OSError) as exc:
+            self.close()
+            raise ConnectionFailed(f"no firmware answered on {self.url!r}: {exc}") from exc
+
+    # ------------------------------------------------------------------ plumbing
+    def close(self) -> None:
+        """Close the link (safe to call twice)."""
+        self._peer.close() if hasattr(self, "_peer") else self._link.close()
+
+    def __enter__(self) -> Positioner:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _command(self, name: str, **values: Any) -> None:
+        try:
+            self._peer.command(name, timeout=self.timeout, **values)
+        except NackError as exc:
+            raise CommandRefused(f"{name} refused: {exc.code.name}", exc.code) from exc
+        except (LinkTimeout, LinkError, OSError) as exc:
+            raise ConnectionFailed(f"{name}: {exc}") from exc
+
+    def _request(self, name: str, **values: Any) -> list[Any]:
+        try:
+            return self._peer.request(name, timeout=min(0.25, self.timeout),
+                                      retries=max(1, int(self.timeout / 0.25)), **values)
+        except NackError as exc:
+            raise CommandRefused(f"{name} refused: {exc.code.name}", exc.code) from exc
+        except (LinkTimeout, LinkError, OSError) as exc:
+            raise ConnectionFailed(f"{name}: {exc}") from exc
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> Status:
+        """Read STATUS, STATUS_TARGET and STATUS_COUNTERS."""
+        s, t, c = self._request("GET_STATUS")
+        st = Status(
+            position_m=s["position"], target_m=t["target"], mode=Mode(s["mode"]), flags=StatusFlag(s["flags"]),
+            last_error=ErrorCode(s["last_error"]), voltage_v=t["voltage"], frequency_hz=float(t["frequency"]),
+            slip_events=c["slip_events"], faults=c["faults"], tick_overruns=c["tick_overruns"],
+            moves_done=c["moves_done"],
+        )
+        self.last_status = st
+        return st
+
+    @property
+    def position(self) -> float:
+        """Measured position (m)."""
+        return self.status().position_m
+
+    # ------------------------------------------------------------------ motion
+    def _ensure_closed_loop(self) -> Status:
+        st = self.status()
+        if st.mode == Mode.IDLE:
+            self.set_mode(Mode.AUTO)
+            st = self.status()
+        return st
+
+    def move_to(self, target: float | str) -> MoveStatus:
+        """Start an absolute move; returns at once (call ``.wait()``)."""
+        t = _length(target, "target")
+        if not math.isfinite(t) or abs(t) > 0.2:
+            raise ValueError(f"target {target!r} outside +-200 mm")
+        st = self._ensure_closed_loop()
+        self._command("MOVE_ABS", position=t)
+        return MoveStatus(self, t, t - st.position_m, st.moves_done)
+
+    def move_by(self, distance: float | str) -> MoveStatus:
+        """Start a move relative to the present target; returns at once."""
+        d = _length(distance, "distance")
+        if not math.isfinite(d) or abs(d) > 0.2:
+            raise ValueError(f"distance {distance!r} outside +-200 mm")
+        st = self._ensure_closed_loop()
+        base = st.target_m if st.mode != Mode.IDLE else st.position_m
+        self._command("MOVE_REL", distance=d)
+        return MoveStatus(self, base + d, d, st.moves_done)
+
+    def stop(self) -> None:
+        """Stop the move and hold position (a running sawtooth ends its period at 0 V)."""
+        self._command("STOP")
+
+    def estop(self) -> None:
+        """Emergency stop: output to 0 V below the stick limit; latches until :meth:`clear`."""
+        self._command("ESTOP")
+
+    def clear(self) -> None:
+        """Clear a latched fault or emergency stop (the firmware goes to IDLE)."""
+        self._command("CLEAR_FAULT")
+
+    def set_mode(self, mode: Mode | str) -> None:
+        """Set the control mode: idle, fine, coarse, auto or open_loop."""
+        if isinstance(mode, str):
+            try:
+                mode = Mode[mode.upper().replace("-", "_")]
+            except KeyError:
+                raise ValueError(f"unknown mode {mode!r}") from None
+        self._command("SET_MODE", mode=mode)
+
+    def open_loop_dc(self, volts: float | str, ramp: float | str = 0.0) -> None:
+        """Open-loop DC output (switches to OPEN_LOOP mode first)."""
+        v = parse_quantity(volts, "voltage", name="volts")
+        r = parse_quantity(ramp, "time", name="ramp")
+        self._command("OPEN_LOOP_DC", volts=v, ramp_time=r)
+
+    def open_loop_sawtooth(self, amplitude: float | str, frequency: float | str, rise_fraction: float = 1.0) -> None:
+        """Open-loop sawtooth stepping (OPEN_LOOP mode)."""
+        a = parse_quantity(amplitude, "voltage", name="amplitude")
+        f = parse_quantity(frequency, "frequency", name="frequency")
+        self._command("OPEN_LOOP_SAWTOOTH", amplitude=a, frequency=f, rise_fraction=rise_fraction)
+
+    # ------------------------------------------------------------------ parameters
+    @staticmethod
+    def param_info(name: str) -> Param:
+        p = PARAMS_BY_NAME.get(name)
+        if p is None:
+            raise ValueError(f"unknown parameter {name!r}")
+        return p
+
+    def get_param(self, name: str) -> float:
+        """A parameter's value in its unit (see PROTOCOL.md's parameter table)."""
+        p = self.param_info(name)
+        (reply,) = self._request("GET_PARAM", param_id=p.id)
+        return float(reply["value"])
+
+    def set_param(self, name: str, value: float | str) -> float:
+        """Write a parameter (unit suffixes and enum names accepted); returns the value
+        read back (float32 on the wire)."""
+        p = self.param_info(name)
+        if isinstance(value, str):
+            if p.kind == "enum" and value in p.choices:
+                number = float(p.choices.index(value))
+            elif p.unit in UNIT_DIMENSIONS:
+                number = parse_quantity(value, UNIT_DIMENSIONS[p.unit], name=name)
+            else:
+                try:
+                    number = float(value)
+                except ValueError:
+                    raise ValueError(f"{name}: cannot read {value!r}") from None
+        else:
+            number = float(value)
+        validate_value(p, number)  # refuse locally with the same rule the firmware applies
+        self._command("SET_PARAM", param_id=p.id, value=number)
+        return self.get_param(name)
+
+    # ------------------------------------------------------------------ telemetry
+    def telemetry(self, rate_hz: float, duration_s: float | None = None) -> Iterator[TelemetrySample]:
+        """Stream telemetry at ``rate_hz`` (for ``duration_s``, or until the caller stops
+        iterating); the firmware's rate is restored afterwards."""
+        previous = self.get_param("telemetry.rate_hz")
+        self.set_param("telemetry.rate_hz", rate_hz)
+        end = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            while end is None or time.monotonic() < end:
+                msg = self._peer.poll(0.05)
+                if msg is None:
+                    continue
+                sample = self._joiner.feed(msg)
+                if sample is not None:
+                    yield sample
+        finally:
+            try:
+                self.set_param("telemetry.rate_hz", previous)
+            except PositionerError:
+                pass  # the link is gone: nothing to restore

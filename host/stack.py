@@ -1,0 +1,187 @@
+"""Start and stop the board and firmware as separate OS processes (``stickslip up``,
+``stickslip demo``, the end-to-end tests).
+
+Each child is ``python -m host.cli board|firmware ...``; it prints one ready line on
+stdout (``BOARD_READY url=...`` / ``FIRMWARE_READY host=... tick_hz=...``) and serves until
+SIGTERM. :class:`Stack` waits for both ready lines (bounded), and on :meth:`Stack.stop`
+sends SIGTERM, waits, then SIGKILLs whatever is left and closes every pipe: nothing
+outlives it. The board serves on a pty it creates (the firmware opens its slave path),
+the firmware on a loopback TCP port for hosts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from typing import IO, Any
+
+__all__ = ["Stack", "StackError"]
+
+
+class StackError(RuntimeError):
+    """A child process did not start (its stderr tail is in the message)."""
+
+
+@dataclass
+class _Child:
+    name: str
+    proc: subprocess.Popen[bytes]
+    stderr: IO[bytes]
+    ready: dict[str, str] = field(default_factory=dict)
+
+
+def _parse_ready(line: str, tag: str) -> dict[str, str] | None:
+    parts = line.strip().split()
+    if not parts or parts[0] != tag:
+        return None
+    out = {}
+    for p in parts[1:]:
+        k, _, v = p.partition("=")
+        out[k] = v
+    return out
+
+
+class Stack:
+    """Board + firmware processes connected by a pty; ``host_url`` is where hosts connect.
+
+    ``lockstep``: the firmware's virtual clock drives the board (deterministic, free
+    running); else both run on the wall clock. ``tick_hz``: firmware rate (default 2 kHz
+    wall, 20 kHz lock-step). ``host_port``: TCP port on 127.0.0.1 (0: any free one).
+    ``extra_board`` / ``extra_firmware``: more command-line arguments for the children.
+    """
+
+    def __init__(
+        self,
+        *,
+        lockstep: bool = False,
+        tick_hz: float | None = None,
+        seed: int = 0,
+        host_port: int = 0,
+        config: str | None = None,
+        extra_board: tuple[str, ...] = (),
+        extra_firmware: tuple[str, ...] = (),
+    ) -> None:
+        self.lockstep = lockstep
+        self.tick_hz = tick_hz
+        self.seed = seed
+        self.host_port = host_port
+        self.config = config
+        self.extra_board = extra_board
+        self.extra_firmware = extra_firmware
+        self.board: _Child | None = None
+        self.firmware: _Child | None = None
+        self.host_url = ""
+        self.board_url = ""
+
+    # ------------------------------------------------------------------ lifecycle
+    def _spawn(self, name: str, args: list[str]) -> _Child:
+        stderr = tempfile.TemporaryFile()
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "host.cli", *args],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=stderr, env=env,
+            start_new_session=True,  # Ctrl-C in a terminal reaches us, not the children directly
+        )
+        return _Child(name, proc, stderr)
+
+    def _wait_ready(self, child: _Child, tag: str, timeout: float) -> dict[str, str]:
+        assert child.proc.stdout is not None
+        sel = selectors.DefaultSelector()
+        sel.register(child.proc.stdout, selectors.EVENT_READ)
+        deadline = time.monotonic() + timeout
+        buf = b""
+        try:
+            while time.monotonic() < deadline:
+                if not sel.select(timeout=max(0.0, deadline - time.monotonic())):
+                    continue
+                chunk = os.read(child.proc.stdout.fileno(), 4096)
+                if not chunk:
+                    break  # the child exited
+                buf += chunk
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    ready = _parse_ready(line.decode(errors="replace"), tag)
+                    if ready is not None:
+                        child.ready = ready
+                        return ready
+        finally:
+            sel.close()
+        raise StackError(f"{child.name} did not start within {timeout:g} s: {self._tail(child)}")
+
+    @staticmethod
+    def _tail(child: _Child) -> str:
+        with contextlib.suppress(OSError):
+            child.stderr.seek(0)
+            lines = child.stderr.read().decode(errors="replace").strip().splitlines()
+            if lines:
+                return lines[-1]
+        code = child.proc.poll()
+        return f"exit status {code}" if code is not None else "no output"
+
+    def start(self, timeout: float = 30.0) -> Stack:
+        """Start both processes and wait until they serve (raises :class:`StackError`)."""
+        try:
+            board_args = ["board", "--listen", "pty", "--seed", str(self.seed), *self.extra_board]
+            if self.lockstep:
+                board_args.append("--lockstep")
+            if self.config:
+                board_args += ["--config", self.config]
+            self.board = self._spawn("board", board_args)
+            self.board_url = self._wait_ready(self.board, "BOARD_READY", timeout)["url"]
+            fw_args = ["firmware", "--board", self.board_url, "--listen", f"socket://127.0.0.1:{self.host_port}",
+                       *self.extra_firmware]
+            if self.lockstep:
+                fw_args.append("--lockstep")
+            if self.tick_hz is not None:
+                fw_args += ["--tick-hz", f"{self.tick_hz:g}"]
+            if self.config:
+                fw_args += ["--config", self.config]
+            self.firmware = self._spawn("firmware", fw_args)
+            self.host_url = self._wait_ready(self.firmware, "FIRMWARE_READY", timeout)["host"]
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def alive(self) -> bool:
+        return all(c is not None and c.proc.poll() is None for c in (self.board, self.firmware))
+
+    @property
+    def pids(self) -> list[int]:
+        return [c.proc.pid for c in (self.board, self.firmware) if c is not None]
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """SIGTERM both (firmware first: it ramps to 0 V), wait, SIGKILL leftovers (idempotent)."""
+        for child in (self.firmware, self.board):
+            if child is None:
+                continue
+            if child.proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    child.proc.send_signal(signal.SIGTERM)
+                try:
+                    child.proc.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    with contextlib.suppress(ProcessLookupError):
+                        child.proc.kill()
+                    child.proc.wait(timeout)
+            if child.proc.stdout is not None:
+                child.proc.stdout.close()
+            child.stderr.close()
+        self.firmware = self.board = None
+
+    def info(self) -> dict[str, Any]:
+        fw = self.firmware.ready if self.firmware else {}
+        return {"host": self.host_url, "board": self.board_url, "pids": self.pids, **fw}
+
+    def __enter__(self) -> Stack:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
