@@ -370,6 +370,18 @@ class Positioner:
         return self.get_param(name)
 
     # ------------------------------------------------------------------ telemetry
+    def pending_telemetry(self) -> list[TelemetrySample]:
+        """Telemetry samples that have arrived so far (never waits); for callers that
+        interleave their own commands with a telemetry stream they switched on."""
+        out = []
+        while True:
+            msg = self._peer.poll(0.0)
+            if msg is None:
+                return out
+            sample = self._joiner.feed(msg)
+            if sample is not None:
+                out.append(sample)
+
     def telemetry(self, rate_hz: float, duration_s: float | None = None) -> Iterator[TelemetrySample]:
         """Stream telemetry at ``rate_hz`` (for ``duration_s``, or until the caller stops
         iterating); the firmware's rate is restored afterwards."""

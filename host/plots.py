@@ -84,6 +84,7 @@ def plot_trace(
     voltage_v: Sequence[float],
     path: str,
     title: str = "closed-loop response",
+    position_label: str = "position (true)",
 ) -> None:
     """Position and target (top) and piezo voltage (bottom) against time (Fig. 1.12a)."""
     plt = _pyplot()
@@ -91,7 +92,7 @@ def plot_trace(
     scale, unit = (1e3, "mm") if span >= 1e-4 else (1e6, "um") if span >= 1e-6 else (1e9, "nm")
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
     t_ms = [t * 1e3 for t in t_s]
-    ax1.plot(t_ms, [x * scale for x in position_m], label="position (true)")
+    ax1.plot(t_ms, [x * scale for x in position_m], label=position_label)
     ax1.plot(t_ms, [x * scale for x in target_m], "k--", label="target")
     ax1.set_ylabel(f"position ({unit})")
     ax1.legend()
