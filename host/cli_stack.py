@@ -20,7 +20,6 @@ import logging
 import signal
 import sys
 import time
-from dataclasses import replace
 from typing import Any
 
 from host.cli_common import CliError, seed_type
@@ -131,8 +130,9 @@ def _cmd_board(args: argparse.Namespace) -> int:
                         board.advance_to(max(board.t_s, clock()))
                     continue
                 server = BoardServer(board, link, clock=clock, node_id=args.node_id)
+                conn = server.peer.link
                 try:
-                    server.serve(lambda: stop() or server.peer.link.closed)
+                    server.serve(lambda conn=conn: stop() or conn.closed)
                 except OSError:
                     pass  # the firmware went away: wait for the next one
                 finally:

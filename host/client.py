@@ -20,6 +20,7 @@ target), so a fresh stack moves without vendor-specific set-up.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Iterator
@@ -397,7 +398,5 @@ class Positioner:
                 if sample is not None:
                     yield sample
         finally:
-            try:
+            with contextlib.suppress(PositionerError):  # the link is gone: nothing to restore
                 self.set_param("telemetry.rate_hz", previous)
-            except PositionerError:
-                pass  # the link is gone: nothing to restore

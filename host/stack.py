@@ -82,7 +82,7 @@ class Stack:
 
     # ------------------------------------------------------------------ lifecycle
     def _spawn(self, name: str, args: list[str]) -> _Child:
-        stderr = tempfile.TemporaryFile()
+        stderr = tempfile.TemporaryFile()  # noqa: SIM115 - owned by _Child, closed in stop()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(
             [sys.executable, "-m", "host.cli", *args],
