@@ -23,6 +23,7 @@ import time
 from typing import Any
 
 from host.cli_common import CliError, seed_type
+from protocol.links.base import Link
 from host.units import parse_quantity
 
 __all__ = ["register", "WALL_TICK_HZ", "LOCKSTEP_TICK_HZ", "firmware_gains"]
@@ -102,6 +103,7 @@ def _cmd_board(args: argparse.Namespace) -> int:
     stop = _Stop()
     listen = args.listen or cfg.board_listen or "pty"
     logging.basicConfig(level=logging.WARNING, format="board: %(message)s", stream=sys.stderr)
+    link: Link[Any]
     if listen == "pty":
         pty = open_pty()
         link = PtyMasterLink(pty)
@@ -131,8 +133,12 @@ def _cmd_board(args: argparse.Namespace) -> int:
                     continue
                 server = BoardServer(board, link, clock=clock, node_id=args.node_id)
                 conn = server.peer.link
+
+                def done(conn: Link[Any] = conn) -> bool:
+                    return stop() or conn.closed
+
                 try:
-                    server.serve(lambda conn=conn: stop() or conn.closed)
+                    server.serve(done)
                 except OSError:
                     pass  # the firmware went away: wait for the next one
                 finally:
@@ -205,7 +211,8 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
         raise CliError("--board URL is required (the board's pty path, socket:// or can: URL)")
     listen = args.listen or cfg.firmware_listen or "socket://127.0.0.1:0"
     node_id = args.node_id if args.node_id is not None else (cfg.firmware_node_id or 0)
-    params: dict[str | int, float] = dict(firmware_gains(tick))
+    params: dict[str | int, float] = {}
+    params.update(firmware_gains(tick))
     params.update(cfg.firmware_params)
     logging.basicConfig(level=logging.WARNING, format="firmware: %(message)s", stream=sys.stderr)
     # host side first, so a bad --listen fails before the board is touched

@@ -374,7 +374,7 @@ class Positioner:
     def pending_telemetry(self) -> list[TelemetrySample]:
         """Telemetry samples that have arrived so far (never waits); for callers that
         interleave their own commands with a telemetry stream they switched on."""
-        out = []
+        out: list[TelemetrySample] = []
         while True:
             msg = self._peer.poll(0.0)
             if msg is None:
