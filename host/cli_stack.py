@@ -23,8 +23,8 @@ import time
 from typing import Any
 
 from host.cli_common import CliError, seed_type
-from protocol.links.base import Link
 from host.units import parse_quantity
+from protocol.links.base import Link
 
 __all__ = ["register", "WALL_TICK_HZ", "LOCKSTEP_TICK_HZ", "firmware_gains"]
 
