@@ -28,6 +28,7 @@ _COMMAND_MODULES = (
     "host.cli_stack",
     "host.cli_host",
     "host.cli_demo",
+    "host.cli_bench",
 )
 
 

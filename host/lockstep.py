@@ -174,12 +174,13 @@ def run_moves(
     dwell_s: float = DEFAULT_DWELL_S,
     params: Mapping[str, float] | None = None,
     trace_every: int | None = None,
+    via_protocol: bool = True,
 ) -> tuple[dict[str, Any], Trace | None]:
     """Run absolute targets in sequence in AUTO mode; return (report, trace).
 
     The report is what ``stickslip sim move --json`` prints (SPEC §6 figures per target,
     run-wide voltage, fine-mode slew and slips, faults), and is identical for identical
-    arguments.
+    arguments. ``via_protocol=False`` calls the board directly (benchmark baseline only).
     """
     if controller not in ("uf", "bc"):
         raise ValueError(f"controller {controller!r} is not 'uf' or 'bc'")
@@ -192,7 +193,8 @@ def run_moves(
     }
     merged.update(params or {})
     trace = Trace(every=trace_every) if trace_every else None
-    with build_lockstep(tick_hz=tick_hz, seed=seed, noise_m=noise_m, jitter=jitter, params=merged) as stack:
+    with build_lockstep(tick_hz=tick_hz, seed=seed, noise_m=noise_m, jitter=jitter, params=merged,
+                        via_protocol=via_protocol) as stack:
         fw, board = stack.firmware, stack.board
         monitor = _Monitor(stack, trace)
         stack.executive.add_task("host-monitor", monitor, period_ticks=1, priority=100)

@@ -79,6 +79,8 @@ class Stack:
         self.firmware: _Child | None = None
         self.host_url = ""
         self.board_url = ""
+        self.logs: dict[str, str] = {}
+        """stderr of each child, captured when it stops (its last lines are its statistics)."""
 
     # ------------------------------------------------------------------ lifecycle
     def _spawn(self, name: str, args: list[str]) -> _Child:
@@ -173,6 +175,9 @@ class Stack:
                     child.proc.wait(timeout)
             if child.proc.stdout is not None:
                 child.proc.stdout.close()
+            with contextlib.suppress(OSError):
+                child.stderr.seek(0)
+                self.logs[child.name] = child.stderr.read().decode(errors="replace")
             child.stderr.close()
         self.firmware = self.board = None
 
