@@ -48,13 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="stickslip", description="Software-in-the-loop stick-slip positioner stack")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name in _COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:  # DEV-ONLY: remove before resolving issues
-            if exc.name == name:
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 
