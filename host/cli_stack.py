@@ -103,18 +103,17 @@ def _cmd_board(args: argparse.Namespace) -> int:
     stop = _Stop()
     listen = args.listen or cfg.board_listen or "pty"
     logging.basicConfig(level=logging.WARNING, format="board: %(message)s", stream=sys.stderr)
-    link: Link[Any]
+    fixed: Link[Any] | None = None  # a pty or CAN bus: one link for the board's life
+    tcp: TcpServer | None = None  # a TCP listener: one firmware connection at a time
     if listen == "pty":
         pty = open_pty()
-        link = PtyMasterLink(pty)
-        _ready(f"BOARD_READY url={pty.name} lockstep={int(args.lockstep)}")
-        server = BoardServer(board, link, clock=clock, node_id=args.node_id)
+        fixed, url = PtyMasterLink(pty), pty.name
+    elif listen.startswith("can:"):
         try:
-            server.serve(stop)
-        finally:
-            server.close()
-        return 0
-    if listen.startswith("socket://"):
+            fixed, url = open_link(listen), listen
+        except (ValueError, OSError) as exc:
+            raise CliError(f"--listen: {exc}") from None
+    elif listen.startswith("socket://"):
         host, _, port = listen[len("socket://"):].rpartition(":")
         if host not in ("127.0.0.1", "localhost"):
             raise CliError(f"--listen: {listen!r}: the board binds 127.0.0.1 only")
@@ -122,43 +121,39 @@ def _cmd_board(args: argparse.Namespace) -> int:
             tcp = TcpServer("127.0.0.1", int(port))
         except (ValueError, OSError) as exc:
             raise CliError(f"--listen: cannot listen on {listen!r}: {exc}") from None
-        _ready(f"BOARD_READY url={tcp.url} lockstep={int(args.lockstep)}")
-        try:
-            while not stop():
+        url = tcp.url
+    else:
+        raise CliError(f"--listen: {listen!r} is not pty, socket://127.0.0.1:PORT or can:IFACE:CHANNEL?node=N")
+    _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)}")
+    try:
+        while not stop():
+            if fixed is not None:
+                link = fixed
+            else:
+                assert tcp is not None
                 try:
                     link = tcp.accept(timeout=0.2)
                 except Exception:  # noqa: BLE001 - timeout or a failed accept: keep listening
                     if clock is not None:
                         board.advance_to(max(board.t_s, clock()))
                     continue
-                server = BoardServer(board, link, clock=clock, node_id=args.node_id)
-                conn = server.peer.link
+            server = BoardServer(board, link, clock=clock, node_id=args.node_id)
 
-                def done(conn: Link[Any] = conn) -> bool:
-                    return stop() or conn.closed
+            def done(conn: Link[Any] = link) -> bool:
+                return stop() or conn.closed
 
-                try:
-                    server.serve(done)
-                except OSError:
-                    pass  # the firmware went away: wait for the next one
-                finally:
-                    server.close()
-        finally:
+            try:
+                server.serve(done)
+            except OSError:
+                pass  # the firmware went away: wait for the next one
+            finally:
+                server.close()
+            if fixed is not None:
+                break
+    finally:
+        if tcp is not None:
             tcp.close()
-        return 0
-    if listen.startswith("can:"):
-        try:
-            link = open_link(listen)
-        except (ValueError, OSError) as exc:
-            raise CliError(f"--listen: {exc}") from None
-        _ready(f"BOARD_READY url={listen} lockstep={int(args.lockstep)}")
-        server = BoardServer(board, link, clock=clock, node_id=args.node_id)
-        try:
-            server.serve(stop)
-        finally:
-            server.close()
-        return 0
-    raise CliError(f"--listen: {listen!r} is not pty, socket://127.0.0.1:PORT or can:IFACE:CHANNEL?node=N")
+    return 0
 
 
 # ---------------------------------------------------------------------- firmware
