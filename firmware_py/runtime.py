@@ -23,14 +23,13 @@ import select
 from collections.abc import Callable
 from typing import Any
 
-from protocol.errors import LinkError
-from protocol.links.base import Link
-from protocol.links.tcp import TcpServer
-
 from firmware_py.clocks import TickSource
 from firmware_py.executive import Executive, ExecutiveStats
 from firmware_py.firmware import Firmware
 from firmware_py.host_server import FirmwareServer
+from protocol.errors import LinkError
+from protocol.links.base import Link
+from protocol.links.tcp import TcpServer
 
 __all__ = ["FirmwareRuntime", "HostListener"]
 
@@ -59,7 +58,8 @@ class HostListener:
         if self.link is not None:
             link, self.link = self.link, None
             return link
-        assert self.tcp is not None
+        if self.tcp is None:
+            return None  # the fixed link has been handed out: no other host can come
         ready, _, _ = select.select([self.tcp.sock], [], [], 0)
         if not ready:
             return None

@@ -78,6 +78,19 @@ def firmware_gains(tick_hz: float) -> dict[str, float]:
     return {"fine.kp": kp, "fine.ki": ki}
 
 
+def _node_id(given: int | None, link: Link[Any] | None) -> int:
+    """The node id to announce: a CAN link's ``?node=`` (``--node-id`` must agree), else
+    ``--node-id`` (default 0)."""
+    can_node = getattr(link, "node", None)
+    if can_node is None:
+        return 0 if given is None else given
+    if given is not None and given != can_node:
+        if link is not None:
+            link.close()
+        raise CliError(f"--node-id {given} disagrees with ?node={can_node} in --listen")
+    return int(can_node)
+
+
 # ---------------------------------------------------------------------- board
 def _cmd_board(args: argparse.Namespace) -> int:
     from protocol.links import open_link
@@ -124,6 +137,7 @@ def _cmd_board(args: argparse.Namespace) -> int:
         url = tcp.url
     else:
         raise CliError(f"--listen: {listen!r} is not pty, socket://127.0.0.1:PORT or can:IFACE:CHANNEL?node=N")
+    node_id = _node_id(args.node_id, fixed)
     _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)}")
     try:
         while not stop():
@@ -137,7 +151,7 @@ def _cmd_board(args: argparse.Namespace) -> int:
                     if clock is not None:
                         board.advance_to(max(board.t_s, clock()))
                     continue
-            server = BoardServer(board, link, clock=clock, node_id=args.node_id)
+            server = BoardServer(board, link, clock=clock, node_id=node_id)
 
             def done(conn: Link[Any] = link) -> bool:
                 return stop() or conn.closed
@@ -173,7 +187,9 @@ def _connect_board(url: str, timeout_s: float) -> Any:
             last = str(exc)
             time.sleep(0.1)
             continue
-        port = LinkBoardPort(Peer(link, role=Role.FIRMWARE), timeout_s=0.05, retries=2)
+        # on CAN, firmware<->board frames carry the board's node id (the device's)
+        port = LinkBoardPort(Peer(link, role=Role.FIRMWARE, node_id=getattr(link, "node", 0)),
+                             timeout_s=0.05, retries=2)
         try:
             port.handshake(timeout_s=0.3)
             return port
@@ -205,7 +221,7 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
     if not board_url:
         raise CliError("--board URL is required (the board's pty path, socket:// or can: URL)")
     listen = args.listen or cfg.firmware_listen or "socket://127.0.0.1:0"
-    node_id = args.node_id if args.node_id is not None else (cfg.firmware_node_id or 0)
+    node_given = args.node_id if args.node_id is not None else cfg.firmware_node_id
     params: dict[str | int, float] = {}
     params.update(firmware_gains(tick))
     params.update(cfg.firmware_params)
@@ -229,6 +245,7 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
     else:
         raise CliError(f"--listen: {listen!r} is not socket://127.0.0.1:PORT, pty or can:IFACE:CHANNEL?node=N")
     try:
+        node_id = _node_id(node_given, listener.link)
         port = _connect_board(board_url, args.board_timeout)
         try:
             firmware = Firmware(port, tick_hz=tick, params=params)
@@ -264,6 +281,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
     tick = parse_quantity(args.tick_hz, "frequency", name="--tick-hz") if args.tick_hz else None
     if not 0 <= args.host_port <= 65535:
         raise CliError(f"--host-port: {args.host_port} outside [0, 65535]")
+    if args.can:
+        return _up_can(args, tick)
     stop = _Stop()
     stack = Stack(lockstep=args.lockstep, tick_hz=tick, seed=args.seed or 0, host_port=args.host_port,
                   config=args.config)
@@ -287,6 +306,31 @@ def _cmd_up(args: argparse.Namespace) -> int:
         clear_state(os.getpid())
 
 
+def _up_can(args: argparse.Namespace, tick: float | None) -> int:
+    """``up --can INTERFACE:CHANNEL``: boards and firmwares as threads of this process on
+    one python-can bus (a ``virtual`` channel is reachable only from this process)."""
+    import os
+
+    from host.can_stack import run_up_can
+    from host.state import clear_state, write_state
+    from protocol.errors import ProtocolError
+
+    if not 1 <= args.axes <= 8:
+        raise CliError(f"--axes: {args.axes} outside [1, 8]")
+    stop = _Stop()
+
+    def advertise(info: dict[str, Any]) -> None:
+        write_state(info | {"pid": os.getpid()})
+
+    try:
+        return run_up_can(args.can, axes=args.axes, lockstep=args.lockstep, tick_hz=tick, seed=args.seed or 0,
+                          stop=stop, out=lambda s: print(s, flush=True), on_ready=advertise)
+    except (ValueError, ProtocolError, OSError) as exc:
+        raise CliError(f"--can: {exc}", code=3) from None
+    finally:
+        clear_state(os.getpid())
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser("board", help="run the virtual driver board as a server process")
     p.add_argument("--listen", help="pty (default), socket://127.0.0.1:PORT or can:IFACE:CHANNEL?node=N")
@@ -294,7 +338,8 @@ def register(sub: Any) -> None:
     p.add_argument("--noise-nm", default=None, help="interferometer noise RMS, e.g. 1nm")
     p.add_argument("--watchdog", default=None, help="board link watchdog timeout (default 100ms; 0 = off)")
     p.add_argument("--lockstep", action="store_true", help="board time moves only with ADVANCE")
-    p.add_argument("--node-id", type=int, default=0, help="CAN node id of the board (default 0)")
+    p.add_argument("--node-id", type=int, default=None,
+                   help="node id the board announces (default: the CAN URL's ?node=, else 0)")
     p.add_argument("--config", help="TOML config file")
     p.set_defaults(func=_cmd_board)
 
@@ -313,5 +358,8 @@ def register(sub: Any) -> None:
     p.add_argument("--lockstep", action="store_true", help="cross-process lock-step")
     p.add_argument("--seed", type=seed_type, default=0)
     p.add_argument("--host-port", type=int, default=7700, help="TCP port on 127.0.0.1 for hosts (default 7700)")
+    p.add_argument("--can", metavar="INTERFACE:CHANNEL",
+                   help="run the stack on a python-can bus instead (e.g. virtual:bus0, socketcan:vcan0)")
+    p.add_argument("--axes", type=int, default=1, help="with --can: number of axes on the bus (default 1)")
     p.add_argument("--config", help="TOML config file")
     p.set_defaults(func=_cmd_up)

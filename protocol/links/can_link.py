@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from protocol.can import MAX_NODE, MSG_BITS, decode_can, encode_can
@@ -29,6 +30,8 @@ class CanLink(Link[Any]):
         self.bus = bus
         self.node = node
         self._own_bus = own_bus
+        #: frames of other nodes the bus delivered and this link dropped (software filter)
+        self.foreign_frames = 0
         bus.set_filters([{"can_id": node << MSG_BITS, "can_mask": MAX_NODE << MSG_BITS, "extended": False}])
 
     def _encode(self, msg: Message) -> Any:
@@ -53,18 +56,30 @@ class CanLink(Link[Any]):
         self.stats.tx_bytes += len(unit.data)
 
     def _recv_internal(self, timeout: float | None) -> list[Any]:
+        # Not ``bus.recv(timeout)``: for interfaces that filter in software (virtual, slcan,
+        # serial) it returns None after the first frame of another node when timeout is 0,
+        # even with frames of ours queued behind it, so a per-tick poll falls further behind
+        # every tick. Call the bus's receive hook until a frame of ours, an empty queue or
+        # the deadline -- what BusABC.recv does, without giving up early.
         import can
 
-        try:
-            frame = self.bus.recv(timeout)
-        except can.CanError as exc:
-            raise LinkError(f"{self.name}: CAN receive failed: {exc}") from exc
-        if frame is None:
-            return []
-        if frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id or frame.is_fd:
-            self.stats.rx_ignored += 1
-            return []
-        return [frame]
+        bus = self.bus
+        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                frame, filtered = bus._recv_internal(timeout=remaining)
+            except can.CanError as exc:
+                raise LinkError(f"{self.name}: CAN receive failed: {exc}") from exc
+            if frame is None:
+                return []
+            if not (filtered or bus._matches_filters(frame)):
+                self.foreign_frames += 1
+                continue
+            if frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id or frame.is_fd:
+                self.stats.rx_ignored += 1
+                return []
+            return [frame]
 
     def _close_internal(self) -> None:
         if self._own_bus:
