@@ -38,8 +38,10 @@ Breguet-Clavel within half a step): stop the sawtooth (the period in progress co
 hence the prediction), wait until it has ended at 0 V, start fine bumplessly, plan the
 move to the target. The fine loop thus starts within its reach (docs/coarse_control.md).
 Fine -> coarse
-only when the fine output has stayed clamped for ``handover.saturation_time`` with
-|e| > ``handover.coarse_enter``: the target is outside the fine reach. A new target in
+only when the fine output has stayed clamped for ``handover.saturation_time`` with the
+rest error |target - rest position| > max(``handover.coarse_enter``,
+``handover.fine_enter``): the target is outside the fine reach (the measured error alone
+can be a few nm while the clamped stage is deflected ~140 nm). A new target in
 AUTO stays in fine if the fine loop can reach it (|e_rest| <= reach =
 min(fine.ff_voltage_limit, fine.voltage_limit) x fine.model_gain), else goes coarse.
 
@@ -681,7 +683,11 @@ class Firmware:
             and self._target is not None
             and self._sat_since is not None
             and t_s - self._sat_since >= self.params["handover.saturation_time"]
-            and abs(self._target - x) > self.params["handover.coarse_enter"]
+            # the rest error, not the measured one: saturated, the stage is deflected
+            # ~140 nm, so the remaining measured error can be small while the target is
+            # still out of reach; at least fine_enter, so that coarse really steps
+            and abs(self._target - self._estimator.rest_position(x))
+            > max(self.params["handover.coarse_enter"], self.params["handover.fine_enter"])
         ):
             self._flags &= ~StatusFlag.SATURATED
             self._sat_since = None

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from host import openloop
 from host.cli_common import CliError, emit, seed_type
 from host.units import parse_quantity
 
@@ -31,7 +30,7 @@ def _noise(args: argparse.Namespace) -> float:
     return value
 
 
-def _result_table(r: openloop.OpenLoopResult) -> list[tuple[str, str]]:
+def _result_table(r: Any) -> list[tuple[str, str]]:
     rows = [
         ("displacement", f"{r.displacement_nm:.2f} nm (true, at rest)"),
         ("measured", f"{r.measured_displacement_nm:.2f} nm (interferometer)"),
@@ -48,6 +47,8 @@ def _result_table(r: openloop.OpenLoopResult) -> list[tuple[str, str]]:
 
 
 def _cmd_sawtooth(args: argparse.Namespace) -> int:
+    from host import openloop
+
     amp = parse_quantity(args.amplitude, "voltage", name="--amplitude")
     freq = parse_quantity(args.frequency, "frequency", name="--frequency")
     dur = parse_quantity(args.duration, "time", name="--duration")
@@ -64,6 +65,8 @@ def _cmd_sawtooth(args: argparse.Namespace) -> int:
 
 
 def _cmd_ramp(args: argparse.Namespace) -> int:
+    from host import openloop
+
     to = parse_quantity(args.to, "voltage", name="--to")
     rate = parse_quantity(args.rate, "rate", name="--rate")
     if not rate > 0.0:
@@ -73,12 +76,16 @@ def _cmd_ramp(args: argparse.Namespace) -> int:
 
 
 def _cmd_vstep(args: argparse.Namespace) -> int:
+    from host import openloop
+
     to = parse_quantity(args.to, "voltage", name="--to")
     r = openloop.run_vstep(to, seed=args.seed, noise_m=_noise(args))
     return emit(args, r.as_dict() | {"to_v": to}, _result_table(r))
 
 
 def _cmd_speedmap(args: argparse.Namespace) -> int:
+    from host import openloop
+
     data = openloop.speedmap(seed=args.seed)
     if args.plot:
         from host.plots import plot_speedmap
@@ -91,6 +98,8 @@ def _cmd_speedmap(args: argparse.Namespace) -> int:
 
 
 def _cmd_freqresp(args: argparse.Namespace) -> int:
+    from host import openloop
+
     data = openloop.freqresp(seed=args.seed)
     if args.plot:
         from host.plots import plot_freqresp

@@ -336,7 +336,7 @@ def register(sub: Any) -> None:
     p.add_argument("--listen", help="pty (default), socket://127.0.0.1:PORT or can:IFACE:CHANNEL?node=N")
     p.add_argument("--seed", type=seed_type, default=None, help="friction map and noise seed (default 0)")
     p.add_argument("--noise-nm", default=None, help="interferometer noise RMS, e.g. 1nm")
-    p.add_argument("--watchdog", default=None, help="board link watchdog timeout (default 100ms; 0 = off)")
+    p.add_argument("--watchdog", default=None, help="board link watchdog timeout (default 300ms; 0 = off)")
     p.add_argument("--lockstep", action="store_true", help="board time moves only with ADVANCE")
     p.add_argument("--node-id", type=int, default=None,
                    help="node id the board announces (default: the CAN URL's ?node=, else 0)")

@@ -23,7 +23,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from typing import Any
 
@@ -383,7 +383,7 @@ class Positioner:
             if sample is not None:
                 out.append(sample)
 
-    def telemetry(self, rate_hz: float, duration_s: float | None = None) -> Iterator[TelemetrySample]:
+    def telemetry(self, rate_hz: float, duration_s: float | None = None) -> Generator[TelemetrySample, None, None]:
         """Stream telemetry at ``rate_hz`` (for ``duration_s``, or until the caller stops
         iterating); the firmware's rate is restored afterwards."""
         previous = self.get_param("telemetry.rate_hz")

@@ -70,8 +70,9 @@ _ROWS: tuple[Param, ...] = (
           "step gain alpha of (1.18), for predicting the step of the period in progress"),
     # supervisor hand-over, SPEC §3.4
     Param(20, "handover.fine_enter", "m", "float", 1e-9, 1e-6, 120e-9, "auto: coarse -> fine when |e| below"),
-    Param(21, "handover.coarse_enter", "m", "float", 1e-9, 1e-3, 30e-9,
-          "auto: fine -> coarse when the fine output is saturated and |e| above this"),
+    Param(21, "handover.coarse_enter", "m", "float", 1e-9, 1e-3, 130e-9,
+          "auto: fine -> coarse when the fine output is saturated and the rest error (target - rest "
+          "position) exceeds this and handover.fine_enter"),
     Param(22, "handover.saturation_time", "s", "float", 0.0, 1.0, 1.0e-3,
           "fine output must stay saturated this long before handing back to coarse"),
     # on-target definition, SPEC §6
@@ -85,7 +86,8 @@ _ROWS: tuple[Param, ...] = (
     Param(42, "safety.stop_ramp_rate", "V/s", "float", 1e3, 1.5e6, 1.0e6,
           "ramp rate to 0 V on stop / emergency stop / board fault (below the stick limit)"),
     Param(50, "watchdog.host_timeout", "s", "float", 0.0, 60.0, 0.0, "host link silence before hold (0 = off)"),
-    Param(51, "watchdog.board_timeout", "s", "float", 1e-3, 10.0, 0.05, "board link silence before fault"),
+    Param(51, "watchdog.board_timeout", "s", "float", 1e-3, 10.0, 0.2,
+          "board link silence before fault (below the board's own 0.3 s watchdog)"),
     # host link
     Param(80, "telemetry.rate_hz", "Hz", "float", 0.0, 20_000.0, 0.0,
           "TELEMETRY + TELEMETRY_AUX pairs per second to the host (0 = off; at most the tick rate)"),

@@ -75,9 +75,11 @@ class BoardConfig:
     """Size of an injected glitch."""
 
     # --- link watchdog, SPEC §2.5 ---------------------------------------------------------
-    watchdog_timeout_s: float = 0.1
+    watchdog_timeout_s: float = 0.3
     """No valid command for this long: ramp to 0 V at safe_ramp_v_per_s and latch the
-    WATCHDOG fault (0 disables; open-loop studies disable it)."""
+    WATCHDOG fault (0 disables; open-loop studies disable it). Longer than the firmware's
+    own board-link timeout (0.2 s), so the firmware notices a dead link first; long
+    enough that a loaded 2-core laptop's scheduling stalls do not trip it."""
 
     def __post_init__(self) -> None:
         checks: list[tuple[str, float, float, float]] = [

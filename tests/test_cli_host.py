@@ -1,0 +1,254 @@
+"""The host CLI's error paths and offline pieces (host/cli_host.py).
+
+Every error a user can provoke -- bad unit, unreachable port, out-of-range target, a move
+during a fault, no stack to talk to, a parameter out of range -- must exit non-zero with
+exactly ONE line on stderr and no traceback. Those are checked on the real entry point
+(``python -m host.cli`` as a subprocess); the ones that need a firmware use one small
+stack (board + firmware processes over a pty) for the module. The CSV/plot helpers and
+the progress display are checked in-process.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from host import cli_host
+from host.cli import main
+from host.client import Positioner
+from host.stack import Stack
+
+REPO = Path(__file__).resolve().parent.parent
+DEAD = "socket://127.0.0.1:1"  # nothing listens on port 1
+
+
+def _env(tmp: Path, **extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "STICKSLIP_PORT"}
+    env["STICKSLIP_STATE"] = str(tmp / "no-such-state.json")
+    env.update(extra)
+    return env
+
+
+def _run_many(tmp: Path, argvs: list[list[str]], timeout: float = 30.0) -> list[subprocess.CompletedProcess[str]]:
+    """Run several CLI invocations side by side (each pays the interpreter start-up)."""
+    procs = [subprocess.Popen([sys.executable, "-m", "host.cli", *argv], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=_env(tmp), cwd=REPO) for argv in argvs]
+    out = []
+    try:
+        for argv, proc in zip(argvs, procs, strict=True):
+            stdout, stderr = proc.communicate(timeout=timeout)
+            out.append(subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr))
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    return out
+
+
+def _one_error_line(r: subprocess.CompletedProcess[str]) -> str:
+    assert "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("stickslip: error: "), lines
+    return lines[0]
+
+
+# ---------------------------------------------------------------------- offline errors (subprocess)
+def test_offline_errors_exit_nonzero_with_one_line(tmp_path: Path) -> None:
+    cases: list[tuple[list[str], int, tuple[str, ...]]] = [
+        # bad unit: refused before any connection
+        (["move", "5parsec", "--port", DEAD], 2, ("TARGET", "parsec", "length")),
+        (["move", "100nm", "--port", DEAD, "--timeout", "3 fortnights"], 2, ("--timeout",)),
+        (["watch", "--rate", "10 furlongs", "--port", DEAD], 2, ("--rate",)),
+        # unreachable port
+        (["status", "--port", DEAD], 3, (DEAD, "stickslip up", "--port")),
+        (["move", "100nm", "--port", DEAD], 3, (DEAD,)),
+        (["status", "--port", "bogus://x"], 2, ("--port", "bogus")),
+        # out-of-range target (beyond any travel: refused locally)
+        (["move", "1m", "--port", DEAD], 2, ("TARGET", "200 mm")),
+        # no --port and no state file
+        (["status"], 3, ("stickslip up", "--port")),
+        (["move", "1um"], 3, ("stickslip up", "--port")),
+        # parameters: out of range, unknown, read-only, unreadable
+        (["param", "set", "ontarget.window", "2mm", "--port", DEAD], 2, ("ontarget.window", "outside")),
+        (["param", "set", "fine.kp", "-1", "--port", DEAD], 2, ("fine.kp", "outside")),
+        (["param", "set", "watchdog.host_timeout", "5V", "--port", DEAD], 2, ("watchdog.host_timeout", "time")),
+        (["param", "set", "fine.kq", "1", "--port", DEAD], 2, ("fine.kq", "fine.kp")),
+        (["param", "get", "nope", "--port", DEAD], 2, ("nope",)),
+        (["param", "set", "info.tick_hz", "1kHz", "--port", DEAD], 2, ("info.tick_hz", "read-only")),
+        (["param", "set", "coarse.law", "zigzag", "--port", DEAD], 2, ("coarse.law", "uf", "bc")),
+    ]
+    t0 = time.monotonic()
+    results = _run_many(tmp_path, [argv for argv, _, _ in cases])
+    elapsed = time.monotonic() - t0
+    for (argv, code, words), r in zip(cases, results, strict=True):
+        line = _one_error_line(r)
+        assert r.returncode == code, (argv, r.returncode, line)
+        for word in words:
+            assert word in line, (argv, line)
+        assert r.stdout == "", (argv, r.stdout)
+    assert elapsed < 25.0  # an unreachable port fails fast, it does not hang
+
+
+# ---------------------------------------------------------------------- in-process
+def test_default_port_comes_from_the_state_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    state = tmp_path / "up.json"
+    state.write_text(json.dumps({"host": DEAD, "pid": os.getpid()}))
+    monkeypatch.delenv("STICKSLIP_PORT", raising=False)
+    monkeypatch.setenv("STICKSLIP_STATE", str(state))
+    assert main(["status"]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and DEAD in err[0]
+    monkeypatch.setenv("STICKSLIP_PORT", "socket://127.0.0.1:2")  # the environment wins over the file
+    assert main(["stop"]) == 3
+    assert "127.0.0.1:2" in capsys.readouterr().err
+
+
+def test_unwrap_time_us_across_the_u32_wrap() -> None:
+    top = 2**32
+    assert cli_host.unwrap_time_us([top - 1000, top - 500, 0, 500, 1500]) == [0, 500, 1000, 1500, 2500]
+    assert cli_host.unwrap_time_us([]) == []
+    assert cli_host.unwrap_time_us([7]) == [0]
+
+
+def _write_record(path: Path, n: int = 200) -> None:
+    lines = ["# stickslip record: test", "# url: socket://127.0.0.1:9", "# rate_hz: 1000",
+             ",".join(cli_host._RECORD_COLUMNS)]
+    for i in range(n):
+        target = 100e-9 if i >= 20 else 0.0
+        x = target * (1 - 0.9 ** max(0, i - 20))
+        lines.append(f"{i * 1e-3:.6f},{x:.12g},{target:.12g},{x / 1e-9:.6g},auto")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_read_record_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("matplotlib")
+    csv_path = tmp_path / "step.csv"
+    _write_record(csv_path)
+    meta, cols = cli_host.read_record(csv_path)
+    assert meta["rate_hz"] == "1000" and meta["url"] == "socket://127.0.0.1:9"
+    assert len(cols["time_s"]) == 200 and cols["target_m"][-1] == pytest.approx(100e-9)
+    png = tmp_path / "out.png"
+    assert main(["plot", str(csv_path), "-o", str(png)]) == 0
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "200 samples" in capsys.readouterr().out
+    assert main(["plot", str(csv_path)]) == 0  # default output: beside the CSV
+    assert (tmp_path / "step.png").exists()
+
+
+def test_plot_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n")
+    assert main(["plot", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing column" in err[0]
+    assert main(["plot", str(tmp_path / "missing.csv")]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    garbled = tmp_path / "garbled.csv"
+    garbled.write_text("time_s,position_m,target_m,voltage_v,mode\n0,1,2,x,auto\n")
+    assert main(["plot", str(garbled)]) == 2
+    assert "row 2" in capsys.readouterr().err
+
+
+def test_record_refuses_a_missing_directory_before_connecting(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["record", "--seconds", "1", str(tmp_path / "nope" / "x.csv"), "--port", DEAD]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["record", "--seconds", "0s", str(tmp_path / "x.csv"), "--port", DEAD]) == 2
+    assert "--seconds" in capsys.readouterr().err
+
+
+class _Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def _status(position_m: float, moving: bool = True) -> cli_host.Status:
+    from protocol.enums import ErrorCode, Mode, StatusFlag
+
+    return cli_host.Status(position_m=position_m, target_m=1e-3, mode=Mode.AUTO,
+                           flags=StatusFlag.MOVING if moving else StatusFlag.ON_TARGET,
+                           last_error=ErrorCode.OK, voltage_v=0.0, frequency_hz=0.0, slip_events=0, faults=0,
+                           tick_overruns=0, moves_done=0)
+
+
+def test_progress_in_place_on_a_terminal_plain_lines_otherwise(monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = [100.0]
+    monkeypatch.setattr(cli_host.time, "monotonic", lambda: clock[0])
+    for stream, live in ((_Tty(), True), (io.StringIO(), False)):
+        prog = cli_host._Progress(stream, 1e-3)
+        prog.start(_status(0.0))
+        for i in range(200):  # 2 s of 10 ms polls
+            clock[0] += 0.01
+            prog.update(_status(i * 5e-6))
+        prog.finish()
+        text = stream.getvalue()
+        if live:
+            assert text.count("\r") >= 20 and text.count("\n") == 1  # one line rewritten in place
+        else:
+            assert "\r" not in text and 3 <= text.count("\n") <= 7  # a few plain lines
+            assert text.startswith("moving to 1.000000 mm from 0.0 nm")
+        assert "error" in text and "auto" in text and "moving" in text
+
+
+def test_lengths_keep_nm_resolution() -> None:
+    assert cli_host._len(1e-3 + 0.4e-9) == "1.000000 mm"
+    assert cli_host._len(523.4121e-6) == "523.412 um"
+    assert cli_host._len(-12.34e-9, signed=True) == "-12.3 nm"
+    assert cli_host._len(0.5e-9, signed=True) == "+0.5 nm"
+
+
+# ---------------------------------------------------------------------- against a stack (subprocess)
+@pytest.fixture(scope="module")
+def stack_url() -> Iterator[str]:
+    stack = Stack()
+    stack.start()
+    try:
+        yield stack.host_url
+    finally:
+        stack.stop()
+    assert not stack.alive()
+
+
+@pytest.mark.wallclock
+def test_firmware_refusals_and_timeouts_are_one_line(stack_url: str, tmp_path: Path) -> None:
+    # soft limit: the firmware refuses (SOFT_LIMIT); bad input, exit 2, the limits named
+    (r,) = _run_many(tmp_path, [["move", "150mm", "--port", stack_url]])
+    line = _one_error_line(r)
+    assert r.returncode == 2 and "SOFT_LIMIT" in line and "100 mm" in line
+
+    # a move that cannot finish in time: exit 1, and the axis was stopped
+    (r,) = _run_many(tmp_path, [["move", "3mm", "--port", stack_url, "--timeout", "300ms", "--json"]])
+    line = _one_error_line(r)
+    assert r.returncode == 1 and "not done within 0.3 s" in line and "stopped the axis" in line
+    data = json.loads(r.stdout)
+    assert data["result"] == "timeout" and "moving" not in data["flags"]
+    with Positioner(stack_url) as p:
+        time.sleep(0.05)
+        st = p.status()
+        assert not st.moving and 0.0 < st.position_m < 2.5e-3, st.as_dict()
+
+
+@pytest.mark.wallclock
+def test_a_move_during_a_fault_is_refused(stack_url: str, tmp_path: Path) -> None:
+    with Positioner(stack_url) as p:
+        p.estop()
+        assert p.status().state == "estop"
+    # one after the other: the firmware serves one host at a time (the newest wins)
+    for argv in (["move", "200nm", "--port", stack_url], ["move", "1um", "--rel", "--port", stack_url, "--json"]):
+        (r,) = _run_many(tmp_path, [argv])
+        line = _one_error_line(r)
+        assert r.returncode == 1 and "FAULT_ACTIVE" in line and "stickslip clear" in line
+        assert r.stdout == ""
+    (r,) = _run_many(tmp_path, [["clear", "--port", stack_url, "--json"]])
+    assert r.returncode == 0 and json.loads(r.stdout)["state"] == "idle"

@@ -1,0 +1,393 @@
+"""End-to-end across real processes: ``stickslip board`` and ``stickslip firmware`` as OS
+processes connected by a pty (host.stack.Stack, wall clock, default 2 kHz tick), the Python
+client and the ``stickslip`` CLI as subprocesses over the firmware's loopback TCP port.
+
+One module-scoped stack serves every test (start-up costs about 1.5 s); the last test
+stops it and checks that nothing outlives it: processes, our file descriptors (pipes,
+sockets, ptys), child processes of this test process, the host listening port.
+
+Wall-clock bounds are loose on purpose (a noisy 2-core machine); what must hold is
+asserted tightly: the measured final error (<= 5 nm), the state words, refusal codes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import selectors
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from host.client import CommandRefused, MoveFailed, MoveStatus, MoveTimeout, Positioner, Status
+from host.stack import Stack
+from protocol.enums import ErrorCode, Mode
+
+pytestmark = pytest.mark.wallclock
+
+REPO = Path(__file__).resolve().parent.parent
+TOL_M = 5e-9
+
+
+def _own_fds() -> set[int]:
+    out = set()
+    for name in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{name}")
+        except OSError:
+            continue
+        if "/mpl-data/fonts/" not in target:
+            out.add(int(name))
+    return out
+
+
+def _fd_targets(fds: set[int]) -> list[str]:
+    out = []
+    for fd in sorted(fds):
+        with contextlib.suppress(OSError):
+            out.append(f"{fd} -> {os.readlink(f'/proc/self/fd/{fd}')}")
+    return out
+
+
+def _children(of: int) -> set[int]:
+    """Pids whose parent is ``of`` (zombies included: an unreaped child is a leak too)."""
+    kids = set()
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{name}/stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rpartition(")")[2].split()[1])
+        if ppid == of:
+            kids.add(int(name))
+    return kids
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+class _Fixture:
+    def __init__(self, tmp: Path) -> None:
+        self.fds_before = _own_fds()
+        self.children_before = _children(os.getpid())
+        self.stack = Stack()
+        self.tmp = tmp
+        self.t_start = time.monotonic()
+        self.stack.start()
+        self.start_s = time.monotonic() - self.t_start
+        self.url = self.stack.host_url
+        self.pids = list(self.stack.pids)
+
+    def env(self) -> dict[str, str]:
+        """The CLI's environment: never a user's running `stickslip up`."""
+        env = {k: v for k, v in os.environ.items() if k != "STICKSLIP_PORT"}
+        env["STICKSLIP_STATE"] = str(self.tmp / "no-such-state.json")
+        return env
+
+    def cli(self, *argv: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "host.cli", *argv], capture_output=True, text=True,
+                              timeout=timeout, env=self.env(), cwd=REPO)
+
+
+@pytest.fixture(scope="module")
+def e2e(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_Fixture]:
+    fx = _Fixture(tmp_path_factory.mktemp("e2e"))
+    try:
+        yield fx
+    finally:
+        fx.stack.stop()
+
+
+def _held_error(p: Positioner, reads: int = 11, every_s: float = 0.01) -> tuple[float, list[float]]:
+    """Median |position - target| over ``reads`` status reads (m), and all of them: the
+    interferometer has noise and single-count steps, so one sample is not "the" error."""
+    errors = []
+    for _ in range(reads):
+        st = p.status()
+        errors.append(abs(st.position_m - st.target_m))
+        time.sleep(every_s)
+    return sorted(errors)[len(errors) // 2], errors
+
+
+def _wait(p: Positioner, ms: MoveStatus, timeout: float) -> Status:
+    """``ms.wait`` with the axis' flags in the failure message (a stuck or faulted move
+    should say how it was stuck)."""
+    try:
+        return ms.wait(timeout=timeout)
+    except (MoveFailed, MoveTimeout) as exc:
+        st = p.status()
+        pytest.fail(f"{exc}; flags {st.flag_names}, {st.voltage_v:.1f} V, "
+                    f"error {(st.position_m - st.target_m) * 1e9:.1f} nm", pytrace=False)
+
+
+def _read_on_target(p: Positioner, within_s: float = 1.0) -> Status:
+    """The first status read that says on-target. Holding on a noisy interferometer, the
+    ON_TARGET flag drops now and then (the default window is +-2 counts); in between the
+    axis must be holding in AUTO, never moving or faulted."""
+    deadline = time.monotonic() + within_s
+    seen = []
+    while True:
+        st = p.status()
+        seen.append(st.state)
+        assert st.mode is Mode.AUTO and st.state in ("on-target", "holding"), st.as_dict()
+        if st.state == "on-target" or time.monotonic() > deadline:
+            assert st.state == "on-target", seen
+            return st
+        time.sleep(0.01)
+
+
+def test_stack_starts_as_two_processes(e2e: _Fixture) -> None:
+    assert len(e2e.pids) == 2 and all(_pid_alive(pid) for pid in e2e.pids)
+    assert e2e.stack.alive()
+    assert e2e.url.startswith("socket://127.0.0.1:")
+    assert e2e.stack.board_url.startswith("/dev/pts/")  # the board serves on a pty
+    assert e2e.start_s < 20.0
+
+
+def test_client_moves_100nm_and_1mm(e2e: _Fixture) -> None:
+    with Positioner(e2e.url) as p:
+        assert p.get_param("info.tick_hz") == pytest.approx(2000.0)
+        start = p.position
+        # 100 nm fine step
+        t0 = time.monotonic()
+        st = _wait(p, p.move_to(start + 100e-9), 3.0)
+        settle_s = time.monotonic() - t0
+        assert st.on_target
+        assert abs(st.target_m - (start + 100e-9)) < 1e-12
+        assert abs(st.position_m - st.target_m) <= TOL_M, st.as_dict()
+        assert settle_s < 1.0, f"100 nm step settled in {settle_s:.3f} s"
+        err, errors = _held_error(p)  # and it holds there
+        assert err <= TOL_M, errors
+
+        # 1 mm coarse move (stepping, then fine)
+        target = start + 100e-9 + 1e-3
+        t0 = time.monotonic()
+        st = _wait(p, p.move_to(target), 5.0)
+        move_s = time.monotonic() - t0
+        assert st.on_target
+        assert abs(st.position_m - target) <= TOL_M, st.as_dict()
+        assert move_s < 3.0, f"1 mm move took {move_s:.3f} s"
+        err, errors = _held_error(p)
+        assert err <= TOL_M, errors
+        st = _read_on_target(p)
+        assert st.mode is Mode.AUTO and st.state == "on-target", st.as_dict()
+        assert st.slip_events > 0  # it really stepped
+
+
+def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
+    with Positioner(e2e.url) as p:
+        here = p.position
+        p.stop()
+        st = p.status()
+        assert not st.moving and st.state in ("on-target", "holding")
+        assert abs(st.position_m - here) < 50e-9
+
+        p.estop()
+        st = p.status()
+        assert st.state == "estop" and "estop" in st.flag_names and st.fault
+        with pytest.raises(CommandRefused) as refused:
+            p.move_to(here + 1e-6)
+        assert refused.value.code is ErrorCode.FAULT_ACTIVE
+    # the CLI says the same in one line, exit 1 (the firmware serves one host at a time:
+    # the newest connection wins, so the client above has closed first)
+    r = e2e.cli("move", "1um", "--rel", "--port", e2e.url)
+    assert r.returncode == 1, r
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "FAULT_ACTIVE" in lines[0] and "Traceback" not in r.stderr
+    r = e2e.cli("status", "--port", e2e.url, "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["state"] == "estop"
+
+    with Positioner(e2e.url) as p:
+        p.clear()
+        st = p.status()
+        assert st.state == "idle" and not st.fault and st.mode is Mode.IDLE
+        # moving again works after clear (the client re-enters AUTO)
+        st = _wait(p, p.move_to(st.position_m + 50e-9), 3.0)
+        assert abs(st.position_m - st.target_m) <= TOL_M, st.as_dict()
+
+
+def test_cli_move_status_param_against_the_stack(e2e: _Fixture) -> None:
+    with Positioner(e2e.url) as p:
+        base = p.status().target_m
+    target = base + 200e-9
+    r = e2e.cli("move", f"{target * 1e9:.3f}nm", "--port", e2e.url, "--json")
+    assert r.returncode == 0, r.stderr
+    data = json.loads(r.stdout)  # exactly one JSON object on stdout
+    assert data["result"] == "on-target" and data["state"] == "on-target"
+    assert abs(data["requested_target_m"] - target) < 1e-12
+    assert abs(data["error_m"]) <= TOL_M
+    assert data["elapsed_s"] < 1.0
+
+    r = e2e.cli("move", "-50nm", "--rel", "--port", e2e.url)
+    assert r.returncode == 0, r.stderr
+    out = r.stdout.strip().splitlines()
+    assert out[0].startswith("moving to") and out[-1].startswith("on target:")
+    assert "\r" not in r.stdout  # not a terminal: plain lines, no carriage returns
+
+    r = e2e.cli("status", "--port", e2e.url, "--json")
+    assert r.returncode == 0, r.stderr
+    st = json.loads(r.stdout)
+    # one read of a holding axis: on target, or holding just outside the +-2 count window
+    assert st["state"] in ("on-target", "holding") and st["mode"] == "auto", st
+    assert ("on_target" in st["flags"]) == (st["state"] == "on-target")
+    assert abs(st["target_m"] - (target - 50e-9)) < 1e-12
+    assert abs(st["position_m"] - st["target_m"]) <= 2 * TOL_M
+    for key in ("slip_events", "faults", "tick_overruns", "moves_done"):
+        assert isinstance(st[key], int)
+
+    r = e2e.cli("status", "--port", e2e.url)
+    assert r.returncode == 0 and r.stdout.splitlines()[0].split()[0] == "state", r.stdout
+    assert r.stdout.splitlines()[0].split()[1] in ("on-target", "holding")
+
+    r = e2e.cli("param", "set", "ontarget.window", "3nm", "--port", e2e.url, "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["value"] == pytest.approx(3e-9, rel=1e-6)
+    r = e2e.cli("param", "set", "ontarget.window", "2.48nm", "--port", e2e.url)
+    assert r.returncode == 0 and "2.48 nm" in r.stdout
+    r = e2e.cli("param", "list", "--port", e2e.url, "--json")
+    assert r.returncode == 0, r.stderr
+    params = {q["name"]: q for q in json.loads(r.stdout)["params"]}
+    assert params["info.tick_hz"]["value"] == pytest.approx(2000.0) and not params["info.tick_hz"]["writable"]
+    assert params["fine.kp"]["unit"] == "V/m" and params["fine.kp"]["value"] > 0
+
+    r = e2e.cli("stop", "--port", e2e.url)
+    assert r.returncode == 0 and r.stdout.startswith("stopped:")
+
+
+def test_cli_record_writes_a_csv_of_a_step_response(e2e: _Fixture) -> None:
+    out = e2e.tmp / "step.csv"
+    with Positioner(e2e.url) as p:
+        base = p.status().target_m
+    r = e2e.cli("record", "--seconds", "1s", "--rate", "500Hz", "--move", "100nm", "--rel", str(out),
+                "--port", e2e.url, "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    text = out.read_text()
+    meta = {}
+    for line in text.splitlines():
+        if line.startswith("# "):
+            key, _, value = line[2:].partition(": ")
+            meta[key] = value
+    assert meta["url"] == e2e.url and meta["rate_hz"] == "500"
+    assert meta["param info.tick_hz"].startswith("2000") and meta["param fine.kp"].endswith("V/m")
+    assert "param ontarget.window" in meta and "start_utc" in meta
+    rows = list(csv.DictReader(line for line in text.splitlines() if not line.startswith("#")))
+    assert list(rows[0]) == ["time_s", "position_m", "target_m", "voltage_v", "mode"]
+    t = [float(row["time_s"]) for row in rows]
+    x = [float(row["position_m"]) for row in rows]
+    target = [float(row["target_m"]) for row in rows]
+    assert len(rows) == summary["samples"]
+    assert t[0] == 0.0 and all(b > a for a, b in zip(t, t[1:], strict=False))  # unwrapped, monotonic
+    assert 0.85 <= t[-1] <= 1.25  # firmware time over ~1 s of wall clock
+    # the rate asked for: 500 Hz, some samples lost at most on a loaded machine
+    assert 0.8 * 500 <= len(rows) <= 1.05 * 500
+    intervals = sorted(b - a for a, b in zip(t, t[1:], strict=False))
+    assert intervals[len(intervals) // 2] == pytest.approx(2e-3, abs=0.3e-3)  # median period
+    # before the move: the old target; after: old + 100 nm, reached and held
+    assert abs(target[0] - base) < 1e-12
+    assert abs(target[-1] - (base + 100e-9)) < 1e-12
+    tail = sorted(abs(xi - ti) for xi, ti, tt in zip(x, target, t, strict=True) if tt >= t[-1] - 0.2)
+    assert len(tail) >= 50
+    assert tail[len(tail) // 2] <= TOL_M, tail  # median: held on target
+    assert tail[-1] <= 50e-9, tail  # and never far off (single samples carry noise and glitches)
+    assert {row["mode"] for row in rows} <= {"auto", "fine", "coarse"}
+
+
+def _read_until(proc: subprocess.Popen[str], marker: str, timeout: float) -> str:
+    assert proc.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    seen = ""
+    deadline = time.monotonic() + timeout
+    try:
+        while marker not in seen and time.monotonic() < deadline:
+            if sel.select(timeout=0.1):
+                chunk = os.read(proc.stdout.fileno(), 4096).decode()
+                if not chunk:
+                    break
+                seen += chunk
+    finally:
+        sel.close()
+    return seen
+
+
+def test_cli_watch_streams_until_ctrl_c_and_restores_the_rate(e2e: _Fixture) -> None:
+    r = e2e.cli("watch", "--rate", "20Hz", "--seconds", "0.5s", "--json", "--port", e2e.url)
+    assert r.returncode == 0, r.stderr
+    samples = [json.loads(line) for line in r.stdout.splitlines()]
+    assert 5 <= len(samples) <= 14  # 20 Hz for 0.5 s
+    assert all(b["time_s"] > a["time_s"] for a, b in zip(samples, samples[1:], strict=False))
+    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "watch", "--rate", "50Hz", "--port", e2e.url],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e2e.env(), cwd=REPO)
+    try:
+        seen = _read_until(proc, " V ", timeout=15.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+    assert proc.returncode == 0 and err == "", err  # Ctrl-C is how watch ends
+    assert " V " in seen and " s " in seen
+    with Positioner(e2e.url) as p:
+        assert p.get_param("telemetry.rate_hz") == 0.0  # the stream was switched off again
+
+
+def test_ctrl_c_during_a_cli_move_stops_the_axis(e2e: _Fixture) -> None:
+    with Positioner(e2e.url) as p:
+        start = p.status().target_m
+    goal = start + 5e-3  # ~3 s of stepping: certainly still moving when Ctrl-C comes
+    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "move", f"{goal * 1e3:.6f}mm", "--port", e2e.url],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e2e.env(), cwd=REPO)
+    try:
+        seen = _read_until(proc, "moving to", timeout=15.0)
+        if "moving to" in seen:
+            time.sleep(0.4)
+            proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()  # reap it and close its pipes whatever happened
+    assert "moving to" in seen, (seen, err)
+    assert proc.returncode == 130, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "interrupted" in lines[0] and "STOP" in lines[0]
+    with Positioner(e2e.url) as p:
+        time.sleep(0.05)  # a running sawtooth ends its period first
+        a = p.status()
+        time.sleep(0.2)
+        b = p.status()
+    assert not a.moving and not b.moving, (a.as_dict(), b.as_dict())
+    assert start + 10e-6 < b.position_m < goal - 0.5e-3  # it moved, and stopped well short of the goal
+    assert abs(b.position_m - a.position_m) < 100e-9  # and it holds
+
+
+def test_killing_the_stack_leaves_nothing_behind(e2e: _Fixture) -> None:
+    """Last: stop the stack; its processes, our pipes/ptys/sockets and the port are gone."""
+    host, _, port = e2e.url[len("socket://"):].rpartition(":")
+    assert e2e.stack.alive()
+    e2e.stack.stop()
+    e2e.stack.stop()  # idempotent
+    assert not any(_pid_alive(pid) for pid in e2e.pids), e2e.pids
+    assert not (_children(os.getpid()) - e2e.children_before), "child processes left behind"
+    leaked = _own_fds() - e2e.fds_before
+    assert not leaked, _fd_targets(leaked)
+    with socket.socket() as s, pytest.raises(ConnectionRefusedError):
+        s.settimeout(1.0)
+        s.connect((host, int(port)))
