@@ -4,7 +4,9 @@ Each tick sends the drive as a stream message (DRIVE_DC / DRIVE_SAWTOOTH: latest
 resent every tick) or the acknowledged DRIVE_STOP command, then the ADVANCE request whose
 BOARD_SAMPLE reply is the tick's sample. A missing reply surfaces as ``TimeoutError``,
 which the firmware's board watchdog counts. The 8-bit slip counter of BOARD_SAMPLE is
-unwrapped into a running count here.
+unwrapped into a running count here; because a scheduling stall on a wall-clock link can
+hide whole wraps (256 slips are 26 ms of a 10 kHz sawtooth), the count is re-anchored on
+BOARD_STATUS's 32-bit counter after any gap over 5 ms and every 100 ms.
 """
 
 from __future__ import annotations
@@ -15,6 +17,11 @@ from protocol.messages import Role
 from protocol.peer import Peer
 
 __all__ = ["LinkBoardPort"]
+
+#: a longer gap between two samples may hide a wrap of the 8-bit slip counter (s)
+_MAX_UNWRAP_GAP_S = 5e-3
+#: re-anchor on the 32-bit counter at least this often (s)
+_ANCHOR_S = 0.1
 
 
 class LinkBoardPort(BoardPort):
@@ -30,6 +37,8 @@ class LinkBoardPort(BoardPort):
         self.retries = retries
         self._slips = 0
         self._slip_raw: int | None = None
+        self._t_prev: float | None = None
+        self._t_anchor = -1.0
 
     def handshake(self, timeout_s: float = 0.5) -> None:
         """Check the board's identity and schema (raises ``SchemaMismatch``)."""
@@ -53,11 +62,13 @@ class LinkBoardPort(BoardPort):
         except (LinkTimeout, NackError) as exc:
             raise TimeoutError(f"board did not answer: {exc}") from exc
         raw = int(reply["slip_events"])
-        if self._slip_raw is not None:
-            self._slips += (raw - self._slip_raw) & 0xFF
+        gap = None if self._t_prev is None else t_s - self._t_prev
+        self._t_prev = t_s
+        if self._slip_raw is None or gap is None or gap > _MAX_UNWRAP_GAP_S or t_s - self._t_anchor >= _ANCHOR_S:
+            self._anchor(t_s, raw)
         else:
-            self._slips = raw
-        self._slip_raw = raw
+            self._slips += (raw - self._slip_raw) & 0xFF
+            self._slip_raw = raw
         return BoardSample(
             t_s=t_s,
             counts=int(reply["counts"]),
@@ -67,6 +78,24 @@ class LinkBoardPort(BoardPort):
             sawtooth_active=bool(reply["sawtooth_active"]),
             faults=int(reply["faults"]),
         )
+
+    def _anchor(self, t_s: float, raw: int) -> None:
+        """Take the running slip count from BOARD_STATUS (u32: no wrap ambiguity)."""
+        try:
+            (st,) = self.peer.request("GET_BOARD_STATUS", timeout=self.timeout_s, retries=self.retries)
+        except (LinkTimeout, NackError):
+            # no status now: unwrap as usual and try again on the next exchange
+            if self._slip_raw is not None:
+                self._slips += (raw - self._slip_raw) & 0xFF
+            else:
+                self._slips = raw
+            self._slip_raw = raw
+            return
+        count = int(st["slip_count"])
+        # the status was read after the sample: it may include slips the sample has not
+        self._slips = count
+        self._slip_raw = count & 0xFF
+        self._t_anchor = t_s
 
     def close(self) -> None:
         self.peer.close()
