@@ -19,7 +19,14 @@ __all__ = ["OnTargetDetector", "RestPositionEstimator"]
 
 class OnTargetDetector:
     """|e| filtered by a first-order low-pass (time constant ``filter_s``, 0 = none) must
-    stay within ``window_m`` for ``settle_s`` to be on target; leaving the window clears it."""
+    stay within ``window_m`` for ``settle_s`` to be on target. Once on target, the flag
+    holds until the filtered |e| leaves ``LEAVE_FACTOR`` x the window: the default window
+    is 2 counts, and sensor noise (1 nm RMS) plus the 1.24 nm quantum would otherwise
+    flicker the flag while the axis holds (a host polling status would read "holding"
+    every few samples)."""
+
+    #: hysteresis: an on-target axis is off target only beyond this multiple of the window
+    LEAVE_FACTOR = 2.0
 
     def __init__(self, window_m: float, settle_s: float, filter_s: float) -> None:
         self.window_m = window_m
@@ -42,6 +49,8 @@ class OnTargetDetector:
             a = math.exp(-max(t_s - self._t_prev, 0.0) / self.filter_s)
             self._e = a * self._e + (1.0 - a) * error_m
         self._t_prev = t_s
+        if self.on_target and abs(self._e) <= self.LEAVE_FACTOR * self.window_m:
+            return True
         if abs(self._e) <= self.window_m:
             if self._inside_since is None:
                 self._inside_since = t_s

@@ -76,7 +76,7 @@ _ROWS: tuple[Param, ...] = (
     Param(22, "handover.saturation_time", "s", "float", 0.0, 1.0, 1.0e-3,
           "fine output must stay saturated this long before handing back to coarse"),
     # on-target definition, SPEC §6
-    Param(30, "ontarget.window", "m", "float", 0.0, 1e-3, 2.48e-9, "on-target window (+-), default 2 counts"),
+    Param(30, "ontarget.window", "m", "float", 0.0, 1e-3, 2.48e-9, "on-target window (+-), default 2 counts; once on target the flag holds until 2 x the window"),
     Param(31, "ontarget.settle_time", "s", "float", 0.0, 10.0, 0.2e-3, "time inside the window to be on target"),
     Param(32, "ontarget.filter_time", "s", "float", 0.0, 0.1, 0.1e-3,
           "time constant of the error filter the on-target test uses (0 = raw samples)"),
