@@ -97,8 +97,7 @@ from firmware_py.executive import ExecutiveStats
 from firmware_py.firmware import Firmware
 from firmware_py.runtime import FirmwareRuntime, HostListener
 from protocol.can import MAX_NODE, MSG_BITS
-from protocol.errors import LinkError
-from protocol.links import parse_can_url
+from protocol.links import open_can, parse_can_url
 from protocol.links.can_link import CanLink
 from protocol.messages import Role
 from protocol.peer import Peer
@@ -226,22 +225,13 @@ def open_can_link(interface_channel: str, node: int, **bus_options: Any) -> Drai
     """A :class:`DrainingCanLink` for ``node`` on a new python-can bus (shut down on close).
     On ``virtual`` channels the bus filters at delivery (:class:`AcceptingVirtualBus`)."""
     url = can_url(interface_channel, node)
-    interface, channel, _ = parse_can_url(url)
+    interface, _, _ = parse_can_url(url)
     if interface == "udp_multicast":
         raise ValueError("udp_multicast is refused: its frames leave the loopback interface")
-    try:
-        bus: can.BusABC
-        if interface == "virtual":
-            bus = AcceptingVirtualBus(channel, **bus_options)
-        else:
-            bus = can.Bus(interface=interface, channel=channel, **bus_options)
-    except (can.CanError, ValueError, OSError, ImportError) as exc:
-        raise LinkError(f"cannot open {url!r}: {exc}") from exc
-    try:
-        return DrainingCanLink(bus, node, name=url)
-    except BaseException:
-        bus.shutdown()
-        raise
+    link = open_can(url, link_class=DrainingCanLink,
+                    bus_class=AcceptingVirtualBus if interface == "virtual" else None, **bus_options)
+    assert isinstance(link, DrainingCanLink)
+    return link
 
 
 class _PacedVirtualClock(VirtualClock):

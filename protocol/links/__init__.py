@@ -116,8 +116,13 @@ def parse_can_url(url: str) -> tuple[str, str, dict[str, Any]]:
     return interface, channel, opts
 
 
-def open_can(url: str, **options: Any) -> Link[Any]:
-    """A :class:`~protocol.links.can_link.CanLink` on a python-can bus named by ``url``."""
+def open_can(url: str, *, link_class: type[Any] | None = None, bus_class: type[Any] | None = None,
+             **options: Any) -> Link[Any]:
+    """A :class:`~protocol.links.can_link.CanLink` on a python-can bus named by ``url``.
+
+    ``link_class``: a CanLink subclass to build instead; ``bus_class``: a bus class to
+    instantiate as ``bus_class(channel, **options)`` instead of ``can.Bus(interface=...)``
+    (e.g. a virtual bus with delivery-side filtering)."""
     import can  # lazily
 
     from protocol.errors import LinkError
@@ -130,11 +135,14 @@ def open_can(url: str, **options: Any) -> Link[Any]:
     opts.update(options)
     node = int(opts.pop("node", 0))
     try:
-        bus = can.Bus(interface=interface, channel=channel, **opts)
+        if bus_class is not None:
+            bus = bus_class(channel, **opts)
+        else:
+            bus = can.Bus(interface=interface, channel=channel, **opts)
     except (can.CanError, ValueError, OSError, ImportError) as exc:
         raise LinkError(f"cannot open {url!r}: {exc}") from exc
     try:
-        return CanLink(bus, node, name=url)
+        return (link_class or CanLink)(bus, node, name=url)
     except BaseException:
         bus.shutdown()
         raise
