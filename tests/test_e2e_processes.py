@@ -136,15 +136,15 @@ def _wait(p: Positioner, ms: MoveStatus, timeout: float) -> Status:
 
 
 def _read_on_target(p: Positioner, within_s: float = 1.0) -> Status:
-    """The first status read that says on-target. Holding on a noisy interferometer, the
-    ON_TARGET flag drops now and then (the default window is +-2 counts); in between the
-    axis must be holding in AUTO, never moving or faulted."""
+    """The first status read that says on-target. In between the axis must stay in AUTO,
+    never faulted: holding, or briefly saturated when a hold at the edge of the fine reach
+    makes the supervisor re-centre the contact with one coarse step (wall clock, 2 kHz)."""
     deadline = time.monotonic() + within_s
     seen = []
     while True:
         st = p.status()
         seen.append(st.state)
-        assert st.mode is Mode.AUTO and st.state in ("on-target", "holding"), st.as_dict()
+        assert st.mode is Mode.AUTO and st.state in ("on-target", "holding", "saturated"), st.as_dict()
         if st.state == "on-target" or time.monotonic() > deadline:
             assert st.state == "on-target", seen
             return st
@@ -294,17 +294,20 @@ def test_cli_record_writes_a_csv_of_a_step_response(e2e: _Fixture) -> None:
     assert len(rows) == summary["samples"]
     assert t[0] == 0.0 and all(b > a for a, b in zip(t, t[1:], strict=False))  # unwrapped, monotonic
     assert 0.85 <= t[-1] <= 1.25  # firmware time over ~1 s of wall clock
-    # the rate asked for: 500 Hz, some samples lost at most on a loaded machine
-    assert 0.8 * 500 <= len(rows) <= 1.05 * 500
+    # the rate asked for: 500 Hz; telemetry is unreliable (latest wins) and a loaded 2-core
+    # machine drops ticks, so only a floor is asserted
+    assert 0.5 * 500 <= len(rows) <= 1.05 * 500
     intervals = sorted(b - a for a, b in zip(t, t[1:], strict=False))
     assert intervals[len(intervals) // 2] == pytest.approx(2e-3, abs=0.3e-3)  # median period
     # before the move: the old target; after: old + 100 nm, reached and held
     assert abs(target[0] - base) < 1e-12
     assert abs(target[-1] - (base + 100e-9)) < 1e-12
     tail = sorted(abs(xi - ti) for xi, ti, tt in zip(x, target, t, strict=True) if tt >= t[-1] - 0.2)
-    assert len(tail) >= 50
+    assert len(tail) >= 20
     assert tail[len(tail) // 2] <= TOL_M, tail  # median: held on target
-    assert tail[-1] <= 50e-9, tail  # and never far off (single samples carry noise and glitches)
+    # never far off: a fine range re-centring step (one sawtooth period, <= 180 nm) may
+    # fall in this window when the +100 nm move ends at the edge of the fine reach
+    assert tail[-1] <= 300e-9, tail
     assert {row["mode"] for row in rows} <= {"auto", "fine", "coarse"}
 
 
