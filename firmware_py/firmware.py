@@ -516,6 +516,10 @@ class Firmware:
             self._board_v = sample.voltage_v
             self._sawtooth_active = sample.sawtooth_active
             self._estimator.update(t_s, sample.voltage_v)
+            if sample.sawtooth_active and self._saw_sent is not None:
+                periodic = self._periodic_x_sub(self._saw_sent, sample.voltage_v)
+                if periodic is not None:
+                    self._estimator.x_sub_m = periodic
             if sample.sawtooth_active:
                 self._flags |= StatusFlag.COARSE_ACTIVE
             else:
@@ -547,6 +551,26 @@ class Firmware:
         self._update_on_target(t_s)
 
     # ================================================================ internals
+    def _periodic_x_sub(self, cmd: SawtoothCommand, volts: float) -> float | None:
+        """x_sub of the sub-step model in periodic steady state under the running sawtooth,
+        at the phase the sampled voltage gives (rising edge: phase = v / U), when the tick
+        is too slow to follow the waveform (fewer than two samples per period).
+
+        Sampling a 1-10 kHz sawtooth once per 2 kHz tick aliases: integrating the model
+        from the samples (the estimator's normal path) can be off by the whole x_sub swing,
+        which flipped the sign of the U/f command near arrival on the wall clock. For the
+        first-order model (gain G, pole a) under u = U t / T, the periodic solution is
+        x(tau) = G U (tau/T - 1/(a T) + e^{-a tau} / (1 - e^{-a T})). Lock-step ticks
+        (20 kHz, f <= 10 kHz) never take this path."""
+        u, f = cmd.amplitude_v, cmd.frequency_hz
+        if f <= 0.0 or abs(u) < 1.0 or f * self.tick_s <= 0.5:
+            return None
+        model = self._estimator.model
+        a, g = model.pole_rad_s, model.gain_m_per_v
+        period = 1.0 / f
+        tau = min(1.0, max(0.0, volts / u)) * period
+        return g * u * (tau / period - 1.0 / (a * period) + math.exp(-a * tau) / (1.0 - math.exp(-a * period)))
+
     def _board_link_down(self, t_s: float | None) -> bool:
         if t_s is None or self._last_valid_t is None:
             return False

@@ -138,3 +138,19 @@ def test_sim_move_cli_json_and_plot(tmp_path, capsys: pytest.CaptureFixture[str]
     assert png.stat().st_size > 10_000
     assert main(["sim", "move", "--target", "300mm"]) == 2
     assert "outside" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("tick_hz", [2_000.0, 1_000.0])
+def test_wall_clock_tick_rates_in_lockstep_reach_every_target(tick_hz: float) -> None:
+    """The firmware process runs at 1-2 kHz with gains designed for that rate; at such
+    ticks a 1-10 kHz sawtooth runs several periods per sample, so the coarse loop caps its
+    travel per tick and estimates x_sub from the periodic response (no aliasing)."""
+    from host.cli_stack import firmware_gains
+
+    report, _ = run_moves([100e-9, 1e-3, 0.5e-3, 0.0, -2e-3, 10e-6], tick_hz=tick_hz,
+                          params=firmware_gains(tick_hz), seed=1)
+    for r in report["targets"]:
+        assert r["reached"], r
+        assert abs(r["final_error_nm"]) <= 2.5
+    assert report["handovers_to_fine"] == 5 and report["handovers_to_coarse"] == 0
+    assert report["fine_slip_events"] == 0
