@@ -53,7 +53,7 @@ from host.client import (
     Status,
     TelemetrySample,
 )
-from host.units import UnitError, parse_quantity
+from host.units import UnitError, format_length, parse_quantity
 from protocol.enums import ErrorCode, Mode
 from protocol.errors import LinkError, ProtocolError
 from protocol.params import PARAMS, PARAMS_BY_NAME, Param
@@ -82,17 +82,6 @@ _RECORD_COLUMNS = ("time_s", "position_m", "target_m", "voltage_v", "mode")
 
 
 # ---------------------------------------------------------------------- formatting
-def _len(m: float, signed: bool = False) -> str:
-    """A length with nm resolution whatever its size (``1.000000 mm``, ``523.412 um``)."""
-    sign = "+" if signed else ""
-    a = abs(m)
-    if a >= 1e-3:
-        return f"{m * 1e3:{sign}.6f} mm"
-    if a >= 1e-6:
-        return f"{m * 1e6:{sign}.3f} um"
-    return f"{m * 1e9:{sign}.1f} nm"
-
-
 def _one_line(exc: BaseException | str) -> str:
     text = (str(exc) or type(exc).__name__) if isinstance(exc, BaseException) else exc
     return " ".join(text.split())
@@ -222,13 +211,13 @@ class _Progress:
         self._mode: Mode | None = None
 
     def _line(self, st: Status) -> str:
-        return (f"{_len(st.position_m)}  error {_len(st.position_m - self.target_m, signed=True)}  "
+        return (f"{format_length(st.position_m)}  error {format_length(st.position_m - self.target_m, signed=True)}  "
                 f"{st.mode.name.lower()}  {st.state}  {time.monotonic() - self.t0:.2f} s")
 
     def start(self, st: Status) -> None:
         if self.stream is None or self.live:
             return
-        self.stream.write(f"moving to {_len(self.target_m)} from {_len(st.position_m)}\n")
+        self.stream.write(f"moving to {format_length(self.target_m)} from {format_length(st.position_m)}\n")
         self.stream.flush()
 
     def update(self, st: Status) -> None:
@@ -289,7 +278,7 @@ def _cmd_move(args: argparse.Namespace) -> int:
                     lo, hi = p.get_param("limits.soft_min"), p.get_param("limits.soft_max")
                     goal = before.target_m + value if args.rel else value
                     lim = PARAMS_BY_NAME["limits.soft_min"]
-                    detail = (f"target {_len(goal)} outside the soft limits "
+                    detail = (f"target {format_length(goal)} outside the soft limits "
                               f"[{_fmt_param(lim, lo)}, {_fmt_param(lim, hi)}]")
                 raise _refusal("move", exc, detail) from None
             return _wait_move(args, p, ms, before, wait_s)
@@ -303,7 +292,7 @@ def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: 
         if args.json:
             _print_json(st.as_dict() | {"result": "started", "requested_target_m": target})
         else:
-            print(f"moving to {_len(target)} (now at {_len(st.position_m)}, {st.state}); "
+            print(f"moving to {format_length(target)} (now at {format_length(st.position_m)}, {st.state}); "
                   f"`stickslip status` shows progress")
         return 0
     stream: IO[str] | None = sys.stdout if not args.json else (sys.stderr if sys.stderr.isatty() else None)
@@ -315,7 +304,7 @@ def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: 
     except KeyboardInterrupt:
         progress.finish()
         stopped = _stop_quietly(p)
-        where = f" at {_len(stopped.position_m)}" if stopped is not None else ""
+        where = f" at {format_length(stopped.position_m)}" if stopped is not None else ""
         if args.json and stopped is not None:
             _print_json(_move_result(stopped, target, time.monotonic() - t0, before, "interrupted"))
         print(f"stickslip: interrupted: sent STOP, the axis holds{where}", file=sys.stderr)
@@ -325,7 +314,7 @@ def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: 
         stopped = _stop_quietly(p)
         if args.json and stopped is not None:
             _print_json(_move_result(stopped, target, time.monotonic() - t0, before, "timeout"))
-        where = f"; stopped the axis at {_len(stopped.position_m)}" if stopped is not None else ""
+        where = f"; stopped the axis at {format_length(stopped.position_m)}" if stopped is not None else ""
         raise CliError(f"move: {_one_line(exc)}{where}", EXIT_FAILED) from None
     except MoveFailed as exc:
         progress.finish()
@@ -338,7 +327,7 @@ def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: 
     if args.json:
         _print_json(data)
     else:
-        print(f"on target: {_len(final.position_m)}  error {_len(data['error_m'], signed=True)}  "
+        print(f"on target: {format_length(final.position_m)}  error {format_length(data['error_m'], signed=True)}  "
               f"in {elapsed:.3f} s  ({final.mode.name.lower()}, {data['move_slips']} slips)")
     return 0
 
@@ -347,9 +336,9 @@ def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: 
 def _status_rows(st: Status) -> list[tuple[str, str]]:
     return [
         ("state", st.state),
-        ("position", _len(st.position_m)),
-        ("target", _len(st.target_m)),
-        ("error", _len(st.position_m - st.target_m, signed=True)),
+        ("position", format_length(st.position_m)),
+        ("target", format_length(st.target_m)),
+        ("error", format_length(st.position_m - st.target_m, signed=True)),
         ("mode", st.mode.name.lower()),
         ("flags", ", ".join(st.flag_names) or "-"),
         ("last error", st.last_error.name),
@@ -376,11 +365,11 @@ def _cmd_action(args: argparse.Namespace) -> int:
         if args.json:
             _print_json(st.as_dict() | {"action": action})
         elif action == "stop":
-            print(f"stopped: {st.state} at {_len(st.position_m)}")
+            print(f"stopped: {st.state} at {format_length(st.position_m)}")
         elif action == "estop":
             print(f"emergency stop latched: {st.state}, output ramps to 0 V; `stickslip clear` releases it")
         else:
-            print(f"cleared: {st.state} at {_len(st.position_m)} (the next move switches to auto)")
+            print(f"cleared: {st.state} at {format_length(st.position_m)} (the next move switches to auto)")
     return 0
 
 
@@ -431,7 +420,7 @@ def _watch_line(args: argparse.Namespace, t_s: float, s: TelemetrySample) -> Non
         _print_json({"time_s": round(t_s, 6), "position_m": s.position_m, "target_m": s.target_m,
                      "voltage_v": s.voltage_v, "mode": s.mode.name.lower()})
         return
-    print(f"{t_s:10.4f} s  {_len(s.position_m):>14}  error {_len(s.position_m - s.target_m, signed=True):>14}  "
+    print(f"{t_s:10.4f} s  {format_length(s.position_m):>14}  error {format_length(s.position_m - s.target_m, signed=True):>14}  "
           f"{s.voltage_v:8.3f} V  {s.mode.name.lower()}", flush=True)
 
 

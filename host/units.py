@@ -24,8 +24,7 @@ _FREQUENCY = {"hz": 1.0, "khz": 1e3, "mhz": 1e6}
 _TIME = {"ns": 1e-9, "us": 1e-6, "µs": 1e-6, "ms": 1e-3, "s": 1.0, "min": 60.0}
 _RATE = {"v/s": 1.0, "v/ms": 1e3, "v/us": 1e6, "v/µs": 1e6, "kv/s": 1e3, "mv/s": 1e-3}
 
-#: dimension name -> (suffix table, SI unit name). Suffixes are matched case-insensitively
-#: except for length, where ``mm`` and ``Mm`` would otherwise collide.
+#: dimension name -> (suffix table, SI unit name). Suffixes are matched case-insensitively.
 DIMENSIONS: dict[str, tuple[dict[str, float], str]] = {
     "length": (_LENGTH, "m"),
     "voltage": (_VOLTAGE, "V"),
@@ -45,7 +44,7 @@ def parse_quantity(text: str | float | int, dimension: str, *, name: str = "valu
     """
     if dimension not in DIMENSIONS:
         raise ValueError(f"unknown dimension {dimension!r}")
-    table, si = DIMENSIONS[dimension]
+    table = DIMENSIONS[dimension][0]
     if isinstance(text, int | float) and not isinstance(text, bool):
         value = float(text)
         scale = 1.0
@@ -58,9 +57,7 @@ def parse_quantity(text: str | float | int, dimension: str, *, name: str = "valu
         if suffix is None:
             scale = 1.0
         else:
-            key = suffix if dimension == "length" else suffix.lower()
-            if dimension == "length" and key not in table:
-                key = suffix.lower() if suffix.lower() in ("nm", "um", "mm", "pm", "cm") else suffix
+            key = suffix.lower()
             if key not in table:
                 units = ", ".join(sorted({k for k in table}))
                 raise UnitError(f"{name}: unit {suffix!r} in {text!r} is not a {dimension} unit ({units})")
@@ -68,7 +65,6 @@ def parse_quantity(text: str | float | int, dimension: str, *, name: str = "valu
     result = value * scale
     if not math.isfinite(result):
         raise UnitError(f"{name}: {text!r} is not a finite {dimension}")
-    _ = si
     return result
 
 
@@ -76,11 +72,13 @@ def _example(dimension: str) -> str:
     return {"length": "nm", "voltage": "V", "frequency": "Hz", "time": "ms", "rate": "V/s"}[dimension]
 
 
-def format_length(meters: float) -> str:
-    """Format a length with a readable unit (``123.4 nm``, ``1.2345 mm``)."""
+def format_length(meters: float, signed: bool = False) -> str:
+    """A length with nm resolution whatever its size (``1.000000 mm``, ``523.412 um``,
+    ``12.3 nm``); ``signed`` always shows the sign."""
+    sign = "+" if signed else ""
     a = abs(meters)
     if a >= 1e-3:
-        return f"{meters * 1e3:.4f} mm"
+        return f"{meters * 1e3:{sign}.6f} mm"
     if a >= 1e-6:
-        return f"{meters * 1e6:.4f} um"
-    return f"{meters * 1e9:.2f} nm"
+        return f"{meters * 1e6:{sign}.3f} um"
+    return f"{meters * 1e9:{sign}.1f} nm"

@@ -25,6 +25,7 @@ from host import cli_host
 from host.cli import main
 from host.client import Positioner
 from host.stack import Stack
+from host.units import format_length
 
 REPO = Path(__file__).resolve().parent.parent
 DEAD = "socket://127.0.0.1:1"  # nothing listens on port 1
@@ -202,10 +203,10 @@ def test_progress_in_place_on_a_terminal_plain_lines_otherwise(monkeypatch: pyte
 
 
 def test_lengths_keep_nm_resolution() -> None:
-    assert cli_host._len(1e-3 + 0.4e-9) == "1.000000 mm"
-    assert cli_host._len(523.4121e-6) == "523.412 um"
-    assert cli_host._len(-12.34e-9, signed=True) == "-12.3 nm"
-    assert cli_host._len(0.5e-9, signed=True) == "+0.5 nm"
+    assert format_length(1e-3 + 0.4e-9) == "1.000000 mm"
+    assert format_length(523.4121e-6) == "523.412 um"
+    assert format_length(-12.34e-9, signed=True) == "-12.3 nm"
+    assert format_length(0.5e-9, signed=True) == "+0.5 nm"
 
 
 # ---------------------------------------------------------------------- against a stack (subprocess)
