@@ -1,4 +1,4 @@
-"""Codec throughput (see host/bench_codec.py): ``python benchmarks/bench_codec.py
+"""Codec throughput (see host/analysis/bench_codec.py): ``python benchmarks/bench_codec.py
 [--seconds S] [--repeat N]`` prints JSON. ``stickslip bench`` runs the same measurement."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from host.bench_codec import TICK, codec_rates  # noqa: E402
+from host.analysis.bench_codec import TICK, codec_rates  # noqa: E402
 
 
 def main() -> int:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from host.config import UNIT_DIMENSIONS
-from host.metrics import V_MAX_M_PER_S
+from host.sim.metrics import V_MAX_M_PER_S
 from host.units import UnitError, parse_quantity
 from protocol.enums import ErrorCode, Mode, StatusFlag
 from protocol.errors import LinkError, LinkTimeout, NackError, ProtocolError, SchemaMismatch

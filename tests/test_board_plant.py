@@ -9,7 +9,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from host.openloop import freqresp
+from host.sim.openloop import freqresp
 from virtual_board.plant import SubStepPlant, state_space, tf_110
 
 

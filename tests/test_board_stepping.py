@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from host.openloop import make_board, run_ramp, run_sawtooth, run_vstep, speedmap, step_law_m
+from host.sim.openloop import make_board, run_ramp, run_sawtooth, run_vstep, speedmap, step_law_m
 from protocol.enums import BoardFault, BoardMode
 from virtual_board import BoardConfig, VirtualBoard
 from virtual_board.contact import FrictionMap

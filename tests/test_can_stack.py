@@ -18,7 +18,8 @@ import can
 import cantools
 import pytest
 
-from host.can_stack import (
+from host.client import CommandRefused, Positioner
+from host.stack.can_stack import (
     AxisNodes,
     CanStack,
     DrainingCanLink,
@@ -27,7 +28,6 @@ from host.can_stack import (
     default_nodes,
     run_up_can,
 )
-from host.client import CommandRefused, Positioner
 from protocol.can import can_dlc, decode_can, split_can_id
 from protocol.dbc import DBC_PATH
 from protocol.enums import ErrorCode, Mode

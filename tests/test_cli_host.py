@@ -1,4 +1,4 @@
-"""The host CLI's error paths and offline pieces (host/cli_host.py).
+"""The host CLI's error paths and offline pieces (host/cli/host.py).
 
 Every error a user can provoke -- bad unit, unreachable port, out-of-range target, a move
 during a fault, no stack to talk to, a parameter out of range -- must exit non-zero with
@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from host import cli_host
+from host.cli import host as cli_host
 from host.cli import main
 from host.client import Positioner
-from host.stack import Stack
+from host.stack.processes import Stack
 from host.units import format_length
 
 REPO = Path(__file__).resolve().parent.parent

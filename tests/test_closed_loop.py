@@ -9,7 +9,7 @@ import random
 import pytest
 
 from firmware_py.firmware import Phase
-from host.lockstep import build_lockstep, run_moves
+from host.sim.lockstep import build_lockstep, run_moves
 from protocol.enums import ErrorCode, Mode, StatusFlag
 from virtual_board import BoardConfig
 
@@ -145,7 +145,7 @@ def test_wall_clock_tick_rates_in_lockstep_reach_every_target(tick_hz: float) ->
     """The firmware process runs at 1-2 kHz with gains designed for that rate; at such
     ticks a 1-10 kHz sawtooth runs several periods per sample, so the coarse loop caps its
     travel per tick and estimates x_sub from the periodic response (no aliasing)."""
-    from host.cli_stack import firmware_gains
+    from host.cli.stack import firmware_gains
 
     report, _ = run_moves([100e-9, 1e-3, 0.5e-3, 0.0, -2e-3, 10e-6], tick_hz=tick_hz,
                           params=firmware_gains(tick_hz), seed=1)

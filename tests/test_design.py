@@ -1,4 +1,4 @@
-"""host.design and ``stickslip design``: margins checked against python-control, the sampled
+"""host.analysis.design and ``stickslip design``: margins checked against python-control, the sampled
 loop against scipy's first-order hold, the proposals against the closed-loop poles."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.signal as sg
 
-from host import design as d
+from host.analysis import design as d
 from host.cli import main
 from virtual_board.plant import state_space
 

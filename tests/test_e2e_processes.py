@@ -1,5 +1,5 @@
 """End-to-end across real processes: ``stickslip board`` and ``stickslip firmware`` as OS
-processes connected by a pty (host.stack.Stack, wall clock, default 2 kHz tick), the Python
+processes connected by a pty (host.stack.processes.Stack, wall clock, default 2 kHz tick), the Python
 client and the ``stickslip`` CLI as subprocesses over the firmware's loopback TCP port.
 
 One module-scoped stack serves every test (start-up costs about 1.5 s); the last test
@@ -28,7 +28,7 @@ from pathlib import Path
 import pytest
 
 from host.client import CommandRefused, MoveFailed, MoveStatus, MoveTimeout, Positioner, Status
-from host.stack import Stack
+from host.stack.processes import Stack
 from protocol.enums import ErrorCode, Mode
 
 pytestmark = pytest.mark.wallclock

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from host.metrics import V_MAX_M_PER_S, SegmentTracker, segment_timeout_s
+from host.sim.metrics import V_MAX_M_PER_S, SegmentTracker, segment_timeout_s
 
 
 def test_v_max_and_timeout() -> None:

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from host.client import Positioner
-from host.stack import Stack
+from host.stack.processes import Stack
 
 pytestmark = pytest.mark.wallclock
 

@@ -22,7 +22,7 @@ import statistics
 import time
 from typing import Any
 
-from host.cli_common import CliError, emit, seed_type
+from host.cli.common import CliError, emit, seed_type
 
 __all__ = ["register", "DEMO_TARGETS_M", "run_demo"]
 
@@ -34,7 +34,7 @@ _TELEMETRY_HZ = 1_000.0
 def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0) -> dict[str, Any]:
     """Run the session on a fresh process stack; returns the report (and stops the stack)."""
     from host.client import MoveFailed, MoveTimeout, Positioner
-    from host.stack import Stack
+    from host.stack.processes import Stack
 
     t_start = time.monotonic()
     rows: list[dict[str, Any]] = []
@@ -111,7 +111,7 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0) 
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from host.stack import StackError
+    from host.stack.processes import StackError
 
     try:
         report = run_demo(lockstep=args.lockstep, seed=args.seed)
@@ -119,7 +119,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         raise CliError(str(exc), code=3) from None
     trace = report.pop("trace")
     if args.plot:
-        from host.plots import plot_trace
+        from host.analysis.plots import plot_trace
 
         plot_trace(trace["t_s"], trace["position_m"], trace["target_m"], trace["voltage_v"], args.plot,
                    title="stickslip demo (board and firmware processes, 2 kHz wall clock)",

@@ -1,11 +1,11 @@
-"""``stickslip bench [--quick] [--only PART ...] [--json]``: see :mod:`host.bench`."""
+"""``stickslip bench [--quick] [--only PART ...] [--json]``: see :mod:`host.analysis.bench`."""
 
 from __future__ import annotations
 
 import argparse
 from typing import Any
 
-from host.cli_common import emit
+from host.cli.common import emit
 
 __all__ = ["register"]
 
@@ -13,7 +13,7 @@ _PARTS = ("codec", "plant", "lockstep", "wallclock")
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from host.bench import run_bench
+    from host.analysis.bench import run_bench
 
     data = run_bench(quick=args.quick, parts=tuple(args.only or _PARTS))
     rows: list[tuple[str, str]] = []

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from host.cli_common import CliError, emit, seed_type
+from host.cli.common import CliError, emit, seed_type
 from host.units import parse_quantity
 
 __all__ = ["register"]
@@ -47,7 +47,7 @@ def _result_table(r: Any) -> list[tuple[str, str]]:
 
 
 def _cmd_sawtooth(args: argparse.Namespace) -> int:
-    from host import openloop
+    from host.sim import openloop
 
     amp = parse_quantity(args.amplitude, "voltage", name="--amplitude")
     freq = parse_quantity(args.frequency, "frequency", name="--frequency")
@@ -65,7 +65,7 @@ def _cmd_sawtooth(args: argparse.Namespace) -> int:
 
 
 def _cmd_ramp(args: argparse.Namespace) -> int:
-    from host import openloop
+    from host.sim import openloop
 
     to = parse_quantity(args.to, "voltage", name="--to")
     rate = parse_quantity(args.rate, "rate", name="--rate")
@@ -76,7 +76,7 @@ def _cmd_ramp(args: argparse.Namespace) -> int:
 
 
 def _cmd_vstep(args: argparse.Namespace) -> int:
-    from host import openloop
+    from host.sim import openloop
 
     to = parse_quantity(args.to, "voltage", name="--to")
     r = openloop.run_vstep(to, seed=args.seed, noise_m=_noise(args))
@@ -84,11 +84,11 @@ def _cmd_vstep(args: argparse.Namespace) -> int:
 
 
 def _cmd_speedmap(args: argparse.Namespace) -> int:
-    from host import openloop
+    from host.sim import openloop
 
     data = openloop.speedmap(seed=args.seed)
     if args.plot:
-        from host.plots import plot_speedmap
+        from host.analysis.plots import plot_speedmap
 
         plot_speedmap(data, args.plot)
     rows = [(f"{p['amplitude_v']:5.0f} V {p['frequency_hz']:7.0f} Hz",
@@ -98,11 +98,11 @@ def _cmd_speedmap(args: argparse.Namespace) -> int:
 
 
 def _cmd_freqresp(args: argparse.Namespace) -> int:
-    from host import openloop
+    from host.sim import openloop
 
     data = openloop.freqresp(seed=args.seed)
     if args.plot:
-        from host.plots import plot_freqresp
+        from host.analysis.plots import plot_freqresp
 
         plot_freqresp(data, args.plot)
     rows = [(f"{p['frequency_hz']:9.1f} Hz",
@@ -113,7 +113,7 @@ def _cmd_freqresp(args: argparse.Namespace) -> int:
 
 
 def _cmd_move(args: argparse.Namespace) -> int:
-    from host.lockstep import run_moves
+    from host.sim.lockstep import run_moves
 
     targets = [parse_quantity(t, "length", name="--target") for t in args.target]
     for text, value in zip(args.target, targets, strict=True):
@@ -142,7 +142,7 @@ def _cmd_move(args: argparse.Namespace) -> int:
         trace_every=trace_every,
     )
     if args.plot and trace is not None:
-        from host.plots import plot_trace
+        from host.analysis.plots import plot_trace
 
         plot_trace(trace.t_s, trace.position_m, trace.target_m, trace.voltage_v, args.plot,
                    title=f"stickslip sim move ({args.controller}, fine {args.fine}, {tick / 1e3:g} kHz)")

@@ -24,7 +24,7 @@ from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, Drive
 from firmware_py.clocks import VirtualClock
 from firmware_py.executive import Executive
 from firmware_py.firmware import Firmware, Phase
-from host.metrics import DEFAULT_DWELL_S, SegmentTracker, TargetResult
+from host.sim.metrics import DEFAULT_DWELL_S, SegmentTracker, TargetResult
 from protocol.enums import ErrorCode, Mode
 from protocol.links.inprocess import InProcessLink
 from protocol.messages import Message, Role

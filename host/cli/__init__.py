@@ -1,6 +1,6 @@
 """The ``stickslip`` console script.
 
-Each command group lives in its own module (``host/cli_*.py``) exposing
+Each command group lives in its own module (``host/cli/*.py``) exposing
 ``register(subparsers)``; this module only assembles them and owns error handling, so a
 bad value exits 2 with one line on stderr and never a traceback.
 """
@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from host.cli_common import CliError
+from host.cli.common import CliError
 from host.units import UnitError
 
 __all__ = ["main", "CliError"]
@@ -22,13 +22,13 @@ __all__ = ["main", "CliError"]
 #: command modules, imported lazily so that a missing optional dependency only affects
 #: the command that needs it.
 _COMMAND_MODULES = (
-    "host.cli_sim",
-    "host.cli_protocol",
-    "host.cli_design",
-    "host.cli_stack",
-    "host.cli_host",
-    "host.cli_demo",
-    "host.cli_bench",
+    "host.cli.sim",
+    "host.cli.protocol",
+    "host.cli.design",
+    "host.cli.stack",
+    "host.cli.host",
+    "host.cli.demo",
+    "host.cli.bench",
 )
 
 
@@ -65,6 +65,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     return int(result or 0)
 
-
-if __name__ == "__main__":
-    sys.exit(main())

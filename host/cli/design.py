@@ -24,7 +24,7 @@ TICK_MAX_HZ = 50_000.0
 
 
 def _cli_error(message: str) -> Exception:
-    from host.cli import CliError
+    from host.cli.common import CliError
 
     return CliError(message)
 
@@ -84,7 +84,7 @@ def _table(r: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
-    from host import design
+    from host.analysis import design
 
     tick = parse_quantity(args.tick_hz, "frequency", name="--tick-hz")
     if not TICK_MIN_HZ <= tick <= TICK_MAX_HZ:

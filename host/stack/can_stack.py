@@ -26,7 +26,7 @@ as the CAN exchanges allow (it blocks on every BOARD_SAMPLE, which hands the GIL
 board, the other axis and the host), paced to at most ``pace`` x real time. Results do not
 depend on thread scheduling, only the wall time does. ``lockstep=False``: the firmware
 runs on the wall clock at :data:`WALL_TICK_HZ` = 500 Hz with the fine gains
-:func:`host.cli_stack.firmware_gains` designs for that rate, the boards integrate to wall
+:func:`host.cli.stack.firmware_gains` designs for that rate, the boards integrate to wall
 time, and the clock sleeps rather than spins (a spinning thread holds the GIL for the
 interpreter's whole 5 ms switch interval). 500 Hz because every axis' board and firmware
 share one GIL here; as separate processes on a real bus (:func:`command_lines`) the
@@ -110,7 +110,7 @@ __all__ = [
     "WALL_TICK_HZ", "LOCKSTEP_TICK_HZ", "LOCKSTEP_PACE",
 ]
 
-log = logging.getLogger("host.can_stack")
+log = logging.getLogger("host.stack.can_stack")
 
 #: firmware (host-facing) node of axis 0; axis i uses ``FIRMWARE_NODE_BASE + i``
 FIRMWARE_NODE_BASE = 1
@@ -299,7 +299,7 @@ class CanStack:
         pace: float | None = LOCKSTEP_PACE,
         board_config: BoardConfig | None = None,
     ) -> None:
-        from host.cli_stack import firmware_gains
+        from host.cli.stack import firmware_gains
 
         self.interface_channel = interface_channel
         if nodes is not None:
@@ -537,7 +537,7 @@ def run_up_can(
     Prints (through ``out``) one ``CAN_READY axis=I host=URL firmware_node=F board_node=B``
     line per axis and a summary line; ``on_ready(info)`` gets :meth:`CanStack.info` plus
     ``host`` (axis 0's URL) once the stack serves, e.g. to advertise it with
-    :func:`host.state.write_state`. Returns the exit status: 0, or 1 if a thread failed.
+    :func:`host.stack.state.write_state`. Returns the exit status: 0, or 1 if a thread failed.
     Raises ``ValueError`` (bad interface string or node ids) or
     :class:`~protocol.errors.ProtocolError` / ``OSError`` (bus not available, a board did
     not answer) before anything runs."""

@@ -41,7 +41,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from host.cli_common import CliError, emit
+from host.cli.common import CliError, emit
 from host.client import (
     CommandRefused,
     ConnectionFailed,
@@ -150,7 +150,7 @@ def _errors(what: str) -> Iterator[None]:
 
 
 def _port(args: argparse.Namespace) -> str:
-    from host.state import default_port
+    from host.stack.state import default_port
 
     url = args.port or default_port()
     if not url:
@@ -550,7 +550,7 @@ def read_record(path: str | Path) -> tuple[dict[str, str], dict[str, list[float]
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from host.plots import PlotUnavailable, plot_trace
+    from host.analysis.plots import PlotUnavailable, plot_trace
 
     src = Path(args.csv)
     out = args.output or str(src.with_suffix(".png"))

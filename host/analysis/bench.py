@@ -72,7 +72,7 @@ def _plant(seconds: float) -> dict[str, float]:
 
 
 def _lockstep() -> dict[str, float]:
-    from host.lockstep import run_moves
+    from host.sim.lockstep import run_moves
 
     out: dict[str, float] = {}
     for name, via in (("protocol", True), ("direct", False)):
@@ -93,9 +93,9 @@ _STATS = re.compile(r"firmware: (\d+) ticks, (\d+) missed, (\d+) overruns, laten
 def _wallclock(seconds: float) -> dict[str, float]:
     from firmware_py.clocks import WallClock
     from firmware_py.executive import Executive
-    from host.cli_stack import WALL_TICK_HZ
+    from host.cli.stack import WALL_TICK_HZ
     from host.client import Positioner
-    from host.stack import Stack
+    from host.stack.processes import Stack
 
     stack = Stack()
     with stack, Positioner(stack.host_url) as axis:
@@ -126,7 +126,7 @@ def _wallclock(seconds: float) -> dict[str, float]:
 def run_bench(*, quick: bool = False, parts: tuple[str, ...] = ("codec", "plant", "lockstep", "wallclock")
               ) -> dict[str, Any]:
     """Run the selected measurements; ``quick`` shortens each (less precise)."""
-    from host.bench_codec import codec_rates
+    from host.analysis.bench_codec import codec_rates
 
     out: dict[str, Any] = {"python": platform.python_version(), "machine": platform.machine(),
                            "quick": quick}

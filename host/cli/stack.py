@@ -22,7 +22,7 @@ import sys
 import time
 from typing import Any
 
-from host.cli_common import CliError, seed_type
+from host.cli.common import CliError, seed_type
 from host.units import parse_quantity
 from protocol.links.base import Link
 
@@ -72,7 +72,7 @@ def firmware_gains(tick_hz: float) -> dict[str, float]:
     loop's delays)."""
     if tick_hz >= _CHAPTER_GAINS_MIN_HZ:
         return {}
-    from host.design import propose_fine_gains
+    from host.analysis.design import propose_fine_gains
 
     kp, ki, _ = propose_fine_gains(tick_hz)
     return {"fine.kp": kp, "fine.ki": ki}
@@ -275,8 +275,8 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
 def _cmd_up(args: argparse.Namespace) -> int:
     import os
 
-    from host.stack import Stack, StackError
-    from host.state import clear_state, write_state
+    from host.stack.processes import Stack, StackError
+    from host.stack.state import clear_state, write_state
 
     tick = parse_quantity(args.tick_hz, "frequency", name="--tick-hz") if args.tick_hz else None
     if not 0 <= args.host_port <= 65535:
@@ -311,8 +311,8 @@ def _up_can(args: argparse.Namespace, tick: float | None) -> int:
     one python-can bus (a ``virtual`` channel is reachable only from this process)."""
     import os
 
-    from host.can_stack import run_up_can
-    from host.state import clear_state, write_state
+    from host.stack.can_stack import run_up_can
+    from host.stack.state import clear_state, write_state
     from protocol.errors import ProtocolError
 
     if not 1 <= args.axes <= 8:

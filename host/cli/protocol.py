@@ -9,7 +9,7 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
-from host.cli import CliError
+from host.cli.common import CliError
 
 __all__ = ["register"]
 
