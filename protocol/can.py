@@ -49,7 +49,7 @@ def can_dlc(msg_id: int) -> int:
 def encode_can(msg: Message, node: int | None = None) -> tuple[int, bytes]:
     """``(arbitration_id, data)`` of ``msg`` (``node`` defaults to ``msg.node``)."""
     s = spec(msg.name)
-    data = s.encode(msg.values)
+    data = s.encode(msg.values) if msg.payload is None else msg.payload
     if s.reliability is Reliability.COMMAND:
         if not 0 <= msg.seq <= 0xFF:
             raise EncodeError(f"{msg.name}: seq {msg.seq!r} outside [0, 255]")

@@ -24,9 +24,6 @@ change, so that two peers with different tables can still tell each other so.
 from __future__ import annotations
 
 import hashlib
-import math
-import numbers
-import operator
 import re
 import struct
 from collections.abc import Callable, Iterable, Mapping
@@ -35,6 +32,7 @@ from enum import Enum, IntEnum, IntFlag
 from types import MappingProxyType
 from typing import Any
 
+from protocol.codegen import flag_mask, generate
 from protocol.enums import BoardFault, BoardMode, ErrorCode, Mode, StatusFlag
 from protocol.errors import DecodeError, EncodeError
 
@@ -216,7 +214,7 @@ class Field:
             return _FLOAT32_MAX
         if self.kind == "flags":
             assert self.enum is not None
-            return float(_flag_mask(self.enum))
+            return float(flag_mask(self.enum))
         return self.raw_limits()[1] * self.scale
 
     def raw_range(self) -> tuple[int, int]:
@@ -226,17 +224,12 @@ class Field:
         rlo = tlo if self.minimum is None else round(self.minimum / self.scale)
         if self.kind == "flags":
             assert self.enum is not None
-            rhi = _flag_mask(self.enum)
+            rhi = flag_mask(self.enum)
         else:
             rhi = thi if self.maximum is None else round(self.maximum / self.scale)
         return rlo, rhi
 
 
-def _flag_mask(enum: type[IntEnum] | type[IntFlag]) -> int:
-    mask = 0
-    for member in enum:
-        mask |= int(member)
-    return mask
 
 
 @dataclass(frozen=True)
@@ -253,10 +246,19 @@ class MessageSpec:
     fields: tuple[Field, ...]
     doc: str
     replies: tuple[str, ...] = ()
-    # compiled codec, filled in by _compile()
+    # generated codec (protocol.codegen), filled in right after the table
+    pack: Callable[..., bytes] = field(init=False, repr=False, compare=False)
+    """``pack(v0, v1, ...)``: payload bytes of the field values, positional in table order."""
+    encode: Callable[[Mapping[str, Any]], bytes] = field(init=False, repr=False, compare=False)
+    """``encode(values)``: payload bytes of ``values`` (engineering units). Raises :class:`EncodeError`."""
+    frame: Callable[..., bytes] = field(init=False, repr=False, compare=False)
+    """``frame(seq, v0, v1, ...)``: the whole serial frame (protocol.framing) in one call."""
+    decode: Callable[[bytes | bytearray | memoryview], dict[str, Any]] = field(init=False, repr=False,
+                                                                               compare=False)
+    """``decode(payload)``: field values in engineering units. Raises :class:`DecodeError` (with ``code``)."""
+    source: str = field(init=False, repr=False, compare=False)
+    """The generated Python source of the four functions above."""
     _struct: struct.Struct = field(init=False, repr=False, compare=False)
-    _encoders: tuple[Any, ...] = field(init=False, repr=False, compare=False)
-    _decoders: tuple[Any, ...] = field(init=False, repr=False, compare=False)
     _names: frozenset[str] = field(init=False, repr=False, compare=False)
     _offsets: tuple[int, ...] = field(init=False, repr=False, compare=False)
 
@@ -273,40 +275,8 @@ class MessageSpec:
         """Start bit of every field (LSB of byte 0 is bit 0), in table order."""
         return self._offsets
 
-    def encode(self, values: Mapping[str, Any]) -> bytes:
-        """Payload bytes of ``values`` (engineering units). Raises :class:`EncodeError`."""
-        if len(values) != len(self.fields) or not self._names.issuperset(values):
-            self._explain_keys(values)
-        raws: list[Any] = []
-        append = raws.append
-        for slot in self._encoders:
-            if type(slot) is list:  # a bit group sharing one byte
-                byte = 0
-                for name, conv, shift in slot:
-                    byte |= conv(values[name]) << shift
-                append(byte)
-            else:
-                append(slot[1](values[slot[0]]))
-        return self._struct.pack(*raws)
-
-    def decode(self, payload: bytes | bytearray | memoryview) -> dict[str, Any]:
-        """Field values in engineering units. Raises :class:`DecodeError` (with ``code``)."""
-        if len(payload) != self._struct.size:
-            raise DecodeError(
-                f"{self.name}: payload is {len(payload)} bytes, expected {self._struct.size}",
-                ErrorCode.BAD_LENGTH,
-            )
-        out: dict[str, Any] = {}
-        for raw, slot in zip(self._struct.unpack(payload), self._decoders):  # noqa: B905 - sizes match by construction
-            if type(slot) is list:
-                for name, conv, shift, mask in slot:
-                    out[name] = conv((raw >> shift) & mask)
-            else:
-                name, conv = slot
-                out[name] = raw if conv is None else conv(raw)
-        return out
-
-    def _explain_keys(self, values: Mapping[str, Any]) -> None:
+    def explain_keys(self, values: Mapping[str, Any]) -> None:
+        """Raise the :class:`EncodeError` that says which field names are missing or unknown."""
         missing = [n for n in self.field_names if n not in values]
         unknown = [k for k in values if k not in self._names]
         parts = []
@@ -315,222 +285,16 @@ class MessageSpec:
         if unknown:
             parts.append("unknown field(s) " + ", ".join(map(str, unknown)))
         expected = ", ".join(self.field_names) or "none"
-        raise EncodeError(f"{self.name}: {'; '.join(parts)} (fields: {expected})")
-
-
-# --------------------------------------------------------------------------------------
-# field converters (closures keep the per-field work to one call each way)
-# --------------------------------------------------------------------------------------
-def _fmt(x: float) -> str:
-    return f"{x:g}"
-
-
-def _make_encoder(msg: str, f: Field, index: int) -> Callable[[Any], Any]:
-    where = f"{msg}.{f.name}"
-    unit = f" {f.unit}" if f.unit else ""
-    kind = f.kind
-    lo, hi = f.lo, f.hi
-
-    def refuse(value: Any, why: str) -> EncodeError:
-        err = EncodeError(f"{where}: {value!r} {why}")
-        err.field_index = index  # type: ignore[attr-defined]
-        return err
-
-    if kind == "scaled":
-        scale = f.scale
-
-        def enc_scaled(v: Any) -> int:
-            t = type(v)
-            if t is float or t is int or isinstance(v, numbers.Real) and not isinstance(v, bool):
-                x = float(v)
-            else:
-                raise refuse(v, "is not a number")
-            if not lo <= x <= hi:  # also refuses NaN
-                raise refuse(v, f"outside [{_fmt(lo)}, {_fmt(hi)}]{unit}")
-            return round(x / scale)
-
-        return enc_scaled
-    if kind == "float":
-
-        def enc_float(v: Any) -> float:
-            t = type(v)
-            if t is float or t is int or isinstance(v, numbers.Real) and not isinstance(v, bool):
-                x = float(v)
-            else:
-                raise refuse(v, "is not a number")
-            if not math.isfinite(x):
-                raise refuse(v, "is not finite")
-            if not lo <= x <= hi:
-                raise refuse(v, f"outside [{_fmt(lo)}, {_fmt(hi)}]{unit}")
-            return x
-
-        return enc_float
-    if kind == "bool":
-
-        def enc_bool(v: Any) -> int:
-            if v is True:
-                return 1
-            if v is False:
-                return 0
-            if type(v) is not str and v in (0, 1):  # ints 0/1, numpy bools
-                return 1 if v else 0
-            raise refuse(v, "is not a bool")
-
-        return enc_bool
-
-    ilo, ihi = f.raw_range()
-    if kind == "enum":
-        assert f.enum is not None
-        enum = f.enum
-        allowed = frozenset(int(m) for m in enum)
-
-        def enc_enum(v: Any) -> int:
-            try:
-                i = operator.index(v)
-            except TypeError as exc:
-                raise refuse(v, f"is not a {enum.__name__} value") from exc
-            if i not in allowed:
-                raise refuse(v, f"is not a {enum.__name__} value")
-            return i
-
-        return enc_enum
-    if kind == "flags":
-        assert f.enum is not None
-        flags = f.enum
-        mask = _flag_mask(flags)
-
-        def enc_flags(v: Any) -> int:
-            try:
-                i = operator.index(v)
-            except TypeError as exc:
-                raise refuse(v, f"is not {flags.__name__} bits") from exc
-            if i < 0 or i & ~mask:
-                raise refuse(v, f"has bits outside {flags.__name__} (mask 0x{mask:x})")
-            return i
-
-        return enc_flags
-
-    def enc_int(v: Any) -> int:
-        try:
-            i = operator.index(v)
-        except TypeError as exc:
-            raise refuse(v, "is not an integer") from exc
-        if not ilo <= i <= ihi:
-            raise refuse(v, f"outside [{ilo}, {ihi}]{unit}")
-        return i
-
-    return enc_int
-
-
-def _make_decoder(msg: str, f: Field, index: int) -> Callable[[Any], Any] | None:
-    where = f"{msg}.{f.name}"
-    kind = f.kind
-
-    def refuse(raw: Any, why: str) -> DecodeError:
-        return DecodeError(f"{where}: raw value {raw!r} {why}", ErrorCode.OUT_OF_RANGE, index)
-
-    if kind == "float":
-        lo, hi = f.lo, f.hi
-
-        def dec_float(raw: float) -> float:
-            if not lo <= raw <= hi:  # also refuses NaN and inf
-                raise refuse(raw, f"outside [{_fmt(lo)}, {_fmt(hi)}]")
-            return raw
-
-        return dec_float
-    if kind == "bool":
-        return bool
-    rlo, rhi = f.raw_range()
-    if kind == "scaled":
-        scale = f.scale
-
-        def dec_scaled(raw: int) -> float:
-            if not rlo <= raw <= rhi:
-                raise refuse(raw, f"outside [{rlo}, {rhi}] (x {scale:g} {f.unit})")
-            return raw * scale  # the same operation cantools applies: bit-identical results
-
-        return dec_scaled
-    if kind in ("enum", "flags"):
-        assert f.enum is not None
-        enum = f.enum
-        if kind == "enum":
-            members = {int(m): m for m in enum}
-
-            def dec_enum(raw: int) -> Any:
-                try:
-                    return members[raw]
-                except KeyError:
-                    raise refuse(raw, f"is not a {enum.__name__} value") from None
-
-            return dec_enum
-        # every valid combination built once: constructing an IntFlag costs about 1 us
-        table = {v: enum(v) for v in range(_flag_mask(enum) + 1) if not v & ~_flag_mask(enum)}
-
-        def dec_flags(raw: int) -> Any:
-            try:
-                return table[raw]
-            except KeyError:
-                raise refuse(raw, f"has bits outside {enum.__name__}") from None
-
-        return dec_flags
-    if (rlo, rhi) == f.raw_limits():
-        return None  # the wire type itself is the range: nothing to check
-
-    def dec_int(raw: int) -> int:
-        if not rlo <= raw <= rhi:
-            raise refuse(raw, f"outside [{rlo}, {rhi}]")
-        return raw
-
-    return dec_int
+        raise EncodeError(f"{self.name}: {'; '.join(parts) or 'bad values'} (fields: {expected})")
 
 
 def _compile(m: MessageSpec) -> None:
-    fmt = ["<"]
-    encoders: list[Any] = []
-    decoders: list[Any] = []
-    offsets: list[int] = []
-    bit = 0
-    group_enc: list[tuple[str, Any, int]] = []
-    group_dec: list[tuple[str, Any, int, int]] = []
-    group_bits = 0
-    for index, f in enumerate(m.fields):
-        if f.kind != "float":
-            rlo, rhi = f.raw_range()
-            tlo, thi = f.raw_limits()
-            if not (tlo <= rlo <= rhi <= thi):
-                raise ValueError(f"{m.name}.{f.name}: range does not fit {f.type}")
-            if f.kind == "scaled" and not math.isclose(rhi * f.scale, f.hi, rel_tol=1e-9, abs_tol=f.scale * 1e-6):
-                raise ValueError(f"{m.name}.{f.name}: maximum is not a multiple of the scale")
-        enc = _make_encoder(m.name, f, index)
-        dec = _make_decoder(m.name, f, index)
-        offsets.append(bit)
-        if f.is_bitfield:
-            group_enc.append((f.name, enc, group_bits))
-            group_dec.append((f.name, dec if dec is not None else int, group_bits, (1 << f.bits) - 1))
-            group_bits += f.bits
-            bit += f.bits
-            if group_bits > 8:
-                raise ValueError(f"{m.name}.{f.name}: bit fields cross a byte boundary")
-            if group_bits == 8:
-                fmt.append("B")
-                encoders.append(list(group_enc))
-                decoders.append(list(group_dec))
-                group_enc, group_dec, group_bits = [], [], 0
-            continue
-        if group_bits:
-            raise ValueError(f"{m.name}.{f.name}: bit fields before it do not fill a byte")
-        fmt.append("f" if f.type == "f32" else _INT_TYPES[f.type][0])
-        encoders.append((f.name, enc))
-        decoders.append((f.name, dec))
-        bit += f.bits
-    if group_bits:
-        raise ValueError(f"{m.name}: trailing bit fields do not fill a byte")
-    st = struct.Struct("".join(fmt))
-    object.__setattr__(m, "_struct", st)
-    object.__setattr__(m, "_encoders", tuple(encoders))
-    object.__setattr__(m, "_decoders", tuple(decoders))
+    gen = generate(m)
+    for name in ("pack", "encode", "frame", "decode", "source"):
+        object.__setattr__(m, name, getattr(gen, name))
+    object.__setattr__(m, "_struct", gen.struct)
     object.__setattr__(m, "_names", frozenset(m.field_names))
-    object.__setattr__(m, "_offsets", tuple(offsets))
+    object.__setattr__(m, "_offsets", gen.offsets)
 
 
 # --------------------------------------------------------------------------------------
@@ -738,6 +502,9 @@ class Message:
     values: Mapping[str, Any]
     seq: int = 0
     node: int = 0
+    #: the encoded payload when known (set by :func:`make` and :func:`decode`): a link sends
+    #: it as it is, so a message is encoded once
+    payload: bytes | None = field(default=None, compare=False, repr=False)
 
     @property
     def spec(self) -> MessageSpec:
@@ -760,7 +527,7 @@ class Message:
             raise AttributeError(f"{object.__getattribute__(self, 'name')} has no field {key!r}") from None
 
     def with_seq(self, seq: int) -> Message:
-        return Message(self.name, self.values, seq, self.node)
+        return Message(self.name, self.values, seq, self.node, self.payload)
 
     def __str__(self) -> str:
         body = ", ".join(f"{k}={_show(v)}" for k, v in self.values.items())
@@ -777,22 +544,21 @@ def _show(v: Any) -> str:
 
 def spec(key: str | int) -> MessageSpec:
     """Look a message up by name or id; :class:`EncodeError` names what was asked for."""
-    try:
-        return BY_NAME[key] if isinstance(key, str) else BY_ID[key]
-    except KeyError:
-        raise EncodeError(f"unknown message {key!r}") from None
+    s = BY_NAME.get(key) if type(key) is str else BY_ID.get(key)  # type: ignore[call-overload]
+    if s is None:
+        raise EncodeError(f"unknown message {key!r}")
+    return s
 
 
 def make(name: str, /, seq: int = 0, node: int = 0, **values: Any) -> Message:
     """Build a :class:`Message`, validating the values now (raises :class:`EncodeError`)."""
-    spec(name).encode(values)
-    return Message(name, values, seq, node)
+    return Message(name, values, seq, node, spec(name).encode(values))
 
 
 def encode(msg: Message) -> tuple[int, bytes]:
     """``(msg_id, payload)`` of a message. Raises :class:`EncodeError`."""
     s = spec(msg.name)
-    return s.id, s.encode(msg.values)
+    return s.id, s.encode(msg.values) if msg.payload is None else msg.payload
 
 
 def decode(msg_id: int, payload: bytes | bytearray | memoryview, seq: int = 0, node: int = 0) -> Message:
@@ -801,4 +567,4 @@ def decode(msg_id: int, payload: bytes | bytearray | memoryview, seq: int = 0, n
     s = BY_ID.get(msg_id)
     if s is None:
         raise DecodeError(f"unknown message id {msg_id}", ErrorCode.UNKNOWN_MESSAGE)
-    return Message(s.name, s.decode(payload), seq, node)
+    return Message(s.name, s.decode(payload), seq, node, bytes(payload))

@@ -8,16 +8,23 @@ serves both ends:
   :meth:`Peer.command` (COMMAND: waits for ACK, retransmits, raises :class:`NackError`),
   :meth:`Peer.request` (REQUEST: waits for the replies, repeats on timeout) and
   :meth:`Peer.send` (STREAM / TELEMETRY / REPLY: fire and forget);
-* a *device* (firmware towards the host, board) passes a ``handler`` and calls
-  :meth:`Peer.poll` / :meth:`Peer.serve`: IDENTIFY is answered automatically, COMMANDs run
-  through duplicate suppression (executed once, a retransmission gets the stored answer)
-  and are ACKed or NACKed from the handler's result, REQUESTs are answered with the
-  handler's reply messages, and undecodable frames are NACKed with their ErrorCode.
+* a *device* (firmware towards the host, board) registers ``handlers`` by message name and
+  calls :meth:`Peer.poll` / :meth:`Peer.serve` / :meth:`Peer.pump`: IDENTIFY is answered
+  automatically, COMMANDs run through duplicate suppression (executed once, a
+  retransmission gets the stored answer) and are ACKed or NACKed from the handler's
+  result, REQUESTs are answered with the handler's reply messages, a COMMAND or REQUEST
+  with no handler is NACKed UNKNOWN_MESSAGE, and undecodable frames are NACKed with their
+  ErrorCode.
 
-Handler contract: ``handler(msg)`` returns ``None`` / ``ErrorCode.OK`` (ACK), another
-``ErrorCode`` (NACK), a message or a sequence of messages (the replies of a REQUEST), or
-raises :class:`NackError` (NACK with its code and field index). Any other exception is
-answered with NACK INTERNAL and then re-raised: a bug is reported, never silent.
+Handlers are registered per message (``handlers={"MOVE_ABS": fn, ...}``; which names a role
+must cover is :mod:`protocol.dispatch`'s business); ``handler`` is an optional catch-all
+for names without their own. STREAM and TELEMETRY messages with a handler are passed to
+it; without one they are returned by :meth:`Peer.poll` (kept in :attr:`Peer.inbox` while
+a command waits). Handler contract: ``handler(msg)`` returns ``None`` / ``ErrorCode.OK``
+(ACK), another ``ErrorCode`` (NACK), a message or a sequence of messages (the replies of a
+REQUEST), or raises :class:`NackError` (NACK with its code and field index). Any other
+exception is answered with NACK INTERNAL and then re-raised: a bug is reported, never
+silent.
 
 The clock is injected (``clock``, default ``time.monotonic``) and only read here, at the
 I/O boundary; the retransmission logic itself takes ``now`` arguments.
@@ -28,14 +35,14 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from protocol.enums import ErrorCode
 from protocol.errors import LinkTimeout, NackError, ProtocolError, SchemaMismatch
 from protocol.handshake import Identity, check_peer, identity_message
 from protocol.links.base import InvalidFrame, Link
-from protocol.messages import BY_ID, SCHEMA_HASH, Message, Reliability, Role, make, spec
+from protocol.messages import BY_ID, BY_NAME, MESSAGES, SCHEMA_HASH, Message, Reliability, Role, make, spec
 from protocol.reliable import ReliableReceiver, ReliableSender, RetransmitPolicy
 
 __all__ = ["Peer", "Handler", "HandlerResult"]
@@ -47,6 +54,11 @@ Handler = Callable[[Message], HandlerResult]
 
 _INBOX_LIMIT = 4096  # unsolicited messages kept for poll(); oldest dropped (telemetry: latest wins)
 
+#: reliability class by name, looked up once per received message
+_RELIABILITY: dict[str, Reliability] = {m.name: m.reliability for m in MESSAGES}
+_COMMAND, _REQUEST, _STREAM, _REPLY = Reliability.COMMAND, Reliability.REQUEST, Reliability.STREAM, Reliability.REPLY
+_SENDABLE = {m.name for m in MESSAGES if m.reliability not in (_COMMAND, _REQUEST)}
+
 
 class Peer:
     """One protocol endpoint on ``link`` (see the module doc)."""
@@ -57,6 +69,7 @@ class Peer:
         *,
         role: Role,
         node_id: int = 0,
+        handlers: Mapping[str, Handler] | None = None,
         handler: Handler | None = None,
         clock: Callable[[], float] = time.monotonic,
         policy: RetransmitPolicy | None = None,
@@ -64,7 +77,16 @@ class Peer:
     ) -> None:
         self.link = link
         self.identity = Identity(role, node_id, schema_hash=schema_hash)
+        unknown = sorted(set(handlers or ()) - set(BY_NAME))
+        if unknown:
+            raise ValueError(f"handlers for unknown message(s) {', '.join(unknown)}")
+        #: handlers by message name (see the module doc)
+        self.handlers: dict[str, Handler] = dict(handlers or {})
+        #: catch-all handler for names without their own (None: such commands are NACKed)
         self.handler = handler
+        # a device answers commands (and NACKs undecodable frames); a commander never does
+        self._device = handler is not None or any(
+            _RELIABILITY[n] in (_COMMAND, _REQUEST, _STREAM) for n in self.handlers)
         self.clock = clock
         self.sender = ReliableSender(policy)
         self.receiver = ReliableReceiver()
@@ -81,11 +103,11 @@ class Peer:
     # --- commander side ------------------------------------------------------------------
     def send(self, name: str, /, **values: Any) -> None:
         """Send a STREAM, TELEMETRY or REPLY message (unreliable, no answer expected)."""
-        rel = spec(name).reliability
-        if rel in (Reliability.COMMAND, Reliability.REQUEST):
+        if name not in _SENDABLE:
+            rel = spec(name).reliability
             raise ProtocolError(f"{name} is a {rel.value}: use command() or request()")
-        self._stream_seq = (self._stream_seq + 1) & 0xFF
-        self.link.send(make(name, seq=self._stream_seq, node=self.identity.node_id, **values))
+        self._stream_seq = seq = (self._stream_seq + 1) & 0xFF
+        self.link.send(Message(name, values, seq, self.identity.node_id, BY_NAME[name].encode(values)))
 
     def command_nowait(self, name: str, /, **values: Any) -> int:
         """Send a COMMAND without waiting; returns its sequence number (see :meth:`result`)."""
@@ -153,6 +175,8 @@ class Peer:
             self._replies = []
             try:
                 self.link.send(msg.with_seq(self._request_seq))
+                if len(self._replies) >= len(s.replies):  # answered synchronously (in-process)
+                    return self._replies
                 deadline = self.clock() + timeout
                 while len(self._replies) < len(s.replies):
                     now = self.clock()
@@ -219,43 +243,53 @@ class Peer:
             self.inbox.append(out)
 
     def handle(self, msg: Message) -> Message | None:
-        """Dispatch one message received by other means (e.g. an in-process synchronous
-        handler); returns it if it was not consumed."""
+        """Dispatch one message received by other means; returns it if it was not consumed."""
         return self._dispatch(msg)
 
+    def deliver(self, msg: Message) -> None:
+        """Dispatch one message handed over synchronously (an in-process link's handler);
+        what is not consumed is kept for :meth:`poll`, as if it had been received."""
+        out = self._dispatch(msg)
+        if out is not None:
+            self.inbox.append(out)
+
     def _dispatch(self, msg: Message) -> Message | None:
-        s = spec(msg.name)
         name = msg.name
-        if name in ("ACK", "NACK"):
-            self._on_answer(msg)
-            return None
-        if name == "IDENTIFY":
-            self._on_identify(msg)
-            return None
-        if s.reliability is Reliability.COMMAND:
+        rel = _RELIABILITY[name]
+        if rel is _REPLY:
+            req = self._request
+            if req is not None and self._is_reply_to(msg, req):
+                self._replies.append(msg)
+                return None
+            if name == "ACK" or name == "NACK":
+                self._on_answer(msg)
+                return None
+            return msg
+        if rel is _COMMAND:
             if self._refused is not None:
-                self._reply(self._nack(msg.seq, s.id, ErrorCode.SCHEMA_MISMATCH))
+                self._reply(self._nack(msg.seq, BY_NAME[name].id, ErrorCode.SCHEMA_MISMATCH))
                 return None
             answer = self.receiver.handle(msg, self._execute)
             if answer is not None:
                 self._reply(answer)
             return None
-        if s.reliability is Reliability.REQUEST:
-            self._on_request(msg)
+        if rel is _REQUEST:
+            if name == "IDENTIFY":
+                self._on_identify(msg)
+            else:
+                self._on_request(msg)
             return None
-        req = self._request
-        if req is not None and s.reliability is Reliability.REPLY and self._is_reply_to(msg, req):
-            self._replies.append(msg)
-            return None
-        if s.reliability is Reliability.STREAM and self.handler is not None:
-            try:
-                result = self._call(msg)
-            except NackError as exc:
-                result = exc.code
-            if isinstance(result, ErrorCode) and result is not ErrorCode.OK:
-                self._reply(self._nack(msg.seq, s.id, result))
-            return None
-        return msg
+        # telemetry goes only to a handler of its own; the catch-all takes streams
+        fn = self.handlers.get(name, self.handler if rel is _STREAM else None)
+        if fn is None:
+            return msg
+        try:
+            result = self._call(msg, fn)
+        except NackError as exc:
+            result = exc.code
+        if rel is _STREAM and isinstance(result, ErrorCode) and result is not ErrorCode.OK:
+            self._reply(self._nack(msg.seq, BY_NAME[name].id, result))
+        return None
 
     def _is_reply_to(self, msg: Message, req: tuple[int, int]) -> bool:
         seq, req_id = req
@@ -292,15 +326,16 @@ class Peer:
         self.receiver.reset()  # a new session: accept the requester's next command seq
 
     def _on_request(self, msg: Message) -> None:
-        s = spec(msg.name)
+        s = BY_NAME[msg.name]
         if self._refused is not None:
             self._reply(self._nack(msg.seq, s.id, ErrorCode.SCHEMA_MISMATCH))
             return
-        if self.handler is None:
+        fn = self.handlers.get(msg.name, self.handler)
+        if fn is None:
             self._reply(self._nack(msg.seq, s.id, ErrorCode.UNKNOWN_MESSAGE))
             return
         try:
-            result = self._call(msg)
+            result = self._call(msg, fn)
         except NackError as exc:
             self._reply(self._nack(msg.seq, s.id, exc.code, exc.field_index))
             return
@@ -312,21 +347,21 @@ class Peer:
             self._reply(r.with_seq(msg.seq))
 
     def _execute(self, msg: Message) -> Message:
-        s = spec(msg.name)
-        if self.handler is None:
+        s = BY_NAME[msg.name]
+        fn = self.handlers.get(msg.name, self.handler)
+        if fn is None:
             return self._nack(msg.seq, s.id, ErrorCode.UNKNOWN_MESSAGE)
         try:
-            result = self._call(msg)
+            result = self._call(msg, fn)
         except NackError as exc:
             return self._nack(msg.seq, s.id, exc.code, exc.field_index)
         if result is None or result is ErrorCode.OK or not isinstance(result, ErrorCode):
             return Message("ACK", {"ref_seq": msg.seq, "ref_id": s.id}, msg.seq, self.identity.node_id)
         return self._nack(msg.seq, s.id, result)
 
-    def _call(self, msg: Message) -> HandlerResult:
-        assert self.handler is not None
+    def _call(self, msg: Message, fn: Handler) -> HandlerResult:
         try:
-            return self.handler(msg)
+            return fn(msg)
         except NackError:
             raise
         except Exception:
@@ -350,7 +385,7 @@ class Peer:
     def _on_invalid(self, bad: InvalidFrame) -> None:
         # only a device answers (a commander never transmits ACK/NACK: one transmitter per
         # CAN id), and only for frames it could have been meant to execute
-        if self.handler is None:
+        if not self._device:
             return
         s = BY_ID.get(bad.msg_id)
         if s is not None and s.reliability in (Reliability.REPLY, Reliability.TELEMETRY):

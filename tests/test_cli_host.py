@@ -1,4 +1,4 @@
-"""The host CLI's error paths and offline pieces (host/cli/host.py).
+"""The host CLI's error paths and offline pieces (host/cli/motion.py, telemetry.py, params.py).
 
 Every error a user can provoke -- bad unit, unreachable port, out-of-range target, a move
 during a fault, no stack to talk to, a parameter out of range -- must exit non-zero with
@@ -21,8 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from host.cli import host as cli_host
-from host.cli import main
+from host.cli import main, motion, telemetry
 from host.client import Positioner
 from host.stack.processes import Stack
 from host.units import format_length
@@ -117,14 +116,14 @@ def test_default_port_comes_from_the_state_file(tmp_path: Path, monkeypatch: pyt
 
 def test_unwrap_time_us_across_the_u32_wrap() -> None:
     top = 2**32
-    assert cli_host.unwrap_time_us([top - 1000, top - 500, 0, 500, 1500]) == [0, 500, 1000, 1500, 2500]
-    assert cli_host.unwrap_time_us([]) == []
-    assert cli_host.unwrap_time_us([7]) == [0]
+    assert telemetry.unwrap_time_us([top - 1000, top - 500, 0, 500, 1500]) == [0, 500, 1000, 1500, 2500]
+    assert telemetry.unwrap_time_us([]) == []
+    assert telemetry.unwrap_time_us([7]) == [0]
 
 
 def _write_record(path: Path, n: int = 200) -> None:
     lines = ["# stickslip record: test", "# url: socket://127.0.0.1:9", "# rate_hz: 1000",
-             ",".join(cli_host._RECORD_COLUMNS)]
+             ",".join(telemetry._RECORD_COLUMNS)]
     for i in range(n):
         target = 100e-9 if i >= 20 else 0.0
         x = target * (1 - 0.9 ** max(0, i - 20))
@@ -136,7 +135,7 @@ def test_read_record_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     pytest.importorskip("matplotlib")
     csv_path = tmp_path / "step.csv"
     _write_record(csv_path)
-    meta, cols = cli_host.read_record(csv_path)
+    meta, cols = telemetry.read_record(csv_path)
     assert meta["rate_hz"] == "1000" and meta["url"] == "socket://127.0.0.1:9"
     assert len(cols["time_s"]) == 200 and cols["target_m"][-1] == pytest.approx(100e-9)
     png = tmp_path / "out.png"
@@ -174,20 +173,20 @@ class _Tty(io.StringIO):
         return True
 
 
-def _status(position_m: float, moving: bool = True) -> cli_host.Status:
+def _status(position_m: float, moving: bool = True) -> motion.Status:
     from protocol.enums import ErrorCode, Mode, StatusFlag
 
-    return cli_host.Status(position_m=position_m, target_m=1e-3, mode=Mode.AUTO,
-                           flags=StatusFlag.MOVING if moving else StatusFlag.ON_TARGET,
-                           last_error=ErrorCode.OK, voltage_v=0.0, frequency_hz=0.0, slip_events=0, faults=0,
-                           tick_overruns=0, moves_done=0)
+    return motion.Status(position_m=position_m, target_m=1e-3, mode=Mode.AUTO,
+                         flags=StatusFlag.MOVING if moving else StatusFlag.ON_TARGET,
+                         last_error=ErrorCode.OK, voltage_v=0.0, frequency_hz=0.0, slip_events=0, faults=0,
+                         tick_overruns=0, moves_done=0)
 
 
 def test_progress_in_place_on_a_terminal_plain_lines_otherwise(monkeypatch: pytest.MonkeyPatch) -> None:
     clock = [100.0]
-    monkeypatch.setattr(cli_host.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(motion.time, "monotonic", lambda: clock[0])
     for stream, live in ((_Tty(), True), (io.StringIO(), False)):
-        prog = cli_host._Progress(stream, 1e-3)
+        prog = motion._Progress(stream, 1e-3)
         prog.start(_status(0.0))
         for i in range(200):  # 2 s of 10 ms polls
             clock[0] += 0.01

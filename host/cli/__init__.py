@@ -26,7 +26,9 @@ _COMMAND_MODULES = (
     "host.cli.protocol",
     "host.cli.design",
     "host.cli.stack",
-    "host.cli.host",
+    "host.cli.motion",
+    "host.cli.telemetry",
+    "host.cli.params",
     "host.cli.demo",
     "host.cli.bench",
 )

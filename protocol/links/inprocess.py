@@ -49,7 +49,8 @@ class InProcessLink(Link[_Unit]):
 
     def _encode(self, msg: Message) -> _Unit:
         s = spec(msg.name)
-        return (msg.seq & 0xFF, s.id, s.encode(msg.values))
+        payload = msg.payload
+        return (msg.seq & 0xFF, s.id, s.encode(msg.values) if payload is None else payload)
 
     def _decode(self, unit: _Unit) -> Message | InvalidFrame:
         try:

@@ -47,7 +47,8 @@ class StreamLink(Link[Any]):
 
     def _encode(self, msg: Message) -> bytes:
         s = spec(msg.name)
-        return encode_frame(msg.seq & 0xFF, s.id, s.encode(msg.values))
+        payload = msg.payload
+        return encode_frame(msg.seq & 0xFF, s.id, s.encode(msg.values) if payload is None else payload)
 
     def _decode(self, unit: Frame) -> Message | InvalidFrame:
         try:
