@@ -1,5 +1,6 @@
 """host.analysis.design and ``stickslip design``: margins checked against python-control, the sampled
-loop against scipy's first-order hold, the proposals against the closed-loop poles."""
+loop against scipy's first-order hold, the z-domain PI against the firmware's PIController, the
+proposals against the closed-loop poles; steps are the firmware's FineLoop on the virtual board."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ import numpy as np
 import pytest
 import scipy.signal as sg
 
+from firmware_py.fine import RATE_MARGIN, FineConfig, PIController
 from host.analysis import design as d
 from host.cli import main
-from virtual_board.plant import state_space
+from virtual_board import BoardConfig
+from virtual_board.plant import SubStepPlant, state_space
 
 ct = pytest.importorskip("control")
 
@@ -65,7 +68,31 @@ def test_ramp_discretisation_is_delayed_foh() -> None:
     dp = d.discretise_plant(20e3)
     f, g, h = dp.augmented()
     dc = h @ np.linalg.solve(np.eye(5) - f, g)
-    assert dc == pytest.approx(d.plant_dc_gain(), rel=1e-9)
+    assert dc == pytest.approx(SubStepPlant().dc_gain_m_per_v, rel=1e-9)
+
+
+@pytest.mark.parametrize("tick", [20e3, 2e3])
+def test_z_domain_pi_is_the_firmware_pi(tick: float) -> None:
+    """C(z) of the analysis (Tustin) run as a filter equals firmware_py.fine.PIController on a
+    step sequence and on an arbitrary one (e_{-1} = 0, within the integrator bound)."""
+    t = 1.0 / tick
+    num, den = d.discrete_pi(KP, KI, tick, "tustin")
+    rng = np.random.default_rng(3)
+    for e in (np.full(40, 1e-9), 5e-9 * rng.standard_normal(40)):
+        pi = PIController(KP, KI)
+        pi.reset(0.0, 0.0)
+        u_fw = []
+        for ek in e:
+            pi.commit(ek, pi.increment(ek, t))
+            assert abs(pi.integrator_v) < pi.integrator_limit_v  # the linear range
+            u_fw.append(KP * ek + pi.integrator_v)
+        np.testing.assert_allclose(sg.lfilter(num, den, e), u_fw, rtol=1e-12, atol=1e-12)
+    # the same C(z) evaluates the loop: L = C P on the unit circle
+    w = np.array([100.0, 3e3, 0.5 * math.pi * tick])
+    z = np.exp(1j * w * t)
+    c_z = KP * (1.0 + KI * t * (z + 1.0) / (2.0 * (z - 1.0)))
+    np.testing.assert_allclose(d.discrete_loop_response(KP, KI, tick, w), c_z * d.discretise_plant(tick).response(w),
+                               rtol=1e-12)
 
 
 @pytest.mark.parametrize("tick", [20e3, 2e3])
@@ -128,11 +155,12 @@ def proposals() -> dict[float, tuple[float, float, d.Margins]]:
 
 
 @pytest.mark.parametrize(
-    ("tick", "kp", "ki", "pm", "gm"),
-    [(1e3, 2.675e8, 2085.0, 68.7, 16.3), (2e3, 3.729e8, 2850.0, 69.7, 15.6)],
+    ("tick", "kp", "ki", "pm", "gm", "settle"),
+    [(1e3, 3.717e8, 1668.0, 69.7, 13.4, 3.625e-3), (2e3, 3.729e8, 2850.0, 69.7, 15.6, 2.0625e-3)],
 )
 def test_proposed_gains_slow_ticks(
-    proposals: dict[float, tuple[float, float, d.Margins]], tick: float, kp: float, ki: float, pm: float, gm: float
+    proposals: dict[float, tuple[float, float, d.Margins]], tick: float, kp: float, ki: float, pm: float, gm: float,
+    settle: float,
 ) -> None:
     p_kp, p_ki, m = proposals[tick]
     assert p_kp == pytest.approx(kp, rel=5e-3)
@@ -149,29 +177,49 @@ def test_proposed_gains_slow_ticks(
     k = 10 ** (m.gain_margin_db / 20)
     assert np.max(np.abs(d.discrete_closed_loop_poles(p_kp * k * 0.98, p_ki, tick))) < 1.0
     assert np.max(np.abs(d.discrete_closed_loop_poles(p_kp * k * 1.02, p_ki, tick))) > 1.0
-    # and its 100 nm step settles without overshooting the on-target window
+    # and its 100 nm step (the firmware's loop) settles without overshooting the on-target window
     s = d.simulate_step(p_kp, p_ki, tick, duration_s=0.1)
-    assert s.settle_time_s is not None and s.settle_time_s < 2.5e-3
+    assert s.settle_time_s == pytest.approx(settle, abs=1e-9)
     assert s.overshoot_m <= d.ON_TARGET_M
 
 
 def test_chapter_step_at_20khz_meets_issue_limits() -> None:
     s = d.simulate_step(KP, KI, 20e3)
     assert s.settle_time_s is not None and s.settle_time_s <= 1.5e-3
+    assert s.settle_time_s == pytest.approx(0.84375e-3, abs=1e-9)
     assert s.overshoot_m <= 5e-9
     assert s.max_slew_v_per_s <= d.RATE_LIMIT_V_PER_S * (1 + 1e-9)
     assert s.max_abs_voltage_v <= 150.0
-    assert abs(s.final_error_m) < 1e-12
+    assert s.slip_events == 0
+    assert abs(s.final_error_m) < 1e-12  # the DAC's 4.6 mV steps leave picometres
+
+
+def test_chapter_step_at_2khz_is_stable_but_unusable() -> None:
+    s = d.simulate_step(KP, KI, 2e3, duration_s=0.05)
+    assert s.settle_time_s == pytest.approx(8.0e-3, abs=1e-9)
+    assert s.overshoot_m == pytest.approx(34.06e-9, abs=0.01e-9)
+    assert s.max_abs_voltage_v == 150.0  # the firmware's clamp binds
+
+
+def test_step_without_rate_limit_is_a_bare_jump_that_slips() -> None:
+    s = d.simulate_step(KP, KI, 20e3, rate_v_per_s=None)
+    assert s.max_slew_v_per_s == pytest.approx(BoardConfig().slew_v_per_s)  # the amplifier's slew
+    assert s.slip_events > 0
+    assert d.simulate_step(KP, KI, 20e3).slip_events == 0
 
 
 def test_feedforward_profile_respects_limits() -> None:
     ff = d.feedforward_profile(100e-9, 20e3)
     u = np.concatenate([[0.0], ff.u_v])
-    assert np.max(np.abs(np.diff(u))) <= 0.9 * d.RATE_LIMIT_V_PER_S / 20e3 * (1 + 1e-9)
+    assert np.max(np.abs(np.diff(u))) <= 0.9 * RATE_MARGIN * d.RATE_LIMIT_V_PER_S / 20e3 * (1 + 1e-9)
+    assert ff.max_slope_v_per_s <= 0.9 * RATE_MARGIN * d.RATE_LIMIT_V_PER_S * (1 + 1e-9)
     assert np.max(np.abs(u)) <= d.FF_V_LIMIT_V + 1e-9
-    assert ff.u_final_v == pytest.approx(100e-9 / d.plant_dc_gain())
-    # the model arrives within a count at the end of the profile and settles on the target
-    assert ff.y_ref_m[-1] == pytest.approx(100e-9, abs=d.COUNT_M)
+    # the firmware's model (fine.model_gain), not the plant's 0.94699 nm/V
+    assert ff.u_final_v == pytest.approx(100e-9 / FineConfig().model_gain_m_per_v, rel=1e-12)
+    # firmware_py.feedforward: 8 ticks at 20 kHz, then the model is at rest on the target
+    assert ff.t_arrive_s == pytest.approx(0.4e-3)
+    assert ff.u_peak_v == pytest.approx(141.545, abs=1e-3)
+    assert ff.y_ref_m[8] == pytest.approx(100e-9, abs=1e-15)
     assert d.feedforward_profile(100e-9, 20e3, n_ticks=400).y_ref_m[-1] == pytest.approx(100e-9, abs=1e-12)
 
 
@@ -179,13 +227,10 @@ def test_two_dof_at_20khz() -> None:
     # feedback loop of the 2-DOF controller (the chapter's PI on the residual)
     m = d.discrete_margins(KP, KI, 20e3)
     assert m.phase_margin_deg >= 45.0
-    s = d.simulate_step(KP, KI, 20e3, feedforward=True)
+    s = d.simulate_step(KP, KI, 20e3, feedforward=True)  # the firmware's 2-DOF FineLoop
     assert s.settle_time_s is not None and s.settle_time_s <= 0.5e-3
+    assert s.settle_time_s == pytest.approx(0.36875e-3, abs=1e-9)
     assert s.max_slew_v_per_s <= d.RATE_LIMIT_V_PER_S * (1 + 1e-9)
-    fw = d.simulate_firmware_step(KP, KI, 20e3)
-    if fw is not None:  # the firmware's own 2-DOF loop on the same linear plant
-        assert fw.settle_time_s is not None and fw.settle_time_s <= 0.5e-3
-        assert fw.max_slew_v_per_s <= d.RATE_LIMIT_V_PER_S * (1 + 1e-9)
 
 
 def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
@@ -207,7 +252,7 @@ def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
         == set(r["proposed"]["step_100nm"])
     for key in ("chapter_gains", "proposed_gains"):
         e = r["two_dof"][key]
-        assert {"kp_v_per_m", "ki_per_s", "feedback_margins", "step_100nm", "step_100nm_firmware"} <= set(e)
+        assert {"kp_v_per_m", "ki_per_s", "feedback_margins", "step_100nm"} == set(e)
     assert r["proposed"]["kp_v_per_m"] == pytest.approx(3.729e8, rel=5e-3)
 
 

@@ -1,5 +1,7 @@
 """``stickslip design``: margins of the fine PI loop, continuous and sampled, beside the
 chapter's claim; gains proposed for a tick rate; the 2-DOF controller's loop and step.
+Every step shown is the firmware's own fine loop on the virtual board
+(:mod:`host.analysis.step_sim`).
 
 ``--json`` prints one JSON object (keys documented in ``docs/design.md``); without it a
 readable table. ``--tick-hz`` takes a unit suffix (``2kHz``); a bad value exits 2 with a
@@ -43,9 +45,7 @@ def _margin_row(m: dict[str, Any]) -> str:
     return text + ("" if m["stable"] else "  UNSTABLE")
 
 
-def _step_row(s: dict[str, Any] | None) -> str:
-    if s is None:
-        return "n/a (firmware_py.fine not importable)"
+def _step_row(s: dict[str, Any]) -> str:
     settle = "not settled" if s["settle_time_ms"] is None else f"{s['settle_time_ms']:.3f} ms"
     return f"settle {settle}, overshoot {s['overshoot_nm']:.2f} nm, max |U| {s['max_abs_voltage_v']:.1f} V, " \
            f"max slew {s['max_slew_v_per_s']:.3g} V/s"
@@ -69,15 +69,14 @@ def _table(r: dict[str, Any]) -> list[tuple[str, str]]:
         ("  continuous", _margin_row(pr["continuous"])),
         ("  100 nm step", _step_row(pr["step_100nm"])),
         ("  rule", pr["rule"]),
-        ("2-DOF", f"feedforward {tw['feedforward']['model']}, peak {tw['feedforward']['u_peak_v']:.1f} V, "
+        ("2-DOF", f"feedforward {tw['feedforward']['model']}; peak {tw['feedforward']['u_peak_v']:.1f} V, "
                   f"model arrives {tw['feedforward']['arrive_ms']:.3f} ms"),
     ]
     for key, label in (("chapter_gains", "chapter PI"), ("proposed_gains", "proposed PI")):
         e = tw[key]
         rows += [
             (f"  {label} loop", _margin_row(e["feedback_margins"])),
-            (f"  {label} step", _step_row(e["step_100nm"]) + " (analysis model)"),
-            (f"  {label} fw", _step_row(e["step_100nm_firmware"]) + " (firmware_py.fine)"),
+            (f"  {label} step", _step_row(e["step_100nm"])),
         ]
     rows.append(("note", r["limits"]["note"]))
     return rows
