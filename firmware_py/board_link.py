@@ -13,8 +13,8 @@ from __future__ import annotations
 
 from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
 from protocol.errors import LinkTimeout, NackError
-from protocol.messages import Role
-from protocol.peer import Peer
+from protocol.messages import Message, Role
+from protocol.peer import Handler, HandlerResult, Peer
 
 __all__ = ["LinkBoardPort"]
 
@@ -39,6 +39,17 @@ class LinkBoardPort(BoardPort):
         self._slip_raw: int | None = None
         self._t_prev: float | None = None
         self._t_anchor = -1.0
+        #: the board's last HEARTBEAT: (uptime s, BoardMode value, BoardFault bits), None before
+        self.board_heartbeat: tuple[float, int, int] | None = None
+        #: one handler per board->firmware message the Peer does not consume itself
+        #: (BOARD_SAMPLE and BOARD_STATUS are the replies its requests collect)
+        self.handlers: dict[str, Handler] = {"HEARTBEAT": self._on_heartbeat}
+        peer.register(self.handlers)
+
+    def _on_heartbeat(self, msg: Message) -> HandlerResult:
+        v = msg.values
+        self.board_heartbeat = (v["uptime"], v["mode"], v["flags"])
+        return None
 
     def handshake(self, timeout_s: float = 0.5) -> None:
         """Check the board's identity and schema (raises ``SchemaMismatch``)."""
@@ -47,21 +58,26 @@ class LinkBoardPort(BoardPort):
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         peer = self.peer
         try:
-            if isinstance(drive, DriveDC):
+            kind = type(drive)
+            if kind is DriveDC:
+                assert isinstance(drive, DriveDC)
                 peer.send("DRIVE_DC", volts=max(-300.0, min(300.0, drive.volts)),
                           ramp_time=min(1.0, max(0.0, drive.ramp_s)))
-            elif isinstance(drive, DriveSawtooth):
+            elif kind is DriveSawtooth:
+                assert isinstance(drive, DriveSawtooth)
                 peer.send("DRIVE_SAWTOOTH", amplitude=max(-300.0, min(300.0, drive.amplitude_v)),
                           frequency=min(50_000.0, max(0.0, drive.frequency_hz)),
                           rise_fraction=drive.rise_fraction)
-            elif isinstance(drive, DriveStop):
+            elif kind is DriveStop:
+                assert isinstance(drive, DriveStop)
                 peer.command("DRIVE_STOP", timeout=max(self.timeout_s * (self.retries + 1), 0.05),
                              ramp_rate=int(min(1e8, max(1.0, drive.ramp_rate_v_per_s))))
             (reply,) = peer.request("ADVANCE", time_ns=max(0, round(t_s * 1e9)),
                                     timeout=self.timeout_s, retries=self.retries)
         except (LinkTimeout, NackError) as exc:
             raise TimeoutError(f"board did not answer: {exc}") from exc
-        raw = int(reply["slip_events"])
+        v = reply.values
+        raw = v["slip_events"]
         gap = None if self._t_prev is None else t_s - self._t_prev
         self._t_prev = t_s
         if self._slip_raw is None or gap is None or gap > _MAX_UNWRAP_GAP_S or t_s - self._t_anchor >= _ANCHOR_S:
@@ -69,15 +85,8 @@ class LinkBoardPort(BoardPort):
         else:
             self._slips += (raw - self._slip_raw) & 0xFF
             self._slip_raw = raw
-        return BoardSample(
-            t_s=t_s,
-            counts=int(reply["counts"]),
-            valid=bool(reply["valid"]),
-            voltage_v=float(reply["voltage"]),
-            slip_events=self._slips,
-            sawtooth_active=bool(reply["sawtooth_active"]),
-            faults=int(reply["faults"]),
-        )
+        return BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._slips, v["sawtooth_active"],
+                           int(v["faults"]))
 
     def _anchor(self, t_s: float, raw: int) -> None:
         """Take the running slip count from BOARD_STATUS (u32: no wrap ambiguity)."""

@@ -17,7 +17,7 @@ __all__ = ["DriveDC", "DriveSawtooth", "DriveStop", "Drive", "BoardSample", "Boa
 COUNT_M = 1.24e-9
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable
 class DriveDC:
     """DC output: go to ``volts`` (clamped by the board to +-150 V) over ``ramp_s``
     seconds (0 = as fast as the amplifier slews, which slips for large steps)."""
@@ -26,7 +26,7 @@ class DriveDC:
     ramp_s: float = 0.0
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable
 class DriveSawtooth:
     """Board-generated sawtooth: signed amplitude (V, sign = direction), frequency (Hz,
     0 = hold at 0 V) and rise fraction (0..1, the share of each period spent rising).
@@ -37,7 +37,7 @@ class DriveSawtooth:
     rise_fraction: float = 1.0
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable
 class DriveStop:
     """Stop: a running sawtooth finishes its period at 0 V; a DC level ramps to 0 V at
     ``ramp_rate_v_per_s`` (must be below the stick limit: no slip)."""
@@ -48,7 +48,7 @@ class DriveStop:
 Drive = DriveDC | DriveSawtooth | DriveStop
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable
 class BoardSample:
     """One interferometer sample taken at ``t_s``.
 

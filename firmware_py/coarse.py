@@ -28,7 +28,7 @@ from protocol.enums import CoarseLaw
 __all__ = ["SawtoothCommand", "CoarseConfig", "uf_law", "bc_law", "coarse_command", "step_prediction"]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable
 class SawtoothCommand:
     """Signed amplitude (V) and frequency (Hz) for the board's sawtooth generator."""
 

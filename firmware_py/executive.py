@@ -75,19 +75,25 @@ class LatenessStats:
 
     def __init__(self, period_ns: int, bins_per_period: int = 500, periods: int = 2) -> None:
         self.bin_ns = max(1, period_ns // bins_per_period)
-        self._counts = np.zeros(bins_per_period * periods + 1, dtype=np.int64)
+        # a list, not an array: one increment per tick costs 5x less on a Python int
+        self._counts: list[int] = [0] * (bins_per_period * periods + 1)
+        self._last = len(self._counts) - 1
         self.count = 0
         self.max_ns = 0
         self.total_ns = 0
 
     def record(self, lateness_ns: int) -> None:
         """Add one lateness sample (negative values count as 0)."""
-        lateness_ns = max(0, int(lateness_ns))
-        i = min(lateness_ns // self.bin_ns, len(self._counts) - 1)
-        self._counts[i] += 1
+        if lateness_ns <= 0:
+            self._counts[0] += 1
+            self.count += 1
+            return
+        i = lateness_ns // self.bin_ns
+        self._counts[i if i < self._last else self._last] += 1
         self.count += 1
         self.total_ns += lateness_ns
-        self.max_ns = max(self.max_ns, lateness_ns)
+        if lateness_ns > self.max_ns:
+            self.max_ns = lateness_ns
 
     def percentile_ns(self, q: float) -> int:
         """Lateness at quantile ``q`` in [0, 100], ns (0 if nothing was recorded)."""
@@ -96,7 +102,7 @@ class LatenessStats:
         if self.count == 0:
             return 0
         rank = max(1, int(np.ceil(q / 100.0 * self.count)))
-        i = int(np.searchsorted(np.cumsum(self._counts), rank))
+        i = int(np.searchsorted(np.cumsum(np.asarray(self._counts, dtype=np.int64)), rank))
         return min((i + 1) * self.bin_ns, self.max_ns)
 
     @property
@@ -114,7 +120,7 @@ class LatenessStats:
     def histogram(self) -> tuple[np.ndarray, np.ndarray]:
         """``(lower_edges_ns, counts)``; the last bin is the overflow bin."""
         edges = np.arange(len(self._counts), dtype=np.int64) * self.bin_ns
-        return edges, self._counts.copy()
+        return edges, np.asarray(self._counts, dtype=np.int64)
 
 
 @dataclass(slots=True)
@@ -196,14 +202,23 @@ class Executive:
         return self._slot
 
     def run(self, n_slots: int) -> ExecutiveStats:
-        """Advance the schedule by ``n_slots`` slots (see the module contract)."""
+        """Advance the schedule by ``n_slots`` slots (see the module contract) and return
+        a snapshot of the counters."""
+        self.advance(n_slots)
+        return self.stats()
+
+    def advance(self, n_slots: int) -> None:
+        """:meth:`run` without the snapshot (for callers that run in many short chunks)."""
         if n_slots < 0:
             raise ValueError("n_slots must be >= 0")
         period = self.clock.period_ns
+        wait_until = self.clock.wait_until
+        now_ns = self.clock.now_ns
+        record = self.lateness.record
         end = self._slot + int(n_slots)
         while self._slot < end:
             k = self._slot
-            actual = self.clock.wait_until(k * period)
+            actual = wait_until(k * period)
             behind = (actual - k * period) // period
             if behind > 0:
                 # whole slots have passed: skip them (never run them late, never burst)
@@ -215,36 +230,41 @@ class Executive:
                 self._slot = k
                 if k >= end:
                     break
-            self.lateness.record(actual - k * period)
+            record(actual - k * period)
             self._run_slot(k, actual)
             self.ticks_run += 1
             self._slot = k + 1
-            finished = self.clock.now_ns()
+            finished = now_ns()
             if finished > (k + 1) * period:
                 self.overruns += 1
                 if self.on_overrun is not None:
                     self.on_overrun(OverrunEvent(k, finished - (k + 1) * period, 0))
-        return self.stats()
 
     def _run_slot(self, k: int, actual_ns: int) -> None:
         t_s = actual_ns * 1e-9
+        clock = time.perf_counter_ns
+        start = clock()  # one clock read per task boundary: a task's time ends the next one's start
         for task in self._tasks:
             if k < task.next_release:
                 continue
-            # releases in [next_release, k) fell in missed slots: count them, do not run them
-            task.stats.skipped += (k - task.next_release + task.period - 1) // task.period
-            if (k - task.phase) % task.period == 0:
-                start = time.perf_counter_ns()
+            period = task.period
+            if task.next_release < k:
+                # releases in [next_release, k) fell in missed slots: count them, do not run them
+                task.stats.skipped += (k - task.next_release + period - 1) // period
+            if period == 1 or (k - task.phase) % period == 0:
                 try:
                     task.fn(t_s)
                 except Exception as exc:  # one loud path: name the task and the slot
                     raise TaskError(task.name, k, exc) from exc
-                spent = time.perf_counter_ns() - start
+                end = clock()
+                spent = end - start
+                start = end
                 st = task.stats
                 st.calls += 1
                 st.total_ns += spent
-                st.max_ns = max(st.max_ns, spent)
-            task.next_release = k + 1 + ((task.phase - (k + 1)) % task.period)
+                if spent > st.max_ns:
+                    st.max_ns = spent
+            task.next_release = k + 1 if period == 1 else k + 1 + ((task.phase - (k + 1)) % period)
 
     def stats(self) -> ExecutiveStats:
         """A snapshot of all counters."""

@@ -73,7 +73,7 @@ class FineConfig:
     ff_voltage_limit_v: float = 145.0
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable
 class FineOutput:
     """One fine-loop step: the DC command and its parts (V), the error (m) and flags."""
 

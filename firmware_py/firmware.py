@@ -83,9 +83,35 @@ MAX_SAWTOOTH_HZ = PARAMS[param("coarse.f_max").id].maximum
 #: longest open-loop DC ramp accepted, s
 MAX_RAMP_S = 10.0
 
-_MODE_FLAGS_CLEARED_ON_MOVE = StatusFlag.LIMIT_MIN | StatusFlag.LIMIT_MAX
+class _Flag:
+    """:class:`StatusFlag` bits as plain ints: the status word is an int inside the tick
+    (IntFlag arithmetic costs about 1 us per operation) and a StatusFlag at the edges."""
+
+    ON_TARGET = int(StatusFlag.ON_TARGET)
+    MOVING = int(StatusFlag.MOVING)
+    FAULT = int(StatusFlag.FAULT)
+    SATURATED = int(StatusFlag.SATURATED)
+    LIMIT_MIN = int(StatusFlag.LIMIT_MIN)
+    LIMIT_MAX = int(StatusFlag.LIMIT_MAX)
+    HOST_WATCHDOG = int(StatusFlag.HOST_WATCHDOG)
+    BOARD_WATCHDOG = int(StatusFlag.BOARD_WATCHDOG)
+    ESTOP = int(StatusFlag.ESTOP)
+    SENSOR_INVALID = int(StatusFlag.SENSOR_INVALID)
+    COARSE_ACTIVE = int(StatusFlag.COARSE_ACTIVE)
+
+
+_MODE_FLAGS_CLEARED_ON_MOVE = _Flag.LIMIT_MIN | _Flag.LIMIT_MAX
 _STRUCTURAL = {param("fine.controller").id}  # not writable while a move is in progress
 
+
+#: re-centring steps per move when coarse arrives out of the fine reach (then fine takes it)
+_MAX_RESTEPS = 3
+
+#: coarse starts from a DC level only if ramping it to 0 V takes less than this share of a tick
+_PRE_RAMP_TICKS = 0.25
+
+#: a board output within this of 0 V counts as at 0 V; a larger drop is a period's fast edge (V)
+_AT_ZERO_V = 0.5
 
 #: at most this share of the predicted error is travelled between two ticks in coarse mode
 _TICK_TRAVEL_FRACTION = 0.5
@@ -120,11 +146,13 @@ class Firmware:
         self.tick_hz = float(tick_hz)
         self.tick_s = 1.0 / self.tick_hz
         self.params = ParamStore(self.tick_hz, params)
+        self._pv = self.params.by_name  # parameter values by name (read-only here)
+        self._stop_drive = DriveStop(self._pv["safety.stop_ramp_rate"])  # the present stop command
         self._fine = FineLoop(self._fine_config(), self.tick_s)
         self._coarse_cfg = self._coarse_config()
         self._estimator = RestPositionEstimator(self._model())
         self._ontarget = OnTargetDetector(
-            self.params["ontarget.window"], self.params["ontarget.settle_time"], self.params["ontarget.filter_time"]
+            self._pv["ontarget.window"], self._pv["ontarget.settle_time"], self._pv["ontarget.filter_time"]
         )
         self._executive: Executive | None = None
         # state
@@ -132,7 +160,7 @@ class Firmware:
         self._phase = Phase.OFF
         self._target: float | None = None
         self._move_pending = False
-        self._flags = StatusFlag(0)
+        self._flags = 0
         self._fault_reason = ""
         self._last_error = ErrorCode.OK
         self._t: float | None = None
@@ -155,11 +183,12 @@ class Firmware:
         self._active_prev = False
         self._saw_sent: SawtoothCommand | None = None  # sawtooth sent on the previous tick
         self._saw_running: SawtoothCommand | None = None  # the period in progress (estimated)
+        self._resteps = 0  # re-centring steps of the present move
         self._c: dict[str, int] = {name: 0 for name in Counters.__dataclass_fields__}
 
     # ================================================================ parameters
     def _model(self) -> SubStepModel:
-        return SubStepModel(self.params["fine.model_gain"], self.params["fine.model_pole"])
+        return SubStepModel(self._pv["fine.model_gain"], self._pv["fine.model_pole"])
 
     def _fine_config(self) -> FineConfig:
         p = self.params
@@ -192,13 +221,14 @@ class Firmware:
         )
 
     def _apply_params(self) -> None:
+        self._stop_drive = DriveStop(self._pv["safety.stop_ramp_rate"])
         self._fine.configure(self._fine_config())
         self._coarse_cfg = self._coarse_config()
         self._estimator.model = self._model()
         od = self._ontarget
-        od.window_m = self.params["ontarget.window"]
-        od.settle_s = self.params["ontarget.settle_time"]
-        od.filter_s = self.params["ontarget.filter_time"]
+        od.window_m = self._pv["ontarget.window"]
+        od.settle_s = self._pv["ontarget.settle_time"]
+        od.filter_s = self._pv["ontarget.filter_time"]
 
     @property
     def phase(self) -> Phase:
@@ -226,7 +256,7 @@ class Firmware:
     def host_heartbeat(self) -> ErrorCode:
         """Any valid host frame: feeds the host watchdog (commands do this themselves)."""
         self._host_activity = True
-        self._flags &= ~StatusFlag.HOST_WATCHDOG
+        self._flags &= ~_Flag.HOST_WATCHDOG
         return ErrorCode.OK
 
     def _check_target(self, target_m: float) -> ErrorCode:
@@ -236,13 +266,13 @@ class Firmware:
             return ErrorCode.OUT_OF_RANGE
         if self._mode not in (Mode.FINE, Mode.COARSE, Mode.AUTO):
             return ErrorCode.BAD_MODE
-        if not (self.params["limits.soft_min"] <= target_m <= self.params["limits.soft_max"]):
+        if not (self._pv["limits.soft_min"] <= target_m <= self._pv["limits.soft_max"]):
             return ErrorCode.SOFT_LIMIT
         if self._mode == Mode.FINE:
             if self._position is None:
                 return ErrorCode.NOT_CONNECTED
             rest = self._estimator.rest_position(self._position)
-            if abs(target_m - rest) > self.params["fine.voltage_limit"] * self.params["fine.model_gain"]:
+            if abs(target_m - rest) > self._pv["fine.voltage_limit"] * self._pv["fine.model_gain"]:
                 return ErrorCode.OUT_OF_RANGE  # beyond the fine stroke around the present rest position
         return ErrorCode.OK
 
@@ -276,8 +306,9 @@ class Firmware:
 
     def _start_move(self, target_m: float) -> None:
         self._target = target_m
+        self._resteps = 0
         self._move_pending = True
-        self._flags = (self._flags | StatusFlag.MOVING) & ~(StatusFlag.ON_TARGET | _MODE_FLAGS_CLEARED_ON_MOVE)
+        self._flags = (self._flags | _Flag.MOVING) & ~(_Flag.ON_TARGET | _MODE_FLAGS_CLEARED_ON_MOVE)
         self._ontarget.reset()
 
     def stop(self) -> ErrorCode:
@@ -289,7 +320,7 @@ class Firmware:
 
     def _halt(self) -> None:
         self._move_pending = False
-        self._flags &= ~StatusFlag.MOVING
+        self._flags &= ~_Flag.MOVING
         if self._phase == Phase.FINE:
             if self._position is not None:
                 self._target = self._position
@@ -306,7 +337,7 @@ class Firmware:
         """Emergency stop: FAULT + ESTOP, output to 0 V at safety.stop_ramp_rate (no slip),
         moves refused with FAULT_ACTIVE until :meth:`clear_fault`. Always accepted."""
         self.host_heartbeat()
-        self._enter_fault("estop", StatusFlag.ESTOP)
+        self._enter_fault("estop", _Flag.ESTOP)
         return ErrorCode.OK
 
     def clear_fault(self) -> ErrorCode:
@@ -320,7 +351,7 @@ class Firmware:
         self._mode = Mode.IDLE
         self._phase = Phase.OFF
         self._fault_reason = ""
-        self._flags &= ~(StatusFlag.FAULT | StatusFlag.ESTOP | StatusFlag.BOARD_WATCHDOG)
+        self._flags &= ~(_Flag.FAULT | _Flag.ESTOP | _Flag.BOARD_WATCHDOG)
         return ErrorCode.OK
 
     def set_mode(self, mode: Mode | int) -> ErrorCode:
@@ -338,7 +369,7 @@ class Firmware:
         if m == self._mode:
             return ErrorCode.OK
         self._move_pending = False
-        self._flags &= ~(StatusFlag.MOVING | StatusFlag.ON_TARGET)
+        self._flags &= ~(_Flag.MOVING | _Flag.ON_TARGET)
         self._mode = m
         if m in (Mode.FINE, Mode.AUTO):
             if self._phase != Phase.FINE:
@@ -361,7 +392,7 @@ class Firmware:
             return self._nack(ErrorCode.FAULT_ACTIVE)
         if self._mode != Mode.OPEN_LOOP:
             return self._nack(ErrorCode.BAD_MODE)
-        if not (math.isfinite(volts) and abs(volts) <= self.params["fine.voltage_limit"]):
+        if not (math.isfinite(volts) and abs(volts) <= self._pv["fine.voltage_limit"]):
             return self._nack(ErrorCode.OUT_OF_RANGE)
         if not (math.isfinite(ramp_s) and 0.0 <= ramp_s <= MAX_RAMP_S):
             return self._nack(ErrorCode.OUT_OF_RANGE)
@@ -382,7 +413,7 @@ class Firmware:
         if self._mode != Mode.OPEN_LOOP:
             return self._nack(ErrorCode.BAD_MODE)
         rp = PARAMS[param("coarse.rise_fraction").id]
-        if not (math.isfinite(amplitude_v) and abs(amplitude_v) <= self.params["fine.voltage_limit"]):
+        if not (math.isfinite(amplitude_v) and abs(amplitude_v) <= self._pv["fine.voltage_limit"]):
             return self._nack(ErrorCode.OUT_OF_RANGE)
         if not (math.isfinite(frequency_hz) and 0.0 <= frequency_hz <= MAX_SAWTOOTH_HZ):
             return self._nack(ErrorCode.OUT_OF_RANGE)
@@ -408,7 +439,7 @@ class Firmware:
         self.host_heartbeat()
         pid = int(pid)
         code = self.params.check(pid, value)
-        if code == ErrorCode.OK and pid in _STRUCTURAL and self._flags & StatusFlag.MOVING:
+        if code == ErrorCode.OK and pid in _STRUCTURAL and self._flags & _Flag.MOVING:
             code = ErrorCode.BUSY
         if code != ErrorCode.OK:
             return self._nack(code)
@@ -428,7 +459,7 @@ class Firmware:
             position_m=math.nan if self._position is None else self._position,
             target_m=math.nan if self._target is None else self._target,
             mode=self._mode,
-            flags=self._flags,
+            flags=StatusFlag(self._flags),
             last_error=self._last_error,
             phase=self._phase.value,
             fault_reason=self._fault_reason,
@@ -467,7 +498,7 @@ class Firmware:
             ff_v=fo.ff_v if fo is not None else 0.0,
             mode=self._mode,
             phase=self._phase.value,
-            flags=self._flags,
+            flags=StatusFlag(self._flags),
         )
 
     # ================================================================ running
@@ -521,29 +552,29 @@ class Firmware:
                 if periodic is not None:
                     self._estimator.x_sub_m = periodic
             if sample.sawtooth_active:
-                self._flags |= StatusFlag.COARSE_ACTIVE
+                self._flags |= _Flag.COARSE_ACTIVE
             else:
-                self._flags &= ~StatusFlag.COARSE_ACTIVE
+                self._flags &= ~_Flag.COARSE_ACTIVE
         if sample is not None and not sample.valid:
             self._c["invalid_samples"] += 1
         if valid:
             assert sample is not None
             self._last_valid_t = t_s
             self._position = sample.counts * COUNT_M
-            self._flags &= ~StatusFlag.SENSOR_INVALID
+            self._flags &= ~_Flag.SENSOR_INVALID
             self._count_slips(sample.slip_events)
         else:
-            self._flags |= StatusFlag.SENSOR_INVALID
+            self._flags |= _Flag.SENSOR_INVALID
         self._host_watchdog(t_s)
         if self._mode != Mode.FAULT and self._board_link_down(t_s):
-            self._enter_fault("board_watchdog", StatusFlag.BOARD_WATCHDOG)
+            self._enter_fault("board_watchdog", _Flag.BOARD_WATCHDOG)
         if self._mode == Mode.FAULT:
             self._drive = self._safe_ramp_drive()
             return
         if not valid or self._position is None:
-            self._flags &= ~StatusFlag.SATURATED
+            self._flags &= ~_Flag.SATURATED
             if self._drive is None:
-                self._drive = DriveStop(self.params["safety.stop_ramp_rate"])
+                self._drive = DriveStop(self._pv["safety.stop_ramp_rate"])
             return  # hold the last output
         self._track_period()
         self._drive = self._supervise(t_s, self._position)
@@ -574,19 +605,19 @@ class Firmware:
     def _board_link_down(self, t_s: float | None) -> bool:
         if t_s is None or self._last_valid_t is None:
             return False
-        return t_s - self._last_valid_t > self.params["watchdog.board_timeout"]
+        return t_s - self._last_valid_t > self._pv["watchdog.board_timeout"]
 
     def _host_watchdog(self, t_s: float) -> None:
         if self._host_activity:
             self._host_activity = False
             self._last_host_t = t_s
             return
-        timeout = self.params["watchdog.host_timeout"]
-        if timeout <= 0.0 or self._last_host_t is None or self._flags & StatusFlag.HOST_WATCHDOG:
+        timeout = self._pv["watchdog.host_timeout"]
+        if timeout <= 0.0 or self._last_host_t is None or self._flags & _Flag.HOST_WATCHDOG:
             return
         if t_s - self._last_host_t > timeout:
-            self._flags |= StatusFlag.HOST_WATCHDOG
-            if self._flags & StatusFlag.MOVING or self._phase in (Phase.COARSE, Phase.OPEN_SAWTOOTH):
+            self._flags |= _Flag.HOST_WATCHDOG
+            if self._flags & _Flag.MOVING or self._phase in (Phase.COARSE, Phase.OPEN_SAWTOOTH):
                 self._halt()
 
     def _count_slips(self, slips: int) -> None:
@@ -595,14 +626,14 @@ class Firmware:
         self._slips_prev = slips
         self._c["slip_events"] = slips
 
-    def _enter_fault(self, reason: str, flag: StatusFlag) -> None:
+    def _enter_fault(self, reason: str, flag: int) -> None:
         self._mode = Mode.FAULT
         self._phase = Phase.OFF
         self._target = None
         self._move_pending = False
         self._fault_reason = reason
-        self._flags = (self._flags | StatusFlag.FAULT | flag) & ~(
-            StatusFlag.MOVING | StatusFlag.ON_TARGET | StatusFlag.SATURATED)
+        self._flags = (self._flags | _Flag.FAULT | flag) & ~(
+            _Flag.MOVING | _Flag.ON_TARGET | _Flag.SATURATED)
         self._c["faults"] += 1
         if self._t is not None:  # act at once: the next exchange carries the ramp
             self._drive = self._safe_ramp_drive()
@@ -610,7 +641,7 @@ class Firmware:
     def _safe_ramp_drive(self) -> Drive:
         # a DC ramp from the present output to 0 V at stop_ramp_rate: also abandons a
         # running sawtooth without its final fast (slipping) edge
-        rate = self.params["safety.stop_ramp_rate"]
+        rate = self._pv["safety.stop_ramp_rate"]
         return DriveDC(0.0, abs(self._board_v) / rate)
 
     def _outward_of_limit(self, position_m: float, direction: float) -> bool:
@@ -622,12 +653,12 @@ class Firmware:
         """Stop outward motion at a soft limit; returns True if it did."""
         if not self._outward_of_limit(position_m, direction):
             return False
-        self._flags |= StatusFlag.LIMIT_MAX if direction > 0.0 else StatusFlag.LIMIT_MIN
+        self._flags |= _Flag.LIMIT_MAX if direction > 0.0 else _Flag.LIMIT_MIN
         self._halt()
         return True
 
     def _supervise(self, t_s: float, x: float) -> Drive:
-        stop = DriveStop(self.params["safety.stop_ramp_rate"])
+        stop = self._stop_drive
         rest = self._estimator.rest_position(x)
         if self._move_pending:
             self._move_pending = False
@@ -661,7 +692,7 @@ class Firmware:
         """Decide how a newly accepted target is reached."""
         assert self._target is not None
         e_rest = self._target - rest
-        fine_enter = self.params["handover.fine_enter"]
+        fine_enter = self._pv["handover.fine_enter"]
         if self._mode == Mode.FINE:
             if self._phase == Phase.FINE:
                 self._fine.set_target(self._target)
@@ -696,43 +727,56 @@ class Firmware:
         out = self._fine.update(t_s, x, self._board_v)
         self._last_fine = out
         if out.saturated:
-            self._flags |= StatusFlag.SATURATED
+            self._flags |= _Flag.SATURATED
             if self._sat_since is None:
                 self._sat_since = t_s
         else:
-            self._flags &= ~StatusFlag.SATURATED
+            self._flags &= ~_Flag.SATURATED
             self._sat_since = None
         if (
             self._mode == Mode.AUTO
             and self._target is not None
             and self._sat_since is not None
-            and t_s - self._sat_since >= self.params["handover.saturation_time"]
+            and t_s - self._sat_since >= self._pv["handover.saturation_time"]
             # the rest error, not the measured one: saturated, the stage is deflected
             # ~140 nm, so the remaining measured error can be small while the target is
             # still out of reach; at least fine_enter, so that coarse really steps
             and abs(self._target - self._estimator.rest_position(x))
-            > max(self.params["handover.coarse_enter"], self.params["handover.fine_enter"])
+            > max(self._pv["handover.coarse_enter"], self._pv["handover.fine_enter"])
         ):
-            self._flags &= ~StatusFlag.SATURATED
+            self._flags &= ~_Flag.SATURATED
             self._sat_since = None
             self._phase = Phase.COARSE
             self._c["handovers_to_coarse"] += 1
             return self._coarse_tick(t_s, x, self._estimator.rest_position(x),
-                                     DriveStop(self.params["safety.stop_ramp_rate"]))
+                                     DriveStop(self._pv["safety.stop_ramp_rate"]))
         return DriveDC(out.volts, out.ramp_s)
 
     def _track_period(self) -> None:
         """Which sawtooth period is the board running? A new one starts when the generator
         becomes active or its output falls back (|v| drops: the fast edge at a boundary);
-        it runs the parameters sent on the tick before (the board latches at boundaries)."""
+        it runs the parameters sent on the tick before (the board latches at boundaries).
+        The coarse loop starts the generator only from 0 V (:meth:`_coarse_tick`), so
+        becoming active is the start of a period that runs, not the board's ramp of a DC
+        level to 0 V."""
         if not self._sawtooth_active:
             self._saw_running = None
-        elif not self._active_prev or abs(self._board_v) < abs(self._v_prev) - 0.5:
+        elif not self._active_prev or abs(self._board_v) < abs(self._v_prev) - _AT_ZERO_V:
             self._saw_running = self._saw_sent
 
     def _coarse_tick(self, t_s: float, x: float, rest: float, stop: Drive) -> Drive:
         if self._target is None:
             self._phase = Phase.COARSE_STOPPING
+            return stop
+        if not self._sawtooth_active and abs(self._board_v) > _PRE_RAMP_TICKS * self.tick_s * self._pv[
+                "safety.stop_ramp_rate"]:
+            # A DC level that takes more than a quarter tick to ramp down (fine saturated at
+            # a fast tick): ramp it to 0 V below the stick limit first. Given a sawtooth now,
+            # the board would do that ramp itself while reporting the generator active, and
+            # the supervisor would book a step for a period that had not run, declare
+            # arrival and stop; fine and coarse then handed the axis to each other until the
+            # move timed out. From 0 V the first period starts at once.
+            self._last_saw = None
             return stop
         cfg = self._coarse_cfg
         committed = 0.0
@@ -751,7 +795,7 @@ class Firmware:
             if cmd.frequency_hz > f_cap:
                 cmd = SawtoothCommand(cmd.amplitude_v, f_cap)
         # arrived: inside the hand-over window, or a further step would not reduce |e|
-        arrived = abs(e_pred) <= self.params["handover.fine_enter"] or abs(e_pred - nxt) >= abs(e_pred)
+        arrived = abs(e_pred) <= self._pv["handover.fine_enter"] or abs(e_pred - nxt) >= abs(e_pred)
         if arrived:
             self._phase = Phase.COARSE_STOPPING
             self._last_saw = None
@@ -760,8 +804,16 @@ class Firmware:
         return DriveSawtooth(cmd.amplitude_v, cmd.frequency_hz, cfg.rise_fraction)
 
     def _after_coarse(self, t_s: float, x: float, stop: Drive) -> Drive:
-        """The sawtooth has ended at 0 V."""
+        """The sawtooth has ended at 0 V. In AUTO, a target still out of the fine reach is
+        re-centred by stepping again (at most ``_MAX_RESTEPS`` times per move) rather than
+        handed to a fine loop that could only saturate and hand it back."""
         if self._mode == Mode.AUTO:
+            if (self._target is not None and self._resteps < _MAX_RESTEPS
+                    and abs(self._target - self._estimator.rest_position(x)) > self.fine_reach_m):
+                self._resteps += 1
+                self._c["arrival_resteps"] += 1
+                self._phase = Phase.COARSE
+                return self._coarse_tick(t_s, x, self._estimator.rest_position(x), stop)
             handover = self._target is not None
             self._start_fine(t_s, x)
             if handover:
@@ -776,21 +828,21 @@ class Firmware:
         return stop
 
     def _complete_move(self) -> None:
-        if self._flags & StatusFlag.MOVING:
-            self._flags &= ~StatusFlag.MOVING
+        if self._flags & _Flag.MOVING:
+            self._flags &= ~_Flag.MOVING
             self._c["moves_completed"] += 1
 
     def _update_on_target(self, t_s: float) -> None:
         if self._target is None or self._position is None:
-            self._flags &= ~StatusFlag.ON_TARGET
+            self._flags &= ~_Flag.ON_TARGET
             return
         if self._phase in (Phase.COARSE, Phase.COARSE_STOPPING, Phase.FINE_WAIT):
             self._ontarget.reset()
-            self._flags &= ~StatusFlag.ON_TARGET
+            self._flags &= ~_Flag.ON_TARGET
             return
         if self._ontarget.update(t_s, self._target - self._position):
-            self._flags |= StatusFlag.ON_TARGET
-            if self._flags & StatusFlag.MOVING and self._phase == Phase.FINE:
+            self._flags |= _Flag.ON_TARGET
+            if self._flags & _Flag.MOVING and self._phase == Phase.FINE:
                 self._complete_move()
         else:
-            self._flags &= ~StatusFlag.ON_TARGET
+            self._flags &= ~_Flag.ON_TARGET

@@ -1,8 +1,8 @@
 """The firmware's host-facing protocol server: host messages in, status and telemetry out.
 
 Maps every host->firmware message of PROTOCOL.md onto the :class:`Firmware` command API
-(each returns the ErrorCode that becomes ACK or NACK) and answers GET_STATUS and
-GET_PARAM. Every valid host message feeds the host-link watchdog. Telemetry
+(each returns the ErrorCode that becomes ACK or NACK; every command feeds the host-link
+watchdog) and answers GET_STATUS and GET_PARAM. Telemetry
 (TELEMETRY + TELEMETRY_AUX) goes out at ``telemetry.rate_hz`` and HEARTBEAT at
 ``telemetry.heartbeat_hz``, both unreliable (latest wins).
 
@@ -22,7 +22,7 @@ from protocol.enums import ErrorCode, Mode
 from protocol.errors import LinkClosed, LinkError, NackError
 from protocol.links.base import Link
 from protocol.messages import Message, Role, make
-from protocol.peer import HandlerResult, Peer
+from protocol.peer import Handler, HandlerResult, Peer
 
 __all__ = ["FirmwareServer"]
 
@@ -51,12 +51,29 @@ class FirmwareServer:
         self._next_telemetry = 0.0
         self._next_heartbeat = 0.0
         self.disconnects = 0
+        fw = firmware
+        #: one handler per host->firmware message (protocol.dispatch checks the coverage);
+        #: each returns the firmware command's ErrorCode (ACK or NACK) or the replies
+        self.handlers: dict[str, Handler] = {
+            "MOVE_ABS": lambda m: fw.move_abs(m.values["position"]),
+            "MOVE_REL": lambda m: fw.move_rel(m.values["distance"]),
+            "STOP": lambda m: fw.stop(),
+            "ESTOP": lambda m: fw.estop(),
+            "CLEAR_FAULT": lambda m: fw.clear_fault(),
+            "SET_MODE": lambda m: fw.set_mode(Mode(m.values["mode"])),
+            "OPEN_LOOP_DC": lambda m: fw.open_loop_dc(m.values["volts"], m.values["ramp_time"]),
+            "OPEN_LOOP_SAWTOOTH": lambda m: fw.open_loop_sawtooth(
+                m.values["amplitude"], m.values["frequency"], m.values["rise_fraction"]),
+            "SET_PARAM": lambda m: fw.set_param(m.values["param_id"], m.values["value"]),
+            "GET_PARAM": self._get_param,
+            "GET_STATUS": self._get_status,
+        }
 
     # ------------------------------------------------------------------ links
     def attach(self, link: Link[Any]) -> None:
         """Serve ``link`` (closing any previous one)."""
         self.detach()
-        self.peer = Peer(link, role=Role.FIRMWARE, node_id=self.node_id, handler=self.handle)
+        self.peer = Peer(link, role=Role.FIRMWARE, node_id=self.node_id, handlers=self.handlers)
 
     def detach(self) -> None:
         if self.peer is not None:
@@ -98,40 +115,17 @@ class FirmwareServer:
             st = fw.status()
             peer.send("HEARTBEAT", uptime=min(t_s, 4294967.295), mode=st.mode, flags=int(st.flags) & 0xFFFF)
 
-    # ------------------------------------------------------------------ handler
-    def handle(self, msg: Message) -> HandlerResult:
-        """One host message -> the firmware's answer (the protocol's handler contract)."""
-        fw = self.firmware
-        fw.host_heartbeat()
-        name = msg.name
-        if name == "MOVE_ABS":
-            return fw.move_abs(msg["position"])
-        if name == "MOVE_REL":
-            return fw.move_rel(msg["distance"])
-        if name == "STOP":
-            return fw.stop()
-        if name == "ESTOP":
-            return fw.estop()
-        if name == "CLEAR_FAULT":
-            return fw.clear_fault()
-        if name == "SET_MODE":
-            return fw.set_mode(Mode(msg["mode"]))
-        if name == "OPEN_LOOP_DC":
-            return fw.open_loop_dc(msg["volts"], msg["ramp_time"])
-        if name == "OPEN_LOOP_SAWTOOTH":
-            return fw.open_loop_sawtooth(msg["amplitude"], msg["frequency"], msg["rise_fraction"])
-        if name == "SET_PARAM":
-            return fw.set_param(msg["param_id"], msg["value"])
-        if name == "GET_PARAM":
-            code, value = fw.get_param(msg["param_id"])
-            if code is not ErrorCode.OK:
-                raise NackError(f"GET_PARAM {msg['param_id']}: {code.name}", code, 0)
-            return make("PARAM_VALUE", param_id=msg["param_id"], value=value)
-        if name == "GET_STATUS":
-            return self.status_messages()
-        if name == "HEARTBEAT":
-            return None  # a host keep-alive: already fed the watchdog above
-        return ErrorCode.UNKNOWN_MESSAGE
+    # ------------------------------------------------------------------ handlers
+    def _get_status(self, msg: Message) -> HandlerResult:
+        self.firmware.host_heartbeat()  # every valid host message feeds the host watchdog
+        return self.status_messages()
+
+    def _get_param(self, msg: Message) -> HandlerResult:
+        pid = msg.values["param_id"]
+        code, value = self.firmware.get_param(pid)
+        if code is not ErrorCode.OK:
+            raise NackError(f"GET_PARAM {pid}: {code.name}", code, 0)
+        return make("PARAM_VALUE", param_id=pid, value=value)
 
     def status_messages(self) -> list[Message]:
         """STATUS, STATUS_TARGET, STATUS_COUNTERS for the present state."""

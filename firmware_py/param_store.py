@@ -35,10 +35,13 @@ class ParamStore:
         problem = self._cross_check(self._values)
         if problem:
             raise ValueError(problem)
+        #: the same values by name, kept in step with every write: a plain dict, so the
+        #: tick reads a parameter with one C-level lookup (never write to it directly)
+        self.by_name: dict[str, float] = {PARAMS[pid].name: v for pid, v in self._values.items()}
 
     def __getitem__(self, name: str) -> float:
         """Value of the parameter called ``name`` (``KeyError`` if unknown)."""
-        return self._values[PARAMS_BY_NAME[name].id]
+        return self.by_name[name]
 
     def get(self, pid: int) -> tuple[ErrorCode, float]:
         """(OK, value) or (UNKNOWN_PARAM, nan)."""
@@ -66,6 +69,7 @@ class ParamStore:
         code = self.check(pid, value)
         if code == ErrorCode.OK:
             self._values[pid] = float(value)
+            self.by_name[PARAMS[pid].name] = float(value)
         return code
 
     def snapshot(self) -> dict[str, float]:

@@ -23,6 +23,7 @@ class Counters:
     faults: int = 0  #: entries into FAULT
     handovers_to_fine: int = 0  #: auto: coarse -> fine hand-overs
     handovers_to_coarse: int = 0  #: auto: fine -> coarse hand-backs (fine saturated)
+    arrival_resteps: int = 0  #: auto: coarse arrived out of the fine reach and stepped again
     board_timeouts: int = 0  #: exchanges that raised TimeoutError
     invalid_samples: int = 0  #: samples with valid = False
     nacks: int = 0  #: commands refused

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from typing import Any
@@ -34,10 +35,13 @@ from protocol.enums import ErrorCode, Mode, StatusFlag
 from protocol.errors import LinkError, LinkTimeout, NackError, ProtocolError, SchemaMismatch
 from protocol.links import open_link
 from protocol.links.base import Link
-from protocol.messages import Role
+from protocol.messages import Message, Role
 from protocol.params import PARAMS_BY_NAME, Param, validate_value
-from protocol.peer import Peer
+from protocol.peer import Handler, HandlerResult, Peer
 from protocol.telemetry import TelemetryJoiner, TelemetrySample
+
+#: telemetry samples kept between two reads (the newest win)
+_SAMPLES_KEPT = 65_536
 
 __all__ = [
     "Positioner", "MoveStatus", "Status", "PositionerError", "ConnectionFailed", "CommandRefused",
@@ -218,8 +222,18 @@ class Positioner:
             self._link = link if link is not None else open_link(url)  # type: ignore[arg-type]
         except (ValueError, LinkError, OSError) as exc:
             raise ConnectionFailed(f"cannot open {self.url!r}: {exc}") from exc
-        self._peer = Peer(self._link, role=Role.HOST, node_id=node_id)
         self._joiner = TelemetryJoiner()
+        self._samples: deque[TelemetrySample] = deque(maxlen=_SAMPLES_KEPT)
+        #: the firmware's last HEARTBEAT: (uptime s, Mode value, StatusFlag bits), None before
+        self.last_heartbeat: tuple[float, int, int] | None = None
+        #: one handler per firmware->host message the Peer does not consume itself (the
+        #: status and parameter replies are collected by its requests)
+        self.handlers: dict[str, Handler] = {
+            "TELEMETRY": self._on_telemetry,
+            "TELEMETRY_AUX": self._on_telemetry,
+            "HEARTBEAT": self._on_heartbeat,
+        }
+        self._peer = Peer(self._link, role=Role.HOST, node_id=node_id, handlers=self.handlers)
         try:
             self.identity = self._peer.handshake(timeout=min(0.5, timeout), retries=max(1, int(timeout / 0.5)),
                                                  expected_role=Role.FIRMWARE)
@@ -371,17 +385,31 @@ class Positioner:
         return self.get_param(name)
 
     # ------------------------------------------------------------------ telemetry
+    def _on_telemetry(self, msg: Message) -> HandlerResult:
+        sample = self._joiner.feed(msg)
+        if sample is not None:
+            self._samples.append(sample)
+        return None
+
+    def _on_heartbeat(self, msg: Message) -> HandlerResult:
+        v = msg.values
+        self.last_heartbeat = (v["uptime"], v["mode"], v["flags"])
+        return None
+
+    def _take_samples(self) -> list[TelemetrySample]:
+        out = list(self._samples)
+        self._samples.clear()
+        return out
+
     def pending_telemetry(self) -> list[TelemetrySample]:
         """Telemetry samples that have arrived so far (never waits); for callers that
-        interleave their own commands with a telemetry stream they switched on."""
-        out: list[TelemetrySample] = []
-        while True:
-            msg = self._peer.poll(0.0)
-            if msg is None:
-                return out
-            sample = self._joiner.feed(msg)
-            if sample is not None:
-                out.append(sample)
+        interleave their own commands with a telemetry stream they switched on. At most
+        the newest 65,536 are kept between two calls (telemetry: latest wins)."""
+        try:
+            self._peer.pump()
+        except (ProtocolError, OSError) as exc:
+            raise ConnectionFailed(f"link to {self.url!r} failed: {exc}") from exc
+        return self._take_samples()
 
     def telemetry(self, rate_hz: float, duration_s: float | None = None) -> Generator[TelemetrySample, None, None]:
         """Stream telemetry at ``rate_hz`` (for ``duration_s``, or until the caller stops
@@ -391,12 +419,9 @@ class Positioner:
         end = None if duration_s is None else time.monotonic() + duration_s
         try:
             while end is None or time.monotonic() < end:
-                msg = self._peer.poll(0.05)
-                if msg is None:
-                    continue
-                sample = self._joiner.feed(msg)
-                if sample is not None:
-                    yield sample
+                wait = 0.05 if end is None else max(0.0, min(0.05, end - time.monotonic()))
+                self._peer.serve(wait, stop=lambda: bool(self._samples))
+                yield from self._take_samples()
         finally:
             with contextlib.suppress(PositionerError):  # the link is gone: nothing to restore
                 self.set_param("telemetry.rate_hz", previous)

@@ -1,14 +1,16 @@
 """Codecs generated from the message table, once, at import (Klipper's idea in Python).
 
-For every :class:`~protocol.messages.MessageSpec` this module writes the source of four
+For every :class:`~protocol.messages.MessageSpec` this module writes the source of five
 straight-line functions and ``exec``-s it:
 
 * ``pack(v0, v1, ...) -> bytes``: the payload of the field values, positional in table order;
 * ``encode(values) -> bytes``: the same from a mapping of field names (what a
   :class:`~protocol.messages.Message` carries);
 * ``frame(seq, v0, v1, ...) -> bytes``: the whole serial frame of :mod:`protocol.framing`
-  (SOF, LEN, SEQ, MSG_ID, payload, CRC-16/MCRF4XX) packed with one ``struct`` call;
-* ``decode(payload) -> dict``: field values in engineering units.
+  (SOF, LEN, SEQ, MSG_ID, payload, CRC-16/MCRF4XX) packed with one ``struct`` call, and
+  ``frame_values(seq, values)``, the same from a mapping;
+* ``decode(payload) -> dict``: field values in engineering units, and
+  ``decode_message(payload, seq, node)``, the same as a :class:`~protocol.messages.Message`.
 
 The generated code does the range checks of the table inline (a comparison per field) and
 only on failure calls the per-field converters of :func:`field_encoder` /
@@ -32,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 from protocol.enums import ErrorCode
 from protocol.errors import DecodeError, EncodeError
-from protocol.framing import crc16
+from protocol.framing import CRC_C, CRC_INIT, CRC_TABLE
 
 if TYPE_CHECKING:
     from protocol.messages import Field, MessageSpec
@@ -222,15 +224,20 @@ def enum_table(f: Field) -> dict[int, Any]:
 class Generated:
     """The generated functions of one message, and what they were made from."""
 
-    __slots__ = ("pack", "encode", "frame", "decode", "struct", "source", "offsets")
+    __slots__ = ("pack", "encode", "frame", "frame_values", "decode", "decode_message", "namespace", "struct",
+                 "source", "offsets")
 
     def __init__(self, pack: Callable[..., bytes], encode: Callable[[Any], bytes],
-                 frame: Callable[..., bytes], decode: Callable[[Any], dict[str, Any]],
-                 st: struct.Struct, source: str, offsets: tuple[int, ...]) -> None:
+                 frame: Callable[..., bytes], frame_values: Callable[[int, Any], bytes],
+                 decode: Callable[[Any], dict[str, Any]], decode_message: Callable[[Any, int, int], Any],
+                 namespace: dict[str, Any], st: struct.Struct, source: str, offsets: tuple[int, ...]) -> None:
         self.pack = pack
         self.encode = encode
         self.frame = frame
+        self.frame_values = frame_values
         self.decode = decode
+        self.decode_message = decode_message
+        self.namespace = namespace
         self.struct = st
         self.source = source
         self.offsets = offsets
@@ -313,7 +320,8 @@ def _decode_expr(i: int, f: Field, raw: str, ns: dict[str, Any], checks: list[st
 
 def generate(m: MessageSpec) -> Generated:
     """Compile the codec of one message (raises ``ValueError`` for an impossible layout)."""
-    ns: dict[str, Any] = {"crc16": crc16, "CRC": struct.Struct("<H").pack, "DecodeError": DecodeError,
+    ns: dict[str, Any] = {"CRCC": CRC_C, "CRCI": CRC_INIT, "CRCT": CRC_TABLE, "CRC": struct.Struct("<H").pack,
+                          "DecodeError": DecodeError,
                           "BAD_LENGTH": ErrorCode.BAD_LENGTH}
     fmt: list[str] = []
     offsets: list[int] = []
@@ -376,15 +384,26 @@ def generate(m: MessageSpec) -> Generated:
         src += ["    except KeyError:", "        explain(values)", "        raise"]
     src += [*body, f"    return PACK({raw_args})", ""]
     seq_args = "seq" + (", " + args if args else "")
-    src += [f"def frame({seq_args}):", *body,
-            f"    raw = FPACK({_SOF}, {payload.size}, seq, {m.id}{', ' + raw_args if raw_args else ''})",
-            "    return raw + CRC(crc16(raw[1:]))", ""]
-    src += ["def decode(p):", "    if len(p) != SIZE:",
-            "        raise DecodeError(f'{NAME}: payload is {len(p)} bytes, expected {SIZE}', BAD_LENGTH)"]
+    fpack = f"    raw = FPACK({_SOF}, {payload.size}, seq, {m.id}{', ' + raw_args if raw_args else ''})"
+    src += [f"def frame({seq_args}):", *body, fpack, "    return raw + CRC(CRCC(raw[1:], CRCI, CRCT))", ""]
+    src += ["def frame_values(seq, values):", f"    if len(values) != {len(m.fields)}:", "        explain(values)"]
+    if m.fields:
+        src += ["    try:"]
+        src += [f"        v{i} = values[{f.name!r}]" for i, f in enumerate(m.fields)]
+        src += ["    except KeyError:", "        explain(values)", "        raise"]
+    src += [*body, fpack, "    return raw + CRC(CRCC(raw[1:], CRCI, CRCT))", ""]
+    dec_head = ["    if len(p) != SIZE:",
+                "        raise DecodeError(f'{NAME}: payload is {len(p)} bytes, expected {SIZE}', BAD_LENGTH)"]
     if raws:
-        src += [f"    {', '.join(f'w{k}' for k in range(len(raws)))}{',' if len(raws) == 1 else ''} = UNPACK(p)"]
-    src += [f"    {line}" for line in dec_checks]
-    src += ["    return {" + ", ".join(f"{name!r}: {expr}" for name, expr in dec_fields) + "}", ""]
+        dec_head += [f"    {', '.join(f'w{k}' for k in range(len(raws)))}{',' if len(raws) == 1 else ''} = UNPACK(p)"]
+    dec_head += [f"    {line}" for line in dec_checks]
+    dec_dict = "{" + ", ".join(f"{name!r}: {expr}" for name, expr in dec_fields) + "}"
+    src += ["def decode(p):", *dec_head, f"    return {dec_dict}", ""]
+    # the whole receive step in one call: payload -> Message (make_message is injected by
+    # protocol.messages, which defines Message after the table)
+    src += ["def decode_message(p, seq, node):", *dec_head,
+            f"    return make_message(NAME, {dec_dict}, seq, node, p if type(p) is bytes else bytes(p))", ""]
     source = "\n".join(src)
     exec(compile(source, f"<codec {m.name}>", "exec"), ns)  # noqa: S102 - our own generated source
-    return Generated(ns["pack"], ns["encode"], ns["frame"], ns["decode"], payload, source, tuple(offsets))
+    return Generated(ns["pack"], ns["encode"], ns["frame"], ns["frame_values"], ns["decode"], ns["decode_message"],
+                     ns, payload, source, tuple(offsets))

@@ -27,7 +27,8 @@ bytes). Whether the payload length matches the message id is the codec's busines
 from __future__ import annotations
 
 import struct
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import crcmod.predefined
 
@@ -64,6 +65,22 @@ CRC_CHECK = 0x6F91
 crc16 = crcmod.predefined.mkPredefinedCrcFun(CRC_VARIANT)
 assert crc16(b"123456789") == CRC_CHECK
 
+
+def _unwrap(fun: Callable[[bytes], int]) -> tuple[Callable[[Any, int, Any], int], int, Any]:
+    """(C function, init, table) that crcmod's Python wrapper ``fun`` calls: the hot paths
+    call it directly and save the wrapper's frame (a third of a frame check). Falls back to
+    the wrapper if crcmod is built differently."""
+    defaults = getattr(fun, "__defaults__", None)
+    if defaults is not None and len(defaults) == 3 and callable(defaults[2]):
+        init, table, c_fun = defaults
+        if c_fun(b"123456789", init, table) == CRC_CHECK:
+            return c_fun, init, table
+    return (lambda data, _init, _table: fun(data)), 0, None
+
+
+#: ``CRC_C(data, CRC_INIT, CRC_TABLE)`` equals ``crc16(data)``, one C call
+CRC_C, CRC_INIT, CRC_TABLE = _unwrap(crc16)
+
 _CRC = struct.Struct("<H")
 _HEAD = struct.Struct("<BBB")
 
@@ -90,6 +107,10 @@ class Frame(NamedTuple):
     payload: bytes
 
 
+_new_frame = tuple.__new__  # builds a Frame without NamedTuple's Python-level __new__ (hot path)
+assert crc16(b"123456789" + _CRC.pack(CRC_CHECK)) == 0  # the residue the receiver checks for
+
+
 def encode_frame(seq: int, msg_id: int, payload: bytes) -> bytes:
     """The frame carrying ``payload`` (0..8 bytes) with sequence number and message id (0..255).
 
@@ -102,7 +123,7 @@ def encode_frame(seq: int, msg_id: int, payload: bytes) -> bytes:
         body = _HEAD.pack(n, seq, msg_id) + payload
     except struct.error as exc:
         raise FrameError(f"seq {seq!r} / msg_id {msg_id!r} must be 0..255") from exc
-    return b"\x7e" + body + _CRC.pack(crc16(body))
+    return b"\x7e" + body + _CRC.pack(CRC_C(body, CRC_INIT, CRC_TABLE))
 
 
 def _next_sof(buf: bytes | bytearray, start: int) -> int:
@@ -116,6 +137,22 @@ def parse_frame(buf: bytes | bytearray, start: int = 0) -> NeedMore | Skip | Fra
 
     Never raises on any content of ``buf``.
     """
+    # the common case first: a whole, intact frame starts here
+    if len(buf) - start >= MIN_FRAME and buf[start] == SOF:
+        n = buf[start + 1]
+        end = start + _HEADER + n
+        # the CRC over LEN..payload followed by its own CRC (little endian) leaves residue 0
+        # (reflected CRC, no final XOR): one C call checks the frame
+        if n <= MAX_PAYLOAD and len(buf) >= end + _TRAILER and not CRC_C(buf[start + 1 : end + _TRAILER], CRC_INIT,
+                                                                           CRC_TABLE):
+            payload = buf[start + _HEADER : end]
+            return _new_frame(Frame, (MIN_FRAME + n, buf[start + 2], buf[start + 3],
+                                      payload if type(payload) is bytes else bytes(payload)))
+    return _examine(buf, start)
+
+
+def _examine(buf: bytes | bytearray, start: int) -> NeedMore | Skip | Frame:
+    """:func:`parse_frame` for everything but an intact frame: which answer, and why."""
     avail = len(buf) - start
     if avail <= 0:
         return NeedMore(1)
@@ -130,10 +167,9 @@ def parse_frame(buf: bytes | bytearray, start: int = 0) -> NeedMore | Skip | Fra
     if avail < length:
         return NeedMore(length - avail)
     end = start + _HEADER + n
-    body = bytes(buf[start + 1 : end])
-    if crc16(body) != buf[end] | buf[end + 1] << 8:
+    if crc16(buf[start + 1 : end + _TRAILER]):
         return Skip(_next_sof(buf, start), "CRC mismatch")
-    return Frame(length, body[1], body[2], body[3:])
+    return _new_frame(Frame, (length, buf[start + 2], buf[start + 3], bytes(buf[start + _HEADER : end])))
 
 
 class DeframerStats:

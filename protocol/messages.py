@@ -35,6 +35,7 @@ from typing import Any
 from protocol.codegen import flag_mask, generate
 from protocol.enums import BoardFault, BoardMode, ErrorCode, Mode, StatusFlag
 from protocol.errors import DecodeError, EncodeError
+from protocol.framing import encode_frame
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -53,6 +54,7 @@ __all__ = [
     "spec",
     "make",
     "encode",
+    "frame_message",
     "decode",
     "schema_text",
     "POSITION_SCALE_M",
@@ -253,11 +255,16 @@ class MessageSpec:
     """``encode(values)``: payload bytes of ``values`` (engineering units). Raises :class:`EncodeError`."""
     frame: Callable[..., bytes] = field(init=False, repr=False, compare=False)
     """``frame(seq, v0, v1, ...)``: the whole serial frame (protocol.framing) in one call."""
+    frame_values: Callable[[int, Mapping[str, Any]], bytes] = field(init=False, repr=False, compare=False)
+    """``frame_values(seq, values)``: the whole serial frame of ``values`` (engineering units)."""
     decode: Callable[[bytes | bytearray | memoryview], dict[str, Any]] = field(init=False, repr=False,
                                                                                compare=False)
     """``decode(payload)``: field values in engineering units. Raises :class:`DecodeError` (with ``code``)."""
+    decode_message: Callable[[bytes | bytearray | memoryview, int, int], Message] = field(
+        init=False, repr=False, compare=False)
+    """``decode_message(payload, seq, node)``: :meth:`decode` into a :class:`Message` in one call."""
     source: str = field(init=False, repr=False, compare=False)
-    """The generated Python source of the four functions above."""
+    """The generated Python source of the five functions above."""
     _struct: struct.Struct = field(init=False, repr=False, compare=False)
     _names: frozenset[str] = field(init=False, repr=False, compare=False)
     _offsets: tuple[int, ...] = field(init=False, repr=False, compare=False)
@@ -288,10 +295,14 @@ class MessageSpec:
         raise EncodeError(f"{self.name}: {'; '.join(parts) or 'bad values'} (fields: {expected})")
 
 
+_NAMESPACES: list[dict[str, Any]] = []  # of the generated codecs, to inject Message into
+
+
 def _compile(m: MessageSpec) -> None:
     gen = generate(m)
-    for name in ("pack", "encode", "frame", "decode", "source"):
+    for name in ("pack", "encode", "frame", "frame_values", "decode", "decode_message", "source"):
         object.__setattr__(m, name, getattr(gen, name))
+    _NAMESPACES.append(gen.namespace)
     object.__setattr__(m, "_struct", gen.struct)
     object.__setattr__(m, "_names", frozenset(m.field_names))
     object.__setattr__(m, "_offsets", gen.offsets)
@@ -447,8 +458,10 @@ for _m in _TABLE:
     _compile(_m)
 
 MESSAGES: tuple[MessageSpec, ...] = _TABLE
-BY_ID: MappingProxyType[int, MessageSpec] = MappingProxyType({m.id: m for m in _TABLE})
-BY_NAME: MappingProxyType[str, MessageSpec] = MappingProxyType({m.name: m for m in _TABLE})
+_BY_ID: dict[int, MessageSpec] = {m.id: m for m in _TABLE}  # plain dicts for the hot paths
+_BY_NAME: dict[str, MessageSpec] = {m.name: m for m in _TABLE}
+BY_ID: MappingProxyType[int, MessageSpec] = MappingProxyType(_BY_ID)
+BY_NAME: MappingProxyType[str, MessageSpec] = MappingProxyType(_BY_NAME)
 
 
 def _check_table() -> None:
@@ -534,6 +547,10 @@ class Message:
         return f"{self.name}({body})"
 
 
+for _ns in _NAMESPACES:
+    _ns["make_message"] = Message
+
+
 def _show(v: Any) -> str:
     if isinstance(v, Enum):
         return f"{type(v).__name__}.{v.name}" if v.name else f"{type(v).__name__}({v.value})"
@@ -544,7 +561,7 @@ def _show(v: Any) -> str:
 
 def spec(key: str | int) -> MessageSpec:
     """Look a message up by name or id; :class:`EncodeError` names what was asked for."""
-    s = BY_NAME.get(key) if type(key) is str else BY_ID.get(key)  # type: ignore[call-overload]
+    s = _BY_NAME.get(key) if isinstance(key, str) else _BY_ID.get(key)
     if s is None:
         raise EncodeError(f"unknown message {key!r}")
     return s
@@ -561,10 +578,20 @@ def encode(msg: Message) -> tuple[int, bytes]:
     return s.id, s.encode(msg.values) if msg.payload is None else msg.payload
 
 
+def frame_message(msg: Message) -> bytes:
+    """The serial frame (:mod:`protocol.framing`) of ``msg``, its values validated and
+    encoded once (its cached payload is used when it has one). Raises :class:`EncodeError`."""
+    s = _BY_NAME.get(msg.name) or spec(msg.name)  # spec() raises the EncodeError
+    payload = msg.payload
+    if payload is None:
+        return s.frame_values(msg.seq & 0xFF, msg.values)
+    return encode_frame(msg.seq & 0xFF, s.id, payload)
+
+
 def decode(msg_id: int, payload: bytes | bytearray | memoryview, seq: int = 0, node: int = 0) -> Message:
     """Decode a payload. Raises :class:`DecodeError` with ``code`` UNKNOWN_MESSAGE,
     BAD_LENGTH or OUT_OF_RANGE (the NACK a receiver sends)."""
-    s = BY_ID.get(msg_id)
+    s = _BY_ID.get(msg_id)
     if s is None:
         raise DecodeError(f"unknown message id {msg_id}", ErrorCode.UNKNOWN_MESSAGE)
-    return Message(s.name, s.decode(payload), seq, node, bytes(payload))
+    return s.decode_message(payload, seq, node)

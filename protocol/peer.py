@@ -100,6 +100,14 @@ class Peer:
         self.inbox: deque[Message] = deque(maxlen=_INBOX_LIMIT)
         link.on_invalid = self._on_invalid
 
+    def register(self, handlers: Mapping[str, Handler]) -> None:
+        """Add handlers by message name (an endpoint that wraps a Peer made elsewhere)."""
+        unknown = sorted(set(handlers) - set(BY_NAME))
+        if unknown:
+            raise ValueError(f"handlers for unknown message(s) {', '.join(unknown)}")
+        self.handlers.update(handlers)
+        self._device = self._device or any(_RELIABILITY[n] in (_COMMAND, _REQUEST, _STREAM) for n in handlers)
+
     # --- commander side ------------------------------------------------------------------
     def send(self, name: str, /, **values: Any) -> None:
         """Send a STREAM, TELEMETRY or REPLY message (unreliable, no answer expected)."""
@@ -168,17 +176,20 @@ class Peer:
         s = spec(name)
         if s.reliability is not Reliability.REQUEST:
             raise ProtocolError(f"{name} is not a request")
-        msg = make(name, node=self.identity.node_id, **values)
+        payload = s.encode(values)  # once, also when repeated
+        node = self.identity.node_id
+        wanted = len(s.replies)
         for attempt in range(retries + 1):
-            self._request_seq = (self._request_seq + 1) & 0xFF
-            self._request = (self._request_seq, s.id)
-            self._replies = []
+            self._request_seq = seq = (self._request_seq + 1) & 0xFF
+            self._request = (seq, s.id)
+            replies: list[Message] = []
+            self._replies = replies
             try:
-                self.link.send(msg.with_seq(self._request_seq))
-                if len(self._replies) >= len(s.replies):  # answered synchronously (in-process)
-                    return self._replies
+                self.link.send(Message(name, values, seq, node, payload))
+                if len(replies) >= wanted:  # answered synchronously (in-process)
+                    return replies
                 deadline = self.clock() + timeout
-                while len(self._replies) < len(s.replies):
+                while len(self._replies) < wanted:
                     now = self.clock()
                     if now >= deadline:
                         break
@@ -341,6 +352,9 @@ class Peer:
             return
         if isinstance(result, ErrorCode):
             self._reply(self._nack(msg.seq, s.id, ErrorCode.INTERNAL if result is ErrorCode.OK else result))
+            return
+        if type(result) is Message:  # the common case: one reply
+            self.link.send(Message(result.name, result.values, msg.seq, self.identity.node_id, result.payload))
             return
         replies = [result] if isinstance(result, Message) else list(result or ())
         for r in replies:

@@ -10,11 +10,17 @@ from hypothesis import strategies as st
 
 from host.sim.openloop import make_board, run_ramp, run_sawtooth, run_vstep, speedmap, step_law_m
 from protocol.enums import BoardFault, BoardMode
-from virtual_board import BoardConfig, VirtualBoard
+from virtual_board import BoardConfig, BoardSnapshot, VirtualBoard
 from virtual_board.contact import FrictionMap
 
 AMPLITUDES = (50.0, 75.0, 100.0, 150.0)
 FREQUENCIES = (100.0, 500.0, 1_000.0, 2_000.0, 5_000.0)
+
+
+def _at(board: VirtualBoard, t_s: float) -> BoardSnapshot:
+    """Advance to ``t_s`` and take the snapshot there (one noise draw)."""
+    board.advance_to(t_s)
+    return board.sample()
 
 
 @pytest.mark.parametrize("sign", (1.0, -1.0))
@@ -84,7 +90,7 @@ def test_any_waveform_within_the_stick_limit_never_slips(pieces: list[tuple[floa
         ramp = max(dt, abs(volts - board.amplifier.v) / limit)
         board.drive_dc(volts, ramp)
         t += ramp
-        s = board.advance_to(t)
+        s = _at(board, t)
         assert s.slip_events == 0 and s.w_m == 0.0
 
 
@@ -131,9 +137,9 @@ def test_amplifier_never_exceeds_150_volts(ops: list[tuple]) -> None:  # type: i
         elif op[0] == "stop":
             board.drive_stop()
         else:
-            s = board.advance_to(board.t_s + op[1])
+            s = _at(board, board.t_s + op[1])
             assert abs(s.voltage_v) <= 150.0
-    s = board.advance_to(board.t_s + 1e-3)
+    s = _at(board, board.t_s + 1e-3)
     assert abs(s.voltage_v) <= 150.0
     status = board.status()
     assert status.max_abs_voltage_v <= 150.0
@@ -146,9 +152,9 @@ def test_sawtooth_from_a_dc_level_ramps_to_zero_first_without_slipping() -> None
     board.drive_dc(100.0, 1e-4)
     board.advance_to(1e-3)
     board.drive_sawtooth(150.0, 1_000.0)
-    s = board.advance_to(1.05e-3)
+    s = _at(board, 1.05e-3)
     assert board.status().mode == BoardMode.SAFE_RAMP and s.sawtooth_active and s.slip_events == 0
-    s = board.advance_to(1.1e-3 + 1e-6)  # 100 V at 1e6 V/s takes 100 us
+    s = _at(board, 1.1e-3 + 1e-6)  # 100 V at 1e6 V/s takes 100 us
     assert board.status().mode == BoardMode.SAWTOOTH and s.slip_events == 0
     board.advance_to(1.1e-3 + 10e-3)
     assert board.contact.slip_events == 10
@@ -159,9 +165,9 @@ def test_stop_ends_the_sawtooth_at_zero_volts_at_the_period_end() -> None:
     board.drive_sawtooth(120.0, 1_000.0)
     board.advance_to(0.5e-3)
     board.drive_stop()
-    s = board.advance_to(0.9e-3)
+    s = _at(board, 0.9e-3)
     assert s.sawtooth_active and s.voltage_v > 100.0  # still rising: no cut mid-period
-    s = board.advance_to(1.01e-3)
+    s = _at(board, 1.01e-3)
     assert not s.sawtooth_active and s.voltage_v == 0.0 and board.status().mode == BoardMode.DC
     assert board.amplifier.periods_completed == 1
 
@@ -169,11 +175,11 @@ def test_stop_ends_the_sawtooth_at_zero_volts_at_the_period_end() -> None:
 def test_watchdog_ramps_to_zero_without_slip_and_latches() -> None:
     board = VirtualBoard(BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.01), seed=1)
     board.drive_dc(120.0, 2e-4)
-    s = board.advance_to(0.009)
+    s = _at(board, 0.009)
     assert s.voltage_v == pytest.approx(120.0, abs=0.01) and s.faults == 0
-    s = board.advance_to(0.0101)
+    s = _at(board, 0.0101)
     assert s.faults & BoardFault.WATCHDOG and s.voltage_v < 120.0
-    s = board.advance_to(0.0102 + 120.0 / board.config.safe_ramp_v_per_s)
+    s = _at(board, 0.0102 + 120.0 / board.config.safe_ramp_v_per_s)
     assert s.voltage_v == 0.0 and s.slip_events == 0
     board.clear_faults()
     assert board.status().faults == 0
@@ -194,7 +200,7 @@ def _trace(seed: int) -> list[tuple[int, float, float]]:
     board.drive_sawtooth(120.0, 3_000.0)
     out = []
     for k in range(1, 400):
-        s = board.advance_to(k * 5e-5)
+        s = _at(board, k * 5e-5)
         out.append((s.counts, s.position_m, s.voltage_v))
     return out
 
@@ -208,20 +214,20 @@ def test_same_seed_is_bit_identical_and_other_seeds_differ() -> None:
 
 def test_interferometer_noise_and_quantisation() -> None:
     board = make_board(seed=9, noise_m=1e-9)
-    counts = [board.advance_to(k * 1e-5).counts for k in range(1, 20_001)]
+    counts = [_at(board, k * 1e-5).counts for k in range(1, 20_001)]
     mean = sum(counts) / len(counts)
     rms = math.sqrt(sum((c - mean) ** 2 for c in counts) / len(counts)) * 1.24e-9
     # 1 nm Gaussian plus the 1.24 nm quantisation (1.24/sqrt(12) = 0.36 nm)
     assert rms == pytest.approx(math.hypot(1e-9, 1.24e-9 / math.sqrt(12)), rel=0.05)
     quiet = make_board(seed=9, noise_m=0.0)
     quiet.drive_dc(100.0, 1e-3)
-    s = quiet.advance_to(0.02)
+    s = _at(quiet, 0.02)
     assert s.counts == round(s.position_m / 1.24e-9)
 
 
 def test_dropouts_and_glitches_are_injected_at_the_configured_rate() -> None:
     board = make_board(seed=1, noise_m=0.0, dropout_probability=0.1, glitch_probability=0.05)
-    samples = [board.advance_to(k * 1e-5) for k in range(1, 5_001)]
+    samples = [_at(board, k * 1e-5) for k in range(1, 5_001)]
     invalid = sum(not s.valid for s in samples)
     glitched = sum(s.valid and abs(s.counts) > 50 for s in samples)
     assert 400 < invalid < 600

@@ -2,9 +2,11 @@
 stick-slip physics and an interferometer, driven only by the voltage waveform it is fed.
 
 Time is an input: :meth:`VirtualBoard.advance_to` integrates exactly to the instant it is
-given. The board knows nothing about controllers."""
+given, and :meth:`VirtualBoard.read` (per tick) or :meth:`VirtualBoard.sample` (a
+:class:`BoardSnapshot` with the ground truth) takes the reading there. The board knows
+nothing about controllers."""
 
-from virtual_board.board import BoardSample, BoardStatus, VirtualBoard
+from virtual_board.board import BoardReading, BoardSnapshot, BoardStatus, VirtualBoard
 from virtual_board.config import BoardConfig
 
-__all__ = ["VirtualBoard", "BoardConfig", "BoardSample", "BoardStatus"]
+__all__ = ["VirtualBoard", "BoardConfig", "BoardSnapshot", "BoardStatus", "BoardReading"]

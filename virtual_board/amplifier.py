@@ -32,10 +32,19 @@ from dataclasses import dataclass
 from protocol.enums import BoardMode
 from virtual_board.config import BoardConfig
 
-__all__ = ["Amplifier", "SawtoothParams", "MAX_SAWTOOTH_HZ"]
+__all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ"]
 
-#: highest sawtooth frequency the generator accepts (Hz)
-MAX_SAWTOOTH_HZ = 50_000.0
+#: Highest sawtooth frequency the generator accepts (Hz): the generator's hardware limit,
+#: which is also the range of the protocol's DRIVE_SAWTOOTH frequency field. It is wider
+#: than anything the firmware commands (its coarse.f_max, 20 kHz, where stepping has long
+#: saturated), so that the board can be characterised beyond the firmware's range.
+GENERATOR_MAX_HZ = 50_000.0
+
+# members bound once: the hot path compares modes by identity (``mode`` only ever holds
+# one of these), which skips the enum class attribute lookup on every piece
+_DC = BoardMode.DC
+_SAWTOOTH = BoardMode.SAWTOOTH
+_SAFE_RAMP = BoardMode.SAFE_RAMP
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,7 +109,7 @@ class Amplifier:
         self._saw = self._pending = self._after_ramp = None
         self._stop_requested = False
         self._ramp_to(target, abs(target - self.v) / ramp_s if ramp_s > 0.0 else math.inf)
-        self.mode = BoardMode.DC
+        self.mode = _DC
 
     def command_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None) -> None:
         """Run the sawtooth generator (parameters apply at the next period boundary)."""
@@ -108,21 +117,31 @@ class Amplifier:
             rise_fraction = self._cfg.default_rise_fraction
         if not (math.isfinite(rise_fraction) and 0.0 <= rise_fraction <= 1.0):
             raise ValueError(f"rise fraction {rise_fraction!r} outside [0, 1]")
-        if not (math.isfinite(frequency_hz) and 0.0 <= frequency_hz <= MAX_SAWTOOTH_HZ):
-            raise ValueError(f"sawtooth frequency {frequency_hz!r} Hz outside [0, {MAX_SAWTOOTH_HZ:g}]")
-        params = SawtoothParams(self._level(amplitude_v), float(frequency_hz), float(rise_fraction))
+        if not (math.isfinite(frequency_hz) and 0.0 <= frequency_hz <= GENERATOR_MAX_HZ):
+            raise ValueError(f"sawtooth frequency {frequency_hz!r} Hz outside [0, {GENERATOR_MAX_HZ:g}]")
+        amplitude = self._level(amplitude_v)
+        frequency, rise = float(frequency_hz), float(rise_fraction)
         self._stop_requested = False
-        if self.mode == BoardMode.SAWTOOTH:
-            if self._saw is None or self._saw.parked:
-                self._start_period(params)
-            else:
-                self._pending = params
-        elif self.v == 0.0:
+        if self.mode is _SAWTOOTH:
+            saw = self._saw
+            if saw is None or saw.parked:
+                self._start_period(SawtoothParams(amplitude, frequency, rise))
+                return
+            # The firmware refreshes its sawtooth lease every tick with the same
+            # parameters. Queuing an equal copy of what the next period would run anyway
+            # changes nothing (the period would restart with the same rise and fall), so
+            # skip building it: this is on the per-tick path of every coarse move.
+            nxt = self._pending if self._pending is not None else saw
+            if nxt.amplitude_v != amplitude or nxt.frequency_hz != frequency or nxt.rise_fraction != rise:
+                self._pending = SawtoothParams(amplitude, frequency, rise)
+            return
+        params = SawtoothParams(amplitude, frequency, rise)
+        if self.v == 0.0:
             self._start_period(params)
         else:
             self._after_ramp = params
             self._ramp_to(0.0, self._cfg.safe_ramp_v_per_s)
-            self.mode = BoardMode.SAFE_RAMP
+            self.mode = _SAFE_RAMP
 
     def command_stop(self, ramp_rate_v_per_s: float | None = None) -> None:
         """Stop: a sawtooth ends its period at 0 V; a DC level ramps to 0 V at the given
@@ -131,24 +150,24 @@ class Amplifier:
         if not (math.isfinite(rate) and rate > 0.0):
             raise ValueError(f"stop ramp rate {rate!r} must be > 0")
         self._pending = self._after_ramp = None
-        if self.mode == BoardMode.SAWTOOTH and self._saw is not None and not self._saw.parked:
+        if self.mode is _SAWTOOTH and self._saw is not None and not self._saw.parked:
             self._stop_requested = True
             return
         self._saw = None
         self._ramp_to(0.0, rate)
-        self.mode = BoardMode.DC
+        self.mode = _DC
 
     def safe_ramp(self) -> None:
         """Abandon whatever runs and ramp to 0 V at the safe slope (watchdog)."""
         self._saw = self._pending = self._after_ramp = None
         self._stop_requested = False
         self._ramp_to(0.0, self._cfg.safe_ramp_v_per_s)
-        self.mode = BoardMode.SAFE_RAMP
+        self.mode = _SAFE_RAMP
 
     @property
     def sawtooth_active(self) -> bool:
         """True while the generator runs or is about to start (False once ended at 0 V)."""
-        if self.mode == BoardMode.SAWTOOTH:
+        if self.mode is _SAWTOOTH:
             return self._saw is not None and not self._saw.parked
         return self._after_ramp is not None
 
@@ -159,7 +178,7 @@ class Amplifier:
         self._rate = math.copysign(rate, target - self.v) if target != self.v else 0.0
 
     def _start_period(self, params: SawtoothParams) -> None:
-        self.mode = BoardMode.SAWTOOTH
+        self.mode = _SAWTOOTH
         self._saw = params
         self._pending = None
         self._tau = 0.0
@@ -172,55 +191,66 @@ class Amplifier:
         self._rise = max(period - self._fall, edge_min)
 
     def step(self, max_h: float) -> tuple[float, float, float]:
-        """Next linear piece, at most ``max_h`` long: (duration s, start V, slope V/s)."""
+        """Next linear piece, at most ``max_h`` long: (duration s, start V, slope V/s).
+
+        Called once per piece by the board's fused loop, so it works on locals and inlines
+        the |output| and |slope| tracking."""
         u0 = self.v
-        if self.mode == BoardMode.SAWTOOTH and self._saw is not None and not self._saw.parked:
-            amp = self._saw.amplitude_v
-            if self._tau < self._rise:
-                left = self._rise - self._tau
-                rate = amp / self._rise
-                h = min(max_h, left)
-                self._tau = self._rise if h == left else self._tau + h
-                self.v = amp if h == left else u0 + rate * h
+        mode = self.mode
+        if mode is _SAWTOOTH:
+            saw = self._saw
+            if saw is None or saw.parked:  # parked at 0 V
+                return max_h, 0.0, 0.0
+            amp = saw.amplitude_v
+            tau, rise = self._tau, self._rise
+            # "left <= max_h", not "max_h < left": a NaN ``left`` (a frequency so low that
+            # 1/f overflows) must give a partial piece of max_h, as min(max_h, left) did
+            if tau < rise:
+                left = rise - tau
+                rate = amp / rise
+                if left <= max_h:
+                    h = left
+                    self._tau = rise
+                    v = self.v = amp
+                else:
+                    h = max_h
+                    self._tau = tau + h
+                    v = self.v = u0 + rate * h
             else:
-                left = self._rise + self._fall - self._tau
-                rate = -amp / self._fall
-                h = min(max_h, left)
-                if h == left:
-                    self.v = 0.0
+                fall = self._fall
+                left = rise + fall - tau
+                rate = -amp / fall
+                if left <= max_h:
+                    h = left
+                    v = self.v = 0.0
                     self._end_period()
                 else:
-                    self._tau += h
-                    self.v = u0 + rate * h
-            self._track()
-            self._track_rate(h, rate)
-            return h, u0, rate
-        if self.mode == BoardMode.SAWTOOTH:  # parked at 0 V
-            return max_h, 0.0, 0.0
-        # DC or safe ramp
-        if self._rate == 0.0:
-            return max_h, u0, 0.0
-        left = (self._target - u0) / self._rate
-        h = min(max_h, left)
-        rate = self._rate
-        if h == left:
-            self.v = self._target
-            self._rate = 0.0
-            if self.mode == BoardMode.SAFE_RAMP:
-                if self._after_ramp is not None:
-                    params, self._after_ramp = self._after_ramp, None
-                    self._start_period(params)
-                else:
-                    self.mode = BoardMode.DC
-        else:
-            self.v = u0 + rate * h
-        self._track()
-        self._track_rate(h, rate)
-        return h, u0, rate
-
-    def _track_rate(self, h: float, rate: float) -> None:
-        if h > 0.0 and abs(rate) > self.max_abs_rate:
+                    h = max_h
+                    self._tau = tau + h
+                    v = self.v = u0 + rate * h
+        else:  # DC or safe ramp
+            rate = self._rate
+            if rate == 0.0:
+                return max_h, u0, 0.0
+            left = (self._target - u0) / rate
+            if left <= max_h:
+                h = left
+                v = self.v = self._target
+                self._rate = 0.0
+                if mode is _SAFE_RAMP:
+                    if self._after_ramp is not None:
+                        params, self._after_ramp = self._after_ramp, None
+                        self._start_period(params)
+                    else:
+                        self.mode = _DC
+            else:
+                h = max_h
+                v = self.v = u0 + rate * h
+        if v > self.max_abs_v or -v > self.max_abs_v:
+            self.max_abs_v = abs(v)
+        if h > 0.0 and (rate > self.max_abs_rate or -rate > self.max_abs_rate):
             self.max_abs_rate = abs(rate)
+        return h, u0, rate
 
     def _end_period(self) -> None:
         self.periods_completed += 1
@@ -228,7 +258,7 @@ class Amplifier:
             self._stop_requested = False
             self._saw = None
             self._target, self._rate = 0.0, 0.0
-            self.mode = BoardMode.DC
+            self.mode = _DC
         elif self._pending is not None:
             self._start_period(self._pending)
         else:
@@ -238,8 +268,3 @@ class Amplifier:
         """Return and reset :attr:`max_abs_rate` (an instrument for slew measurements)."""
         rate, self.max_abs_rate = self.max_abs_rate, 0.0
         return rate
-
-    def _track(self) -> None:
-        a = abs(self.v)
-        if a > self.max_abs_v:
-            self.max_abs_v = a

@@ -1,19 +1,32 @@
 """The virtual driver board: amplifier + sub-step plant + contact + interferometer.
 
 Time is an input (SPEC §2.5): :meth:`VirtualBoard.advance_to` integrates the plant
-exactly, one linear voltage piece at a time, up to the instant it is given and returns
-the interferometer sample there; nothing here sleeps or reads a clock. Given the same
-seed and the same command/time sequence the results are bit-identical.
+exactly, one linear voltage piece at a time, up to the instant it is given; nothing here
+sleeps or reads a clock. Advancing does not sample: :meth:`VirtualBoard.read` (the
+per-tick protocol path, a plain tuple) or :meth:`VirtualBoard.sample` (a
+:class:`BoardSnapshot` with the ground truth, for tools and tests) takes the
+interferometer reading at the present time, one noise draw each. Given the same seed and
+the same command/time/read sequence the results are bit-identical.
 
 Link watchdog: once armed by the first command, if no command arrives (drive commands
 and :meth:`note_command`, which a protocol server calls for every valid frame) for
 ``watchdog_timeout_s`` of board time, the output ramps to 0 V at the safe slope (no slip;
 a stick-slip stage holds by friction at 0 V) and the WATCHDOG fault latches until
 :meth:`clear_faults`.
+
+Speed. Lock-step simulation advances the board once per 20 kHz control tick, one to three
+voltage pieces per tick, so :meth:`VirtualBoard.advance_to` is the hot path of every
+study. It runs amplifier, plant and contact in one loop: the amplifier hands out each
+piece (:meth:`Amplifier.step`), the plant's modal update of
+:meth:`SubStepPlant.advance` is inlined on local variables (state loaded once per call,
+stored back at the end), and so is the stick branch of :meth:`Contact.on_piece`; a fast
+edge still goes through ``on_piece``. The classes remain the model; the fused loop is
+held bit-identical to them by ``tests/test_board_fastpath.py``.
 """
 
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass
 
@@ -22,18 +35,32 @@ from virtual_board.amplifier import Amplifier
 from virtual_board.config import BoardConfig
 from virtual_board.contact import Contact
 from virtual_board.interferometer import Interferometer
-from virtual_board.plant import SubStepPlant
+from virtual_board.plant import SERIES_ABS_A, SubStepPlant
 
-__all__ = ["VirtualBoard", "BoardSample", "BoardStatus"]
+__all__ = ["VirtualBoard", "BoardSnapshot", "BoardStatus", "BoardReading"]
+
+#: What :meth:`VirtualBoard.read` returns: (counts of 1.24 nm, valid, voltage V,
+#: slip events, sawtooth active, BoardFault bits as int). A plain tuple, built per tick.
+BoardReading = tuple[int, bool, float, int, bool, int]
+
+_WATCHDOG = int(BoardFault.WATCHDOG)
+_CLAMPED = int(BoardFault.CLAMPED)
+_INF = math.inf
 
 
 @dataclass(frozen=True, slots=True)
-class BoardSample:
+class BoardSnapshot:
     """What the board reports at ``t_s``, plus the emulator's ground truth.
 
-    Reported (on the wire): ``counts`` (1.24 nm), ``valid``, ``voltage_v``,
+    Reported (on the wire): ``counts`` (1.24 nm), ``valid``, ``voltage_v`` (V),
     ``slip_events``, ``sawtooth_active``, ``faults`` (BoardFault bits).
-    Ground truth (for metrics only, SPEC §6): ``position_m`` = w + x_sub, ``x_sub_m``, ``w_m``.
+    Ground truth (for metrics, tools and tests only, SPEC §6): ``position_m`` = w + x_sub,
+    ``x_sub_m``, ``w_m`` (m); ``t_s`` is board time (s).
+
+    Not to be confused with :class:`firmware_py.board_port.BoardSample`, what the firmware
+    sees: only the reported fields, as they came over the link (slip count unwrapped from
+    the wire's 8 bits), and never the ground truth, which a real board cannot know. The
+    per-tick protocol path uses :meth:`VirtualBoard.read` instead of building either.
     """
 
     t_s: float
@@ -50,7 +77,7 @@ class BoardSample:
 
 @dataclass(frozen=True, slots=True)
 class BoardStatus:
-    """Board state summary."""
+    """Board state summary: time s, mode, output V, fault bits, counters, largest |output| V."""
 
     t_s: float
     mode: BoardMode
@@ -73,7 +100,7 @@ class VirtualBoard:
         self.contact = Contact(self.config, self.seed)
         self.sensor = Interferometer(self.config, self.seed)
         self._t = 0.0
-        self._faults = BoardFault(0)
+        self._faults = 0  # BoardFault bits as a plain int (IntFlag arithmetic is slow)
         self._last_command_t: float | None = None
 
     # ----------------------------------------------------------------- time
@@ -82,41 +109,95 @@ class VirtualBoard:
         """Board time (s)."""
         return self._t
 
-    def advance_to(self, t_s: float) -> BoardSample:
-        """Integrate exactly to ``t_s`` (must not go backwards) and sample there."""
-        if not math.isfinite(t_s) or t_s < self._t:
-            raise ValueError(f"cannot advance board from t={self._t!r} s to {t_s!r} s")
-        amp, plant, contact = self.amplifier, self.plant, self.contact
+    def advance_to(self, t_s: float) -> None:
+        """Integrate exactly to ``t_s`` (s; must be finite and not go backwards). Does not sample."""
+        t = self._t
+        if not t <= t_s < _INF:  # also refuses NaN
+            raise ValueError(f"cannot advance board from t={t!r} s to {t_s!r} s")
+        if t_s == t:
+            return
+        amp = self.amplifier
+        step = amp.step
+        plant = self.plant
+        contact = self.contact
+        stick = self.config.stick_limit_v_per_s
+        exp, cexp, series = math.exp, cmath.exp, SERIES_ABS_A
+        l0, l1, l2, il0, il1, il2, g0, g1, g2, b0, b1, b2, h2 = plant._modes
+        z0, z1, z2 = plant._z0, plant._z1, plant._z2
+        # the watchdog deadline is fixed for the whole call (no command arrives inside it)
+        deadline = _INF
         timeout = self.config.watchdog_timeout_s
-        while self._t < t_s:
+        if timeout > 0.0 and self._last_command_t is not None and not self._faults & _WATCHDOG:
+            deadline = self._last_command_t + timeout
+        while t < t_s:
             limit = t_s
-            if timeout > 0.0 and self._last_command_t is not None and not self._faults & BoardFault.WATCHDOG:
-                deadline = self._last_command_t + timeout
-                if deadline <= self._t:
-                    self._faults |= BoardFault.WATCHDOG
-                    amp.safe_ramp()
-                elif deadline < limit:
-                    limit = deadline
-            h, u0, rate = amp.step(limit - self._t)
-            plant.advance(h, u0, rate)
-            contact.on_piece(h, rate)
-            self._t = limit if h >= limit - self._t else self._t + h
-        return self.sample()
+            if deadline <= t:
+                self._faults |= _WATCHDOG
+                amp.safe_ramp()
+                deadline = _INF
+            elif deadline < limit:
+                limit = deadline
+            h, u0, rate = step(limit - t)
+            if h > 0.0:
+                # SubStepPlant.advance, inlined (same expressions, same order: bit-identical)
+                rh = rate * h
+                a = l0 * h
+                e = exp(a)
+                if a > -series:
+                    c1, c2, a2 = u0 * h, rh * h, a * a
+                    z0 = e * z0 + b0 * (c1 * (1.0 + a / 2.0 + a2 / 6.0 + a2 * a / 24.0)
+                                        + c2 * (0.5 + a / 6.0 + a2 / 24.0 + a2 * a / 120.0))
+                else:
+                    z0 = e * z0 + g0 * ((e - 1.0) * (u0 + rate * il0) - rh)
+                a = l1 * h
+                e = exp(a)
+                if a > -series:
+                    c1, c2, a2 = u0 * h, rh * h, a * a
+                    z1 = e * z1 + b1 * (c1 * (1.0 + a / 2.0 + a2 / 6.0 + a2 * a / 24.0)
+                                        + c2 * (0.5 + a / 6.0 + a2 / 24.0 + a2 * a / 120.0))
+                else:
+                    z1 = e * z1 + g1 * ((e - 1.0) * (u0 + rate * il1) - rh)
+                ac = l2 * h
+                ec = cexp(ac)
+                if h < h2:
+                    c1, c2, ac2 = u0 * h, rh * h, ac * ac
+                    z2 = ec * z2 + b2 * (c1 * (1.0 + ac / 2.0 + ac2 / 6.0 + ac2 * ac / 24.0)
+                                         + c2 * (0.5 + ac / 6.0 + ac2 / 24.0 + ac2 * ac / 120.0))
+                else:
+                    z2 = ec * z2 + g2 * ((ec - 1.0) * (u0 + rate * il2) - rh)
+                # Contact.on_piece: its stick branch inlined, a fast edge goes through it
+                if -stick <= rate <= stick:
+                    contact._edge_sign = 0
+                else:
+                    contact.on_piece(h, rate)
+            t = limit if h >= limit - t else t + h
+        plant._z0, plant._z1, plant._z2 = z0, z1, z2
+        self._t = t
 
-    def sample(self) -> BoardSample:
-        """Interferometer sample at the present board time (draws sensor noise)."""
+    def read(self) -> BoardReading:
+        """The interferometer reading at the present board time and what the wire reports
+        with it: (counts, valid, voltage_v, slip_events, sawtooth_active, faults); one
+        noise draw. The cheap per-tick form of :meth:`sample` (no ground truth)."""
+        contact = self.contact
+        counts, valid = self.sensor.read(self._t, contact.w + self.plant.x_sub())
+        amp = self.amplifier
+        return counts, valid, amp.v, contact.slip_events, amp.sawtooth_active, self._faults
+
+    def sample(self) -> BoardSnapshot:
+        """Snapshot at the present board time: the reading (one noise draw, the same one
+        :meth:`read` would take) and the ground truth."""
         x_sub = self.plant.x_sub()
         w = self.contact.w
         position = w + x_sub
         counts, valid = self.sensor.read(self._t, position)
-        return BoardSample(
+        return BoardSnapshot(
             t_s=self._t,
             counts=counts,
             valid=valid,
             voltage_v=self.amplifier.v,
             slip_events=self.contact.slip_events,
             sawtooth_active=self.amplifier.sawtooth_active,
-            faults=int(self._faults),
+            faults=self._faults,
             position_m=position,
             x_sub_m=x_sub,
             w_m=w,
@@ -129,35 +210,35 @@ class VirtualBoard:
 
     def drive_dc(self, volts: float, ramp_s: float = 0.0) -> None:
         """DC output: go to ``volts`` (clamped to +-150 V, counted) over ``ramp_s`` s."""
-        self.note_command()
-        before = self.amplifier.clamp_count
-        self.amplifier.command_dc(volts, ramp_s)
-        self._note_clamp(before)
+        self._last_command_t = self._t  # note_command, inlined: once per fine-mode tick
+        amp = self.amplifier
+        before = amp.clamp_count
+        amp.command_dc(volts, ramp_s)
+        if amp.clamp_count != before:
+            self._faults |= _CLAMPED
 
     def drive_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None = None) -> None:
         """Run the sawtooth generator (signed amplitude V, frequency Hz, rise fraction 0..1)."""
-        self.note_command()
-        before = self.amplifier.clamp_count
-        self.amplifier.command_sawtooth(amplitude_v, frequency_hz, rise_fraction)
-        self._note_clamp(before)
+        self._last_command_t = self._t  # note_command, inlined: once per coarse-mode tick
+        amp = self.amplifier
+        before = amp.clamp_count
+        amp.command_sawtooth(amplitude_v, frequency_hz, rise_fraction)
+        if amp.clamp_count != before:
+            self._faults |= _CLAMPED
 
     def drive_stop(self, ramp_rate_v_per_s: float | None = None) -> None:
-        """Stop: sawtooth ends its period at 0 V; DC ramps to 0 V at the given slope."""
+        """Stop: sawtooth ends its period at 0 V; DC ramps to 0 V at the given slope (V/s)."""
         self.note_command()
         self.amplifier.command_stop(ramp_rate_v_per_s)
 
     def clear_faults(self) -> None:
         """Clear latched faults (the output stays where the safe ramp left it)."""
         self.note_command()
-        self._faults = BoardFault(0)
+        self._faults = 0
 
     def clear_clamped(self) -> None:
         """Clear the sticky CLAMPED bit (the protocol clears it when status is read)."""
-        self._faults &= ~BoardFault.CLAMPED
-
-    def _note_clamp(self, before: int) -> None:
-        if self.amplifier.clamp_count != before:
-            self._faults |= BoardFault.CLAMPED
+        self._faults &= ~_CLAMPED
 
     def status(self) -> BoardStatus:
         """Present board state."""
@@ -166,7 +247,7 @@ class VirtualBoard:
             t_s=self._t,
             mode=amp.mode,
             voltage_v=amp.v,
-            faults=int(self._faults),
+            faults=self._faults,
             slip_events=self.contact.slip_events,
             clamp_count=amp.clamp_count,
             max_abs_voltage_v=amp.max_abs_v,

@@ -71,6 +71,8 @@ from virtual_board.config import BoardConfig
 __all__ = ["Contact", "break_away_fraction", "FrictionMap"]
 
 _MASK64 = (1 << 64) - 1
+#: friction-map nodes kept hashed (at the default 200 nm cells: 2 mm of travel; then start afresh)
+_NODE_CACHE = 10_000
 
 
 def _splitmix64(x: int) -> int:
@@ -87,18 +89,31 @@ class FrictionMap:
         self._key = _splitmix64(seed & _MASK64)
         self._variation = variation
         self._cell = cell_m
+        # node values already hashed: every slip edge reads the map (once per sawtooth
+        # period), a step (~180 nm) is about one cell, so consecutive edges share nodes,
+        # and the 64-bit hash in Python integers costs ~0.6 us a node (a lookup ~0.06 us)
+        self._nodes: dict[int, float] = {}
 
     def _node(self, k: int) -> float:
         h = _splitmix64(self._key ^ (k & _MASK64))
         return self._variation * ((h >> 11) * (2.0 / (1 << 53)) - 1.0)
 
+    def _cached(self, k: int) -> float:
+        v = self._nodes.get(k)
+        if v is None:
+            if len(self._nodes) >= _NODE_CACHE:
+                self._nodes.clear()
+            v = self._nodes[k] = self._node(k)
+        return v
+
     def __call__(self, x_m: float) -> float:
+        """eps at contact position ``x_m`` (m): relative step variation, dimensionless."""
         if self._variation == 0.0:
             return 0.0
         u = x_m / self._cell
         k = math.floor(u)
         frac = u - k
-        return (1.0 - frac) * self._node(k) + frac * self._node(k + 1)
+        return (1.0 - frac) * self._cached(k) + frac * self._cached(k + 1)
 
 
 def break_away_fraction(slope: float, stick: float, gross: float) -> float:
@@ -119,6 +134,9 @@ class Contact:
         self._map = FrictionMap(seed, config.friction_variation, config.friction_cell_m)
         self.w: float = 0.0
         self.slip_events: int = 0
+        # sign of the fast edge in progress (0: none). VirtualBoard.advance_to inlines the
+        # stick branch of on_piece (clear it, nothing else), which is every piece but the
+        # fast edges, so a change to that branch must be mirrored there.
         self._edge_sign = 0
         self._swing = 0.0
         self._max_slope = 0.0
@@ -134,7 +152,9 @@ class Contact:
         if h <= 0.0:
             return
         cfg = self._cfg
-        if abs(rate) <= cfg.stick_limit_v_per_s:
+        stick = cfg.stick_limit_v_per_s
+        slope = abs(rate)
+        if slope <= stick:
             self._edge_sign = 0  # stick: any edge in progress has ended
             return
         sign = 1 if rate > 0.0 else -1
@@ -145,9 +165,14 @@ class Contact:
             self._applied = 0.0
             self._factor = self.friction_factor(self.w)
             self.slip_events += 1
-        self._swing += abs(rate) * h
-        self._max_slope = max(self._max_slope, abs(rate))
-        beta = break_away_fraction(self._max_slope, cfg.stick_limit_v_per_s, cfg.gross_slip_v_per_s)
-        target = -sign * beta * cfg.alpha_m_per_v * max(self._swing - cfg.u0_v, 0.0) * self._factor
+        # a fast edge: once per sawtooth period on the per-tick path, hence no max() and
+        # no call for the usual full break-away (beta = 1 from the gross-slip slope on)
+        swing = self._swing = self._swing + slope * h
+        if slope > self._max_slope:
+            self._max_slope = slope
+        gross = cfg.gross_slip_v_per_s
+        beta = 1.0 if self._max_slope >= gross else break_away_fraction(self._max_slope, stick, gross)
+        dead = swing - cfg.u0_v
+        target = -sign * beta * cfg.alpha_m_per_v * (dead if dead > 0.0 else 0.0) * self._factor
         self.w += target - self._applied
         self._applied = target

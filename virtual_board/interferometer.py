@@ -28,6 +28,11 @@ class Interferometer:
         self._noise: list[float] = []
         self._history: deque[tuple[float, float]] = deque()
         self._last_counts = 0
+        # read once: read() runs every control tick, and most configurations inject no
+        # faults, so it can skip their branches with one test
+        self._rms = config.noise_rms_m
+        self._count = config.count_m
+        self._faulty = config.latency_s > 0.0 or config.dropout_probability > 0.0 or config.glitch_probability > 0.0
 
     def _normal(self) -> float:
         if not self._noise:
@@ -35,7 +40,13 @@ class Interferometer:
         return self._noise.pop()
 
     def read(self, t_s: float, x_m: float) -> tuple[int, bool]:
-        """Reading at ``t_s`` of true position ``x_m``: (counts, valid)."""
+        """Reading at ``t_s`` (s) of true position ``x_m`` (m): (counts of 1.24 nm, valid)."""
+        if not self._faulty:
+            if self._rms > 0.0:
+                x_m = x_m + self._rms * self._normal()
+            counts = round(x_m / self._count)
+            self._last_counts = counts
+            return counts, True
         cfg = self._cfg
         if cfg.latency_s > 0.0:
             self._history.append((t_s, x_m))

@@ -24,11 +24,16 @@ from typing import Any
 from protocol.enums import ErrorCode
 from protocol.errors import NackError
 from protocol.links.base import Link
-from protocol.messages import Message, Role, make
-from protocol.peer import HandlerResult, Peer
+from protocol.messages import BY_NAME, Message, Role, make
+from protocol.peer import Handler, HandlerResult, Peer
 from virtual_board.board import VirtualBoard
 
 __all__ = ["BoardServer"]
+
+
+def _refused(name: str, exc: ValueError) -> NackError:
+    """A value the board refuses (e.g. a rise fraction): NACK OUT_OF_RANGE, never half-applied."""
+    return NackError(f"{name}: {exc}", ErrorCode.OUT_OF_RANGE, 0)
 
 
 class BoardServer:
@@ -44,8 +49,18 @@ class BoardServer:
     ) -> None:
         self.board = board
         self.clock = clock
-        self.peer = Peer(link, role=Role.BOARD, node_id=node_id, handler=self.handle)
         self.messages = 0
+        self._sample = BY_NAME["BOARD_SAMPLE"]
+        #: one handler per firmware->board message (protocol.dispatch checks the coverage)
+        self.handlers: dict[str, Handler] = {
+            "DRIVE_DC": self._drive_dc,
+            "DRIVE_SAWTOOTH": self._drive_sawtooth,
+            "DRIVE_STOP": self._drive_stop,
+            "CLEAR_BOARD_FAULT": self._clear_fault,
+            "ADVANCE": self._advance,
+            "GET_BOARD_STATUS": self._status,
+        }
+        self.peer = Peer(link, role=Role.BOARD, node_id=node_id, handlers=self.handlers)
 
     @property
     def lockstep(self) -> bool:
@@ -57,42 +72,62 @@ class BoardServer:
             if now > self.board.t_s:
                 self.board.advance_to(now)
 
-    def handle(self, msg: Message) -> HandlerResult:
-        """Apply one message to the board; the protocol's handler contract."""
+    def _arrived(self) -> VirtualBoard:
+        """Every valid message: integrate to now (wall clock) and feed the link watchdog."""
+        if self.clock is not None:
+            self._catch_up()
         board = self.board
-        self._catch_up()
         board.note_command()
         self.messages += 1
-        name = msg.name
+        return board
+
+    # ------------------------------------------------------------------ handlers
+    def _drive_dc(self, msg: Message) -> HandlerResult:
+        v = msg.values
         try:
-            if name == "DRIVE_DC":
-                board.drive_dc(msg["volts"], msg["ramp_time"])
-            elif name == "DRIVE_SAWTOOTH":
-                board.drive_sawtooth(msg["amplitude"], msg["frequency"], msg["rise_fraction"])
-            elif name == "DRIVE_STOP":
-                board.drive_stop(float(msg["ramp_rate"]))
-            elif name == "CLEAR_BOARD_FAULT":
-                board.clear_faults()
-            elif name == "ADVANCE":
-                if self.lockstep:
-                    t = msg["time_ns"] * 1e-9
-                    if t < board.t_s:
-                        raise NackError("ADVANCE into the past", ErrorCode.OUT_OF_RANGE, 0)
-                    board.advance_to(t)
-                s = board.sample()
-                return make("BOARD_SAMPLE", counts=s.counts, voltage=max(-160.0, min(160.0, s.voltage_v)),
-                            slip_events=s.slip_events & 0xFF, valid=s.valid,
-                            sawtooth_active=s.sawtooth_active, faults=s.faults)
-            elif name == "GET_BOARD_STATUS":
-                st = board.status()
-                board.clear_clamped()
-                return make("BOARD_STATUS", mode=st.mode, faults=st.faults, clamp_count=st.clamp_count & 0xFFFF,
-                            slip_count=st.slip_events & 0xFFFFFFFF)
-            else:
-                return ErrorCode.UNKNOWN_MESSAGE
-        except ValueError as exc:  # a value the board refuses (e.g. rise fraction): never half-applied
-            raise NackError(f"{name}: {exc}", ErrorCode.OUT_OF_RANGE, 0) from exc
+            self._arrived().drive_dc(v["volts"], v["ramp_time"])
+        except ValueError as exc:
+            raise _refused("DRIVE_DC", exc) from exc
         return None
+
+    def _drive_sawtooth(self, msg: Message) -> HandlerResult:
+        v = msg.values
+        try:
+            self._arrived().drive_sawtooth(v["amplitude"], v["frequency"], v["rise_fraction"])
+        except ValueError as exc:
+            raise _refused("DRIVE_SAWTOOTH", exc) from exc
+        return None
+
+    def _drive_stop(self, msg: Message) -> HandlerResult:
+        try:
+            self._arrived().drive_stop(float(msg.values["ramp_rate"]))
+        except ValueError as exc:
+            raise _refused("DRIVE_STOP", exc) from exc
+        return None
+
+    def _clear_fault(self, msg: Message) -> HandlerResult:
+        self._arrived().clear_faults()
+        return None
+
+    def _advance(self, msg: Message) -> HandlerResult:
+        board = self._arrived()
+        if self.clock is None:
+            t = msg.values["time_ns"] * 1e-9
+            if t < board.t_s:
+                raise NackError("ADVANCE into the past", ErrorCode.OUT_OF_RANGE, 0)
+            board.advance_to(t)
+        counts, valid, volts, slips, active, faults = board.read()
+        s = self._sample
+        values = {"counts": counts, "voltage": max(-160.0, min(160.0, volts)), "slip_events": slips & 0xFF,
+                  "valid": valid, "sawtooth_active": active, "faults": faults}
+        return Message("BOARD_SAMPLE", values, 0, 0, s.encode(values))
+
+    def _status(self, msg: Message) -> HandlerResult:
+        board = self._arrived()
+        st = board.status()
+        board.clear_clamped()
+        return make("BOARD_STATUS", mode=st.mode, faults=st.faults, clamp_count=st.clamp_count & 0xFFFF,
+                    slip_count=st.slip_events & 0xFFFFFFFF)
 
     def housekeeping(self) -> None:
         """Integrate to the present (wall-clock mode): lets the watchdog act on a quiet link."""

@@ -1,108 +1,150 @@
 """Codec throughput: frames encoded + decoded per second, ours against the floor.
 
-* ``codec``: the lock-step tick's three messages (DRIVE_DC, ADVANCE, BOARD_SAMPLE) through
-  the full path: field validation and fixed-point conversion (``MessageSpec.encode``),
-  framing with CRC (``encode_frame``), then ``parse_frame`` (CRC check) and
-  ``messages.decode`` (range checks, enums) back to a ``Message``.
-* ``deframer``: the same frames concatenated and fed to a :class:`Deframer` (the receive
-  path of a stream link) plus decode.
-* ``floor``: the same payloads with bare ``struct.pack`` + the same crcmod CRC on encode
-  and CRC check + ``struct.unpack`` on decode: no validation, no objects. The ratio says
-  what the table-driven codec costs over the minimum a Python implementation must do.
+* ``codec``: the lock-step tick's three messages (DRIVE_DC, ADVANCE, BOARD_SAMPLE), each
+  through :func:`framed_roundtrip`, the one function that IS the measured framed codec
+  path: field values to a frame with CRC (the message's generated ``frame_values``: range
+  checks, fixed point, header, CRC in one function), parsed back (``parse_frame``: CRC
+  check) and decoded to a ``Message`` (``messages.decode``: range checks, enums). The
+  same scope as the floor: values in, values out.
+* ``deframer``: the same, but the tick's three frames are concatenated and fed to a
+  :class:`Deframer` (the receive path of a stream link), :func:`deframed_roundtrip`.
+* ``floor``: the same frames with bare ``struct.pack`` + the same CRC on encode and CRC
+  check + ``struct.unpack`` on decode, :func:`floor_roundtrip`: no validation, no
+  objects. The ratio says what the codec costs over the minimum a Python implementation
+  must do for these frames.
 
-Each figure is the best of ``repeat`` runs of about ``seconds`` each (best-of damps
-scheduler noise on a shared machine). Used by ``stickslip bench`` and
-``benchmarks/bench_codec.py``.
+The three paths run interleaved (codec, deframer, floor, codec, ...) ``repeats`` times,
+each sample about ``sample_s`` long; each figure is the median (min, max) of its samples
+and each ratio the median (min, max) of the per-repeat ratios. Used by ``stickslip bench``
+and ``benchmarks/bench_codec.py``.
 """
 
 from __future__ import annotations
 
 import struct
-import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
-from protocol.framing import Deframer, crc16, encode_frame, parse_frame
-from protocol.messages import BY_NAME, Message, decode, make
+from protocol.framing import Deframer, Frame, crc16, encode_frame, parse_frame
+from protocol.messages import BY_NAME, Message, decode, encode, make, spec
 
-__all__ = ["TICK", "best_rate", "codec", "deframer", "floor", "codec_rates"]
+__all__ = ["TICK", "CODEC_OVER_FLOOR_TARGET", "framed_roundtrip", "deframed_roundtrip", "floor_roundtrip",
+           "codec", "deframer", "floor", "measure"]
 
 TICK = [
     make("DRIVE_DC", volts=12.345, ramp_time=50e-6),
     make("ADVANCE", time_ns=123_456_789),
     make("BOARD_SAMPLE", counts=81, voltage=12.345, slip_events=3, valid=True, sawtooth_active=False, faults=0),
 ]
+_TICK_VALUES: list[tuple[str, dict[str, Any]]] = [(m.name, dict(m.values)) for m in TICK]
+
+#: acceptance number: the framed codec at >= 0.5 x the bare struct + CRC floor
+CODEC_OVER_FLOOR_TARGET = 0.5
 
 
-def best_rate(fn: Callable[[int], int], seconds: float, repeat: int) -> float:
-    """Frames per second of ``fn(n)`` (which processes and returns a frame count)."""
-    n = 1000
-    while True:  # calibrate the loop count to about `seconds`
-        t0 = time.perf_counter()
-        fn(n)
-        dt = time.perf_counter() - t0
-        if dt > seconds / 4:
-            break
-        n *= 4
-    n = max(1, int(n * seconds / dt))
-    best = 0.0
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        frames = fn(n)
-        dt = time.perf_counter() - t0
-        best = max(best, frames / dt)
-    return best
+# ---------------------------------------------------------------------------- the measured paths
+def framed_roundtrip(seq: int, name: str, values: Mapping[str, Any]) -> Message:
+    """THE framed codec path: field values -> frame -> parse -> message, through the public
+    API: the message's generated ``frame_values`` (range checks, fixed point, header and CRC
+    in one function, what :func:`~protocol.messages.frame_message` and so a stream link
+    use), ``parse_frame`` (CRC check) and ``decode`` (range checks, enums, a ``Message``)."""
+    fr = parse_frame(BY_NAME[name].frame_values(seq, values))
+    if not isinstance(fr, Frame):
+        raise RuntimeError(f"frame of {name} did not parse: {fr}")
+    return decode(fr.msg_id, fr.payload, fr.seq)
 
 
-def codec(n: int) -> int:
-    specs = [(BY_NAME[m.name], m) for m in TICK]
-    count = 0
-    for i in range(n):
-        for s, m in specs:
-            frame = encode_frame(i & 0xFF, s.id, s.encode(m.values))
-            fr = parse_frame(frame)
-            out = decode(fr.msg_id, fr.payload, fr.seq)  # type: ignore[union-attr]
-            count += 1
-    assert isinstance(out, Message)
-    return count
+def deframed_roundtrip(d: Deframer, seq: int, tick: Sequence[tuple[str, Mapping[str, Any]]]) -> list[Message]:
+    """The stream receive path: a tick's messages framed, concatenated, fed to ``d``, decoded."""
+    chunk = b"".join(encode_frame(seq, *encode(make(name, seq=seq, **values))) for name, values in tick)
+    return [decode(fr.msg_id, fr.payload, fr.seq) for fr in d.feed(chunk)]
 
 
-def deframer(n: int) -> int:
-    d = Deframer()
-    specs = [(BY_NAME[m.name], m) for m in TICK]
-    count = 0
-    for i in range(n):
-        chunk = b"".join(encode_frame(i & 0xFF, s.id, s.encode(m.values)) for s, m in specs)
-        for fr in d.feed(chunk):
-            decode(fr.msg_id, fr.payload, fr.seq)
-            count += 1
-    return count
-
-
-# the floor: what any Python implementation has to do for these three frames
 _DC = struct.Struct("<BBBBiI")
 _ADV = struct.Struct("<BBBBQ")
 _SMP = struct.Struct("<BBBBihBB")
 _CRC = struct.Struct("<H")
+_FLOOR: list[tuple[struct.Struct, int, tuple[int, ...]]] = [  # raw fixed-point values of TICK
+    (_DC, spec("DRIVE_DC").id, (2469, 50000)),
+    (_ADV, spec("ADVANCE").id, (123_456_789,)),
+    (_SMP, spec("BOARD_SAMPLE").id, (81, 2469, 3, 1)),
+]
 
 
-def floor(n: int) -> int:
+def floor_roundtrip(seq: int, st: struct.Struct, msg_id: int, raw: tuple[int, ...]) -> tuple[Any, ...]:
+    """The floor: bare struct pack + CRC, CRC check + unpack (no validation, no objects)."""
+    head = st.pack(0x7E, st.size - 4, seq, msg_id, *raw)
+    frame = head + _CRC.pack(crc16(head[1:]))
+    if crc16(frame[1:-2]) != _CRC.unpack_from(frame, len(frame) - 2)[0]:
+        raise RuntimeError("CRC mismatch")
+    return st.unpack_from(frame)
+
+
+# ---------------------------------------------------------------------------- n ticks of each
+def codec(n: int) -> int:
+    """``n`` ticks through :func:`framed_roundtrip`; returns the frame count."""
+    tick = _TICK_VALUES
+    for i in range(n):
+        seq = i & 0xFF
+        for name, values in tick:
+            framed_roundtrip(seq, name, values)
+    return n * len(tick)
+
+
+def deframer(n: int) -> int:
+    d = Deframer()
     count = 0
-    layouts = [
-        (_DC, (0x7E, 8, 0, 5, 2469, 50000)),
-        (_ADV, (0x7E, 8, 0, 8, 123_456_789)),
-        (_SMP, (0x7E, 8, 0, 9, 81, 2469, 3, 1)),
-    ]
-    for _ in range(n):
-        for st, values in layouts:
-            head = st.pack(*values)
-            frame = head + _CRC.pack(crc16(head[1:]))
-            if crc16(frame[1:-2]) == _CRC.unpack_from(frame, len(frame) - 2)[0]:
-                st.unpack_from(frame)
-                count += 1
+    for i in range(n):
+        count += len(deframed_roundtrip(d, i & 0xFF, _TICK_VALUES))
     return count
 
 
-def codec_rates(seconds: float = 1.0, repeat: int = 5) -> dict[str, float]:
-    """Frames per second of the three paths, measured in one run."""
-    return {name: best_rate(fn, seconds, repeat) for name, fn in
-            (("codec", codec), ("deframer", deframer), ("floor", floor))}
+def floor(n: int) -> int:
+    layouts = _FLOOR
+    for i in range(n):
+        seq = i & 0xFF
+        for st, msg_id, raw in layouts:
+            floor_roundtrip(seq, st, msg_id, raw)
+    return n * len(layouts)
+
+
+def _check_paths() -> None:
+    """The three paths carry the same frames (so the ratio compares like with like)."""
+    for (name, values), (st, msg_id, raw) in zip(_TICK_VALUES, _FLOOR, strict=True):
+        msg = make(name, **values)
+        mid, payload = encode(msg)
+        if (mid, payload) != (msg_id, st.pack(0x7E, st.size - 4, 0, msg_id, *raw)[4:]):
+            raise AssertionError(f"the floor's {name} frame differs from the codec's")
+        if framed_roundtrip(0, name, values).values != msg.values:
+            raise AssertionError(f"{name} did not survive the framed codec path")
+
+
+def measure(sample_s: float = 0.4, repeats: int = 5) -> dict[str, Any]:
+    """Frames per second of the three paths, interleaved ``repeats`` times; see the module doc."""
+    from host.analysis.bench import calibrate, interleave, ratio_summary, summary
+
+    _check_paths()
+    fns = {"codec": codec, "deframer": deframer, "floor": floor}
+    counts = {name: calibrate(fn, sample_s, 100) for name, fn in fns.items()}
+    def sample(fn: Callable[[int], int], n: int) -> Callable[[], float]:
+        return lambda: float(fn(n))
+
+    runs = interleave([(name, sample(fn, counts[name])) for name, fn in fns.items()], repeats)
+    rates = {name: [t.rate for t in ts] for name, ts in runs.items()}
+    cpu = {name: [t.cpu_rate for t in ts] for name, ts in runs.items()}
+    out: dict[str, Any] = {
+        "unit": "frames encoded+decoded per second",
+        "messages": [m.name for m in TICK],
+        "paths": {name: {"fps": summary(rates[name]), "cpu_fps": summary(cpu[name]),
+                         "us_per_frame": summary([1e6 / r for r in rates[name]]),
+                         "frames_per_sample": runs[name][0].units}
+                  for name in fns},
+        "codec_over_floor": ratio_summary(rates["codec"], rates["floor"]),
+        "floor_over_codec": ratio_summary(rates["floor"], rates["codec"]),
+        "codec_over_floor_cpu": ratio_summary(cpu["codec"], cpu["floor"]),
+        "deframer_over_floor": ratio_summary(rates["deframer"], rates["floor"]),
+    }
+    med = out["codec_over_floor"]["median"]
+    out["acceptance"] = {"codec_over_floor_min": CODEC_OVER_FLOOR_TARGET, "met": med >= CODEC_OVER_FLOOR_TARGET}
+    out["tick_budget_pct_at_20kHz"] = 100 * 3 * 20_000 / out["paths"]["codec"]["fps"]["median"]
+    return out

@@ -1,8 +1,9 @@
-"""``stickslip bench [--quick] [--only PART ...] [--json]``: see :mod:`host.analysis.bench`."""
+"""``stickslip bench [--quick] [--only PART ...] [--repeats N] [--json]``: see :mod:`host.analysis.bench`."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from host.cli.common import emit
@@ -12,36 +13,85 @@ __all__ = ["register"]
 _PARTS = ("codec", "plant", "lockstep", "wallclock")
 
 
+def _repeats_type(text: str) -> int:
+    """argparse type for ``--repeats``: an integer >= 1."""
+    try:
+        value = int(text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
+def _m(s: dict[str, Any], fmt: str, scale: float = 1.0) -> str:
+    """``median [min-max]`` of a summary."""
+    return f"{s['median'] * scale:{fmt}} [{s['min'] * scale:{fmt}}-{s['max'] * scale:{fmt}}]"
+
+
+def _load(avg: list[float]) -> str:
+    return f"{avg[0]:g}" if avg else "?"
+
+
+def _rows(data: dict[str, Any]) -> list[tuple[str, str]]:
+    rows: list[tuple[str, str]] = [
+        ("run", f"{data['date_utc']}, python {data['python']}, {data['cpu_count']} CPUs, load "
+                f"{_load(data['loadavg_start'])} -> {_load(data['loadavg_end'])} (1-min)"
+                f"{', QUICK' if data['quick'] else ''}; medians [min-max] of interleaved repeats")]
+    if "codec" in data:
+        c, p = data["codec"], data["codec"]["paths"]
+        rows.append(("codec", f"{p['codec']['fps']['median']:,.0f} frames/s, floor {p['floor']['fps']['median']:,.0f}, "
+                              f"deframer {p['deframer']['fps']['median']:,.0f}; codec/floor "
+                              f"{_m(c['codec_over_floor'], '.3f')} (floor/codec {c['floor_over_codec']['median']:.2f}; "
+                              f"target >= {c['acceptance']['codec_over_floor_min']:g}); n={c['repeats']}, load "
+                              f"{_load(c['loadavg_start'])}->{_load(c['loadavg_end'])}"))
+    if "plant" in data:
+        pl, p = data["plant"], data["plant"]["paths"]
+        ivp = p["ivp"]
+        rows.append(("plant", f"modal {p['modal']['pieces_per_s']['median']:,.0f} pieces/s (err "
+                              f"{p['modal']['max_error_m']:.1e} m); expm {p['expm']['pieces_per_s']['median']:,.0f} "
+                              f"with {pl['blas_threads']} BLAS thread, x{_m(pl['modal_over_expm'], '.1f')}; "
+                              f"solve_ivp {ivp['method']} rtol {ivp['rtol']:.0e} {ivp['pieces_per_s']['median']:,.1f} "
+                              f"(err {ivp['max_error_m']:.1e} m, "
+                              f"{'equal accuracy' if ivp['equal_accuracy'] else 'NOT equally accurate'}), "
+                              f"x{_m(pl['modal_over_ivp'], ',.0f')}; n={pl['repeats']}, load "
+                              f"{_load(pl['loadavg_start'])}->{_load(pl['loadavg_end'])}"))
+    if "lockstep" in data:
+        ls, p = data["lockstep"], data["lockstep"]["paths"]
+
+        def one(name: str) -> str:
+            q = p[name]
+            return (f"{name} RTF {q['rtf']['median']:.3f} (CPU RTF {q['cpu_rtf']['median']:.3f}), "
+                    f"{q['wall_us_per_tick']['median']:.1f} us/tick wall, {q['cpu_us_per_tick']['median']:.1f} CPU")
+        rows.append(("lock-step", f"{one('protocol')}; {one('direct')}; direct/protocol "
+                                  f"x{_m(ls['direct_over_protocol'], '.2f')}; {ls['ticks']} ticks, n={ls['repeats']}, "
+                                  f"load {_load(ls['loadavg_start'])}->{_load(ls['loadavg_end'])}"))
+    if "wallclock" in data:
+        w, p = data["wallclock"], data["wallclock"]["paths"]
+        f, b = p["firmware"], p["baseline"]
+        rows.append(("wall clock", f"{w['tick_hz']:g} Hz firmware: lateness p50 {f['p50_us']['median']:.0f} us, p99 "
+                                   f"{_m(f['p99_us'], '.0f')} us, missed {100 * f['missed_fraction']['median']:.1f} %; "
+                                   f"baseline empty task: p50 {b['p50_us']['median']:.0f} us, p99 "
+                                   f"{_m(b['p99_us'], '.0f')} us, missed {100 * b['missed_fraction']['median']:.1f} %; "
+                                   f"n={w['repeats']}, load {_load(w['loadavg_start'])}->{_load(w['loadavg_end'])}"))
+    notes = sorted({data[part]["note"] for part in data["parts"] if not data[part]["enough_repeats"]})
+    rows.extend(("note", n) for n in notes)
+    return rows
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from host.analysis.bench import run_bench
 
-    data = run_bench(quick=args.quick, parts=tuple(args.only or _PARTS))
-    rows: list[tuple[str, str]] = []
-    if "codec" in data:
-        c = data["codec"]
-        rows.append(("codec", f"{c['codec_fps']:,.0f} frames/s; floor struct+CRC {c['floor_fps']:,.0f} frames/s "
-                              f"(floor/codec {c['floor_over_codec']:.2f})"))
-    if "plant" in data:
-        p = data["plant"]
-        rows.append(("plant", f"{p['modal_pieces_per_s']:,.0f} pieces/s modal; {p['expm_pieces_per_s']:,.0f} "
-                              f"with expm per piece (x{p['modal_over_expm']:.1f})"))
-    if "lockstep" in data:
-        ls = data["lockstep"]
-        rows.append(("lock-step", f"RTF {ls['protocol_rtf']:.3f} via protocol ({ls['protocol_us_per_tick']:.0f} us/tick); "
-                                  f"{ls['direct_rtf']:.3f} direct (x{ls['direct_over_protocol']:.2f})"))
-    if "wallclock" in data:
-        w = data["wallclock"]
-        rows.append(("wall clock", f"{w['tick_hz']:g} Hz firmware: lateness p50 {w['p50_us']:.0f} us, p99 "
-                                   f"{w['p99_us']:.0f} us, max {w['max_us']:.0f} us, {w['missed_ticks']} missed "
-                                   f"of {w['ticks'] + w['missed_ticks']}"))
-        rows.append(("  baseline", f"empty task: p50 {w['baseline_p50_us']:.0f} us, p99 {w['baseline_p99_us']:.0f} us, "
-                                   f"max {w['baseline_max_us']:.0f} us, {w['baseline_missed_ticks']} missed"))
-    return emit(args, data, rows)
+    command = "stickslip " + " ".join(sys.argv[1:])
+    data = run_bench(quick=args.quick, parts=tuple(args.only or _PARTS), repeats=args.repeats, command=command)
+    return emit(args, data, _rows(data))
 
 
 def register(sub: Any) -> None:
     p = sub.add_parser("bench", help="measure codec, plant, lock-step and wall-clock speed against baselines")
-    p.add_argument("--quick", action="store_true", help="shorter runs (less precise)")
+    p.add_argument("--quick", action="store_true", help="shorter runs and fewer repeats (less precise)")
     p.add_argument("--only", action="append", choices=_PARTS, help="run only this part (repeatable)")
+    p.add_argument("--repeats", type=_repeats_type, default=None, metavar="N",
+                   help="interleaved repeats of every part (default 5, wall clock 3; --quick 3, wall clock 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_bench)

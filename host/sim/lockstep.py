@@ -27,7 +27,7 @@ from firmware_py.firmware import Firmware, Phase
 from host.sim.metrics import DEFAULT_DWELL_S, SegmentTracker, TargetResult
 from protocol.enums import ErrorCode, Mode
 from protocol.links.inprocess import InProcessLink
-from protocol.messages import Message, Role
+from protocol.messages import Role
 from protocol.peer import Peer
 from virtual_board import BoardConfig, VirtualBoard
 from virtual_board.server import BoardServer
@@ -49,8 +49,8 @@ class DirectBoardPort(BoardPort):
             b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction)
         elif isinstance(drive, DriveStop):
             b.drive_stop(drive.ramp_rate_v_per_s)
-        s = b.advance_to(t_s)
-        return BoardSample(t_s, s.counts, s.valid, s.voltage_v, s.slip_events, s.sawtooth_active, s.faults)
+        b.advance_to(t_s)
+        return BoardSample(t_s, *b.read())
 
 
 @dataclass
@@ -94,13 +94,11 @@ def build_lockstep(
     if via_protocol:
         fw_end, board_end = InProcessLink.pair("board")
         server = BoardServer(board, board_end)
-        board_peer = server.peer
-
-        def deliver(msg: Message) -> None:
-            board_peer.handle(msg)
-
-        board_end.set_handler(deliver)
-        link_port = LinkBoardPort(Peer(fw_end, role=Role.FIRMWARE))
+        fw_peer = Peer(fw_end, role=Role.FIRMWARE)
+        # both directions synchronous: a request is answered before send() returns
+        board_end.set_handler(server.peer.deliver)
+        fw_end.set_handler(fw_peer.deliver)
+        link_port = LinkBoardPort(fw_peer)
         link_port.handshake()
         port = link_port
     else:
@@ -201,7 +199,7 @@ def run_moves(
         code = fw.set_mode(Mode.AUTO)
         if code is not ErrorCode.OK:
             raise RuntimeError(f"firmware refused AUTO mode: {code.name}")
-        stack.executive.run(int(round(tick_hz * 1e-3)))  # 1 ms at rest: first samples, filters primed
+        stack.executive.advance(int(round(tick_hz * 1e-3)))  # 1 ms at rest: first samples, filters primed
         window = fw.params["ontarget.window"]
         results: list[TargetResult | dict[str, Any]] = []
         for target in targets_m:
@@ -215,7 +213,7 @@ def run_moves(
             monitor.tracker = tracker
             chunk = max(1, int(tick_hz * 1e-3))
             while not tracker.done:
-                stack.executive.run(chunk)
+                stack.executive.advance(chunk)
             results.append(tracker.result())
             monitor.tracker = None
         status = fw.status()
@@ -230,6 +228,7 @@ def run_moves(
             "fault_reason": status.fault_reason,
             "handovers_to_fine": status.counters.handovers_to_fine,
             "handovers_to_coarse": status.counters.handovers_to_coarse,
+            "arrival_resteps": status.counters.arrival_resteps,
             "board_clamp_count": bstatus.clamp_count,
             "sim_time_s": board.t_s,
             "ticks": status.counters.ticks,

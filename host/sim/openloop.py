@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from virtual_board import BoardConfig, VirtualBoard
+from virtual_board import BoardConfig, BoardSnapshot, VirtualBoard
 from virtual_board.plant import state_space, tf_110
 
 __all__ = [
@@ -61,8 +61,14 @@ class OpenLoopResult:
         return asdict(self)
 
 
+def _sample_at(board: VirtualBoard, t_s: float) -> BoardSnapshot:
+    """Integrate to ``t_s`` and take one sample there (reading and ground truth)."""
+    board.advance_to(t_s)
+    return board.sample()
+
+
 def _finish(board: VirtualBoard, start_counts: int, **extra: Any) -> OpenLoopResult:
-    end = board.advance_to(board.t_s + SETTLE_S)
+    end = _sample_at(board, board.t_s + SETTLE_S)
     status = board.status()
     return OpenLoopResult(
         displacement_nm=end.position_m * 1e9,
@@ -92,7 +98,7 @@ def run_sawtooth(
     if not (duration_s > 0.0 and math.isfinite(duration_s)):
         raise ValueError(f"duration {duration_s!r} s must be > 0")
     board = make_board(seed, noise_m, **overrides)
-    start = board.advance_to(0.0).counts
+    start = _sample_at(board, 0.0).counts
     board.drive_sawtooth(amplitude_v, frequency_hz, rise_fraction)
     # stop 1 ns early so a period boundary that coincides with the end (20 ms at 500 Hz)
     # is not taken, through float rounding, as the start of one more period
@@ -116,7 +122,7 @@ def run_ramp(to_v: float, rate_v_per_s: float, *, seed: int = 0, noise_m: float 
     if not (rate_v_per_s > 0.0 and math.isfinite(rate_v_per_s)):
         raise ValueError(f"ramp rate {rate_v_per_s!r} V/s must be > 0")
     board = make_board(seed, noise_m)
-    start = board.advance_to(0.0).counts
+    start = _sample_at(board, 0.0).counts
     ramp_s = abs(to_v) / rate_v_per_s
     board.drive_dc(to_v, ramp_s)
     board.advance_to(max(ramp_s, abs(to_v) / board.config.slew_v_per_s))
@@ -126,7 +132,7 @@ def run_ramp(to_v: float, rate_v_per_s: float, *, seed: int = 0, noise_m: float 
 def run_vstep(to_v: float, *, seed: int = 0, noise_m: float = 1e-9) -> OpenLoopResult:
     """An instantaneous jump from 0 V to ``to_v``: arrives at the amplifier's slew limit."""
     board = make_board(seed, noise_m)
-    start = board.advance_to(0.0).counts
+    start = _sample_at(board, 0.0).counts
     board.drive_dc(to_v, 0.0)
     return _finish(board, start)
 
@@ -200,7 +206,7 @@ def freqresp(
         for k in range(1, n_total + 1):
             t = k * dt
             board.drive_dc(amp * math.sin(2 * math.pi * f * t), dt)
-            s = board.advance_to(t)
+            s = _sample_at(board, t)
             if k > settle_periods * pieces_per_period:
                 acc += s.x_sub_m * cmath.exp(-2j * math.pi * f * t)
         n_meas = measure_periods * pieces_per_period

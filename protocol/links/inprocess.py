@@ -18,7 +18,7 @@ from collections.abc import Callable
 
 from protocol.errors import DecodeError, LinkClosed
 from protocol.links.base import InvalidFrame, Link
-from protocol.messages import Message, decode, spec
+from protocol.messages import BY_NAME, Message, decode, spec
 
 __all__ = ["InProcessLink"]
 
@@ -46,6 +46,30 @@ class InProcessLink(Link[_Unit]):
     def set_handler(self, handler: Callable[[Message], None] | None) -> None:
         """Deliver messages sent by the peer synchronously to ``handler`` (None: queue them)."""
         self._handler = handler
+
+    def send(self, msg: Message) -> None:
+        """As :meth:`Link.send`; with a synchronous peer (lock-step) in one step: encode
+        (or take the message's payload), decode it as the peer would a frame, hand it over."""
+        peer = self._peer
+        handler = None if peer is None else peer._handler
+        s = BY_NAME.get(msg.name)
+        if handler is None or s is None or self._closed or peer is None or peer._closed:
+            super().send(msg)  # queued delivery, and every error path
+            return
+        payload = msg.payload
+        if payload is None:
+            payload = s.encode(msg.values)
+        seq = msg.seq & 0xFF
+        stats = self.stats
+        stats.tx_messages += 1
+        stats.tx_bytes += len(payload)
+        try:
+            received = s.decode_message(payload, seq, 0)
+        except DecodeError as exc:
+            peer._invalid(InvalidFrame(seq, s.id, 0, exc))
+            return
+        peer.stats.rx_messages += 1
+        handler(received)
 
     def _encode(self, msg: Message) -> _Unit:
         s = spec(msg.name)

@@ -17,9 +17,9 @@ from abc import abstractmethod
 from typing import Any
 
 from protocol.errors import DecodeError, LinkClosed, LinkError
-from protocol.framing import Deframer, Frame, encode_frame
+from protocol.framing import Deframer, Frame
 from protocol.links.base import InvalidFrame, Link
-from protocol.messages import Message, decode, spec
+from protocol.messages import Message, decode, frame_message
 
 __all__ = ["StreamLink", "SerialLink", "SocketLink", "PtyMasterLink", "set_raw"]
 
@@ -46,9 +46,7 @@ class StreamLink(Link[Any]):
         self.deframer = Deframer()
 
     def _encode(self, msg: Message) -> bytes:
-        s = spec(msg.name)
-        payload = msg.payload
-        return encode_frame(msg.seq & 0xFF, s.id, s.encode(msg.values) if payload is None else payload)
+        return frame_message(msg)
 
     def _decode(self, unit: Frame) -> Message | InvalidFrame:
         try:

@@ -1,0 +1,161 @@
+"""``stickslip bench`` machinery on tiny workloads: structure and sanity, never speed.
+
+No speed target is asserted anywhere (the CI machine is shared); these tests check that
+the numbers are there, finite, positive, consistent (median between min and max, one
+sample per repeat, ratios from the same repeats), that the plant baseline really ran
+with one BLAS thread, and that solve_ivp met the accuracy bound the output states.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pytest
+
+from host.analysis import bench
+from host.analysis.bench_codec import framed_roundtrip
+from host.cli import main
+from host.cli.bench import _rows
+
+TINY = bench.Workload(repeats={"codec": 2, "plant": 2, "lockstep": 2, "wallclock": 1}, sample_s=0.003,
+                      ivp_pieces=4, lockstep_targets_m=(1e-7,), quick=True)
+REPEATS = 3  # overrides TINY's 2: the override must be honoured by every part
+
+
+@pytest.fixture(scope="module")
+def data() -> dict[str, Any]:
+    return bench.run_bench(parts=("codec", "plant", "lockstep"), repeats=REPEATS, workload=TINY,
+                           command="test")
+
+
+def _stats(s: dict[str, Any], n: int = REPEATS) -> None:
+    assert set(s) == {"median", "min", "max", "n", "samples"}
+    assert s["n"] == n == len(s["samples"])
+    assert all(math.isfinite(v) and v > 0 for v in s["samples"])
+    assert s["min"] <= s["median"] <= s["max"]
+    assert s["min"] == min(s["samples"]) and s["max"] == max(s["samples"])
+
+
+def _common(part: dict[str, Any]) -> None:
+    assert part["repeats"] == REPEATS and part["order"] == "interleaved"
+    assert part["enough_repeats"] is False and "fewer than the 5" in part["note"]
+    assert len(part["loadavg_start"]) == 3 and len(part["loadavg_end"]) == 3
+    assert part["elapsed_s"] > 0
+
+
+def test_run_metadata(data: dict[str, Any]) -> None:
+    assert data["parts"] == ["codec", "plant", "lockstep"] and "wallclock" not in data
+    assert data["quick"] is True and data["repeats_override"] == REPEATS and data["command"] == "test"
+    assert data["cpu_count"] >= 1 and data["python"].count(".") == 2 and data["date_utc"].endswith("+00:00")
+    assert len(data["loadavg_start"]) == 3 and len(data["loadavg_end"]) == 3
+    assert all("num_threads" in lib for lib in data["blas_default"])
+
+
+def test_codec_part(data: dict[str, Any]) -> None:
+    c = data["codec"]
+    _common(c)
+    assert set(c["paths"]) == {"codec", "deframer", "floor"}
+    for p in c["paths"].values():
+        _stats(p["fps"])
+        _stats(p["cpu_fps"])
+        _stats(p["us_per_frame"])
+        assert p["frames_per_sample"] > 0
+    for key in ("codec_over_floor", "floor_over_codec", "codec_over_floor_cpu", "deframer_over_floor"):
+        _stats(c[key])
+    # the ratios are per repeat, and the two directions are reciprocal sample by sample
+    for a, b in zip(c["codec_over_floor"]["samples"], c["floor_over_codec"]["samples"], strict=True):
+        assert a * b == pytest.approx(1.0)
+    fps = c["paths"]["codec"]["fps"]["samples"]
+    floor = c["paths"]["floor"]["fps"]["samples"]
+    assert c["codec_over_floor"]["samples"] == pytest.approx([x / y for x, y in zip(fps, floor, strict=True)])
+    assert c["acceptance"]["codec_over_floor_min"] == 0.5 and isinstance(c["acceptance"]["met"], bool)
+
+
+def test_plant_part(data: dict[str, Any]) -> None:
+    p = data["plant"]
+    _common(p)
+    assert p["blas_threads"] == 1 and p["blas_threads_after"] == 1
+    assert p["blas"] and all(lib["num_threads"] == 1 for lib in p["blas"] if lib["user_api"] == "blas")
+    assert p["pieces"]["count"] == TINY.ivp_pieces
+    assert set(p["paths"]) == {"modal", "expm", "ivp"}
+    for path in p["paths"].values():
+        _stats(path["pieces_per_s"])
+        _stats(path["cpu_pieces_per_s"])
+        assert path["pieces_per_sample"] >= TINY.ivp_pieces
+        assert 0 < path["max_error_m"] < 1e-18  # all three are (near) exact
+    for key in ("modal_over_expm", "modal_over_ivp", "modal_over_expm_cpu", "modal_over_ivp_cpu"):
+        _stats(p[key])
+    ivp = p["paths"]["ivp"]
+    modal_err = p["paths"]["modal"]["max_error_m"]
+    assert ivp["equal_accuracy"] is True
+    assert ivp["max_error_m"] <= ivp["error_bound_m"]
+    floor = bench.ULP_FLOOR * math.ulp(p["max_abs_x_sub_m"])
+    assert ivp["error_bound_m"] == pytest.approx(bench.EQUAL_ACCURACY_FACTOR * max(modal_err, floor))
+    assert ivp["error_over_modal"] == pytest.approx(ivp["max_error_m"] / modal_err)
+    # the timed tolerance is the last one tried and the only one within the bound (loosest first)
+    tried = ivp["tolerances_tried"]
+    assert tried[-1]["rtol"] == ivp["rtol"] and tried[-1]["max_error_m"] == ivp["max_error_m"]
+    assert tried[-1]["within_bound"] and not any(t["within_bound"] for t in tried[:-1])
+    assert len(ivp["atol"]) == 4 and all(a > 0 for a in ivp["atol"])
+
+
+def test_lockstep_part(data: dict[str, Any]) -> None:
+    ls = data["lockstep"]
+    _common(ls)
+    assert ls["deterministic"] and ls["targets_reached"]
+    assert ls["ticks"] > 0 and ls["sim_time_s"] > 0 and ls["tick_hz"] == 20_000
+    assert set(ls["paths"]) == {"protocol", "direct"}
+    for path in ls["paths"].values():
+        for key in ("wall_us_per_tick", "cpu_us_per_tick", "thread_cpu_us_per_tick", "rtf", "cpu_rtf"):
+            _stats(path[key])
+        # RTF and us/tick come from the same samples: rtf = sim_s / (us_per_tick * ticks)
+        for rtf, us in zip(path["rtf"]["samples"], path["wall_us_per_tick"]["samples"], strict=True):
+            assert rtf == pytest.approx(path["sim_time_s"] / (us * 1e-6 * path["ticks"]))
+    _stats(ls["direct_over_protocol"])
+    _stats(ls["direct_over_protocol_cpu"])
+    assert ls["acceptance"]["protocol_rtf_min"] == 2.0
+
+
+def test_table_has_one_line_per_part(data: dict[str, Any]) -> None:
+    rows = _rows(data)
+    keys = [k for k, _ in rows]
+    assert keys[:4] == ["run", "codec", "plant", "lock-step"] and "note" in keys
+    assert all(v and "nan" not in v for _, v in rows)
+
+
+def test_interleave_order_and_repeats() -> None:
+    calls: list[str] = []
+
+    def path(name: str, units: float) -> Any:
+        def run() -> float:
+            calls.append(name)
+            return units
+        return run
+
+    runs = bench.interleave([("a", path("a", 1.0)), ("b", path("b", 2.0))], 3)
+    assert calls == ["a", "b"] * 3  # A B A B A B, not A A A B B B
+    assert [t.units for t in runs["b"]] == [2.0] * 3
+    with pytest.raises(ValueError):
+        bench.interleave([("a", path("a", 1.0))], 0)
+
+
+def test_summary_and_ratios() -> None:
+    s = bench.summary([3.0, 1.0, 2.0])
+    assert (s["median"], s["min"], s["max"], s["samples"]) == (2.0, 1.0, 3.0, [3.0, 1.0, 2.0])
+    assert bench.ratio_summary([2.0, 9.0], [1.0, 3.0])["samples"] == [2.0, 3.0]
+
+
+def test_framed_roundtrip_is_the_public_codec() -> None:
+    msg = framed_roundtrip(7, "ADVANCE", {"time_ns": 42})
+    assert msg.name == "ADVANCE" and msg["time_ns"] == 42 and msg.seq == 7
+
+
+@pytest.mark.parametrize("bad", ["0", "-2", "x", "1.5"])
+def test_repeats_must_be_a_positive_integer(bad: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "--repeats", bad])
+    assert exc.value.code == 2
+    assert "--repeats" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="repeats"):
+        bench.run_bench(parts=("codec",), repeats=0)
