@@ -253,18 +253,9 @@ class Peer:
         if out is not None:
             self.inbox.append(out)
 
-    def handle(self, msg: Message) -> Message | None:
-        """Dispatch one message received by other means; returns it if it was not consumed."""
-        return self._dispatch(msg)
-
-    def deliver(self, msg: Message) -> None:
-        """Dispatch one message handed over synchronously (an in-process link's handler);
-        what is not consumed is kept for :meth:`poll`, as if it had been received."""
-        out = self._dispatch(msg)
-        if out is not None:
-            self.inbox.append(out)
-
     def _dispatch(self, msg: Message) -> Message | None:
+        """Dispatch one message received by other means (an in-process link's synchronous
+        handler); returns it if it was not consumed."""
         name = msg.name
         rel = _RELIABILITY[name]
         if rel is _REPLY:
@@ -295,12 +286,17 @@ class Peer:
         if fn is None:
             return msg
         try:
-            result = self._call(msg, fn)
+            result = fn(msg)
         except NackError as exc:
             result = exc.code
+        except Exception:
+            self._internal_error(msg)
+            raise
         if rel is _STREAM and isinstance(result, ErrorCode) and result is not ErrorCode.OK:
             self._reply(self._nack(msg.seq, BY_NAME[name].id, result))
         return None
+
+    handle = _dispatch  # the public name (one call, no wrapper: it is on the lock-step hot path)
 
     def _is_reply_to(self, msg: Message, req: tuple[int, int]) -> bool:
         seq, req_id = req
@@ -346,10 +342,13 @@ class Peer:
             self._reply(self._nack(msg.seq, s.id, ErrorCode.UNKNOWN_MESSAGE))
             return
         try:
-            result = self._call(msg, fn)
+            result = fn(msg)
         except NackError as exc:
             self._reply(self._nack(msg.seq, s.id, exc.code, exc.field_index))
             return
+        except Exception:
+            self._internal_error(msg)
+            raise
         if isinstance(result, ErrorCode):
             self._reply(self._nack(msg.seq, s.id, ErrorCode.INTERNAL if result is ErrorCode.OK else result))
             return
@@ -379,9 +378,13 @@ class Peer:
         except NackError:
             raise
         except Exception:
-            log.exception("%s: handler failed on %s", self.link.name, msg)
-            self._reply(self._nack(msg.seq, spec(msg.name).id, ErrorCode.INTERNAL))
+            self._internal_error(msg)
             raise
+
+    def _internal_error(self, msg: Message) -> None:
+        """A handler raised something other than NackError: a bug, reported, never silent."""
+        log.exception("%s: handler failed on %s", self.link.name, msg)
+        self._reply(self._nack(msg.seq, spec(msg.name).id, ErrorCode.INTERNAL))
 
     def _nack(self, seq: int, msg_id: int, code: ErrorCode, field_index: int = 255) -> Message:
         return Message(

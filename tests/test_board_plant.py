@@ -55,33 +55,33 @@ def _segments() -> list[tuple[float, float]]:
             (1.5e-4, -1.0e6), (6e-4, 0.0)]
 
 
-def test_exact_integration_matches_radau_to_0p01_nm() -> None:
+def test_exact_integration_matches_solve_ivp_to_0p01_nm() -> None:
+    """Against an independent integrator, segment by segment. The reference is DOP853 at
+    rtol 1e-10 (its own error here ~4e-19 m): at this accuracy the step size is set by
+    resolving the 203 kHz resonance, not by stiffness, and Radau at the same tolerances
+    agrees (3e-21 m) but takes 40x longer (9 s); the bound is the same 0.01 nm."""
     a, b, c, _ = state_space()
     plant = SubStepPlant()
-    times = [0.0]
-    u_knots = [0.0]
     outs = []
+    u = 0.0
     for h, rate in _segments():
-        plant.advance(h, u_knots[-1], rate)
-        times.append(times[-1] + h)
-        u_knots.append(u_knots[-1] + rate * h)
+        plant.advance(h, u, rate)
+        u += rate * h
         outs.append(plant.x_sub())
-    assert times[-1] == pytest.approx(2e-3)
-
-    def u_of(t: float) -> float:
-        return float(np.interp(t, times, u_knots))
-
-    def rhs(t: float, x: np.ndarray) -> np.ndarray:
-        return a @ x + b[:, 0] * u_of(t)
 
     x = np.zeros(4)
     ref = []
-    for t0, t1 in zip(times[:-1], times[1:], strict=True):
-        sol = solve_ivp(rhs, (t0, t1), x, method="Radau", rtol=1e-10,
-                        atol=[1e-20, 1e-14, 1e-20, 1e-14], jac=a)
+    t0 = u0 = 0.0
+    for h, rate in _segments():
+        def rhs(t: float, x: np.ndarray, u0: float = u0, rate: float = rate, t0: float = t0) -> np.ndarray:
+            return a @ x + b[:, 0] * (u0 + rate * (t - t0))  # the amplifier's linear piece
+
+        sol = solve_ivp(rhs, (t0, t0 + h), x, method="DOP853", rtol=1e-10, atol=[1e-20, 1e-14, 1e-20, 1e-14])
         assert sol.success
         x = sol.y[:, -1]
         ref.append(float(c[0] @ x))
+        t0, u0 = t0 + h, u0 + rate * h
+    assert t0 == pytest.approx(2e-3)
     err = max(abs(o - r) for o, r in zip(outs, ref, strict=True))
     assert err < 0.01e-9
     assert max(abs(r) for r in ref) > 50e-9  # the test drives a real motion

@@ -56,7 +56,7 @@ def roles() -> Iterator[Roles]:
     host_end, fw_end = InProcessLink.pair("host")
     server.attach(fw_end)
     assert server.peer is not None
-    fw_end.set_handler(server.peer.deliver)  # the host's frames reach the firmware at once
+    fw_end.set_handler(server.peer.handle)  # the host's frames reach the firmware at once
     axis = Positioner(link=host_end, timeout=0.5)
     try:
         yield Roles(stack, server, axis)
@@ -125,9 +125,9 @@ def test_the_board_answers_one_of_everything_it_receives() -> None:
     board = VirtualBoard(seed=1)
     fw_end, board_end = InProcessLink.pair("board")
     server = BoardServer(board, board_end)
-    board_end.set_handler(server.peer.deliver)
+    board_end.set_handler(server.peer.handle)
     peer = Peer(fw_end, role=Role.FIRMWARE)
-    fw_end.set_handler(peer.deliver)
+    fw_end.set_handler(peer.handle)
     try:
         peer.handshake(expected_role=Role.BOARD)
         for name in sorted(required(Direction.FW_TO_BOARD)):

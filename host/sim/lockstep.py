@@ -96,8 +96,8 @@ def build_lockstep(
         server = BoardServer(board, board_end)
         fw_peer = Peer(fw_end, role=Role.FIRMWARE)
         # both directions synchronous: a request is answered before send() returns
-        board_end.set_handler(server.peer.deliver)
-        fw_end.set_handler(fw_peer.deliver)
+        board_end.set_handler(server.peer.handle)
+        fw_end.set_handler(fw_peer.handle)
         link_port = LinkBoardPort(fw_peer)
         link_port.handshake()
         port = link_port

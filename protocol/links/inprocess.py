@@ -33,7 +33,7 @@ class InProcessLink(Link[_Unit]):
         super().__init__(name)
         self._queue: queue.SimpleQueue[_Unit] = queue.SimpleQueue()
         self._peer: InProcessLink | None = None
-        self._handler: Callable[[Message], None] | None = None
+        self._handler: Callable[[Message], Message | None] | None = None
         self._peer_closed = False
 
     @classmethod
@@ -43,8 +43,10 @@ class InProcessLink(Link[_Unit]):
         a._peer, b._peer = b, a
         return a, b
 
-    def set_handler(self, handler: Callable[[Message], None] | None) -> None:
-        """Deliver messages sent by the peer synchronously to ``handler`` (None: queue them)."""
+    def set_handler(self, handler: Callable[[Message], Message | None] | None) -> None:
+        """Deliver messages sent by the peer synchronously to ``handler`` (None: queue them).
+        What ``handler`` returns (a message it did not consume, e.g. ``Peer.handle``'s) is
+        queued for :meth:`recv`, as if it had arrived."""
         self._handler = handler
 
     def send(self, msg: Message) -> None:
@@ -69,7 +71,10 @@ class InProcessLink(Link[_Unit]):
             peer._invalid(InvalidFrame(seq, s.id, 0, exc))
             return
         peer.stats.rx_messages += 1
-        handler(received)
+        unconsumed = handler(received)
+        if unconsumed is not None:
+            peer._rx.append(unconsumed)
+            peer.stats.rx_messages -= 1  # counted again when recv() delivers it
 
     def _encode(self, msg: Message) -> _Unit:
         s = spec(msg.name)
@@ -96,7 +101,10 @@ class InProcessLink(Link[_Unit]):
             peer._invalid(m)
             return
         peer.stats.rx_messages += 1
-        handler(m)
+        unconsumed = handler(m)
+        if unconsumed is not None:
+            peer._rx.append(unconsumed)
+            peer.stats.rx_messages -= 1  # counted again when recv() delivers it
 
     def _recv_internal(self, timeout: float | None) -> list[_Unit]:
         if self._peer_closed:
