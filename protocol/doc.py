@@ -13,6 +13,7 @@ from pathlib import Path
 
 from protocol import enums
 from protocol.can import can_dlc, encode_can
+from protocol.dispatch import RECEIVES, required
 from protocol.framing import CRC_CHECK, CRC_VARIANT, MAX_FRAME, MIN_FRAME, encode_frame
 from protocol.messages import (
     MAX_MSG_ID,
@@ -328,6 +329,17 @@ def generate_protocol_md() -> str:
         "## 7. Messages",
         "",
         *summary,
+        "",
+        "What each receiving end must handle (derived from the table by `protocol/dispatch.py`;",
+        "everything else that arrives is the handshake, an ACK/NACK or the reply to a request the",
+        "receiver sent itself). A device answers a command or request it has no handler for with",
+        "NACK `UNKNOWN_MESSAGE`; a second client (host role) must at least take the telemetry and",
+        "heartbeat messages listed, or ignore them explicitly.",
+        "",
+        "| receiver | listens to | must handle |",
+        "|---|---|---|",
+        *(f"| {role} | {direction.describe()} | {', '.join(f'`{n}`' for n in sorted(required(direction)))} |"
+          for role, direction in RECEIVES.items()),
         "",
     ]
     for m in MESSAGES:

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from host.cli.common import emit
+from host.cli.common import CliError, emit
 
 __all__ = ["register"]
 
@@ -80,6 +80,11 @@ def _rows(data: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    missing = [m for m in ("threadpoolctl", "mpmath") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise CliError(f"stickslip bench needs {' and '.join(missing)}: pip install 'stickslip[bench]'", 1)
     from host.analysis.bench import run_bench
 
     command = "stickslip " + " ".join(sys.argv[1:])
