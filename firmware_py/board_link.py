@@ -58,35 +58,41 @@ class LinkBoardPort(BoardPort):
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         peer = self.peer
         try:
+            # the wire's ranges (wider than anything the firmware commands: the board clamps
+            # to +-150 V and counts); chained comparisons, as this runs every tick
             kind = type(drive)
             if kind is DriveDC:
                 assert isinstance(drive, DriveDC)
-                peer.send("DRIVE_DC", volts=max(-300.0, min(300.0, drive.volts)),
-                          ramp_time=min(1.0, max(0.0, drive.ramp_s)))
+                u, r = drive.volts, drive.ramp_s
+                peer.send("DRIVE_DC", volts=u if -300.0 <= u <= 300.0 else max(-300.0, min(300.0, u)),
+                          ramp_time=r if 0.0 <= r <= 1.0 else min(1.0, max(0.0, r)))
             elif kind is DriveSawtooth:
                 assert isinstance(drive, DriveSawtooth)
-                peer.send("DRIVE_SAWTOOTH", amplitude=max(-300.0, min(300.0, drive.amplitude_v)),
-                          frequency=min(50_000.0, max(0.0, drive.frequency_hz)),
+                a, f = drive.amplitude_v, drive.frequency_hz
+                peer.send("DRIVE_SAWTOOTH", amplitude=a if -300.0 <= a <= 300.0 else max(-300.0, min(300.0, a)),
+                          frequency=f if 0.0 <= f <= 50_000.0 else min(50_000.0, max(0.0, f)),
                           rise_fraction=drive.rise_fraction)
             elif kind is DriveStop:
                 assert isinstance(drive, DriveStop)
                 peer.command("DRIVE_STOP", timeout=max(self.timeout_s * (self.retries + 1), 0.05),
                              ramp_rate=int(min(1e8, max(1.0, drive.ramp_rate_v_per_s))))
-            (reply,) = peer.request("ADVANCE", time_ns=max(0, round(t_s * 1e9)),
-                                    timeout=self.timeout_s, retries=self.retries)
+            t_ns = round(t_s * 1e9)
+            (reply,) = peer.request("ADVANCE", time_ns=t_ns if t_ns > 0 else 0, timeout=self.timeout_s,
+                                    retries=self.retries)
         except (LinkTimeout, NackError) as exc:
             raise TimeoutError(f"board did not answer: {exc}") from exc
         v = reply.values
         raw = v["slip_events"]
-        gap = None if self._t_prev is None else t_s - self._t_prev
-        self._t_prev = t_s
-        if self._slip_raw is None or gap is None or gap > _MAX_UNWRAP_GAP_S or t_s - self._t_anchor >= _ANCHOR_S:
+        t_prev, self._t_prev = self._t_prev, t_s
+        slip_raw = self._slip_raw
+        if (slip_raw is None or t_prev is None or t_s - t_prev > _MAX_UNWRAP_GAP_S
+                or t_s - self._t_anchor >= _ANCHOR_S):
             self._anchor(t_s, raw)
         else:
-            self._slips += (raw - self._slip_raw) & 0xFF
+            self._slips += (raw - slip_raw) & 0xFF
             self._slip_raw = raw
-        return BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._slips, v["sawtooth_active"],
-                           int(v["faults"]))
+        # faults stays the decoded BoardFault (an int): no conversion per tick
+        return BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._slips, v["sawtooth_active"], v["faults"])
 
     def _anchor(self, t_s: float, raw: int) -> None:
         """Take the running slip count from BOARD_STATUS (u32: no wrap ambiguity)."""

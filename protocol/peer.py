@@ -42,7 +42,18 @@ from protocol.enums import ErrorCode
 from protocol.errors import LinkTimeout, NackError, ProtocolError, SchemaMismatch
 from protocol.handshake import Identity, check_peer, identity_message
 from protocol.links.base import InvalidFrame, Link
-from protocol.messages import BY_ID, BY_NAME, MESSAGES, SCHEMA_HASH, Message, Reliability, Role, make, spec
+from protocol.messages import (
+    _BY_NAME,
+    BY_ID,
+    BY_NAME,
+    MESSAGES,
+    SCHEMA_HASH,
+    Message,
+    Reliability,
+    Role,
+    make,
+    spec,
+)
 from protocol.reliable import ReliableReceiver, ReliableSender, RetransmitPolicy
 
 __all__ = ["Peer", "Handler", "HandlerResult"]
@@ -77,6 +88,7 @@ class Peer:
     ) -> None:
         self.link = link
         self.identity = Identity(role, node_id, schema_hash=schema_hash)
+        self._node = self.identity.node_id  # read on every send
         unknown = sorted(set(handlers or ()) - set(BY_NAME))
         if unknown:
             raise ValueError(f"handlers for unknown message(s) {', '.join(unknown)}")
@@ -94,7 +106,8 @@ class Peer:
         self._refused: str | None = None  # set while the peer's schema is wrong
         self._answers: dict[int, Message] = {}  # seq -> ACK/NACK of our in-flight commands
         self._replies: list[Message] = []  # collected for the request in progress
-        self._request: tuple[int, int] | None = None  # (seq, msg id) of the request in progress
+        # (seq, msg id, reply names) of the request in progress
+        self._request: tuple[int, int, tuple[str, ...]] | None = None
         self._request_seq = 0
         self._stream_seq = 0
         self.inbox: deque[Message] = deque(maxlen=_INBOX_LIMIT)
@@ -115,7 +128,7 @@ class Peer:
             rel = spec(name).reliability
             raise ProtocolError(f"{name} is a {rel.value}: use command() or request()")
         self._stream_seq = seq = (self._stream_seq + 1) & 0xFF
-        self.link.send(Message(name, values, seq, self.identity.node_id, BY_NAME[name].encode(values)))
+        self.link.send(Message(name, values, seq, self._node, _BY_NAME[name].encode(values)))
 
     def command_nowait(self, name: str, /, **values: Any) -> int:
         """Send a COMMAND without waiting; returns its sequence number (see :meth:`result`)."""
@@ -173,15 +186,15 @@ class Peer:
         """Send a REQUEST and return its replies (in the table's order). The request is
         repeated up to ``retries`` times when a reply is missing after ``timeout`` seconds.
         Raises :class:`NackError` or :class:`LinkTimeout`."""
-        s = spec(name)
+        s = _BY_NAME.get(name) or spec(name)
         if s.reliability is not Reliability.REQUEST:
             raise ProtocolError(f"{name} is not a request")
         payload = s.encode(values)  # once, also when repeated
-        node = self.identity.node_id
+        node = self._node
         wanted = len(s.replies)
         for attempt in range(retries + 1):
             self._request_seq = seq = (self._request_seq + 1) & 0xFF
-            self._request = (seq, s.id)
+            self._request = (seq, s.id, s.replies)
             replies: list[Message] = []
             self._replies = replies
             try:
@@ -260,7 +273,8 @@ class Peer:
         rel = _RELIABILITY[name]
         if rel is _REPLY:
             req = self._request
-            if req is not None and self._is_reply_to(msg, req):
+            # replies echo the request's seq; CAN carries no seq for replies
+            if req is not None and name in req[2] and (msg.seq == req[0] or not self.link.carries_seq):
                 self._replies.append(msg)
                 return None
             if name == "ACK" or name == "NACK":
@@ -298,13 +312,6 @@ class Peer:
 
     handle = _dispatch  # the public name (one call, no wrapper: it is on the lock-step hot path)
 
-    def _is_reply_to(self, msg: Message, req: tuple[int, int]) -> bool:
-        seq, req_id = req
-        if msg.name not in BY_ID[req_id].replies:
-            return False
-        # replies echo the request's seq; CAN carries no seq for replies
-        return msg.seq == seq or not self.link.carries_seq
-
     def _on_answer(self, msg: Message) -> None:
         target = BY_ID.get(msg["ref_id"])
         req = self._request
@@ -333,27 +340,25 @@ class Peer:
         self.receiver.reset()  # a new session: accept the requester's next command seq
 
     def _on_request(self, msg: Message) -> None:
-        s = BY_NAME[msg.name]
-        if self._refused is not None:
-            self._reply(self._nack(msg.seq, s.id, ErrorCode.SCHEMA_MISMATCH))
-            return
         fn = self.handlers.get(msg.name, self.handler)
-        if fn is None:
-            self._reply(self._nack(msg.seq, s.id, ErrorCode.UNKNOWN_MESSAGE))
+        if self._refused is not None or fn is None:
+            code = ErrorCode.SCHEMA_MISMATCH if self._refused is not None else ErrorCode.UNKNOWN_MESSAGE
+            self._reply(self._nack(msg.seq, BY_NAME[msg.name].id, code))
             return
         try:
             result = fn(msg)
         except NackError as exc:
-            self._reply(self._nack(msg.seq, s.id, exc.code, exc.field_index))
+            self._reply(self._nack(msg.seq, BY_NAME[msg.name].id, exc.code, exc.field_index))
             return
         except Exception:
             self._internal_error(msg)
             raise
-        if isinstance(result, ErrorCode):
-            self._reply(self._nack(msg.seq, s.id, ErrorCode.INTERNAL if result is ErrorCode.OK else result))
-            return
         if type(result) is Message:  # the common case: one reply
-            self.link.send(Message(result.name, result.values, msg.seq, self.identity.node_id, result.payload))
+            self.link.send(Message(result.name, result.values, msg.seq, self._node, result.payload))
+            return
+        if isinstance(result, ErrorCode):
+            self._reply(self._nack(msg.seq, BY_NAME[msg.name].id,
+                                   ErrorCode.INTERNAL if result is ErrorCode.OK else result))
             return
         replies = [result] if isinstance(result, Message) else list(result or ())
         for r in replies:

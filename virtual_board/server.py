@@ -50,7 +50,7 @@ class BoardServer:
         self.board = board
         self.clock = clock
         self.messages = 0
-        self._sample = BY_NAME["BOARD_SAMPLE"]
+        self._pack_sample = BY_NAME["BOARD_SAMPLE"].pack  # positional: the reply of every tick
         #: one handler per firmware->board message (protocol.dispatch checks the coverage)
         self.handlers: dict[str, Handler] = {
             "DRIVE_DC": self._drive_dc,
@@ -73,7 +73,8 @@ class BoardServer:
                 self.board.advance_to(now)
 
     def _arrived(self) -> VirtualBoard:
-        """Every valid message: integrate to now (wall clock) and feed the link watchdog."""
+        """Every valid message: integrate to now (wall clock) and feed the link watchdog.
+        (The per-tick handlers, DRIVE_* and ADVANCE, do the same inline.)"""
         if self.clock is not None:
             self._catch_up()
         board = self.board
@@ -84,16 +85,22 @@ class BoardServer:
     # ------------------------------------------------------------------ handlers
     def _drive_dc(self, msg: Message) -> HandlerResult:
         v = msg.values
+        if self.clock is not None:
+            self._catch_up()
+        self.messages += 1
         try:
-            self._arrived().drive_dc(v["volts"], v["ramp_time"])
+            self.board.drive_dc(v["volts"], v["ramp_time"])  # feeds the watchdog itself
         except ValueError as exc:
             raise _refused("DRIVE_DC", exc) from exc
         return None
 
     def _drive_sawtooth(self, msg: Message) -> HandlerResult:
         v = msg.values
+        if self.clock is not None:
+            self._catch_up()
+        self.messages += 1
         try:
-            self._arrived().drive_sawtooth(v["amplitude"], v["frequency"], v["rise_fraction"])
+            self.board.drive_sawtooth(v["amplitude"], v["frequency"], v["rise_fraction"])  # feeds the watchdog
         except ValueError as exc:
             raise _refused("DRIVE_SAWTOOTH", exc) from exc
         return None
@@ -110,17 +117,23 @@ class BoardServer:
         return None
 
     def _advance(self, msg: Message) -> HandlerResult:
-        board = self._arrived()
+        board = self.board
+        if self.clock is not None:
+            self._catch_up()
+        board.note_command()
+        self.messages += 1
         if self.clock is None:
             t = msg.values["time_ns"] * 1e-9
             if t < board.t_s:
                 raise NackError("ADVANCE into the past", ErrorCode.OUT_OF_RANGE, 0)
             board.advance_to(t)
         counts, valid, volts, slips, active, faults = board.read()
-        s = self._sample
-        values = {"counts": counts, "voltage": max(-160.0, min(160.0, volts)), "slip_events": slips & 0xFF,
-                  "valid": valid, "sawtooth_active": active, "faults": faults}
-        return Message("BOARD_SAMPLE", values, 0, 0, s.encode(values))
+        if not -160.0 <= volts <= 160.0:  # the field's range (the amplifier never leaves +-150 V)
+            volts = max(-160.0, min(160.0, volts))
+        slips &= 0xFF
+        return Message("BOARD_SAMPLE", {"counts": counts, "voltage": volts, "slip_events": slips, "valid": valid,
+                                        "sawtooth_active": active, "faults": faults}, 0, 0,
+                       self._pack_sample(counts, volts, slips, valid, active, faults))
 
     def _status(self, msg: Message) -> HandlerResult:
         board = self._arrived()

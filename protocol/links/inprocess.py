@@ -18,7 +18,7 @@ from collections.abc import Callable
 
 from protocol.errors import DecodeError, LinkClosed
 from protocol.links.base import InvalidFrame, Link
-from protocol.messages import BY_NAME, Message, decode, spec
+from protocol.messages import _BY_NAME, Message, decode, spec
 
 __all__ = ["InProcessLink"]
 
@@ -34,6 +34,8 @@ class InProcessLink(Link[_Unit]):
         self._queue: queue.SimpleQueue[_Unit] = queue.SimpleQueue()
         self._peer: InProcessLink | None = None
         self._handler: Callable[[Message], Message | None] | None = None
+        # (the other end's synchronous handler, the other end): set by its set_handler
+        self._sync: tuple[Callable[[Message], Message | None], InProcessLink] | None = None
         self._peer_closed = False
 
     @classmethod
@@ -48,14 +50,16 @@ class InProcessLink(Link[_Unit]):
         What ``handler`` returns (a message it did not consume, e.g. ``Peer.handle``'s) is
         queued for :meth:`recv`, as if it had arrived."""
         self._handler = handler
+        peer = self._peer
+        if peer is not None:
+            peer._sync = None if handler is None or self._closed or peer._closed else (handler, self)
 
     def send(self, msg: Message) -> None:
         """As :meth:`Link.send`; with a synchronous peer (lock-step) in one step: encode
         (or take the message's payload), decode it as the peer would a frame, hand it over."""
-        peer = self._peer
-        handler = None if peer is None else peer._handler
-        s = BY_NAME.get(msg.name)
-        if handler is None or s is None or self._closed or peer is None or peer._closed:
+        sync = self._sync
+        s = _BY_NAME.get(msg.name)
+        if sync is None or s is None:
             super().send(msg)  # queued delivery, and every error path
             return
         payload = msg.payload
@@ -65,6 +69,7 @@ class InProcessLink(Link[_Unit]):
         stats = self.stats
         stats.tx_messages += 1
         stats.tx_bytes += len(payload)
+        handler, peer = sync
         try:
             received = s.decode_message(payload, seq, 0)
         except DecodeError as exc:
@@ -133,3 +138,6 @@ class InProcessLink(Link[_Unit]):
         if peer is not None and not peer._closed:
             peer._queue.put(_CLOSED)
         self._handler = None
+        self._sync = None
+        if peer is not None:
+            peer._sync = None  # nothing is delivered to or from a closed end synchronously
