@@ -70,8 +70,10 @@ class VirtualClock(TickSource):
         return self._now_ns
 
     def wait_until(self, deadline_ns: int) -> int:
-        late = int(self._rng.random() * self.jitter * self.period_ns) if self.jitter > 0.0 else 0
-        self._now_ns = max(self._now_ns, deadline_ns + late)
+        if self.jitter > 0.0:
+            deadline_ns += int(self._rng.random() * self.jitter * self.period_ns)
+        if deadline_ns > self._now_ns:  # (never earlier than now: a task may have consumed time)
+            self._now_ns = deadline_ns
         return self._now_ns
 
     def consume(self, ns: int) -> None:

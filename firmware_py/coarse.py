@@ -21,14 +21,15 @@ The laws are pure functions of the error: they hold no state and read no clock.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from protocol.enums import CoarseLaw
 
-__all__ = ["SawtoothCommand", "CoarseConfig", "uf_law", "bc_law", "coarse_command", "step_prediction"]
+__all__ = ["SawtoothCommand", "CoarseConfig", "uf_law", "bc_law", "coarse_command", "law_function", "step_prediction"]
 
 
-@dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable
+@dataclass(slots=True)  # not frozen: built every coarse tick (frozen costs 5x); treat as immutable
 class SawtoothCommand:
     """Signed amplitude (V) and frequency (Hz) for the board's sawtooth generator."""
 
@@ -52,14 +53,16 @@ class CoarseConfig:
     alpha_m_per_v: float = 1.565e-9
 
 
-def _frequency(error_m: float, cfg: CoarseConfig) -> float:
-    return min(cfg.f_max_hz, max(cfg.f_min_hz, cfg.kf_hz_per_m * abs(error_m)))
+# the frequency law f = sat(K_f |e|, f_min, f_max) is written out in both laws (one call
+# fewer per coarse tick)
 
 
 def uf_law(error_m: float, cfg: CoarseConfig) -> SawtoothCommand:
     """U/f: amplitude and frequency both proportional to the error, saturated."""
     u = max(-cfg.u_max_v, min(cfg.u_max_v, cfg.ku_v_per_m * error_m))
-    return SawtoothCommand(u, _frequency(error_m, cfg) if u != 0.0 else 0.0)
+    if u == 0.0:
+        return SawtoothCommand(u, 0.0)
+    return SawtoothCommand(u, min(cfg.f_max_hz, max(cfg.f_min_hz, cfg.kf_hz_per_m * abs(error_m))))
 
 
 def bc_law(error_m: float, cfg: CoarseConfig) -> SawtoothCommand:
@@ -67,12 +70,19 @@ def bc_law(error_m: float, cfg: CoarseConfig) -> SawtoothCommand:
     if error_m == 0.0:
         return SawtoothCommand(0.0, 0.0)
     amp = min(cfg.bc_amplitude_v, cfg.u_max_v)
-    return SawtoothCommand(math.copysign(amp, error_m), _frequency(error_m, cfg))
+    return SawtoothCommand(math.copysign(amp, error_m),
+                           min(cfg.f_max_hz, max(cfg.f_min_hz, cfg.kf_hz_per_m * abs(error_m))))
 
 
 def coarse_command(error_m: float, cfg: CoarseConfig) -> SawtoothCommand:
     """The selected law's command for ``error_m``."""
-    return bc_law(error_m, cfg) if cfg.law == CoarseLaw.BC else uf_law(error_m, cfg)
+    return law_function(cfg.law)(error_m, cfg)
+
+
+def law_function(law: CoarseLaw) -> Callable[[float, CoarseConfig], SawtoothCommand]:
+    """The law function of ``law`` (:func:`uf_law` or :func:`bc_law`), for callers that
+    resolve it once rather than on every command."""
+    return bc_law if law == CoarseLaw.BC else uf_law
 
 
 def step_prediction(command: SawtoothCommand, alpha_m_per_v: float, u0_v: float) -> float:

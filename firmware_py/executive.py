@@ -211,60 +211,74 @@ class Executive:
         """:meth:`run` without the snapshot (for callers that run in many short chunks)."""
         if n_slots < 0:
             raise ValueError("n_slots must be >= 0")
-        period = self.clock.period_ns
-        wait_until = self.clock.wait_until
-        now_ns = self.clock.now_ns
-        record = self.lateness.record
-        end = self._slot + int(n_slots)
-        while self._slot < end:
-            k = self._slot
-            actual = wait_until(k * period)
-            behind = (actual - k * period) // period
-            if behind > 0:
+        clock = self.clock
+        period = clock.period_ns
+        wait_until = clock.wait_until
+        now_ns = clock.now_ns
+        perf_ns = time.perf_counter_ns
+        lateness = self.lateness
+        counts = lateness._counts
+        k = self._slot
+        end = k + int(n_slots)
+        while k < end:
+            due = k * period
+            actual = wait_until(due)
+            late = actual - due
+            if late >= period:
                 # whole slots have passed: skip them (never run them late, never burst)
-                missed = int(min(behind, end - k))
+                missed = int(min(late // period, end - k))
                 self.missed_ticks += missed
                 if self.on_overrun is not None:
-                    self.on_overrun(OverrunEvent(k - 1, actual - k * period, missed))
+                    self.on_overrun(OverrunEvent(k - 1, late, missed))
                 k += missed
                 self._slot = k
                 if k >= end:
                     break
-            record(actual - k * period)
-            self._run_slot(k, actual)
-            self.ticks_run += 1
-            self._slot = k + 1
-            finished = now_ns()
-            if finished > (k + 1) * period:
-                self.overruns += 1
-                if self.on_overrun is not None:
-                    self.on_overrun(OverrunEvent(k, finished - (k + 1) * period, 0))
-
-    def _run_slot(self, k: int, actual_ns: int) -> None:
-        t_s = actual_ns * 1e-9
-        clock = time.perf_counter_ns
-        start = clock()  # one clock read per task boundary: a task's time ends the next one's start
-        for task in self._tasks:
-            if k < task.next_release:
-                continue
-            period = task.period
-            if task.next_release < k:
-                # releases in [next_release, k) fell in missed slots: count them, do not run them
-                task.stats.skipped += (k - task.next_release + period - 1) // period
-            if period == 1 or (k - task.phase) % period == 0:
+                late = actual - k * period
+            if late <= 0:  # on time (always, on a virtual clock without jitter): record(0), inlined
+                counts[0] += 1
+                lateness.count += 1
+            else:
+                lateness.record(late)
+            # run the slot: the released tasks in priority order (the list is kept sorted)
+            t_s = actual * 1e-9
+            start = perf_ns()  # one clock read per task boundary: a task's time ends the next one's start
+            for task in self._tasks:
+                release = task.next_release
+                if release == k and task.period == 1:
+                    nxt = k + 1  # the common case: a period-1 task, due now
+                else:
+                    period_ticks = task.period
+                    if k < release:
+                        continue
+                    if release < k:
+                        # releases in [next_release, k) fell in missed slots: count them, do not run them
+                        task.stats.skipped += (k - release + period_ticks - 1) // period_ticks
+                    nxt = k + 1 + ((task.phase - (k + 1)) % period_ticks)
+                    if (k - task.phase) % period_ticks != 0:
+                        task.next_release = nxt
+                        continue
                 try:
                     task.fn(t_s)
                 except Exception as exc:  # one loud path: name the task and the slot
                     raise TaskError(task.name, k, exc) from exc
-                end = clock()
-                spent = end - start
-                start = end
+                stop = perf_ns()
+                spent = stop - start
+                start = stop
                 st = task.stats
                 st.calls += 1
                 st.total_ns += spent
                 if spent > st.max_ns:
                     st.max_ns = spent
-            task.next_release = k + 1 if period == 1 else k + 1 + ((task.phase - (k + 1)) % period)
+                task.next_release = nxt
+            self.ticks_run += 1
+            k += 1
+            self._slot = k
+            finished = now_ns()
+            if finished > k * period:
+                self.overruns += 1
+                if self.on_overrun is not None:
+                    self.on_overrun(OverrunEvent(k - 1, finished - k * period, 0))
 
     def stats(self) -> ExecutiveStats:
         """A snapshot of all counters."""

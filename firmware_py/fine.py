@@ -51,6 +51,11 @@ __all__ = ["FineConfig", "FineOutput", "PIController", "FineLoop", "rate_limit"]
 #: the rate limiter uses this share of fine.rate_limit (DAC-quantisation margin)
 RATE_MARGIN = 0.999
 
+# FineController.TWO_DOF as a module constant: an Enum member read through its class costs
+# ~65 ns on Python 3.11 (EnumType.__getattr__ disables the fast attribute path), and
+# :meth:`FineLoop.step` tests it every tick
+_TWO_DOF = FineController.TWO_DOF
+
 
 def rate_limit(command_v: float, present_v: float, max_step_v: float) -> float:
     """``command_v`` moved no further than ``max_step_v`` (>= 0) from ``present_v``."""
@@ -73,9 +78,11 @@ class FineConfig:
     ff_voltage_limit_v: float = 145.0
 
 
-@dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable
+@dataclass(slots=True)  # not frozen (frozen costs 5x to build); treat as immutable
 class FineOutput:
-    """One fine-loop step: the DC command and its parts (V), the error (m) and flags."""
+    """One fine-loop step: the DC command and its parts (V), the error (m) and flags.
+    :meth:`FineLoop.update` returns one; the firmware's :meth:`FineLoop.step` builds it
+    only when asked (:meth:`FineLoop.last_output`)."""
 
     volts: float  #: command sent (clamped, rate-limited)
     ramp_s: float  #: ramp time for the DriveDC command
@@ -120,7 +127,8 @@ class FineLoop:
     """The fine-mode loop on the DC output. One :meth:`update` per tick.
 
     Lifecycle: :meth:`start` (bumpless, from the board's present output, holding a
-    position) -> :meth:`set_target` on every setpoint change -> :meth:`update` each tick.
+    position) -> :meth:`set_target` on every setpoint change -> :meth:`update` (or
+    :meth:`step`) each tick.
     """
 
     def __init__(self, config: FineConfig, tick_s: float) -> None:
@@ -129,10 +137,17 @@ class FineLoop:
         self.tick_s = tick_s
         self.config = config
         self.pi = PIController(config.kp_v_per_m, config.ki_per_s, config.voltage_limit_v)
-        self.kind = config.controller
+        self.kind = FineController(config.controller)  # the member itself: tested by identity
         self.target_m = 0.0
         self._t_prev: float | None = None
         self._last_volts = 0.0
+        #: the last step's output was clamped at +-voltage_limit (FineOutput.saturated)
+        self.saturated = False
+        #: the last step's ramp time for its DriveDC command (FineOutput.ramp_s), s
+        self.ramp_s = 0.0
+        # the rest of the last step's FineOutput: (p_v, i_v, ff_v, error_m, reference_m,
+        # rate_limited), None before the first step
+        self._last_parts: tuple[float, float, float, float, float, bool] | None = None
         # 2-DOF state: model x_sub (m) in a frame anchored at rest position x0, ff voltage
         self._model = SubStepModel(config.model_gain_m_per_v, config.model_pole_rad_s)
         self._x0 = 0.0
@@ -160,7 +175,7 @@ class FineLoop:
 
     @property
     def reference_m(self) -> float:
-        if self.kind == FineController.TWO_DOF:
+        if self.kind is _TWO_DOF:
             return self._x0 + self._m + self._offset_m
         return self.target_m
 
@@ -168,13 +183,13 @@ class FineLoop:
         """Begin fine control at ``t_s`` holding ``hold_m`` with the board at ``board_v``
         and the sensor at ``position_m``; the first output equals ``board_v`` (bumpless)."""
         cfg = self.config
-        self.kind = cfg.controller
+        self.kind = FineController(cfg.controller)  # the member itself: tested by identity
         self.target_m = hold_m
         self._t_prev = t_s
         self._last_volts = board_v
         self._profile = []
         self._offset_m = 0.0
-        if self.kind == FineController.TWO_DOF:
+        if self.kind is _TWO_DOF:
             # model at rest at the present voltage, anchored so that r = hold_m now
             self._m = self._model.gain_m_per_v * board_v
             self._x0 = hold_m - self._m
@@ -187,7 +202,7 @@ class FineLoop:
     def set_target(self, target_m: float) -> None:
         """New setpoint (m, interferometer frame). 2-DOF: plans the feedforward profile."""
         self.target_m = target_m
-        if self.kind != FineController.TWO_DOF:
+        if self.kind is not _TWO_DOF:
             return
         cfg = self.config
         samples, exact = plan_profile(
@@ -206,26 +221,45 @@ class FineLoop:
 
     def update(self, t_s: float, position_m: float, board_v: float) -> FineOutput:
         """One tick: sample ``position_m`` (m) and board output ``board_v`` (V) at ``t_s``."""
+        self.step(t_s, position_m, board_v)
+        out = self.last_output()
+        assert out is not None
+        return out
+
+    def step(self, t_s: float, position_m: float, board_v: float) -> float:
+        """:meth:`update` without building its :class:`FineOutput` (the firmware's per-tick
+        form): returns the command (V); :attr:`ramp_s` and :attr:`saturated` are this
+        step's, :meth:`last_output` builds the whole output on demand."""
         cfg = self.config
-        dt = self.tick_s if self._t_prev is None else t_s - self._t_prev
+        pi = self.pi
+        tick_s = self.tick_s
+        t_prev = self._t_prev
+        dt = tick_s if t_prev is None else t_s - t_prev
         self._t_prev = t_s
-        ramp_s = self.tick_s if cfg.rate_limit_enabled else 0.0
+        enabled = cfg.rate_limit_enabled
+        ramp_s = tick_s if enabled else 0.0
         ff = 0.0
-        if self.kind == FineController.TWO_DOF:
+        if self.kind is _TWO_DOF:
             # the model followed last tick's feedforward ramp for dt
             self._m, self._ff_v = self._model.advance(self._m, self._ff_v, self._ff_cmd, ramp_s, dt)
             if self._profile:
                 self._ff_cmd = self._profile.pop(0)
             ff = self._ff_cmd
-        ref = self.reference_m
+            ref = self._x0 + self._m + self._offset_m  # reference_m
+        else:
+            ref = self.target_m
         e = ref - position_m
-        p_v = self.pi.kp * e
-        inc = self.pi.increment(e, dt)
+        p_v = pi.kp * e
+        # PIController.increment, inlined (same expression)
+        e_prev = pi._e_prev
+        inc = pi.kp * pi.ki * max(dt, 0.0) * 0.5 * (e + (e if e_prev is None else e_prev))
         lim = cfg.voltage_limit_v
-        step = cfg.rate_limit_v_per_s * RATE_MARGIN * self.tick_s
-        base = ff + p_v + self.pi.integrator_v
+        max_step = cfg.rate_limit_v_per_s * RATE_MARGIN * tick_s  # the rate limiter's, per tick
+        base = ff + p_v + pi.integrator_v
         u_free = base + inc
-        u = self._limit(u_free, board_v, lim, step, cfg.rate_limit_enabled)
+        u = max(-lim, min(lim, u_free))  # _limit, inlined: the clamp, then the rate limiter
+        if enabled:
+            u = min(board_v + max_step, max(board_v - max_step, u))
         saturated = abs(u_free) > lim
         if u != u_free and inc != 0.0 and (inc > 0.0) == (u_free > u):
             # Conditional integration: never wind up against a limit. Keep the part of
@@ -235,11 +269,26 @@ class FineLoop:
             room = u - base
             inc = room if room * inc > 0.0 and abs(room) < abs(inc) else 0.0
             u_free = base + inc
-            u = self._limit(u_free, board_v, lim, step, cfg.rate_limit_enabled)
-        self.pi.commit(e, inc)
-        rate_limited = cfg.rate_limit_enabled and abs(max(-lim, min(lim, u_free)) - u) > 1e-12
+            u = self._limit(u_free, board_v, lim, max_step, enabled)
+        # PIController.commit, inlined
+        ilim = pi.integrator_limit_v
+        pi.integrator_v = i_v = max(-ilim, min(ilim, pi.integrator_v + inc))
+        pi._e_prev = e
+        rate_limited = enabled and abs(max(-lim, min(lim, u_free)) - u) > 1e-12
         self._last_volts = u
-        return FineOutput(u, ramp_s, p_v, self.pi.integrator_v, ff, e, ref, saturated, rate_limited)
+        self.ramp_s = ramp_s
+        self.saturated = saturated
+        self._last_parts = (p_v, i_v, ff, e, ref, rate_limited)
+        return u
+
+    def last_output(self) -> FineOutput | None:
+        """The :class:`FineOutput` of the last :meth:`step` (None before the first)."""
+        parts = self._last_parts
+        if parts is None:
+            return None
+        p_v, i_v, ff_v, error_m, reference_m, rate_limited = parts
+        return FineOutput(self._last_volts, self.ramp_s, p_v, i_v, ff_v, error_m, reference_m, self.saturated,
+                          rate_limited)
 
     @staticmethod
     def _limit(u: float, board_v: float, lim: float, step: float, enabled: bool) -> float:

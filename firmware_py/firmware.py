@@ -66,10 +66,10 @@ from enum import Enum
 
 from firmware_py.board_port import COUNT_M, BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
 from firmware_py.clocks import TickSource
-from firmware_py.coarse import CoarseConfig, SawtoothCommand, coarse_command, step_prediction
+from firmware_py.coarse import CoarseConfig, SawtoothCommand, law_function
 from firmware_py.executive import Executive, ExecutiveStats, OverrunEvent
 from firmware_py.feedforward import SubStepModel
-from firmware_py.fine import FineConfig, FineLoop, FineOutput
+from firmware_py.fine import FineConfig, FineLoop
 from firmware_py.monitors import OnTargetDetector, RestPositionEstimator
 from firmware_py.param_store import ParamStore
 from firmware_py.status import Counters, FirmwareStatus, Telemetry
@@ -129,6 +129,32 @@ class Phase(Enum):
     OPEN_SAWTOOTH = "open_sawtooth"
 
 
+class _Phase:
+    """:class:`Phase` members as plain class attributes, compared by identity. On Python
+    3.11 reading a member through its Enum class (``Phase.FINE``) costs ~65 ns
+    (``EnumType.__getattr__`` disables the fast attribute path), ``_Phase.FINE`` ~10 ns;
+    the tick makes a dozen such reads."""
+
+    OFF = Phase.OFF
+    FINE_WAIT = Phase.FINE_WAIT
+    FINE = Phase.FINE
+    COARSE = Phase.COARSE
+    COARSE_STOPPING = Phase.COARSE_STOPPING
+    OPEN_DC = Phase.OPEN_DC
+    OPEN_SAWTOOTH = Phase.OPEN_SAWTOOTH
+
+
+class _Mode:
+    """:class:`Mode` members as plain class attributes (as :class:`_Phase`)."""
+
+    IDLE = Mode.IDLE
+    FINE = Mode.FINE
+    COARSE = Mode.COARSE
+    AUTO = Mode.AUTO
+    OPEN_LOOP = Mode.OPEN_LOOP
+    FAULT = Mode.FAULT
+
+
 class Firmware:
     """The positioner firmware for one axis.
 
@@ -147,7 +173,6 @@ class Firmware:
         self.tick_s = 1.0 / self.tick_hz
         self.params = ParamStore(self.tick_hz, params)
         self._pv = self.params.by_name  # parameter values by name (read-only here)
-        self._stop_drive = DriveStop(self._pv["safety.stop_ramp_rate"])  # the present stop command
         self._fine = FineLoop(self._fine_config(), self.tick_s)
         self._coarse_cfg = self._coarse_config()
         self._estimator = RestPositionEstimator(self._model())
@@ -156,8 +181,8 @@ class Firmware:
         )
         self._executive: Executive | None = None
         # state
-        self._mode = Mode.IDLE
-        self._phase = Phase.OFF
+        self._mode = _Mode.IDLE
+        self._phase = _Phase.OFF
         self._target: float | None = None
         self._move_pending = False
         self._flags = 0
@@ -168,11 +193,10 @@ class Firmware:
         self._position: float | None = None
         self._board_v = 0.0
         self._sawtooth_active = False
-        self._last_valid_t: float | None = None
-        self._last_host_t: float | None = None
+        self._last_valid_t = 0.0  # (both set by the first tick)
+        self._last_host_t = 0.0
         self._host_activity = True
         self._drive: Drive | None = None
-        self._last_fine: FineOutput | None = None
         self._last_saw: SawtoothCommand | None = None
         self._sat_since: float | None = None
         self._open_dc: tuple[float, float] = (0.0, 0.0)
@@ -185,6 +209,7 @@ class Firmware:
         self._saw_running: SawtoothCommand | None = None  # the period in progress (estimated)
         self._resteps = 0  # re-centring steps of the present move
         self._c: dict[str, int] = {name: 0 for name in Counters.__dataclass_fields__}
+        self._cache_params()
 
     # ================================================================ parameters
     def _model(self) -> SubStepModel:
@@ -221,7 +246,7 @@ class Firmware:
         )
 
     def _apply_params(self) -> None:
-        self._stop_drive = DriveStop(self._pv["safety.stop_ramp_rate"])
+        """Hand the parameter values to the loops (after every accepted write)."""
         self._fine.configure(self._fine_config())
         self._coarse_cfg = self._coarse_config()
         self._estimator.model = self._model()
@@ -229,6 +254,24 @@ class Firmware:
         od.window_m = self._pv["ontarget.window"]
         od.settle_s = self._pv["ontarget.settle_time"]
         od.filter_s = self._pv["ontarget.filter_time"]
+        self._cache_params()
+
+    def _cache_params(self) -> None:
+        """Copy the parameters the tick reads into attributes: a lookup by name costs more
+        than the arithmetic it feeds. Called on construction and by :meth:`_apply_params`,
+        so that every parameter write refreshes them (the store is written only through
+        :meth:`set_param`)."""
+        pv = self._pv
+        self._stop_rate = pv["safety.stop_ramp_rate"]
+        self._stop_drive = DriveStop(self._stop_rate)  # the present stop command
+        # a DC level above this is ramped to 0 V before stepping starts (_coarse_tick)
+        self._pre_ramp_v = _PRE_RAMP_TICKS * self.tick_s * self._stop_rate
+        self._board_timeout = pv["watchdog.board_timeout"]
+        self._host_timeout = pv["watchdog.host_timeout"]
+        self._fine_enter = pv["handover.fine_enter"]
+        self._soft_min = pv["limits.soft_min"]
+        self._soft_max = pv["limits.soft_max"]
+        self._coarse_law = law_function(self._coarse_cfg.law)  # coarse_command's choice, made once
 
     @property
     def phase(self) -> Phase:
@@ -260,15 +303,15 @@ class Firmware:
         return ErrorCode.OK
 
     def _check_target(self, target_m: float) -> ErrorCode:
-        if self._mode == Mode.FAULT:
+        if self._mode is _Mode.FAULT:
             return ErrorCode.FAULT_ACTIVE
         if not math.isfinite(target_m):
             return ErrorCode.OUT_OF_RANGE
-        if self._mode not in (Mode.FINE, Mode.COARSE, Mode.AUTO):
+        if self._mode not in (_Mode.FINE, _Mode.COARSE, _Mode.AUTO):
             return ErrorCode.BAD_MODE
         if not (self._pv["limits.soft_min"] <= target_m <= self._pv["limits.soft_max"]):
             return ErrorCode.SOFT_LIMIT
-        if self._mode == Mode.FINE:
+        if self._mode is _Mode.FINE:
             if self._position is None:
                 return ErrorCode.NOT_CONNECTED
             rest = self._estimator.rest_position(self._position)
@@ -290,7 +333,7 @@ class Firmware:
         """Move by ``distance_m`` (m) from the present target (or position if none)."""
         self.host_heartbeat()
         distance_m = float(distance_m)
-        if self._mode == Mode.FAULT:
+        if self._mode is _Mode.FAULT:
             return self._nack(ErrorCode.FAULT_ACTIVE)
         if not math.isfinite(distance_m):
             return self._nack(ErrorCode.OUT_OF_RANGE)
@@ -321,17 +364,17 @@ class Firmware:
     def _halt(self) -> None:
         self._move_pending = False
         self._flags &= ~_Flag.MOVING
-        if self._phase == Phase.FINE:
+        if self._phase is _Phase.FINE:
             if self._position is not None:
                 self._target = self._position
                 self._fine.set_target(self._position)
                 self._ontarget.reset()
-        elif self._phase in (Phase.COARSE, Phase.COARSE_STOPPING, Phase.FINE_WAIT):
+        elif self._phase in (_Phase.COARSE, _Phase.COARSE_STOPPING, _Phase.FINE_WAIT):
             self._target = None
-            if self._phase == Phase.COARSE:
-                self._phase = Phase.COARSE_STOPPING
-        elif self._phase in (Phase.OPEN_DC, Phase.OPEN_SAWTOOTH):
-            self._phase = Phase.OFF
+            if self._phase is _Phase.COARSE:
+                self._phase = _Phase.COARSE_STOPPING
+        elif self._phase in (_Phase.OPEN_DC, _Phase.OPEN_SAWTOOTH):
+            self._phase = _Phase.OFF
 
     def estop(self) -> ErrorCode:
         """Emergency stop: FAULT + ESTOP, output to 0 V at safety.stop_ramp_rate (no slip),
@@ -344,12 +387,12 @@ class Firmware:
         """Leave FAULT for IDLE (no-op if not faulted). NOT_CONNECTED while the board link
         is still down."""
         self.host_heartbeat()
-        if self._mode != Mode.FAULT:
+        if self._mode is not _Mode.FAULT:
             return ErrorCode.OK
         if self._board_link_down(self._t):
             return self._nack(ErrorCode.NOT_CONNECTED)
-        self._mode = Mode.IDLE
-        self._phase = Phase.OFF
+        self._mode = _Mode.IDLE
+        self._phase = _Phase.OFF
         self._fault_reason = ""
         self._flags &= ~(_Flag.FAULT | _Flag.ESTOP | _Flag.BOARD_WATCHDOG)
         return ErrorCode.OK
@@ -362,25 +405,25 @@ class Firmware:
             m = Mode(int(mode))
         except (ValueError, TypeError):
             return self._nack(ErrorCode.OUT_OF_RANGE)
-        if self._mode == Mode.FAULT:
+        if self._mode is _Mode.FAULT:
             return self._nack(ErrorCode.FAULT_ACTIVE)
-        if m == Mode.FAULT:
+        if m is _Mode.FAULT:
             return self._nack(ErrorCode.BAD_MODE)
         if m == self._mode:
             return ErrorCode.OK
         self._move_pending = False
         self._flags &= ~(_Flag.MOVING | _Flag.ON_TARGET)
         self._mode = m
-        if m in (Mode.FINE, Mode.AUTO):
-            if self._phase != Phase.FINE:
+        if m in (_Mode.FINE, _Mode.AUTO):
+            if self._phase is not _Phase.FINE:
                 self._target = None
-                self._phase = Phase.FINE_WAIT
+                self._phase = _Phase.FINE_WAIT
         else:
             self._target = None
-            if self._phase in (Phase.COARSE, Phase.COARSE_STOPPING):
-                self._phase = Phase.COARSE_STOPPING
+            if self._phase in (_Phase.COARSE, _Phase.COARSE_STOPPING):
+                self._phase = _Phase.COARSE_STOPPING
             else:
-                self._phase = Phase.OFF
+                self._phase = _Phase.OFF
         return ErrorCode.OK
 
     def open_loop_dc(self, volts: float, ramp_s: float = 0.0) -> ErrorCode:
@@ -388,19 +431,19 @@ class Firmware:
         (0 = amplifier slew: jumps beyond ~35 V slip). BUSY while a sawtooth runs."""
         self.host_heartbeat()
         volts, ramp_s = float(volts), float(ramp_s)
-        if self._mode == Mode.FAULT:
+        if self._mode is _Mode.FAULT:
             return self._nack(ErrorCode.FAULT_ACTIVE)
-        if self._mode != Mode.OPEN_LOOP:
+        if self._mode is not _Mode.OPEN_LOOP:
             return self._nack(ErrorCode.BAD_MODE)
         if not (math.isfinite(volts) and abs(volts) <= self._pv["fine.voltage_limit"]):
             return self._nack(ErrorCode.OUT_OF_RANGE)
         if not (math.isfinite(ramp_s) and 0.0 <= ramp_s <= MAX_RAMP_S):
             return self._nack(ErrorCode.OUT_OF_RANGE)
-        if self._sawtooth_active or self._phase == Phase.OPEN_SAWTOOTH:
+        if self._sawtooth_active or self._phase is _Phase.OPEN_SAWTOOTH:
             return self._nack(ErrorCode.BUSY)
         self._open_dc = (volts, ramp_s)
         self._open_dc_t0 = None
-        self._phase = Phase.OPEN_DC
+        self._phase = _Phase.OPEN_DC
         return ErrorCode.OK
 
     def open_loop_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float = 1.0) -> ErrorCode:
@@ -408,9 +451,9 @@ class Firmware:
         fraction in the coarse.rise_fraction range). Refused (SOFT_LIMIT) outward of a limit."""
         self.host_heartbeat()
         amplitude_v, frequency_hz, rise_fraction = float(amplitude_v), float(frequency_hz), float(rise_fraction)
-        if self._mode == Mode.FAULT:
+        if self._mode is _Mode.FAULT:
             return self._nack(ErrorCode.FAULT_ACTIVE)
-        if self._mode != Mode.OPEN_LOOP:
+        if self._mode is not _Mode.OPEN_LOOP:
             return self._nack(ErrorCode.BAD_MODE)
         rp = PARAMS[param("coarse.rise_fraction").id]
         if not (math.isfinite(amplitude_v) and abs(amplitude_v) <= self._pv["fine.voltage_limit"]):
@@ -422,7 +465,7 @@ class Firmware:
         if self._position is not None and self._outward_of_limit(self._position, amplitude_v):
             return self._nack(ErrorCode.SOFT_LIMIT)
         self._open_saw = DriveSawtooth(amplitude_v, frequency_hz, rise_fraction)
-        self._phase = Phase.OPEN_SAWTOOTH
+        self._phase = _Phase.OPEN_SAWTOOTH
         self._flags &= ~_MODE_FLAGS_CLEARED_ON_MOVE
         return ErrorCode.OK
 
@@ -469,8 +512,8 @@ class Firmware:
     def telemetry(self) -> Telemetry:
         """This tick's signals (no side effects)."""
         nan = math.nan
-        fo = self._last_fine if self._phase == Phase.FINE else None
-        saw = self._last_saw if self._phase == Phase.COARSE else None
+        fo = self._fine.last_output() if self._phase is _Phase.FINE else None
+        saw = self._last_saw if self._phase is _Phase.COARSE else None
         pos = nan if self._position is None else self._position
         if fo is not None:
             volts = fo.volts
@@ -529,56 +572,90 @@ class Firmware:
 
     def tick(self, t_s: float) -> None:
         """One control tick at ``t_s`` (s, non-decreasing)."""
+        # The steps are written out here rather than in small helpers: this runs at 20 kHz
+        # in lock-step, where each Python call costs 0.05-0.1 us.
         if self._t_first is None:
             self._t_first = t_s
             self._last_valid_t = t_s
             self._last_host_t = t_s
         self._t = t_s
-        self._c["ticks"] += 1
+        c = self._c
+        c["ticks"] += 1
         sample: BoardSample | None
         try:
             sample = self.board.exchange(t_s, self._drive)
         except TimeoutError:
             sample = None
-            self._c["board_timeouts"] += 1
-        valid = sample is not None and sample.valid
-        if sample is not None:
+            c["board_timeouts"] += 1
+        if sample is None:
+            valid = False
+        else:
+            volts = sample.voltage_v
+            active = sample.sawtooth_active
             self._v_prev, self._active_prev = self._board_v, self._sawtooth_active
-            self._board_v = sample.voltage_v
-            self._sawtooth_active = sample.sawtooth_active
-            self._estimator.update(t_s, sample.voltage_v)
-            if sample.sawtooth_active and self._saw_sent is not None:
-                periodic = self._periodic_x_sub(self._saw_sent, sample.voltage_v)
-                if periodic is not None:
-                    self._estimator.x_sub_m = periodic
-            if sample.sawtooth_active:
+            self._board_v = volts
+            self._sawtooth_active = active
+            self._estimator.update(t_s, volts)
+            if active:
+                saw = self._saw_sent
+                # f * tick > 0.5 is _periodic_x_sub's own guard, tested here so that ticks
+                # fast enough to follow the waveform (all of lock-step) skip the call
+                if saw is not None and saw.frequency_hz * self.tick_s > 0.5:
+                    periodic = self._periodic_x_sub(saw, volts)
+                    if periodic is not None:
+                        self._estimator.x_sub_m = periodic
                 self._flags |= _Flag.COARSE_ACTIVE
             else:
                 self._flags &= ~_Flag.COARSE_ACTIVE
-        if sample is not None and not sample.valid:
-            self._c["invalid_samples"] += 1
-        if valid:
-            assert sample is not None
-            self._last_valid_t = t_s
-            self._position = sample.counts * COUNT_M
-            self._flags &= ~_Flag.SENSOR_INVALID
-            self._count_slips(sample.slip_events)
-        else:
+            valid = sample.valid
+            if valid:
+                self._last_valid_t = t_s
+                self._position = sample.counts * COUNT_M
+                self._flags &= ~_Flag.SENSOR_INVALID
+                # slips: the board's running count; those while the fine loop drives
+                # the output are the fine loop's (the rate limiter should prevent them)
+                slips = sample.slip_events
+                slips_prev = self._slips_prev
+                if slips_prev is not None and slips > slips_prev and self._phase is _Phase.FINE:
+                    c["fine_slip_events"] += slips - slips_prev
+                self._slips_prev = slips
+                c["slip_events"] = slips
+            else:
+                c["invalid_samples"] += 1
+        if not valid:
             self._flags |= _Flag.SENSOR_INVALID
-        self._host_watchdog(t_s)
-        if self._mode != Mode.FAULT and self._board_link_down(t_s):
+        # host watchdog: any command since the last tick restarts it; silence for longer
+        # than watchdog.host_timeout (0 = off) stops and holds (once, until a command)
+        if self._host_activity:
+            self._host_activity = False
+            self._last_host_t = t_s
+        elif (self._host_timeout > 0.0 and not self._flags & _Flag.HOST_WATCHDOG
+              and t_s - self._last_host_t > self._host_timeout):
+            self._host_link_lost()
+        # board watchdog: no valid sample for watchdog.board_timeout (_board_link_down)
+        if self._mode is not _Mode.FAULT and t_s - self._last_valid_t > self._board_timeout:
             self._enter_fault("board_watchdog", _Flag.BOARD_WATCHDOG)
-        if self._mode == Mode.FAULT:
+        if self._mode is _Mode.FAULT:
             self._drive = self._safe_ramp_drive()
             return
-        if not valid or self._position is None:
+        position = self._position
+        if not valid or position is None:
             self._flags &= ~_Flag.SATURATED
             if self._drive is None:
-                self._drive = DriveStop(self._pv["safety.stop_ramp_rate"])
+                self._drive = self._stop_drive
             return  # hold the last output
-        self._track_period()
-        self._drive = self._supervise(t_s, self._position)
-        self._saw_sent = self._last_saw if self._phase == Phase.COARSE else None
+        # Which sawtooth period is the board running? A new one starts when the generator
+        # becomes active or its output falls back (|v| drops: the fast edge at a boundary);
+        # it runs the parameters sent on the tick before (the board latches at boundaries).
+        # The coarse loop starts the generator only from 0 V (:meth:`_coarse_tick`), so
+        # becoming active is the start of a period that runs, not the board's ramp of a DC
+        # level to 0 V.
+        if not self._sawtooth_active:
+            self._saw_running = None
+        elif not self._active_prev or abs(self._board_v) < abs(self._v_prev) - _AT_ZERO_V:
+            self._saw_running = self._saw_sent
+        self._drive = self._supervise(t_s, position)
+        self._saw_sent = self._last_saw if self._phase is _Phase.COARSE else None
         self._update_on_target(t_s)
 
     # ================================================================ internals
@@ -603,32 +680,21 @@ class Firmware:
         return g * u * (tau / period - 1.0 / (a * period) + math.exp(-a * tau) / (1.0 - math.exp(-a * period)))
 
     def _board_link_down(self, t_s: float | None) -> bool:
-        if t_s is None or self._last_valid_t is None:
+        """No valid sample for longer than ``watchdog.board_timeout`` (False before the first
+        tick). The tick tests the same inline."""
+        if t_s is None:
             return False
-        return t_s - self._last_valid_t > self._pv["watchdog.board_timeout"]
+        return t_s - self._last_valid_t > self._board_timeout
 
-    def _host_watchdog(self, t_s: float) -> None:
-        if self._host_activity:
-            self._host_activity = False
-            self._last_host_t = t_s
-            return
-        timeout = self._pv["watchdog.host_timeout"]
-        if timeout <= 0.0 or self._last_host_t is None or self._flags & _Flag.HOST_WATCHDOG:
-            return
-        if t_s - self._last_host_t > timeout:
-            self._flags |= _Flag.HOST_WATCHDOG
-            if self._flags & _Flag.MOVING or self._phase in (Phase.COARSE, Phase.OPEN_SAWTOOTH):
-                self._halt()
-
-    def _count_slips(self, slips: int) -> None:
-        if self._slips_prev is not None and slips > self._slips_prev and self._phase == Phase.FINE:
-            self._c["fine_slip_events"] += slips - self._slips_prev
-        self._slips_prev = slips
-        self._c["slip_events"] = slips
+    def _host_link_lost(self) -> None:
+        """The host watchdog expired (tested in :meth:`tick`): hold position."""
+        self._flags |= _Flag.HOST_WATCHDOG
+        if self._flags & _Flag.MOVING or self._phase in (_Phase.COARSE, _Phase.OPEN_SAWTOOTH):
+            self._halt()
 
     def _enter_fault(self, reason: str, flag: int) -> None:
-        self._mode = Mode.FAULT
-        self._phase = Phase.OFF
+        self._mode = _Mode.FAULT
+        self._phase = _Phase.OFF
         self._target = None
         self._move_pending = False
         self._fault_reason = reason
@@ -641,48 +707,49 @@ class Firmware:
     def _safe_ramp_drive(self) -> Drive:
         # a DC ramp from the present output to 0 V at stop_ramp_rate: also abandons a
         # running sawtooth without its final fast (slipping) edge
-        rate = self._pv["safety.stop_ramp_rate"]
-        return DriveDC(0.0, abs(self._board_v) / rate)
+        return DriveDC(0.0, abs(self._board_v) / self._stop_rate)
 
     def _outward_of_limit(self, position_m: float, direction: float) -> bool:
-        p = self.params
-        return (direction > 0.0 and position_m >= p["limits.soft_max"]) or (
-            direction < 0.0 and position_m <= p["limits.soft_min"])
+        return (direction > 0.0 and position_m >= self._soft_max) or (
+            direction < 0.0 and position_m <= self._soft_min)
 
     def _limit_stop(self, position_m: float, direction: float) -> bool:
         """Stop outward motion at a soft limit; returns True if it did."""
         if not self._outward_of_limit(position_m, direction):
             return False
+        self._stop_at_limit(direction)
+        return True
+
+    def _stop_at_limit(self, direction: float) -> None:
         self._flags |= _Flag.LIMIT_MAX if direction > 0.0 else _Flag.LIMIT_MIN
         self._halt()
-        return True
 
     def _supervise(self, t_s: float, x: float) -> Drive:
         stop = self._stop_drive
-        rest = self._estimator.rest_position(x)
+        rest = x - self._estimator.x_sub_m  # the estimator's rest_position(x)
         if self._move_pending:
             self._move_pending = False
             self._route_move(rest)
         ph = self._phase
-        if ph == Phase.FINE_WAIT:
+        if ph is _Phase.FINE_WAIT:
             if self._sawtooth_active:
                 return stop
             self._start_fine(t_s, x)
             ph = self._phase
-        if ph == Phase.COARSE:
+        if ph is _Phase.COARSE:
             return self._coarse_tick(t_s, x, rest, stop)
-        if ph == Phase.COARSE_STOPPING:
+        if ph is _Phase.COARSE_STOPPING:
             if self._sawtooth_active:
                 return stop
             return self._after_coarse(t_s, x, stop)
-        if ph == Phase.FINE:
+        if ph is _Phase.FINE:
             return self._fine_tick(t_s, x)
-        if ph == Phase.OPEN_DC:
+        if ph is _Phase.OPEN_DC:
             volts, ramp = self._open_dc
             if self._open_dc_t0 is None:
                 self._open_dc_t0 = t_s
             return DriveDC(volts, max(0.0, self._open_dc_t0 + ramp - t_s))
-        if ph == Phase.OPEN_SAWTOOTH:
+        if ph is _Phase.OPEN_SAWTOOTH:
             if self._limit_stop(x, self._open_saw.amplitude_v):
                 return stop
             return self._open_saw
@@ -692,41 +759,41 @@ class Firmware:
         """Decide how a newly accepted target is reached."""
         assert self._target is not None
         e_rest = self._target - rest
-        fine_enter = self._pv["handover.fine_enter"]
-        if self._mode == Mode.FINE:
-            if self._phase == Phase.FINE:
+        fine_enter = self._fine_enter
+        if self._mode is _Mode.FINE:
+            if self._phase is _Phase.FINE:
                 self._fine.set_target(self._target)
             return  # FINE_WAIT: the target is planned when fine starts
-        if self._mode == Mode.COARSE:
-            if abs(e_rest) <= fine_enter and self._phase not in (Phase.COARSE, Phase.COARSE_STOPPING):
+        if self._mode is _Mode.COARSE:
+            if abs(e_rest) <= fine_enter and self._phase not in (_Phase.COARSE, _Phase.COARSE_STOPPING):
                 self._complete_move()
             else:
-                self._phase = Phase.COARSE
+                self._phase = _Phase.COARSE
             return
         # AUTO
-        if self._phase == Phase.FINE and abs(e_rest) <= self.fine_reach_m:
+        if self._phase is _Phase.FINE and abs(e_rest) <= self.fine_reach_m:
             self._fine.set_target(self._target)
-        elif self._phase in (Phase.OFF, Phase.FINE_WAIT) and abs(e_rest) <= fine_enter:
-            self._phase = Phase.FINE_WAIT
-        elif self._phase == Phase.COARSE_STOPPING and abs(e_rest) <= fine_enter:
+        elif self._phase in (_Phase.OFF, _Phase.FINE_WAIT) and abs(e_rest) <= fine_enter:
+            self._phase = _Phase.FINE_WAIT
+        elif self._phase is _Phase.COARSE_STOPPING and abs(e_rest) <= fine_enter:
             pass  # already stopping next to it: fine takes over when the sawtooth has ended
         else:
-            self._phase = Phase.COARSE
+            self._phase = _Phase.COARSE
 
     def _start_fine(self, t_s: float, x: float) -> None:
         self._fine.configure(self._fine_config())
         self._fine.start(t_s, x, x, self._board_v)
         self._sat_since = None
-        self._phase = Phase.FINE
+        self._phase = _Phase.FINE
         if self._target is None:
             self._target = x  # hold where we are
         else:
             self._fine.set_target(self._target)
 
     def _fine_tick(self, t_s: float, x: float) -> Drive:
-        out = self._fine.update(t_s, x, self._board_v)
-        self._last_fine = out
-        if out.saturated:
+        fine = self._fine
+        volts = fine.step(t_s, x, self._board_v)  # telemetry builds the FineOutput if asked
+        if fine.saturated:
             self._flags |= _Flag.SATURATED
             if self._sat_since is None:
                 self._sat_since = t_s
@@ -734,7 +801,7 @@ class Firmware:
             self._flags &= ~_Flag.SATURATED
             self._sat_since = None
         if (
-            self._mode == Mode.AUTO
+            self._mode is _Mode.AUTO
             and self._target is not None
             and self._sat_since is not None
             and t_s - self._sat_since >= self._pv["handover.saturation_time"]
@@ -746,30 +813,17 @@ class Firmware:
         ):
             self._flags &= ~_Flag.SATURATED
             self._sat_since = None
-            self._phase = Phase.COARSE
+            self._phase = _Phase.COARSE
             self._c["handovers_to_coarse"] += 1
-            return self._coarse_tick(t_s, x, self._estimator.rest_position(x),
-                                     DriveStop(self._pv["safety.stop_ramp_rate"]))
-        return DriveDC(out.volts, out.ramp_s)
-
-    def _track_period(self) -> None:
-        """Which sawtooth period is the board running? A new one starts when the generator
-        becomes active or its output falls back (|v| drops: the fast edge at a boundary);
-        it runs the parameters sent on the tick before (the board latches at boundaries).
-        The coarse loop starts the generator only from 0 V (:meth:`_coarse_tick`), so
-        becoming active is the start of a period that runs, not the board's ramp of a DC
-        level to 0 V."""
-        if not self._sawtooth_active:
-            self._saw_running = None
-        elif not self._active_prev or abs(self._board_v) < abs(self._v_prev) - _AT_ZERO_V:
-            self._saw_running = self._saw_sent
+            return self._coarse_tick(t_s, x, self._estimator.rest_position(x), self._stop_drive)
+        return DriveDC(volts, fine.ramp_s)
 
     def _coarse_tick(self, t_s: float, x: float, rest: float, stop: Drive) -> Drive:
-        if self._target is None:
-            self._phase = Phase.COARSE_STOPPING
+        target = self._target
+        if target is None:
+            self._phase = _Phase.COARSE_STOPPING
             return stop
-        if not self._sawtooth_active and abs(self._board_v) > _PRE_RAMP_TICKS * self.tick_s * self._pv[
-                "safety.stop_ramp_rate"]:
+        if not self._sawtooth_active and abs(self._board_v) > self._pre_ramp_v:
             # A DC level that takes more than a quarter tick to ramp down (fine saturated at
             # a fast tick): ramp it to 0 V below the stick limit first. Given a sawtooth now,
             # the board would do that ramp itself while reporting the generator active, and
@@ -779,51 +833,66 @@ class Firmware:
             self._last_saw = None
             return stop
         cfg = self._coarse_cfg
+        alpha, u0 = cfg.alpha_m_per_v, cfg.u0_v
+        # the steps by (1.18): coarse.step_prediction, written out (twice per tick)
         committed = 0.0
-        if self._saw_running is not None:
-            committed = step_prediction(self._saw_running, cfg.alpha_m_per_v, cfg.u0_v)
-        e_pred = self._target - rest - committed
-        cmd = coarse_command(e_pred, cfg)
-        if self._limit_stop(x, cmd.amplitude_v):
+        running = self._saw_running
+        if running is not None:
+            amp_running = running.amplitude_v
+            committed = math.copysign(alpha * max(abs(amp_running) - u0, 0.0), amp_running)
+        e_pred = target - rest - committed
+        cmd = self._coarse_law(e_pred, cfg)
+        amp = cmd.amplitude_v
+        # outward of a soft limit? (_limit_stop; the test written out)
+        if (amp > 0.0 and x >= self._soft_max) or (amp < 0.0 and x <= self._soft_min):
+            self._stop_at_limit(amp)
             return stop
-        nxt = step_prediction(cmd, cfg.alpha_m_per_v, cfg.u0_v)
+        nxt = math.copysign(alpha * max(abs(amp) - u0, 0.0), amp)
+        abs_e = abs(e_pred)
         if nxt != 0.0 and cmd.frequency_hz > 0.0:
             # The board runs f / f_tick periods before the next tick can change anything:
             # at a slow tick (wall clock, 1-2 kHz) a 10 kHz sawtooth would run 5-10 steps
             # blind. Cap f so one tick travels at most half the predicted error.
-            f_cap = _TICK_TRAVEL_FRACTION * abs(e_pred) / (abs(nxt) * self.tick_s)
+            f_cap = _TICK_TRAVEL_FRACTION * abs_e / (abs(nxt) * self.tick_s)
             if cmd.frequency_hz > f_cap:
-                cmd = SawtoothCommand(cmd.amplitude_v, f_cap)
+                cmd = SawtoothCommand(amp, f_cap)
         # arrived: inside the hand-over window, or a further step would not reduce |e|
-        arrived = abs(e_pred) <= self._pv["handover.fine_enter"] or abs(e_pred - nxt) >= abs(e_pred)
+        arrived = abs_e <= self._fine_enter or abs(e_pred - nxt) >= abs_e
         if arrived:
-            self._phase = Phase.COARSE_STOPPING
+            self._phase = _Phase.COARSE_STOPPING
             self._last_saw = None
             return stop
         self._last_saw = cmd
-        return DriveSawtooth(cmd.amplitude_v, cmd.frequency_hz, cfg.rise_fraction)
+        freq, rise = cmd.frequency_hz, cfg.rise_fraction
+        # unchanged (saturated, far from the target: most coarse ticks)? Send the same
+        # object again: drives are never modified once built
+        prev = self._drive
+        if (type(prev) is DriveSawtooth and prev.amplitude_v == amp and prev.frequency_hz == freq
+                and prev.rise_fraction == rise):
+            return prev
+        return DriveSawtooth(amp, freq, rise)
 
     def _after_coarse(self, t_s: float, x: float, stop: Drive) -> Drive:
         """The sawtooth has ended at 0 V. In AUTO, a target still out of the fine reach is
         re-centred by stepping again (at most ``_MAX_RESTEPS`` times per move) rather than
         handed to a fine loop that could only saturate and hand it back."""
-        if self._mode == Mode.AUTO:
+        if self._mode is _Mode.AUTO:
             if (self._target is not None and self._resteps < _MAX_RESTEPS
                     and abs(self._target - self._estimator.rest_position(x)) > self.fine_reach_m):
                 self._resteps += 1
                 self._c["arrival_resteps"] += 1
-                self._phase = Phase.COARSE
+                self._phase = _Phase.COARSE
                 return self._coarse_tick(t_s, x, self._estimator.rest_position(x), stop)
             handover = self._target is not None
             self._start_fine(t_s, x)
             if handover:
                 self._c["handovers_to_fine"] += 1
             return self._fine_tick(t_s, x)
-        if self._mode == Mode.FINE:
+        if self._mode is _Mode.FINE:
             self._start_fine(t_s, x)
             return self._fine_tick(t_s, x)
-        self._phase = Phase.OFF
-        if self._mode == Mode.COARSE and self._target is not None:
+        self._phase = _Phase.OFF
+        if self._mode is _Mode.COARSE and self._target is not None:
             self._complete_move()
         return stop
 
@@ -833,16 +902,20 @@ class Firmware:
             self._c["moves_completed"] += 1
 
     def _update_on_target(self, t_s: float) -> None:
-        if self._target is None or self._position is None:
+        target = self._target
+        if target is None or self._position is None:
             self._flags &= ~_Flag.ON_TARGET
             return
-        if self._phase in (Phase.COARSE, Phase.COARSE_STOPPING, Phase.FINE_WAIT):
-            self._ontarget.reset()
+        ph = self._phase
+        if ph is _Phase.COARSE or ph is _Phase.COARSE_STOPPING or ph is _Phase.FINE_WAIT:
+            od = self._ontarget
+            if not od.is_reset:  # (every coarse tick: skip the call when already reset)
+                od.reset()
             self._flags &= ~_Flag.ON_TARGET
             return
-        if self._ontarget.update(t_s, self._target - self._position):
+        if self._ontarget.update(t_s, target - self._position):
             self._flags |= _Flag.ON_TARGET
-            if self._flags & _Flag.MOVING and self._phase == Phase.FINE:
+            if self._flags & _Flag.MOVING and ph is _Phase.FINE:
                 self._complete_move()
         else:
             self._flags &= ~_Flag.ON_TARGET

@@ -40,9 +40,13 @@ class OnTargetDetector:
         self._t_prev: float | None = None
         self._inside_since: float | None = None
         self.on_target = False
+        #: no sample since the last reset (the supervisor resets every coarse tick: it
+        #: skips the call when there is nothing to forget)
+        self.is_reset = True
 
     def update(self, t_s: float, error_m: float) -> bool:
         """Feed one error sample at ``t_s``; returns the on-target state."""
+        self.is_reset = False
         if self._e is None or self._t_prev is None or self.filter_s <= 0.0:
             self._e = error_m
         else:
@@ -78,12 +82,19 @@ class RestPositionEstimator:
 
     def update(self, t_s: float, voltage_v: float) -> float:
         """Feed the board voltage at ``t_s``; returns x_sub_hat (m)."""
-        if self._v is None or self._t is None:
+        v_prev, t_prev = self._v, self._t
+        if v_prev is None or t_prev is None:
             self.x_sub_m = self.model.gain_m_per_v * voltage_v  # assume at rest
         else:
-            dt = t_s - self._t
+            dt = t_s - t_prev
             if dt > 0.0:
-                self.x_sub_m, _ = self.model.advance(self.x_sub_m, self._v, voltage_v, dt, dt)
+                # model.advance(x_sub, v_prev, voltage_v, dt, dt) -- one ramp over dt --
+                # inlined: the same expressions as SubStepModel.advance and .ramp
+                model = self.model
+                p, g = model.pole_rad_s, model.gain_m_per_v
+                slope = (voltage_v - v_prev) / dt
+                a = math.exp(-p * dt)
+                self.x_sub_m = a * self.x_sub_m + g * (v_prev * (1.0 - a) + slope * (dt - (1.0 - a) / p))
         self._v, self._t = voltage_v, t_s
         return self.x_sub_m
 

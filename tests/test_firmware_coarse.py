@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from test_firmware_fakes import ALPHA, U0, FakeBoard
 
 from firmware_py.clocks import VirtualClock
-from firmware_py.coarse import CoarseConfig, bc_law, coarse_command, step_prediction, uf_law
+from firmware_py.coarse import CoarseConfig, bc_law, coarse_command, law_function, step_prediction, uf_law
 from firmware_py.firmware import Firmware
 from protocol.enums import CoarseLaw, ErrorCode, Mode, StatusFlag
 from protocol.params import param
@@ -97,3 +97,12 @@ def test_bc_closed_loop_ends_within_the_window() -> None:
     assert fw.status().counters.moves_completed == 1
     # first predicted error <= F lies in (F - s, F]; the real step is within +-10 % of s
     assert -(ALPHA * 115.0 - FINE_ENTER) - 20e-9 <= 15e-6 - board.w <= FINE_ENTER + 20e-9
+
+
+@pytest.mark.parametrize("law", list(CoarseLaw))
+def test_law_function_is_coarse_commands_choice(law: CoarseLaw) -> None:
+    cfg = CoarseConfig(law=law)
+    fn = law_function(law)
+    assert fn is (bc_law if law == CoarseLaw.BC else uf_law)
+    for e in (-2e-3, -300e-9, -1e-9, 0.0, 5e-9, 120e-9, 1e-6, 4e-3):
+        assert fn(e, cfg) == coarse_command(e, cfg)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import pytest
 
@@ -161,3 +162,45 @@ def test_wall_clock_holds_1khz_roughly() -> None:
     assert stats.slots == 100 and stats.ticks_run + stats.missed_ticks == 100
     assert seen[-1] >= 0.09 - 1e-9
     assert stats.lateness_p50_ns < 1_000_000  # tolerant: half a period would already be bad
+
+
+def test_period_one_tasks_count_missed_releases_and_join_mid_run() -> None:
+    """The common case (period-1 tasks) has its own fast path: it must keep the contract --
+    releases in missed slots are counted as skipped when the task next runs, a task added
+    between runs starts at the next slot, and a failing task is not marked as run."""
+    clock = VirtualClock(20_000.0)
+    ex = Executive(clock)
+    seen: list[tuple[str, int]] = []
+
+    def task(name: str, stall_at: int = -1) -> Callable[[float], None]:
+        def fn(t: float) -> None:
+            k = round(t * 1e9) // P_NS
+            seen.append((name, k))
+            if k == stall_at:
+                clock.consume(3 * P_NS + P_NS // 2)  # ends at k + 3.5 P: slots k+1, k+2 pass
+        return fn
+
+    a = ex.add_task("a", task("a", stall_at=4))
+    b = ex.add_task("b", task("b"), priority=1)
+    ex.run(5)  # slots 0..4; slot 4 stalls
+    assert a.skipped == b.skipped == 0
+    c = ex.add_task("c", task("c"), priority=2)
+    stats = ex.run(10)  # slots 5..14: 5 and 6 missed, 7 runs late
+    assert stats.missed_ticks == 2 and stats.slots == 15
+    assert a.skipped == b.skipped == 2 and c.skipped == 2  # c was due from slot 5
+    assert [k for n, k in seen if n == "c"] == list(range(7, 15))
+    assert a.calls == b.calls == 5 + 8 and c.calls == 8
+
+    boom = Executive(VirtualClock(20_000.0))
+    fails = [True]
+
+    def flaky(t: float) -> None:
+        if fails.pop(0) if fails else False:
+            raise RuntimeError("once")
+
+    st = boom.add_task("flaky", flaky)
+    with pytest.raises(TaskError):
+        boom.run(3)
+    assert st.calls == 0 and boom.slot == 0
+    boom.run(2)  # the failed slot runs again, the task with it
+    assert st.calls == 2 and st.skipped == 0

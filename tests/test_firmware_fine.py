@@ -209,3 +209,28 @@ def test_substep_model_is_exact_for_ramps() -> None:
         x += dt * 5_132.0 * (0.947e-9 * u - x)
     assert m == pytest.approx(x, rel=1e-5)
     assert math.isclose(model.advance(1e-9, 5.0, 5.0, 0.0, 0.0)[0], 1e-9)
+
+
+@pytest.mark.parametrize("kind", list(FineController))
+def test_step_is_update_without_the_output_object(kind: FineController) -> None:
+    """The firmware's per-tick ``step`` computes exactly what ``update`` returns; the
+    FineOutput is built on demand from the last step (and None before the first)."""
+    cfg = FineConfig(controller=kind, voltage_limit_v=120.0)
+    a, b = FineLoop(cfg, TS), FineLoop(cfg, TS)
+    assert a.last_output() is None
+    board = FakeBoard(noise_m=2e-9, seed=5)
+    s = board.exchange(0.0, None)
+    for loop in (a, b):
+        loop.start(0.0, 0.0, s.counts * COUNT_M, s.voltage_v)
+        loop.set_target(80e-9)
+    for k in range(1, 120):
+        if k == 60:
+            for loop in (a, b):
+                loop.set_target(1e-6)  # beyond the reach: clamp and anti-windup
+        x, v = s.counts * COUNT_M, s.voltage_v
+        out = a.update(k * TS, x, v)
+        volts = b.step(k * TS, x, v)
+        assert volts == out.volts and b.ramp_s == out.ramp_s and b.saturated == out.saturated
+        assert b.last_output() == out == a.last_output()
+        s = board.exchange(k * TS, DriveDC(volts, b.ramp_s))
+    assert out.saturated

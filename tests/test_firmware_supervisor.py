@@ -3,6 +3,7 @@ soft limits, command validation (every ErrorCode, nothing half-applied), determi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -377,3 +378,48 @@ def test_fine_slew_never_exceeds_the_limiter_in_auto() -> None:
     # sawtooth's fast edges (not pieces in the fake: instantaneous) are faster
     assert max(dc_slopes) <= max(limit, 150.0 * 10_000.0) * (1 + 1e-9) < STICK
     assert fw.status().counters.fine_slip_events == 0
+
+
+def test_drives_are_never_changed_after_sending() -> None:
+    """An unchanged sawtooth is re-sent as the same object; a sent drive is never
+    modified afterwards (the board and the logs may keep it)."""
+    fw, board, clock = make()
+    fw.set_mode(Mode.AUTO)
+    fw.move_abs(30e-6)
+    seen: list[tuple[object, tuple[object, ...]]] = []
+    for _ in range(3_000):
+        fw.run_for(clock, 1)
+        d = board.log[-1][3]
+        seen.append((d, dataclasses.astuple(d) if d is not None else ()))
+    assert all((dataclasses.astuple(d) if d is not None else ()) == values for d, values in seen)
+    saws = [d for d, _ in seen if isinstance(d, DriveSawtooth)]
+    assert len(saws) > 100 and len({id(d) for d in saws}) < len(saws)
+
+
+def test_parameters_written_at_run_time_act_on_the_next_tick() -> None:
+    """The tick reads cached copies of some parameters: every accepted write refreshes them."""
+    fw, board, clock = make()
+    fw.set_mode(Mode.AUTO)
+    assert fw.move_abs(20e-6) == ErrorCode.OK
+    fw.run_for(clock, 20)
+    assert fw.status().phase == "coarse"
+    # a soft limit lowered below the present position stops the outward stepping
+    assert fw.set_param(pid("limits.soft_max"), board.position - 1e-6) == ErrorCode.OK
+    fw.run_for(clock, 1)
+    st = fw.status()
+    assert st.flags & StatusFlag.LIMIT_MAX and st.phase == "coarse_stopping"
+    # the host watchdog, off by default, is armed by a write and fires after the silence
+    assert fw.set_param(pid("watchdog.host_timeout"), 2e-3) == ErrorCode.OK
+    fw.run_for(clock, 30)
+    assert not fw.status().flags & StatusFlag.HOST_WATCHDOG
+    fw.run_for(clock, 20)
+    assert fw.status().flags & StatusFlag.HOST_WATCHDOG
+    # the stop ramp rate sets the FAULT ramp
+    assert fw.set_param(pid("safety.stop_ramp_rate"), 2e5) == ErrorCode.OK
+    fw.set_mode(Mode.OPEN_LOOP)
+    assert run_until(fw, clock, lambda: not board.sawtooth_active, 400, 1)
+    assert fw.open_loop_dc(100.0, 1e-3) == ErrorCode.OK
+    fw.run_for(clock, 40)
+    fw.estop()
+    fw.run_for(clock, 1)
+    assert board.log[-1][3] == DriveDC(0.0, abs(board.log[-2][1]) / 2e5)

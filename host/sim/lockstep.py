@@ -34,6 +34,10 @@ from virtual_board.server import BoardServer
 
 __all__ = ["LockstepStack", "build_lockstep", "run_moves", "DirectBoardPort", "Trace"]
 
+#: Phase.FINE as a module constant: the monitor tests it every tick, and reading an Enum
+#: member through its class costs ~65 ns on Python 3.11
+_FINE = Phase.FINE
+
 
 class DirectBoardPort(BoardPort):
     """The board called directly, without the protocol: the benchmark baseline only."""
@@ -43,10 +47,10 @@ class DirectBoardPort(BoardPort):
 
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         b = self.board
-        if isinstance(drive, DriveDC):
-            b.drive_dc(drive.volts, drive.ramp_s)
-        elif isinstance(drive, DriveSawtooth):
+        if isinstance(drive, DriveSawtooth):  # (the most frequent first: coarse ticks)
             b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction)
+        elif isinstance(drive, DriveDC):
+            b.drive_dc(drive.volts, drive.ramp_s)
         elif isinstance(drive, DriveStop):
             b.drive_stop(drive.ramp_rate_v_per_s)
         b.advance_to(t_s)
@@ -133,24 +137,34 @@ class _Monitor:
         self.max_fine_slew = 0.0
         self.fine_slips = 0
         self._fine_prev = False
-        self._slips_prev = stack.board.contact.slip_events
+        # the parts read every tick (the stack does not change them)
+        board = stack.board
+        self._board = board
+        self._amplifier = board.amplifier
+        self._contact = board.contact
+        self._plant = board.plant
+        self._firmware = stack.firmware
+        self._slips_prev = board.contact.slip_events
         self._n = 0
-        stack.board.amplifier.take_max_rate()
+        board.amplifier.take_max_rate()
 
     def __call__(self, t_s: float) -> None:
-        board = self.stack.board
-        rate = board.amplifier.take_max_rate()
-        slips = board.contact.slip_events
+        contact = self._contact
+        rate = self._amplifier.take_max_rate()
+        slips = contact.slip_events
         if self._fine_prev:  # what happened since the last tick was driven by the fine loop
-            self.max_fine_slew = max(self.max_fine_slew, rate)
+            if rate > self.max_fine_slew:  # max(self.max_fine_slew, rate)
+                self.max_fine_slew = rate
             self.fine_slips += slips - self._slips_prev
         self._slips_prev = slips
-        self._fine_prev = self.stack.firmware.phase == Phase.FINE
-        position = board.contact.w + board.plant.x_sub()
-        if self.tracker is not None:
-            self.tracker.update(board.t_s, position)
+        self._fine_prev = self._firmware.phase is _FINE
+        position = contact.w + self._plant.x_sub()
+        tracker = self.tracker
+        if tracker is not None:
+            tracker.update(self._board.t_s, position)
         tr = self.trace
         if tr is not None:
+            board = self._board
             self._n += 1
             if self._n % tr.every == 0:
                 tr.t_s.append(board.t_s)

@@ -67,7 +67,6 @@ class SegmentTracker:
         self._entered: float | None = None  # time the present stay inside the window began
         self._overshoot = 0.0
         self._last_pos = start_m
-        self._last_t = t0_s
         self.done = False
         self.reached = False
 
@@ -75,19 +74,21 @@ class SegmentTracker:
         """Feed one sample; returns True once the segment has ended."""
         if self.done:
             return True
-        self._last_pos, self._last_t = position_m, t_s
+        self._last_pos = position_m
         err = self.target - position_m
         past = -err * self.direction
         if past > self._overshoot:
             self._overshoot = past
         if abs(err) <= self.window:
-            if self._entered is None:
-                self._entered = t_s
-            if t_s - self._entered >= self.dwell:
+            entered = self._entered
+            if entered is None:
+                self._entered = entered = t_s
+            if t_s - entered >= self.dwell:
                 self.done = self.reached = True
+                return True
         else:
             self._entered = None
-        if not self.done and t_s - self.t0 >= self.timeout:
+        if t_s - self.t0 >= self.timeout:
             self.done = True
         return self.done
 
