@@ -1,8 +1,13 @@
 """A :class:`~firmware_py.board_port.BoardPort` that speaks the protocol over a link.
 
-Each tick sends the drive as a stream message (DRIVE_DC / DRIVE_SAWTOOTH: latest wins,
-resent every tick) or the acknowledged DRIVE_STOP command, then the ADVANCE request whose
-BOARD_SAMPLE reply is the tick's sample. A missing reply surfaces as ``TimeoutError``,
+Each tick sends the drive as a stream message (DRIVE_DC / DRIVE_SAWTOOTH: latest wins) or
+the acknowledged DRIVE_STOP command, then the ADVANCE request whose BOARD_SAMPLE reply is
+the tick's sample. A drive is sent when it changes (the firmware builds a new one) and an
+unchanged one (the same object: the firmware reuses it) is refreshed every ``refresh_s``
+(1 ms by default), so a long coarse move at a constant command, or a hold at 0 V, costs no
+frame per tick while the board still hears it well within its watchdog and lease. Every
+repeat would be a no-op on the board: sawtooth parameters latch at period boundaries and a
+stop is a state. A missing reply surfaces as ``TimeoutError``,
 which the firmware's board watchdog counts. The 8-bit slip counter of BOARD_SAMPLE is
 unwrapped into a running count here; because a scheduling stall on a wall-clock link can
 hide whole wraps (256 slips are 26 ms of a 10 kHz sawtooth), the count is re-anchored on
@@ -31,10 +36,19 @@ class LinkBoardPort(BoardPort):
     often. Lock-step in-process links answer at once; serial links within a tick.
     """
 
-    def __init__(self, peer: Peer, *, timeout_s: float = 0.02, retries: int = 1) -> None:
+    def __init__(self, peer: Peer, *, timeout_s: float = 0.02, retries: int = 1, refresh_s: float = 1e-3) -> None:
+        if not refresh_s >= 0.0:
+            raise ValueError(f"refresh_s {refresh_s!r} must be >= 0")
         self.peer = peer
         self.timeout_s = timeout_s
         self.retries = retries
+        #: an unchanged drive is re-sent after this long (s; 0 = every exchange)
+        self.refresh_s = float(refresh_s)
+        self._sent: Drive | None = None  # the drive last sent, and when
+        self._sent_t = -1.0
+        #: drives sent and unchanged drives not re-sent (refresh pending), for tests and stats
+        self.drives_sent = 0
+        self.drives_skipped = 0
         self._slips = 0
         self._slip_raw: int | None = None
         self._t_prev: float | None = None
@@ -60,7 +74,10 @@ class LinkBoardPort(BoardPort):
         try:
             # the wire's ranges (wider than anything the firmware commands: the board clamps
             # to +-150 V and counts); chained comparisons, as this runs every tick
-            kind = type(drive)
+            kind: type | None = type(drive)
+            if drive is self._sent and t_s - self._sent_t < self.refresh_s:
+                kind = None  # unchanged and recently sent: the board has it
+                self.drives_skipped += 1
             if kind is DriveDC:
                 assert isinstance(drive, DriveDC)
                 u, r = drive.volts, drive.ramp_s
@@ -76,6 +93,9 @@ class LinkBoardPort(BoardPort):
                 assert isinstance(drive, DriveStop)
                 peer.command("DRIVE_STOP", timeout=max(self.timeout_s * (self.retries + 1), 0.05),
                              ramp_rate=int(min(1e8, max(1.0, drive.ramp_rate_v_per_s))))
+            if kind is not None and drive is not None:
+                self._sent, self._sent_t = drive, t_s
+                self.drives_sent += 1
             t_ns = round(t_s * 1e9)
             (reply,) = peer.request("ADVANCE", time_ns=t_ns if t_ns > 0 else 0, timeout=self.timeout_s,
                                     retries=self.retries)

@@ -251,7 +251,7 @@ def generate_protocol_md() -> str:
         "|---|---|---|---|",
         "| command | ACK / NACK | yes, by the commander | command counter: 0, 1, ... 255, 0, ... without gaps |",
         "| request | by its replies (or NACK) | repeated by the requester | requester's choice; replies and NACK echo it |",
-        "| stream | no (a refused one is NACKed) | no: sent every control period, latest wins | free-running, informative |",
+        "| stream | no (a refused one is NACKed) | no: sent on every change and refreshed (the firmware: every 1 ms), latest wins | free-running, informative |",
         "| reply | no | no | echoes the request's or command's `SEQ` |",
         "| telemetry | no | no | free-running, informative |",
         "",

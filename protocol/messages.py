@@ -110,8 +110,8 @@ class Reliability(Enum):
     #: answered by its reply message(s) (or a NACK); the requester repeats it on timeout;
     #: it must therefore be idempotent
     REQUEST = "request"
-    #: a setpoint stream: not acknowledged, repeated by the sender every control period,
-    #: latest wins
+    #: a setpoint stream: not acknowledged, sent on every change and refreshed periodically
+    #: (repeats are no-ops), latest wins
     STREAM = "stream"
     #: an answer (reply, ack, nack): never acknowledged, never retransmitted
     REPLY = "reply"

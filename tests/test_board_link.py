@@ -53,3 +53,30 @@ def test_drives_reach_the_board_and_samples_come_back() -> None:
     finally:
         port.close()
         server.close()
+
+
+def test_unchanged_drives_are_refreshed_not_resent_and_change_nothing() -> None:
+    """An unchanged drive (the same object) goes out once per refresh period; every repeat
+    would have been a no-op on the board, so the motion is bit-identical to a port that
+    sends every tick, with >10x fewer drive frames during a constant-command coarse move."""
+    from host.sim.lockstep import build_lockstep
+    from protocol.enums import ErrorCode, Mode
+
+    runs = []
+    for refresh in (0.0, 1e-3):
+        with build_lockstep(seed=3, drive_refresh_s=refresh) as stack:
+            assert stack.firmware.set_mode(Mode.AUTO) is ErrorCode.OK
+            stack.executive.run(20)
+            assert stack.firmware.move_abs(300e-6) is ErrorCode.OK
+            trace = []
+            for _ in range(60):  # 60 ms of a 0.3 mm move, mostly at the saturated command
+                stack.executive.run(20)
+                trace.append((stack.board.contact.w, stack.board.plant.x_sub(), stack.board.amplifier.v))
+            port = stack.port
+            assert isinstance(port, LinkBoardPort)
+            runs.append((trace, port.drives_sent, port.drives_skipped, stack.board.contact.slip_events))
+    (every, sent0, skipped0, slips0), (refreshed, sent1, skipped1, slips1) = runs
+    assert refreshed == every and slips1 == slips0 > 50
+    assert skipped0 == 0 and sent0 == 1219  # 1220 exchanges; the first carries no drive yet
+    assert sent1 * 10 < sent0  # 80 of 1219 here: an unchanged drive goes out every 20th tick
+    assert sent1 + skipped1 == sent0

@@ -89,8 +89,10 @@ def build_lockstep(
     params: Mapping[str | int, float] | None = None,
     board_config: BoardConfig | None = None,
     via_protocol: bool = True,
+    drive_refresh_s: float = 1e-3,
 ) -> LockstepStack:
-    """A lock-step stack. ``via_protocol=False`` bypasses the link (benchmark baseline)."""
+    """A lock-step stack. ``via_protocol=False`` bypasses the link (benchmark baseline);
+    ``drive_refresh_s``: how often the board port re-sends an unchanged drive (s, 0 = every tick)."""
     cfg = replace(board_config or BoardConfig(), noise_rms_m=noise_m)
     board = VirtualBoard(cfg, seed=seed)
     server: BoardServer | None = None
@@ -102,7 +104,7 @@ def build_lockstep(
         # both directions synchronous: a request is answered before send() returns
         board_end.set_handler(server.peer.handle)
         fw_end.set_handler(fw_peer.handle)
-        link_port = LinkBoardPort(fw_peer)
+        link_port = LinkBoardPort(fw_peer, refresh_s=drive_refresh_s)
         link_port.handshake()
         port = link_port
     else:
