@@ -187,7 +187,7 @@ class Peer:
         repeated up to ``retries`` times when a reply is missing after ``timeout`` seconds.
         Raises :class:`NackError` or :class:`LinkTimeout`."""
         s = _BY_NAME.get(name) or spec(name)
-        if s.reliability is not Reliability.REQUEST:
+        if s.reliability is not _REQUEST:
             raise ProtocolError(f"{name} is not a request")
         payload = s.encode(values)  # once, also when repeated
         node = self._node
@@ -353,8 +353,10 @@ class Peer:
         except Exception:
             self._internal_error(msg)
             raise
-        if type(result) is Message:  # the common case: one reply
-            self.link.send(Message(result.name, result.values, msg.seq, self._node, result.payload))
+        if type(result) is Message:  # the common case: one reply, echoing the request's seq
+            if result.seq != msg.seq or result.node != self._node:
+                result = Message(result.name, result.values, msg.seq, self._node, result.payload)
+            self.link.send(result)
             return
         if isinstance(result, ErrorCode):
             self._reply(self._nack(msg.seq, BY_NAME[msg.name].id,

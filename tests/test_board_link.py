@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from firmware_py.board_link import LinkBoardPort
 from firmware_py.board_port import DriveDC, DriveSawtooth, DriveStop
 from protocol.links.inprocess import InProcessLink
@@ -80,3 +82,25 @@ def test_unchanged_drives_are_refreshed_not_resent_and_change_nothing() -> None:
     assert skipped0 == 0 and sent0 == 1219  # 1220 exchanges; the first carries no drive yet
     assert sent1 * 10 < sent0  # 80 of 1219 here: an unchanged drive goes out every 20th tick
     assert sent1 + skipped1 == sent0
+
+
+def test_advance_into_the_past_is_refused_and_changes_nothing() -> None:
+    from protocol.enums import ErrorCode
+    from protocol.errors import NackError
+
+    board = VirtualBoard(seed=2)
+    fw_end, board_end = InProcessLink.pair("board")
+    server = BoardServer(board, board_end)
+    board_end.set_handler(server.peer.handle)
+    peer = Peer(fw_end, role=Role.FIRMWARE)
+    fw_end.set_handler(peer.handle)
+    try:
+        (sample,) = peer.request("ADVANCE", time_ns=2_000_000)
+        assert board.t_s == 2e-3 and sample.name == "BOARD_SAMPLE"
+        with pytest.raises(NackError) as err:
+            peer.request("ADVANCE", time_ns=1_000_000)
+        assert err.value.code is ErrorCode.OUT_OF_RANGE and err.value.field_index == 0
+        assert board.t_s == 2e-3
+    finally:
+        peer.close()
+        server.close()

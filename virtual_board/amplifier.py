@@ -27,7 +27,7 @@ and no piece ever leaves [-v_limit, +v_limit].
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from protocol.enums import BoardMode
 from virtual_board.config import BoardConfig
@@ -49,15 +49,17 @@ _SAFE_RAMP = BoardMode.SAFE_RAMP
 
 @dataclass(frozen=True, slots=True)
 class SawtoothParams:
-    """A validated sawtooth: amplitude (V, signed, clamped), frequency (Hz), rise fraction."""
+    """A validated sawtooth: amplitude (V, signed, clamped), frequency (Hz), rise fraction;
+    ``parked`` (frequency or amplitude 0: the generator holds 0 V) is computed once, as the
+    amplifier asks for it on every piece."""
 
     amplitude_v: float
     frequency_hz: float
     rise_fraction: float
+    parked: bool = field(init=False, compare=False)
 
-    @property
-    def parked(self) -> bool:
-        return self.frequency_hz == 0.0 or self.amplitude_v == 0.0
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "parked", self.frequency_hz == 0.0 or self.amplitude_v == 0.0)
 
 
 class Amplifier:

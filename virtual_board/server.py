@@ -49,6 +49,7 @@ class BoardServer:
     ) -> None:
         self.board = board
         self.clock = clock
+        self.node_id = node_id
         self.messages = 0
         self._pack_sample = BY_NAME["BOARD_SAMPLE"].pack  # positional: the reply of every tick
         #: one handler per firmware->board message (protocol.dispatch checks the coverage)
@@ -123,16 +124,17 @@ class BoardServer:
         board.note_command()
         self.messages += 1
         if self.clock is None:
-            t = msg.values["time_ns"] * 1e-9
-            if t < board.t_s:
-                raise NackError("ADVANCE into the past", ErrorCode.OUT_OF_RANGE, 0)
-            board.advance_to(t)
+            try:
+                board.advance_to(msg.values["time_ns"] * 1e-9)  # refuses going back in time
+            except ValueError as exc:
+                raise NackError(f"ADVANCE into the past: {exc}", ErrorCode.OUT_OF_RANGE, 0) from exc
         counts, valid, volts, slips, active, faults = board.read()
         if not -160.0 <= volts <= 160.0:  # the field's range (the amplifier never leaves +-150 V)
             volts = max(-160.0, min(160.0, volts))
         slips &= 0xFF
+        # the reply already echoes the request's seq and carries our node: sent as it is
         return Message("BOARD_SAMPLE", {"counts": counts, "voltage": volts, "slip_events": slips, "valid": valid,
-                                        "sawtooth_active": active, "faults": faults}, 0, 0,
+                                        "sawtooth_active": active, "faults": faults}, msg.seq, self.node_id,
                        self._pack_sample(counts, volts, slips, valid, active, faults))
 
     def _status(self, msg: Message) -> HandlerResult:
