@@ -311,6 +311,13 @@ def test_cli_record_writes_a_csv_of_a_step_response(e2e: _Fixture) -> None:
     assert {row["mode"] for row in rows} <= {"auto", "fine", "coarse"}
 
 
+def _sigint_default() -> None:
+    """In the child, before exec: Ctrl-C as a terminal delivers it. A test run started in
+    the background of a non-interactive shell inherits SIGINT ignored, and Python then
+    installs no KeyboardInterrupt handler, so the Ctrl-C tests would test nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _read_until(proc: subprocess.Popen[str], marker: str, timeout: float) -> str:
     assert proc.stdout is not None
     sel = selectors.DefaultSelector()
@@ -336,7 +343,8 @@ def test_cli_watch_streams_until_ctrl_c_and_restores_the_rate(e2e: _Fixture) -> 
     assert 5 <= len(samples) <= 14  # 20 Hz for 0.5 s
     assert all(b["time_s"] > a["time_s"] for a, b in zip(samples, samples[1:], strict=False))
     proc = subprocess.Popen([sys.executable, "-m", "host.cli", "watch", "--rate", "50Hz", "--port", e2e.url],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e2e.env(), cwd=REPO)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e2e.env(), cwd=REPO,
+                            preexec_fn=_sigint_default)
     try:
         seen = _read_until(proc, " V ", timeout=15.0)
         proc.send_signal(signal.SIGINT)
@@ -356,7 +364,8 @@ def test_ctrl_c_during_a_cli_move_stops_the_axis(e2e: _Fixture) -> None:
         start = p.status().target_m
     goal = start + 5e-3  # ~3 s of stepping: certainly still moving when Ctrl-C comes
     proc = subprocess.Popen([sys.executable, "-m", "host.cli", "move", f"{goal * 1e3:.6f}mm", "--port", e2e.url],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e2e.env(), cwd=REPO)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e2e.env(), cwd=REPO,
+                            preexec_fn=_sigint_default)
     try:
         seen = _read_until(proc, "moving to", timeout=15.0)
         if "moving to" in seen:
