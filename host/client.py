@@ -16,6 +16,9 @@ small tree on builtins, chained with ``from``:
 Values are SI floats (m, V, Hz, s) or strings with unit suffixes (``"1.5um"``).
 A move in IDLE first switches the firmware to AUTO (coarse far away, fine near the
 target), so a fresh stack moves without vendor-specific set-up.
+
+(Longer than the ~400 lines of other modules on purpose: it is the one file a lab user
+reads to learn the client, and its status, move and error classes are read together.)
 """
 
 from __future__ import annotations

@@ -26,6 +26,9 @@ A A A B B B, ``repeats`` times (5 by default, 3 for the wall clock to stay under
 fewer with ``quick``, any number with ``repeats=``); each figure is reported as the
 median, min, max and the samples, and each ratio as the median (min, max) of the
 per-repeat ratios. The load average is recorded at the start and end of each part.
+
+(Longer than ~400 lines on purpose: one harness, interleaving and statistics, shared by
+the four parts that follow it; splitting them would scatter what one reader checks.)
 """
 
 from __future__ import annotations

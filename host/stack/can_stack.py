@@ -73,6 +73,9 @@ then fall further behind every tick. The links made here are :class:`DrainingCan
 arrives), and on ``virtual`` channels their buses are :class:`AcceptingVirtualBus`
 (frames are queued only for buses whose filters accept them, like a controller's
 acceptance filter), which halves the cost of a second axis.
+
+(Longer than ~400 lines on purpose: the node layout, the filtering virtual bus and the per-axis
+threads only make sense side by side.)
 """
 
 from __future__ import annotations
