@@ -68,6 +68,7 @@ _INBOX_LIMIT = 4096  # unsolicited messages kept for poll(); oldest dropped (tel
 #: reliability class by name, looked up once per received message
 _RELIABILITY: dict[str, Reliability] = {m.name: m.reliability for m in MESSAGES}
 _COMMAND, _REQUEST, _STREAM, _REPLY = Reliability.COMMAND, Reliability.REQUEST, Reliability.STREAM, Reliability.REPLY
+_OK = ErrorCode.OK
 _SENDABLE = {m.name for m in MESSAGES if m.reliability not in (_COMMAND, _REQUEST)}
 
 
@@ -306,7 +307,7 @@ class Peer:
         except Exception:
             self._internal_error(msg)
             raise
-        if rel is _STREAM and isinstance(result, ErrorCode) and result is not ErrorCode.OK:
+        if rel is _STREAM and result is not None and isinstance(result, ErrorCode) and result is not _OK:
             self._reply(self._nack(msg.seq, BY_NAME[name].id, result))
         return None
 

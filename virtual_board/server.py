@@ -119,11 +119,12 @@ class BoardServer:
 
     def _advance(self, msg: Message) -> HandlerResult:
         board = self.board
-        if self.clock is not None:
+        lockstep = self.clock is None
+        if not lockstep:
             self._catch_up()
         board.note_command()
         self.messages += 1
-        if self.clock is None:
+        if lockstep:
             try:
                 board.advance_to(msg.values["time_ns"] * 1e-9)  # refuses going back in time
             except ValueError as exc:
