@@ -37,6 +37,11 @@ AUTO hand-over (hysteresis, no hunting). Coarse -> fine when |e_pred| <=
 Breguet-Clavel within half a step): stop the sawtooth (the period in progress completes,
 hence the prediction), wait until it has ended at 0 V, start fine bumplessly, plan the
 move to the target. The fine loop thus starts within its reach (docs/coarse_control.md).
+If the period's step fell short and the rest error is still beyond the fine reach once the
+sawtooth has ended, coarse steps again (re-centring, at most 3 times per move, counted in
+``arrival_resteps``) instead of starting a fine loop that could only saturate. Coarse starts
+the generator from 0 V: a DC level that would take more than a quarter tick to ramp down is
+first ramped to 0 V with ``DriveStop``, so every period the board reports active has run.
 Fine -> coarse
 only when the fine output has stayed clamped for ``handover.saturation_time`` with the
 rest error |target - rest position| > max(``handover.coarse_enter``,
