@@ -7,8 +7,11 @@ as on a wire); the unit is ``(seq, msg_id, payload)``. Two delivery modes per en
   peer's :meth:`recv` takes it, in any thread;
 * synchronous: after ``peer.set_handler(fn)``, :meth:`send` decodes the unit and calls
   ``fn(message)`` in the sender's thread before returning, which is deterministic
-  lock-step: a firmware tick sends ADVANCE, the board's handler runs and sends
-  BOARD_SAMPLE back, and the firmware's next ``recv(0)`` has it.
+  lock-step. With both ends synchronous (``Peer.handle`` as each end's handler, as
+  ``host.sim.lockstep`` wires them) a firmware tick's ADVANCE runs the board's handler,
+  whose BOARD_SAMPLE reaches the firmware's Peer before the firmware's ``send`` returns:
+  the request is answered with no queue and no clock read. A message the handler does not
+  consume (``fn`` returns it) is queued for :meth:`recv`.
 """
 
 from __future__ import annotations
