@@ -72,22 +72,20 @@ class LinkBoardPort(BoardPort):
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         peer = self.peer
         try:
-            # the wire's ranges (wider than anything the firmware commands: the board clamps
-            # to +-150 V and counts); chained comparisons, as this runs every tick
+            # values are clamped to the wire's ranges (wider than anything the firmware
+            # commands: the board clamps to +-150 V and counts)
             kind: type | None = type(drive)
             if drive is self._sent and t_s - self._sent_t < self.refresh_s:
                 kind = None  # unchanged and recently sent: the board has it
                 self.drives_skipped += 1
             if kind is DriveDC:
                 assert isinstance(drive, DriveDC)
-                u, r = drive.volts, drive.ramp_s
-                peer.send("DRIVE_DC", volts=u if -300.0 <= u <= 300.0 else max(-300.0, min(300.0, u)),
-                          ramp_time=r if 0.0 <= r <= 1.0 else min(1.0, max(0.0, r)))
+                peer.send("DRIVE_DC", volts=max(-300.0, min(300.0, drive.volts)),
+                          ramp_time=min(1.0, max(0.0, drive.ramp_s)))
             elif kind is DriveSawtooth:
                 assert isinstance(drive, DriveSawtooth)
-                a, f = drive.amplitude_v, drive.frequency_hz
-                peer.send("DRIVE_SAWTOOTH", amplitude=a if -300.0 <= a <= 300.0 else max(-300.0, min(300.0, a)),
-                          frequency=f if 0.0 <= f <= 50_000.0 else min(50_000.0, max(0.0, f)),
+                peer.send("DRIVE_SAWTOOTH", amplitude=max(-300.0, min(300.0, drive.amplitude_v)),
+                          frequency=min(50_000.0, max(0.0, drive.frequency_hz)),
                           rise_fraction=drive.rise_fraction)
             elif kind is DriveStop:
                 assert isinstance(drive, DriveStop)
@@ -96,8 +94,7 @@ class LinkBoardPort(BoardPort):
             if kind is not None and drive is not None:
                 self._sent, self._sent_t = drive, t_s
                 self.drives_sent += 1
-            t_ns = round(t_s * 1e9)
-            (reply,) = peer.request("ADVANCE", time_ns=t_ns if t_ns > 0 else 0, timeout=self.timeout_s,
+            (reply,) = peer.request("ADVANCE", time_ns=max(0, round(t_s * 1e9)), timeout=self.timeout_s,
                                     retries=self.retries)
         except (LinkTimeout, NackError) as exc:
             raise TimeoutError(f"board did not answer: {exc}") from exc

@@ -224,20 +224,19 @@ def enum_table(f: Field) -> dict[int, Any]:
 class Generated:
     """The generated functions of one message, and what they were made from."""
 
-    __slots__ = ("pack", "encode", "frame", "frame_values", "decode", "decode_message", "namespace", "struct",
-                 "source", "offsets")
+    __slots__ = ("pack", "encode", "frame", "frame_values", "decode", "decode_message", "struct", "source",
+                 "offsets")
 
     def __init__(self, pack: Callable[..., bytes], encode: Callable[[Any], bytes],
                  frame: Callable[..., bytes], frame_values: Callable[[int, Any], bytes],
                  decode: Callable[[Any], dict[str, Any]], decode_message: Callable[[Any, int, int], Any],
-                 namespace: dict[str, Any], st: struct.Struct, source: str, offsets: tuple[int, ...]) -> None:
+                 st: struct.Struct, source: str, offsets: tuple[int, ...]) -> None:
         self.pack = pack
         self.encode = encode
         self.frame = frame
         self.frame_values = frame_values
         self.decode = decode
         self.decode_message = decode_message
-        self.namespace = namespace
         self.struct = st
         self.source = source
         self.offsets = offsets
@@ -318,11 +317,12 @@ def _decode_expr(i: int, f: Field, raw: str, ns: dict[str, Any], checks: list[st
     return f"{raw} * DS{i}" if kind == "scaled" else raw
 
 
-def generate(m: MessageSpec) -> Generated:
-    """Compile the codec of one message (raises ``ValueError`` for an impossible layout)."""
+def generate(m: MessageSpec, message_class: Callable[..., Any]) -> Generated:
+    """Compile the codec of one message (raises ``ValueError`` for an impossible layout);
+    ``decode_message`` builds ``message_class(name, values, seq, node, payload)``."""
     ns: dict[str, Any] = {"CRCC": CRC_C, "CRCI": CRC_INIT, "CRCT": CRC_TABLE, "CRC": struct.Struct("<H").pack,
                           "DecodeError": DecodeError,
-                          "BAD_LENGTH": ErrorCode.BAD_LENGTH}
+                          "BAD_LENGTH": ErrorCode.BAD_LENGTH, "make_message": message_class}
     fmt: list[str] = []
     offsets: list[int] = []
     enc_body: list[str] = []
@@ -399,11 +399,10 @@ def generate(m: MessageSpec) -> Generated:
     dec_head += [f"    {line}" for line in dec_checks]
     dec_dict = "{" + ", ".join(f"{name!r}: {expr}" for name, expr in dec_fields) + "}"
     src += ["def decode(p):", *dec_head, f"    return {dec_dict}", ""]
-    # the whole receive step in one call: payload -> Message (make_message is injected by
-    # protocol.messages, which defines Message after the table)
+    # the whole receive step in one call: payload -> Message
     src += ["def decode_message(p, seq, node):", *dec_head,
             f"    return make_message(NAME, {dec_dict}, seq, node, p if type(p) is bytes else bytes(p))", ""]
     source = "\n".join(src)
     exec(compile(source, f"<codec {m.name}>", "exec"), ns)  # noqa: S102 - our own generated source
     return Generated(ns["pack"], ns["encode"], ns["frame"], ns["frame_values"], ns["decode"], ns["decode_message"],
-                     ns, payload, source, tuple(offsets))
+                     payload, source, tuple(offsets))

@@ -234,6 +234,50 @@ class Field:
 
 
 
+@dataclass(slots=True)
+class Message:
+    """A decoded (or to-be-encoded) message: name, engineering-unit field values, and the
+    link-level ``seq`` (serial frame sequence / CAN seq byte) and ``node`` (CAN node id).
+
+    Treat it as immutable (it is not frozen only because frozen dataclasses construct
+    several times slower, and the lock-step loop builds a few per 50 us tick)."""
+
+    name: str
+    values: Mapping[str, Any]
+    seq: int = 0
+    node: int = 0
+    #: the encoded payload when known (set by :func:`make` and :func:`decode`): a link sends
+    #: it as it is, so a message is encoded once
+    payload: bytes | None = field(default=None, compare=False, repr=False)
+
+    @property
+    def spec(self) -> MessageSpec:
+        return BY_NAME[self.name]
+
+    @property
+    def id(self) -> int:
+        return BY_NAME[self.name].id
+
+    def __getitem__(self, key: str) -> Any:
+        return self.values[key]
+
+    def __getattr__(self, key: str) -> Any:
+        # field access as attributes (msg.position); only called for unknown attributes
+        if key.startswith("_"):
+            raise AttributeError(key)
+        try:
+            return object.__getattribute__(self, "values")[key]
+        except (KeyError, AttributeError):
+            raise AttributeError(f"{object.__getattribute__(self, 'name')} has no field {key!r}") from None
+
+    def with_seq(self, seq: int) -> Message:
+        return Message(self.name, self.values, seq, self.node, self.payload)
+
+    def __str__(self) -> str:
+        body = ", ".join(f"{k}={_show(v)}" for k, v in self.values.items())
+        return f"{self.name}({body})"
+
+
 @dataclass(frozen=True)
 class MessageSpec:
     """One row of the message table.
@@ -295,14 +339,10 @@ class MessageSpec:
         raise EncodeError(f"{self.name}: {'; '.join(parts) or 'bad values'} (fields: {expected})")
 
 
-_NAMESPACES: list[dict[str, Any]] = []  # of the generated codecs, to inject Message into
-
-
 def _compile(m: MessageSpec) -> None:
-    gen = generate(m)
+    gen = generate(m, Message)
     for name in ("pack", "encode", "frame", "frame_values", "decode", "decode_message", "source"):
         object.__setattr__(m, name, getattr(gen, name))
-    _NAMESPACES.append(gen.namespace)
     object.__setattr__(m, "_struct", gen.struct)
     object.__setattr__(m, "_names", frozenset(m.field_names))
     object.__setattr__(m, "_offsets", gen.offsets)
@@ -501,54 +541,6 @@ def _schema_hash(text: str) -> int:
 
 #: first 4 bytes of SHA-256 of :func:`schema_text`, as a big-endian u32
 SCHEMA_HASH: int = _schema_hash(schema_text())
-
-
-@dataclass(slots=True)
-class Message:
-    """A decoded (or to-be-encoded) message: name, engineering-unit field values, and the
-    link-level ``seq`` (serial frame sequence / CAN seq byte) and ``node`` (CAN node id).
-
-    Treat it as immutable (it is not frozen only because frozen dataclasses construct
-    several times slower, and the lock-step loop builds a few per 50 us tick)."""
-
-    name: str
-    values: Mapping[str, Any]
-    seq: int = 0
-    node: int = 0
-    #: the encoded payload when known (set by :func:`make` and :func:`decode`): a link sends
-    #: it as it is, so a message is encoded once
-    payload: bytes | None = field(default=None, compare=False, repr=False)
-
-    @property
-    def spec(self) -> MessageSpec:
-        return BY_NAME[self.name]
-
-    @property
-    def id(self) -> int:
-        return BY_NAME[self.name].id
-
-    def __getitem__(self, key: str) -> Any:
-        return self.values[key]
-
-    def __getattr__(self, key: str) -> Any:
-        # field access as attributes (msg.position); only called for unknown attributes
-        if key.startswith("_"):
-            raise AttributeError(key)
-        try:
-            return object.__getattribute__(self, "values")[key]
-        except (KeyError, AttributeError):
-            raise AttributeError(f"{object.__getattribute__(self, 'name')} has no field {key!r}") from None
-
-    def with_seq(self, seq: int) -> Message:
-        return Message(self.name, self.values, seq, self.node, self.payload)
-
-    def __str__(self) -> str:
-        body = ", ".join(f"{k}={_show(v)}" for k, v in self.values.items())
-        return f"{self.name}({body})"
-
-
-for _ns in _NAMESPACES:
-    _ns["make_message"] = Message
 
 
 def _show(v: Any) -> str:

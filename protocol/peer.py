@@ -90,16 +90,13 @@ class Peer:
         self.link = link
         self.identity = Identity(role, node_id, schema_hash=schema_hash)
         self._node = self.identity.node_id  # read on every send
-        unknown = sorted(set(handlers or ()) - set(BY_NAME))
-        if unknown:
-            raise ValueError(f"handlers for unknown message(s) {', '.join(unknown)}")
-        #: handlers by message name (see the module doc)
-        self.handlers: dict[str, Handler] = dict(handlers or {})
+        #: handlers by message name (see the module doc; add more with :meth:`register`)
+        self.handlers: dict[str, Handler] = {}
         #: catch-all handler for names without their own (None: such commands are NACKed)
         self.handler = handler
         # a device answers commands (and NACKs undecodable frames); a commander never does
-        self._device = handler is not None or any(
-            _RELIABILITY[n] in (_COMMAND, _REQUEST, _STREAM) for n in self.handlers)
+        self._device = handler is not None
+        self.register(handlers or {})
         self.clock = clock
         self.sender = ReliableSender(policy)
         self.receiver = ReliableReceiver()
@@ -373,21 +370,15 @@ class Peer:
         if fn is None:
             return self._nack(msg.seq, s.id, ErrorCode.UNKNOWN_MESSAGE)
         try:
-            result = self._call(msg, fn)
+            result = fn(msg)
         except NackError as exc:
             return self._nack(msg.seq, s.id, exc.code, exc.field_index)
-        if result is None or result is ErrorCode.OK or not isinstance(result, ErrorCode):
-            return Message("ACK", {"ref_seq": msg.seq, "ref_id": s.id}, msg.seq, self.identity.node_id)
-        return self._nack(msg.seq, s.id, result)
-
-    def _call(self, msg: Message, fn: Handler) -> HandlerResult:
-        try:
-            return fn(msg)
-        except NackError:
-            raise
         except Exception:
             self._internal_error(msg)
             raise
+        if result is None or result is ErrorCode.OK or not isinstance(result, ErrorCode):
+            return Message("ACK", {"ref_seq": msg.seq, "ref_id": s.id}, msg.seq, self.identity.node_id)
+        return self._nack(msg.seq, s.id, result)
 
     def _internal_error(self, msg: Message) -> None:
         """A handler raised something other than NackError: a bug, reported, never silent."""

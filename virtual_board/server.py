@@ -74,8 +74,7 @@ class BoardServer:
                 self.board.advance_to(now)
 
     def _arrived(self) -> VirtualBoard:
-        """Every valid message: integrate to now (wall clock) and feed the link watchdog.
-        (The per-tick handlers, DRIVE_* and ADVANCE, do the same inline.)"""
+        """Every valid message: integrate to now (wall clock) and feed the link watchdog."""
         if self.clock is not None:
             self._catch_up()
         board = self.board
@@ -86,22 +85,16 @@ class BoardServer:
     # ------------------------------------------------------------------ handlers
     def _drive_dc(self, msg: Message) -> HandlerResult:
         v = msg.values
-        if self.clock is not None:
-            self._catch_up()
-        self.messages += 1
         try:
-            self.board.drive_dc(v["volts"], v["ramp_time"])  # feeds the watchdog itself
+            self._arrived().drive_dc(v["volts"], v["ramp_time"])
         except ValueError as exc:
             raise _refused("DRIVE_DC", exc) from exc
         return None
 
     def _drive_sawtooth(self, msg: Message) -> HandlerResult:
         v = msg.values
-        if self.clock is not None:
-            self._catch_up()
-        self.messages += 1
         try:
-            self.board.drive_sawtooth(v["amplitude"], v["frequency"], v["rise_fraction"])  # feeds the watchdog
+            self._arrived().drive_sawtooth(v["amplitude"], v["frequency"], v["rise_fraction"])
         except ValueError as exc:
             raise _refused("DRIVE_SAWTOOTH", exc) from exc
         return None
@@ -118,13 +111,8 @@ class BoardServer:
         return None
 
     def _advance(self, msg: Message) -> HandlerResult:
-        board = self.board
-        lockstep = self.clock is None
-        if not lockstep:
-            self._catch_up()
-        board.note_command()
-        self.messages += 1
-        if lockstep:
+        board = self._arrived()
+        if self.clock is None:  # lock-step: the firmware's clock says where board time is
             try:
                 board.advance_to(msg.values["time_ns"] * 1e-9)  # refuses going back in time
             except ValueError as exc:

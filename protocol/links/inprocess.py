@@ -100,19 +100,7 @@ class InProcessLink(Link[_Unit]):
         if peer is None or peer._closed:
             raise LinkClosed(f"{self.name}: the other end is closed")
         self.stats.tx_bytes += len(unit[2])
-        handler = peer._handler
-        if handler is None:
-            peer._queue.put(unit)
-            return
-        m = peer._decode(unit)
-        if isinstance(m, InvalidFrame):
-            peer._invalid(m)
-            return
-        peer.stats.rx_messages += 1
-        unconsumed = handler(m)
-        if unconsumed is not None:
-            peer._rx.append(unconsumed)
-            peer.stats.rx_messages -= 1  # counted again when recv() delivers it
+        peer._queue.put(unit)  # synchronous delivery is send()'s own path
 
     def _recv_internal(self, timeout: float | None) -> list[_Unit]:
         if self._peer_closed:
