@@ -6,6 +6,7 @@ import pytest
 
 from firmware_py.board_link import LinkBoardPort
 from firmware_py.board_port import DriveDC, DriveSawtooth, DriveStop
+from host.sim.lockstep import connect_board
 from protocol.links.inprocess import InProcessLink
 from protocol.messages import Message, Role
 from protocol.peer import Peer
@@ -89,11 +90,7 @@ def test_advance_into_the_past_is_refused_and_changes_nothing() -> None:
     from protocol.errors import NackError
 
     board = VirtualBoard(seed=2)
-    fw_end, board_end = InProcessLink.pair("board")
-    server = BoardServer(board, board_end)
-    board_end.set_handler(server.peer.handle)
-    peer = Peer(fw_end, role=Role.FIRMWARE)
-    fw_end.set_handler(peer.handle)
+    peer, server = connect_board(board)
     try:
         (sample,) = peer.request("ADVANCE", time_ns=2_000_000)
         assert board.t_s == 2e-3 and sample.name == "BOARD_SAMPLE"

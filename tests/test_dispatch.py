@@ -17,7 +17,7 @@ import pytest
 from firmware_py.board_link import LinkBoardPort
 from firmware_py.host_server import FirmwareServer
 from host.client import Positioner
-from host.sim.lockstep import LockstepStack, build_lockstep
+from host.sim.lockstep import LockstepStack, build_lockstep, connect_board
 from protocol.dispatch import RECEIVES, peer_handled, required, uncovered
 from protocol.enums import ErrorCode
 from protocol.links.inprocess import InProcessLink
@@ -25,7 +25,6 @@ from protocol.messages import BY_NAME, MESSAGES, Direction, Field, MessageSpec, 
 from protocol.peer import Peer
 from protocol.samples import example_message
 from virtual_board import VirtualBoard
-from virtual_board.server import BoardServer
 
 
 @dataclass
@@ -123,11 +122,7 @@ def test_peer_refuses_handlers_for_unknown_messages() -> None:
 def test_the_board_answers_one_of_everything_it_receives() -> None:
     """Run time: every firmware->board command and request is executed, none is unknown."""
     board = VirtualBoard(seed=1)
-    fw_end, board_end = InProcessLink.pair("board")
-    server = BoardServer(board, board_end)
-    board_end.set_handler(server.peer.handle)
-    peer = Peer(fw_end, role=Role.FIRMWARE)
-    fw_end.set_handler(peer.handle)
+    peer, server = connect_board(board)
     try:
         peer.handshake(expected_role=Role.BOARD)
         for name in sorted(required(Direction.FW_TO_BOARD)):

@@ -32,7 +32,7 @@ from protocol.peer import Peer
 from virtual_board import BoardConfig, VirtualBoard
 from virtual_board.server import BoardServer
 
-__all__ = ["LockstepStack", "build_lockstep", "run_moves", "DirectBoardPort", "Trace"]
+__all__ = ["LockstepStack", "connect_board", "build_lockstep", "run_moves", "DirectBoardPort", "Trace"]
 
 #: Phase.FINE as a module constant: the monitor tests it every tick, and reading an Enum
 #: member through its class costs ~65 ns on Python 3.11
@@ -80,6 +80,18 @@ class LockstepStack:
         self.close()
 
 
+def connect_board(board: VirtualBoard) -> tuple[Peer, BoardServer]:
+    """``board`` served on an in-process link, and the firmware-side Peer of that link; both
+    directions synchronous, so a request is answered before ``send`` returns (lock-step).
+    Close both when done."""
+    fw_end, board_end = InProcessLink.pair("board")
+    server = BoardServer(board, board_end)
+    fw_peer = Peer(fw_end, role=Role.FIRMWARE)
+    board_end.set_handler(server.peer.handle)
+    fw_end.set_handler(fw_peer.handle)
+    return fw_peer, server
+
+
 def build_lockstep(
     *,
     tick_hz: float = 20_000.0,
@@ -98,12 +110,7 @@ def build_lockstep(
     server: BoardServer | None = None
     port: BoardPort
     if via_protocol:
-        fw_end, board_end = InProcessLink.pair("board")
-        server = BoardServer(board, board_end)
-        fw_peer = Peer(fw_end, role=Role.FIRMWARE)
-        # both directions synchronous: a request is answered before send() returns
-        board_end.set_handler(server.peer.handle)
-        fw_end.set_handler(fw_peer.handle)
+        fw_peer, server = connect_board(board)
         link_port = LinkBoardPort(fw_peer, refresh_s=drive_refresh_s)
         link_port.handshake()
         port = link_port
