@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, Generic, NamedTuple, TypeVar
 
 import crcmod.predefined
 
@@ -188,31 +188,43 @@ class DeframerStats:
         return {k: getattr(self, k) for k in self.__slots__}
 
 
-class Deframer:
+#: what a :class:`Deframer`'s parse function finds: a :class:`Frame`, or a decoded message
+#: (:func:`protocol.messages.decode_frame`)
+F = TypeVar("F")
+
+
+class Deframer(Generic[F]):
     """Incremental frame finder: :meth:`feed` bytes as they arrive, get the frames found.
 
     Holds at most one incomplete frame (< :data:`MAX_FRAME` bytes) between calls and never
-    raises on arbitrary input bytes.
+    raises on arbitrary input bytes. ``parse`` examines the buffer at an offset, as
+    :func:`parse_frame` (the default, which yields :class:`Frame` s) does; a stream link
+    passes :func:`protocol.messages.decode_frame`, which checks and decodes in one step and
+    yields messages. Whatever it accepts starts at the offset with its LEN byte after SOF,
+    so the frame's length is read from the buffer.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, parse: Callable[[bytearray, int], NeedMore | Skip | F] = parse_frame) -> None:  # type: ignore[assignment]
         self._buf = bytearray()
+        self._parse = parse
         self.stats = DeframerStats()
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
+    def feed(self, data: bytes | bytearray | memoryview) -> list[F]:
         """Append ``data`` and return every complete valid frame, in order."""
         buf = self._buf
         buf += data
         self.stats.bytes_in += len(data)
-        out: list[Frame] = []
+        out: list[F] = []
         pos = 0
         stats = self.stats
+        parse = self._parse
         while True:
-            r = parse_frame(buf, pos)
-            if type(r) is Frame:
-                out.append(r)
-                pos += r.length
-            elif type(r) is Skip:
+            r = parse(buf, pos)
+            t = type(r)
+            if t is NeedMore:
+                break
+            if t is Skip:
+                assert isinstance(r, Skip)
                 pos += r.nbytes
                 stats.skipped_bytes += r.nbytes
                 if r.reason == "CRC mismatch":
@@ -220,7 +232,8 @@ class Deframer:
                 elif r.reason.startswith("length"):
                     stats.length_errors += 1
             else:
-                break
+                out.append(r)  # type: ignore[arg-type]
+                pos += MIN_FRAME + buf[pos + 1]
         if pos:
             del buf[:pos]
         stats.frames += len(out)

@@ -35,7 +35,18 @@ from typing import Any
 from protocol.codegen import flag_mask, generate
 from protocol.enums import BoardFault, BoardMode, ErrorCode, Mode, StatusFlag
 from protocol.errors import DecodeError, EncodeError
-from protocol.framing import encode_frame
+from protocol.framing import (
+    CRC_C,
+    CRC_INIT,
+    CRC_TABLE,
+    MIN_FRAME,
+    SOF,
+    Frame,
+    NeedMore,
+    Skip,
+    encode_frame,
+    parse_frame,
+)
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -56,6 +67,7 @@ __all__ = [
     "encode",
     "frame_message",
     "decode",
+    "decode_frame",
     "schema_text",
     "POSITION_SCALE_M",
     "VOLT_SCALE_V",
@@ -500,6 +512,8 @@ for _m in _TABLE:
 MESSAGES: tuple[MessageSpec, ...] = _TABLE
 _BY_ID: dict[int, MessageSpec] = {m.id: m for m in _TABLE}  # plain dicts for the hot paths
 _BY_NAME: dict[str, MessageSpec] = {m.name: m for m in _TABLE}
+#: msg_id -> the message's generated ``decode_message`` (what :func:`decode_frame` calls)
+_DECODE_MESSAGE: dict[int, Callable[[bytes, int, int], Message]] = {m.id: m.decode_message for m in _TABLE}
 BY_ID: MappingProxyType[int, MessageSpec] = MappingProxyType(_BY_ID)
 BY_NAME: MappingProxyType[str, MessageSpec] = MappingProxyType(_BY_NAME)
 
@@ -587,3 +601,28 @@ def decode(msg_id: int, payload: bytes | bytearray | memoryview, seq: int = 0, n
     if s is None:
         raise DecodeError(f"unknown message id {msg_id}", ErrorCode.UNKNOWN_MESSAGE)
     return s.decode_message(payload, seq, node)
+
+
+def decode_frame(buf: bytes | bytearray, start: int = 0) -> Message | Frame | NeedMore | Skip:
+    """Examine ``buf[start:]`` as :func:`~protocol.framing.parse_frame` does, and decode an
+    intact frame in the same step: the receive path of a stream link.
+
+    Returns the :class:`Message` of an intact frame whose payload decodes (its frame is
+    ``MIN_FRAME + buf[start + 1]`` bytes long); the :class:`~protocol.framing.Frame` of an
+    intact frame that does not decode (unknown id, wrong length, a field out of range:
+    :func:`decode` of it raises the :class:`DecodeError` to NACK with); otherwise what
+    ``parse_frame`` says (need more bytes, or skip some). Never raises on any content.
+    """
+    if len(buf) - start >= MIN_FRAME and buf[start] == SOF:
+        n = buf[start + 1]
+        end = start + 4 + n
+        # one C call checks the frame: LEN..payload followed by its CRC leaves residue 0
+        if n <= MAX_PAYLOAD and len(buf) >= end + 2 and not CRC_C(buf[start + 1 : end + 2], CRC_INIT, CRC_TABLE):
+            dec = _DECODE_MESSAGE.get(buf[start + 3])
+            if dec is not None:
+                p = buf[start + 4 : end]
+                try:
+                    return dec(p if type(p) is bytes else bytes(p), buf[start + 2], 0)
+                except DecodeError:
+                    pass
+    return parse_frame(buf, start)

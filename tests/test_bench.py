@@ -17,6 +17,7 @@ from host.analysis import bench
 from host.analysis.bench_codec import framed_roundtrip
 from host.cli import main
 from host.cli.bench import _rows
+from protocol.messages import spec
 
 TINY = bench.Workload(repeats={"codec": 2, "plant": 2, "lockstep": 2, "wallclock": 1}, sample_s=0.003,
                       ivp_pieces=4, lockstep_targets_m=(1e-7,), quick=True)
@@ -147,7 +148,7 @@ def test_summary_and_ratios() -> None:
 
 
 def test_framed_roundtrip_is_the_public_codec() -> None:
-    msg = framed_roundtrip(7, "ADVANCE", {"time_ns": 42})
+    msg = framed_roundtrip(7, spec("ADVANCE"), {"time_ns": 42})
     assert msg.name == "ADVANCE" and msg["time_ns"] == 42 and msg.seq == 7
 
 

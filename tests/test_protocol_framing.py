@@ -24,7 +24,7 @@ from protocol.framing import (
     encode_frame,
     parse_frame,
 )
-from protocol.messages import MESSAGES, decode, encode
+from protocol.messages import MESSAGES, Message, decode, decode_frame, encode
 from protocol.samples import example_message
 
 
@@ -201,3 +201,64 @@ def test_deframer_never_raises_on_arbitrary_input() -> None:
         assert isinstance(r, (NeedMore, Skip, Frame))
         if isinstance(r, Skip):
             assert 1 <= r.nbytes <= len(buf)
+
+
+# ------------------------------------------------------------------ decode_frame: check + decode
+def test_decode_frame_agrees_with_parse_then_decode_on_every_frame() -> None:
+    for fr in FRAMES:
+        parsed = parse_frame(fr)
+        assert isinstance(parsed, Frame)
+        got = decode_frame(b"\x00\x7e" + fr, 2)  # at an offset, as in a deframer's buffer
+        assert type(got) is Message
+        assert got == decode(parsed.msg_id, parsed.payload, parsed.seq)
+        assert got.payload == parsed.payload
+
+
+def test_decode_frame_hands_back_a_frame_that_does_not_decode() -> None:
+    unknown = encode_frame(9, 31, b"")  # id 31 is not in the table
+    wrong_length = encode_frame(9, 5, b"\x00")  # DRIVE_DC carries 8 bytes
+    out_of_range = encode_frame(9, 5, (2**31 - 1).to_bytes(4, "little", signed=True) + bytes(4))  # volts >> 150 V
+    for bad in (unknown, wrong_length, out_of_range):
+        got = decode_frame(bad)
+        assert got == parse_frame(bad) and type(got) is Frame
+        with pytest.raises(DecodeError):
+            decode(got.msg_id, got.payload, got.seq)
+
+
+def test_decode_frame_answers_as_parse_frame_on_every_offset_of_garbage() -> None:
+    rng = np.random.default_rng(17)
+    blob = rng.integers(0, 256, 200_000, dtype=np.uint8)
+    blob[rng.random(blob.size) < 0.08] = 0x7E
+    data = blob.tobytes() + b"".join(FRAMES)
+    for start in range(0, len(data) - 1, 3):
+        buf = data[start : start + 20]
+        got, ref = decode_frame(buf), parse_frame(buf)
+        if type(got) is Message:
+            assert type(ref) is Frame and got == decode(ref.msg_id, ref.payload, ref.seq)
+        else:
+            assert got == ref
+
+
+def test_a_decoding_deframer_yields_what_a_framing_one_decodes() -> None:
+    rng = np.random.default_rng(23)
+    frames = [FRAMES[i] for i in rng.integers(0, len(FRAMES), 2000)]
+    frames.insert(500, encode_frame(3, 31, b"\x01"))  # intact but undecodable: stays a Frame
+    stream = b"".join(rng.integers(0, 256, int(rng.integers(0, 20)), dtype=np.uint8).tobytes() + f for f in frames)
+    plain: Deframer[Frame] = Deframer()
+    decoding: Deframer[Message | Frame] = Deframer(decode_frame)
+    got_plain: list[Frame] = []
+    got: list[Message | Frame] = []
+    pos = 0
+    while pos < len(stream):
+        n = int(rng.integers(1, 64))
+        got_plain.extend(plain.feed(stream[pos : pos + n]))
+        got.extend(decoding.feed(stream[pos : pos + n]))
+        pos += n
+    assert len(got) == len(got_plain) >= len(frames)
+    for m, fr in zip(got, got_plain, strict=True):
+        if type(m) is Message:
+            assert m == decode(fr.msg_id, fr.payload, fr.seq)
+        else:
+            assert m == fr
+    assert sum(type(m) is Frame for m in got) >= 1
+    assert decoding.stats.as_dict() == plain.stats.as_dict()

@@ -3,11 +3,14 @@
 * ``codec``: the lock-step tick's three messages (DRIVE_DC, ADVANCE, BOARD_SAMPLE), each
   through :func:`framed_roundtrip`, the one function that IS the measured framed codec
   path: field values to a frame with CRC (the message's generated ``frame_values``: range
-  checks, fixed point, header, CRC in one function), parsed back (``parse_frame``: CRC
-  check) and decoded to a ``Message`` (``messages.decode``: range checks, enums). The
-  same scope as the floor: values in, values out.
+  checks, fixed point, header, CRC in one function), then checked and decoded to a
+  ``Message`` in one step (``messages.decode_frame``: CRC check, range checks, enums;
+  what a stream link's deframer calls). The same scope as the floor: values in, values
+  out.
 * ``deframer``: the same, but the tick's three frames are concatenated and fed to a
-  :class:`Deframer` (the receive path of a stream link), :func:`deframed_roundtrip`.
+  :class:`Deframer` with ``decode_frame`` (the receive path of a stream link), each
+  frame sent as a link sends it (``frame_message`` of a made message),
+  :func:`deframed_roundtrip`.
 * ``floor``: the same frames with bare ``struct.pack`` + the same CRC on encode and CRC
   check + ``struct.unpack`` on decode, :func:`floor_roundtrip`: no validation, no
   objects. The ratio says what the codec costs over the minimum a Python implementation
@@ -25,8 +28,8 @@ import struct
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-from protocol.framing import Deframer, Frame, crc16, encode_frame, parse_frame
-from protocol.messages import BY_NAME, Message, decode, encode, make, spec
+from protocol.framing import Deframer, crc16
+from protocol.messages import Message, MessageSpec, decode_frame, encode, frame_message, make, spec
 
 __all__ = ["TICK", "CODEC_OVER_FLOOR_TARGET", "framed_roundtrip", "deframed_roundtrip", "floor_roundtrip",
            "codec", "deframer", "floor", "measure"]
@@ -37,27 +40,29 @@ TICK = [
     make("BOARD_SAMPLE", counts=81, voltage=12.345, slip_events=3, valid=True, sawtooth_active=False, faults=0),
 ]
 _TICK_VALUES: list[tuple[str, dict[str, Any]]] = [(m.name, dict(m.values)) for m in TICK]
+_TICK_SPECS: list[tuple[MessageSpec, dict[str, Any]]] = [(spec(name), values) for name, values in _TICK_VALUES]
 
 #: acceptance number: the framed codec at >= 0.5 x the bare struct + CRC floor
 CODEC_OVER_FLOOR_TARGET = 0.5
 
 
 # ---------------------------------------------------------------------------- the measured paths
-def framed_roundtrip(seq: int, name: str, values: Mapping[str, Any]) -> Message:
+def framed_roundtrip(seq: int, s: MessageSpec, values: Mapping[str, Any]) -> Message:
     """THE framed codec path: field values -> frame -> parse -> message, through the public
-    API: the message's generated ``frame_values`` (range checks, fixed point, header and CRC
+    API (given the message's spec, as the floor is given its ``struct.Struct``): the message's generated ``frame_values`` (range checks, fixed point, header and CRC
     in one function, what :func:`~protocol.messages.frame_message` and so a stream link
-    use), ``parse_frame`` (CRC check) and ``decode`` (range checks, enums, a ``Message``)."""
-    fr = parse_frame(BY_NAME[name].frame_values(seq, values))
-    if not isinstance(fr, Frame):
-        raise RuntimeError(f"frame of {name} did not parse: {fr}")
-    return decode(fr.msg_id, fr.payload, fr.seq)
+    use) and ``decode_frame`` (CRC check, range checks, enums, a ``Message``: what a stream
+    link's deframer calls)."""
+    m = decode_frame(s.frame_values(seq, values))
+    if type(m) is not Message:
+        raise RuntimeError(f"frame of {s.name} did not decode: {m}")
+    return m
 
 
-def deframed_roundtrip(d: Deframer, seq: int, tick: Sequence[tuple[str, Mapping[str, Any]]]) -> list[Message]:
-    """The stream receive path: a tick's messages framed, concatenated, fed to ``d``, decoded."""
-    chunk = b"".join(encode_frame(seq, *encode(make(name, seq=seq, **values))) for name, values in tick)
-    return [decode(fr.msg_id, fr.payload, fr.seq) for fr in d.feed(chunk)]
+def deframed_roundtrip(d: Deframer[Any], seq: int, tick: Sequence[tuple[str, Mapping[str, Any]]]) -> list[Any]:
+    """The stream link's path: a tick's messages made and framed as a link sends them,
+    concatenated, and fed to ``d`` (a ``Deframer(decode_frame)``), which decodes them."""
+    return d.feed(b"".join([frame_message(make(name, seq=seq, **values)) for name, values in tick]))
 
 
 _DC = struct.Struct("<BBBBiI")
@@ -83,16 +88,16 @@ def floor_roundtrip(seq: int, st: struct.Struct, msg_id: int, raw: tuple[int, ..
 # ---------------------------------------------------------------------------- n ticks of each
 def codec(n: int) -> int:
     """``n`` ticks through :func:`framed_roundtrip`; returns the frame count."""
-    tick = _TICK_VALUES
+    tick = _TICK_SPECS
     for i in range(n):
         seq = i & 0xFF
-        for name, values in tick:
-            framed_roundtrip(seq, name, values)
+        for s, values in tick:
+            framed_roundtrip(seq, s, values)
     return n * len(tick)
 
 
 def deframer(n: int) -> int:
-    d = Deframer()
+    d = Deframer(decode_frame)
     count = 0
     for i in range(n):
         count += len(deframed_roundtrip(d, i & 0xFF, _TICK_VALUES))
@@ -115,7 +120,7 @@ def _check_paths() -> None:
         mid, payload = encode(msg)
         if (mid, payload) != (msg_id, st.pack(0x7E, st.size - 4, 0, msg_id, *raw)[4:]):
             raise AssertionError(f"the floor's {name} frame differs from the codec's")
-        if framed_roundtrip(0, name, values).values != msg.values:
+        if framed_roundtrip(0, spec(name), values).values != msg.values:
             raise AssertionError(f"{name} did not survive the framed codec path")
 
 

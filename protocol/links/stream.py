@@ -19,7 +19,7 @@ from typing import Any
 from protocol.errors import DecodeError, LinkClosed, LinkError
 from protocol.framing import Deframer, Frame
 from protocol.links.base import InvalidFrame, Link
-from protocol.messages import Message, decode, frame_message
+from protocol.messages import Message, decode, decode_frame, frame_message
 
 __all__ = ["StreamLink", "SerialLink", "SocketLink", "PtyMasterLink", "set_raw"]
 
@@ -43,12 +43,17 @@ class StreamLink(Link[Any]):
 
     def __init__(self, name: str) -> None:
         super().__init__(name)
-        self.deframer = Deframer()
+        # checks and decodes each frame in one step: messages come out, and a Frame only
+        # for an intact frame that did not decode (answered with a NACK)
+        self.deframer: Deframer[Message | Frame] = Deframer(decode_frame)
 
     def _encode(self, msg: Message) -> bytes:
         return frame_message(msg)
 
-    def _decode(self, unit: Frame) -> Message | InvalidFrame:
+    def _decode(self, unit: Message | Frame) -> Message | InvalidFrame:
+        if type(unit) is Message:
+            return unit
+        assert isinstance(unit, Frame)
         try:
             return decode(unit.msg_id, unit.payload, unit.seq)
         except DecodeError as exc:
@@ -58,7 +63,7 @@ class StreamLink(Link[Any]):
         self._write(unit)
         self.stats.tx_bytes += len(unit)
 
-    def _recv_internal(self, timeout: float | None) -> list[Frame]:
+    def _recv_internal(self, timeout: float | None) -> list[Message | Frame]:
         data = self._read(timeout)
         return self.deframer.feed(data) if data else []
 
