@@ -8,10 +8,12 @@ unchanged one (the same object: the firmware reuses it) is refreshed every ``ref
 frame per tick while the board still hears it well within its watchdog and lease. Every
 repeat would be a no-op on the board: sawtooth parameters latch at period boundaries and a
 stop is a state. A missing reply surfaces as ``TimeoutError``,
-which the firmware's board watchdog counts. The 8-bit slip counter of BOARD_SAMPLE is
+which the firmware's board watchdog counts. The 8-bit period counter of BOARD_SAMPLE is
 unwrapped into a running count here; because a scheduling stall on a wall-clock link can
-hide whole wraps (256 slips are 26 ms of a 10 kHz sawtooth), the count is re-anchored on
-BOARD_STATUS's 32-bit counter after any gap over 5 ms and every 100 ms.
+hide whole wraps (256 periods are 26 ms of a 10 kHz sawtooth), the count is re-anchored on
+BOARD_COUNTERS' 32-bit counter after any gap over 5 ms, every 100 ms and when the firmware
+asks (:meth:`LinkBoardPort.resync`, at its phase changes). The same read refreshes the
+board's running slip count, which is not on the sample (a real board cannot sense slips).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from protocol.peer import Handler, HandlerResult, Peer
 
 __all__ = ["LinkBoardPort"]
 
-#: a longer gap between two samples may hide a wrap of the 8-bit slip counter (s)
+#: a longer gap between two samples may hide a wrap of the 8-bit period counter (s)
 _MAX_UNWRAP_GAP_S = 5e-3
 #: re-anchor on the 32-bit counter at least this often (s)
 _ANCHOR_S = 0.1
@@ -49,14 +51,16 @@ class LinkBoardPort(BoardPort):
         #: drives sent and unchanged drives not re-sent (refresh pending), for tests and stats
         self.drives_sent = 0
         self.drives_skipped = 0
-        self._slips = 0
-        self._slip_raw: int | None = None
+        self._periods = 0  # running period count, unwrapped
+        self._period_raw: int | None = None  # the last sample's 8-bit count
+        self._slips = 0  # the board's slip count at the last anchor
         self._t_prev: float | None = None
         self._t_anchor = -1.0
+        self._resync = False
         #: the board's last HEARTBEAT: (uptime s, BoardMode value, BoardFault bits), None before
         self.board_heartbeat: tuple[float, int, int] | None = None
         #: one handler per board->firmware message the Peer does not consume itself
-        #: (BOARD_SAMPLE and BOARD_STATUS are the replies its requests collect)
+        #: (BOARD_SAMPLE, BOARD_STATUS and BOARD_COUNTERS are the replies its requests collect)
         self.handlers: dict[str, Handler] = {"HEARTBEAT": self._on_heartbeat}
         peer.register(self.handlers)
 
@@ -99,35 +103,44 @@ class LinkBoardPort(BoardPort):
         except (LinkTimeout, NackError) as exc:
             raise TimeoutError(f"board did not answer: {exc}") from exc
         v = reply.values
-        raw = v["slip_events"]
+        raw = v["periods"]
         t_prev, self._t_prev = self._t_prev, t_s
-        slip_raw = self._slip_raw
-        if (slip_raw is None or t_prev is None or t_s - t_prev > _MAX_UNWRAP_GAP_S
-                or t_s - self._t_anchor >= _ANCHOR_S):
+        period_raw = self._period_raw
+        if (period_raw is None or t_prev is None or t_s - t_prev > _MAX_UNWRAP_GAP_S
+                or t_s - self._t_anchor >= _ANCHOR_S or self._resync):
             self._anchor(t_s, raw)
         else:
-            self._slips += (raw - slip_raw) & 0xFF
-            self._slip_raw = raw
-        # faults stays the decoded BoardFault (an int): no conversion per tick
-        return BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._slips, v["sawtooth_active"], v["faults"])
+            self._periods += (raw - period_raw) & 0xFF
+            self._period_raw = raw
+        # generator and faults stay the decoded enums (ints): no conversion per tick
+        return BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._periods, v["generator"], v["faults"],
+                           self._slips)
+
+    def resync(self) -> None:
+        """Anchor on BOARD_COUNTERS at the next exchange (fresh slip count)."""
+        self._resync = True
 
     def _anchor(self, t_s: float, raw: int) -> None:
-        """Take the running slip count from BOARD_STATUS (u32: no wrap ambiguity)."""
+        """Take the running counts from BOARD_COUNTERS (u32: no wrap ambiguity)."""
         try:
-            (st,) = self.peer.request("GET_BOARD_STATUS", timeout=self.timeout_s, retries=self.retries)
+            _, counters = self.peer.request("GET_BOARD_STATUS", timeout=self.timeout_s, retries=self.retries)
         except (LinkTimeout, NackError):
-            # no status now: unwrap as usual and try again on the next exchange
-            if self._slip_raw is not None:
-                self._slips += (raw - self._slip_raw) & 0xFF
+            # no counters now: unwrap as usual and try again on the next exchange
+            if self._period_raw is not None:
+                self._periods += (raw - self._period_raw) & 0xFF
             else:
-                self._slips = raw
-            self._slip_raw = raw
+                self._periods = raw
+            self._period_raw = raw
             return
-        count = int(st["slip_count"])
-        # the status was read after the sample: it may include slips the sample has not
-        self._slips = count
-        self._slip_raw = count & 0xFF
+        count = int(counters["period_count"])
+        # read after the sample: it may include a period the sample has not; the sample's
+        # low byte says how many (a period completes between the two only in wall-clock mode)
+        count -= (count - raw) & 0xFF
+        self._periods = count
+        self._period_raw = raw
+        self._slips = int(counters["slip_count"])
         self._t_anchor = t_s
+        self._resync = False
 
     def close(self) -> None:
         self.peer.close()

@@ -11,7 +11,10 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
-__all__ = ["DriveDC", "DriveSawtooth", "DriveStop", "Drive", "BoardSample", "BoardPort", "COUNT_M"]
+from protocol.enums import GeneratorState
+
+__all__ = ["DriveDC", "DriveSawtooth", "DriveStop", "Drive", "BoardSample", "BoardPort", "COUNT_M",
+           "GEN_IDLE", "GEN_PRE_RAMP", "GEN_RUNNING", "GEN_FINISHING"]
 
 #: interferometer resolution: one count is 1.24 nm (the chapter's interferometer)
 COUNT_M = 1.24e-9
@@ -48,23 +51,36 @@ class DriveStop:
 Drive = DriveDC | DriveSawtooth | DriveStop
 
 
+#: GeneratorState values as plain ints (the tick compares them)
+GEN_IDLE, GEN_PRE_RAMP, GEN_RUNNING, GEN_FINISHING = (int(g) for g in GeneratorState)
+
+
 @dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable
 class BoardSample:
-    """One interferometer sample taken at ``t_s``.
+    """One interferometer sample taken at ``t_s``, as the board reported it.
 
     ``counts``: position in counts of :data:`COUNT_M`; ``valid``: False on a dropout;
-    ``voltage_v``: amplifier output at ``t_s``; ``slip_events``: board's running count;
-    ``sawtooth_active``: the generator is running (False once it has ended at 0 V);
-    ``faults``: :class:`protocol.enums.BoardFault` bits.
+    ``voltage_v``: amplifier output at ``t_s``; ``periods``: sawtooth periods the board has
+    completed (run to their end at 0 V), a running count; ``generator``: the generator's
+    :class:`~protocol.enums.GeneratorState` value (IDLE, PRE_RAMP, RUNNING, FINISHING);
+    ``faults``: :class:`~protocol.enums.BoardFault` bits; ``slip_events``: the board's
+    running slip count as last read from its counters (a real board may report 0; the
+    firmware only counts it, it never steers by it).
     """
 
     t_s: float
     counts: int
     valid: bool
     voltage_v: float
-    slip_events: int
-    sawtooth_active: bool
+    periods: int
+    generator: int
     faults: int = 0
+    slip_events: int = 0
+
+    @property
+    def sawtooth_active(self) -> bool:
+        """The generator is not IDLE (pre-ramp, running or finishing its last period)."""
+        return self.generator != GEN_IDLE
 
 
 class BoardPort(ABC):
@@ -79,6 +95,10 @@ class BoardPort(ABC):
         computed from sample k-1 acts over [t_{k-1}, t_k] (a DC ramp over one tick is the
         DAC reconstruction of SPEC §2.3). Raises ``TimeoutError`` if the board does not
         answer (the firmware's board watchdog counts these)."""
+
+    def resync(self) -> None:  # noqa: B027 - optional hook
+        """Read the board's running counters (slips) again on the next exchange: the
+        firmware asks at phase changes so that what it counts is attributed to a phase."""
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release the link (safe to call twice)."""

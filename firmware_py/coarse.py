@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 from protocol.enums import CoarseLaw
 
-__all__ = ["SawtoothCommand", "CoarseConfig", "uf_law", "bc_law", "coarse_command", "law_function", "step_prediction"]
+__all__ = ["SawtoothCommand", "CoarseConfig", "uf_law", "bc_law", "coarse_command", "law_function", "step_prediction",
+           "planned_last_step"]
 
 
 @dataclass(slots=True)  # not frozen: built every coarse tick (frozen costs 5x); treat as immutable
@@ -88,3 +89,17 @@ def law_function(law: CoarseLaw) -> Callable[[float, CoarseConfig], SawtoothComm
 def step_prediction(command: SawtoothCommand, alpha_m_per_v: float, u0_v: float) -> float:
     """Nominal signed step of one period of ``command`` by (1.18), m (0 inside the dead zone)."""
     return math.copysign(alpha_m_per_v * max(abs(command.amplitude_v) - u0_v, 0.0), command.amplitude_v)
+
+
+def planned_last_step(error_m: float, command: SawtoothCommand, cfg: CoarseConfig) -> SawtoothCommand:
+    """The last step, planned by (1.18): within one full step of the target (|e| <=
+    alpha (U_max - U0)), one period of U = sgn(e) (U0 + |e| / alpha) steps the remaining
+    distance, so that fine starts next to the target at 0 V, mid-stroke, with reach on both
+    sides (the U/f law alone ends 87-120 nm short: at the end of fine's stroke). Farther
+    away, or for a zero error, ``command`` (the law's) is returned as it is; the frequency
+    is the law's either way."""
+    e = abs(error_m)
+    alpha, u0 = cfg.alpha_m_per_v, cfg.u0_v
+    if e == 0.0 or e > alpha * (cfg.u_max_v - u0):
+        return command
+    return SawtoothCommand(math.copysign(u0 + e / alpha, error_m), command.frequency_hz)

@@ -67,17 +67,36 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from enum import Enum
 
-from firmware_py.board_port import COUNT_M, BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
+from firmware_py.board_port import (
+    COUNT_M,
+    GEN_FINISHING,
+    GEN_IDLE,
+    GEN_RUNNING,
+    BoardPort,
+    BoardSample,
+    Drive,
+    DriveDC,
+    DriveSawtooth,
+    DriveStop,
+)
 from firmware_py.clocks import TickSource
-from firmware_py.coarse import CoarseConfig, SawtoothCommand, law_function
+from firmware_py.coarse import CoarseConfig, SawtoothCommand, law_function, planned_last_step
 from firmware_py.executive import Executive, ExecutiveStats, OverrunEvent
 from firmware_py.feedforward import SubStepModel
 from firmware_py.fine import FineConfig, FineLoop
 from firmware_py.monitors import OnTargetDetector, RestPositionEstimator
 from firmware_py.param_store import ParamStore
 from firmware_py.status import Counters, FirmwareStatus, Telemetry
+from firmware_py.supervisor import (
+    HandoverBudget,
+    Phase,
+    StallGuard,
+    Supervisor,
+    after_coarse,
+    route_move,
+    should_hand_back,
+)
 from protocol.enums import CoarseLaw, ErrorCode, FineController, Mode, StatusFlag
 from protocol.params import PARAMS, param
 
@@ -103,35 +122,19 @@ class _Flag:
     ESTOP = int(StatusFlag.ESTOP)
     SENSOR_INVALID = int(StatusFlag.SENSOR_INVALID)
     COARSE_ACTIVE = int(StatusFlag.COARSE_ACTIVE)
+    MOVE_FAILED = int(StatusFlag.MOVE_FAILED)
 
 
 _MODE_FLAGS_CLEARED_ON_MOVE = _Flag.LIMIT_MIN | _Flag.LIMIT_MAX
 _STRUCTURAL = {param("fine.controller").id}  # not writable while a move is in progress
 
 
-#: re-centring steps per move when coarse arrives out of the fine reach (then fine takes it)
-_MAX_RESTEPS = 3
-
 #: coarse starts from a DC level only if ramping it to 0 V takes less than this share of a tick
 _PRE_RAMP_TICKS = 0.25
 
-#: a board output within this of 0 V counts as at 0 V; a larger drop is a period's fast edge (V)
-_AT_ZERO_V = 0.5
 
 #: at most this share of the predicted error is travelled between two ticks in coarse mode
 _TICK_TRAVEL_FRACTION = 0.5
-
-
-class Phase(Enum):
-    """What the supervisor is doing (see the module docstring)."""
-
-    OFF = "off"
-    FINE_WAIT = "fine_wait"
-    FINE = "fine"
-    COARSE = "coarse"
-    COARSE_STOPPING = "coarse_stopping"
-    OPEN_DC = "open_dc"
-    OPEN_SAWTOOTH = "open_sawtooth"
 
 
 class _Phase:
@@ -187,7 +190,8 @@ class Firmware:
         self._executive: Executive | None = None
         # state
         self._mode = _Mode.IDLE
-        self._phase = _Phase.OFF
+        self._sup = Supervisor()
+        self._phase = _Phase.OFF  # the supervisor's phase, mirrored for the tick's identity tests
         self._target: float | None = None
         self._move_pending = False
         self._flags = 0
@@ -197,7 +201,9 @@ class Firmware:
         self._t_first: float | None = None
         self._position: float | None = None
         self._board_v = 0.0
-        self._sawtooth_active = False
+        self._sawtooth_active = False  # the generator is not IDLE (BOARD_SAMPLE.generator)
+        self._generator = GEN_IDLE  # GeneratorState value of the last sample
+        self._periods: int | None = None  # periods the board has completed (running count)
         self._last_valid_t = 0.0  # (both set by the first tick)
         self._last_host_t = 0.0
         self._host_activity = True
@@ -208,11 +214,11 @@ class Firmware:
         self._open_dc_t0: float | None = None
         self._open_saw = DriveSawtooth(0.0, 0.0, 1.0)
         self._slips_prev: int | None = None
-        self._v_prev = 0.0
-        self._active_prev = False
         self._saw_sent: SawtoothCommand | None = None  # sawtooth sent on the previous tick
         self._saw_running: SawtoothCommand | None = None  # the period in progress (estimated)
         self._resteps = 0  # re-centring steps of the present move
+        self._budget = HandoverBudget(int(self._pv["handover.max_per_move"]))  # the hunting guard
+        self._stall = StallGuard(int(self._pv["coarse.stall_periods"]), 0.0)  # limits set by _cache_params
         self._c: dict[str, int] = {name: 0 for name in Counters.__dataclass_fields__}
         self._cache_params()
 
@@ -274,6 +280,11 @@ class Firmware:
         self._board_timeout = pv["watchdog.board_timeout"]
         self._host_timeout = pv["watchdog.host_timeout"]
         self._fine_enter = pv["handover.fine_enter"]
+        self._last_step_window = pv["coarse.last_step_window"]
+        self._budget.limit = int(pv["handover.max_per_move"])
+        self._stall.max_periods = int(pv["coarse.stall_periods"])
+        # a coarse episode with no period run for as long as that many take at f_min has stalled too
+        self._stall.max_idle_s = pv["coarse.stall_periods"] / max(1.0, min(pv["coarse.f_min"], pv["coarse.f_max"]))
         self._soft_min = pv["limits.soft_min"]
         self._soft_max = pv["limits.soft_max"]
         self._coarse_law = law_function(self._coarse_cfg.law)  # coarse_command's choice, made once
@@ -355,8 +366,9 @@ class Firmware:
     def _start_move(self, target_m: float) -> None:
         self._target = target_m
         self._resteps = 0
+        self._budget.reset()
         self._move_pending = True
-        self._flags = (self._flags | _Flag.MOVING) & ~(_Flag.ON_TARGET | _MODE_FLAGS_CLEARED_ON_MOVE)
+        self._flags = (self._flags | _Flag.MOVING) & ~(_Flag.ON_TARGET | _Flag.MOVE_FAILED | _MODE_FLAGS_CLEARED_ON_MOVE)
         self._ontarget.reset()
 
     def stop(self) -> ErrorCode:
@@ -377,9 +389,9 @@ class Firmware:
         elif self._phase in (_Phase.COARSE, _Phase.COARSE_STOPPING, _Phase.FINE_WAIT):
             self._target = None
             if self._phase is _Phase.COARSE:
-                self._phase = _Phase.COARSE_STOPPING
+                self._go(_Phase.COARSE_STOPPING, "halt")
         elif self._phase in (_Phase.OPEN_DC, _Phase.OPEN_SAWTOOTH):
-            self._phase = _Phase.OFF
+            self._go(_Phase.OFF, "halt")
 
     def estop(self) -> ErrorCode:
         """Emergency stop: FAULT + ESTOP, output to 0 V at safety.stop_ramp_rate (no slip),
@@ -397,7 +409,7 @@ class Firmware:
         if self._board_link_down(self._t):
             return self._nack(ErrorCode.NOT_CONNECTED)
         self._mode = _Mode.IDLE
-        self._phase = _Phase.OFF
+        self._go(_Phase.OFF, "fault_cleared")
         self._fault_reason = ""
         self._flags &= ~(_Flag.FAULT | _Flag.ESTOP | _Flag.BOARD_WATCHDOG)
         return ErrorCode.OK
@@ -422,13 +434,13 @@ class Firmware:
         if m in (_Mode.FINE, _Mode.AUTO):
             if self._phase is not _Phase.FINE:
                 self._target = None
-                self._phase = _Phase.FINE_WAIT
+                self._go(_Phase.FINE_WAIT, "set_mode")
         else:
             self._target = None
             if self._phase in (_Phase.COARSE, _Phase.COARSE_STOPPING):
-                self._phase = _Phase.COARSE_STOPPING
+                self._go(_Phase.COARSE_STOPPING, "set_mode")
             else:
-                self._phase = _Phase.OFF
+                self._go(_Phase.OFF, "set_mode")
         return ErrorCode.OK
 
     def open_loop_dc(self, volts: float, ramp_s: float = 0.0) -> ErrorCode:
@@ -448,7 +460,7 @@ class Firmware:
             return self._nack(ErrorCode.BUSY)
         self._open_dc = (volts, ramp_s)
         self._open_dc_t0 = None
-        self._phase = _Phase.OPEN_DC
+        self._go(_Phase.OPEN_DC, "open_loop")
         return ErrorCode.OK
 
     def open_loop_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float = 1.0) -> ErrorCode:
@@ -470,7 +482,7 @@ class Firmware:
         if self._position is not None and self._outward_of_limit(self._position, amplitude_v):
             return self._nack(ErrorCode.SOFT_LIMIT)
         self._open_saw = DriveSawtooth(amplitude_v, frequency_hz, rise_fraction)
-        self._phase = _Phase.OPEN_SAWTOOTH
+        self._go(_Phase.OPEN_SAWTOOTH, "open_loop")
         self._flags &= ~_MODE_FLAGS_CLEARED_ON_MOVE
         return ErrorCode.OK
 
@@ -513,6 +525,15 @@ class Firmware:
             fault_reason=self._fault_reason,
             counters=Counters(**c),
         )
+
+    def transitions(self) -> dict[str, int]:
+        """Every phase change so far, counted as ``"from->to:reason": n``."""
+        return self._sup.transitions()
+
+    @property
+    def unexpected_transitions(self) -> int:
+        """Phase changes outside :data:`~firmware_py.supervisor.TRANSITIONS` (a bug if not 0)."""
+        return self._sup.unexpected
 
     def telemetry(self) -> Telemetry:
         """This tick's signals (no side effects)."""
@@ -596,10 +617,27 @@ class Firmware:
             valid = False
         else:
             volts = sample.voltage_v
-            active = sample.sawtooth_active
-            self._v_prev, self._active_prev = self._board_v, self._sawtooth_active
+            gen = sample.generator
+            active = gen != GEN_IDLE
+            gen_prev, periods_prev = self._generator, self._periods
+            completed = self._saw_running  # what the periods that completed now were running
+            self._generator = gen
+            self._periods = periods = sample.periods
             self._board_v = volts
             self._sawtooth_active = active
+            # Which sawtooth period is the board running? Only RUNNING and FINISHING have a
+            # period in progress (PRE_RAMP is the board's DC ramp to 0 V: nothing has run).
+            # A new one began if the generator has just started or a period completed since
+            # the last sample; it runs the parameters sent on the tick before (the board
+            # latches them at the boundary). A stop sent then lets no new period begin.
+            if gen != GEN_RUNNING and gen != GEN_FINISHING:
+                self._saw_running = None
+            elif gen_prev != GEN_RUNNING and gen_prev != GEN_FINISHING:
+                self._saw_running = self._saw_sent  # the first period
+            elif periods != periods_prev and self._saw_sent is not None:
+                self._saw_running = self._saw_sent  # the next one, with what was sent last
+            if periods_prev is not None and periods != periods_prev:
+                self._on_periods(periods - periods_prev, completed)
             self._estimator.update(t_s, volts)
             if active:
                 saw = self._saw_sent
@@ -649,16 +687,6 @@ class Firmware:
             if self._drive is None:
                 self._drive = self._stop_drive
             return  # hold the last output
-        # Which sawtooth period is the board running? A new one starts when the generator
-        # becomes active or its output falls back (|v| drops: the fast edge at a boundary);
-        # it runs the parameters sent on the tick before (the board latches at boundaries).
-        # The coarse loop starts the generator only from 0 V (:meth:`_coarse_tick`), so
-        # becoming active is the start of a period that runs, not the board's ramp of a DC
-        # level to 0 V.
-        if not self._sawtooth_active:
-            self._saw_running = None
-        elif not self._active_prev or abs(self._board_v) < abs(self._v_prev) - _AT_ZERO_V:
-            self._saw_running = self._saw_sent
         self._drive = self._supervise(t_s, position)
         self._saw_sent = self._last_saw if self._phase is _Phase.COARSE else None
         self._update_on_target(t_s)
@@ -699,7 +727,7 @@ class Firmware:
 
     def _enter_fault(self, reason: str, flag: int) -> None:
         self._mode = _Mode.FAULT
-        self._phase = _Phase.OFF
+        self._go(_Phase.OFF, "fault")
         self._target = None
         self._move_pending = False
         self._fault_reason = reason
@@ -739,7 +767,7 @@ class Firmware:
         if ph is _Phase.FINE_WAIT:
             if self._sawtooth_active:
                 return stop
-            self._start_fine(t_s, x)
+            self._start_fine(t_s, x, "generator_idle")
             ph = self._phase
         if ph is _Phase.COARSE:
             return self._coarse_tick(t_s, x, rest, stop)
@@ -761,35 +789,39 @@ class Firmware:
         return stop
 
     def _route_move(self, rest: float) -> None:
-        """Decide how a newly accepted target is reached."""
+        """Decide how a newly accepted target is reached (:func:`~firmware_py.supervisor.route_move`)."""
         assert self._target is not None
-        e_rest = self._target - rest
-        fine_enter = self._fine_enter
         if self._mode is _Mode.FINE:
             if self._phase is _Phase.FINE:
                 self._fine.set_target(self._target)
             return  # FINE_WAIT: the target is planned when fine starts
-        if self._mode is _Mode.COARSE:
-            if abs(e_rest) <= fine_enter and self._phase not in (_Phase.COARSE, _Phase.COARSE_STOPPING):
-                self._complete_move()
-            else:
-                self._phase = _Phase.COARSE
-            return
-        # AUTO
-        if self._phase is _Phase.FINE and abs(e_rest) <= self.fine_reach_m:
+        action, reason = route_move(self._mode is _Mode.AUTO, self._phase, self._target - rest, self.fine_reach_m,
+                                    self._fine_enter)
+        if action == "retarget":
             self._fine.set_target(self._target)
-        elif self._phase in (_Phase.OFF, _Phase.FINE_WAIT) and abs(e_rest) <= fine_enter:
-            self._phase = _Phase.FINE_WAIT
-        elif self._phase is _Phase.COARSE_STOPPING and abs(e_rest) <= fine_enter:
-            pass  # already stopping next to it: fine takes over when the sawtooth has ended
-        else:
-            self._phase = _Phase.COARSE
+        elif action == "fine_wait":
+            self._go(_Phase.FINE_WAIT, reason)
+        elif action == "complete":
+            self._complete_move()
+        elif action == "coarse":
+            self._enter_coarse(rest, reason)
 
-    def _start_fine(self, t_s: float, x: float) -> None:
+    def _go(self, dst: Phase, reason: str) -> None:
+        """Every phase change: checked, counted (:class:`~firmware_py.supervisor.Supervisor`)."""
+        self._phase = self._sup.go(dst, reason)
+
+    def _enter_coarse(self, rest: float, reason: str) -> None:
+        """Phase COARSE: a stepping episode starts (the stall guard counts from here)."""
+        self._go(_Phase.COARSE, reason)
+        self._stall.start(self._t if self._t is not None else 0.0, rest)
+        self.board.resync()  # slips from here on are the coarse loop's
+
+    def _start_fine(self, t_s: float, x: float, reason: str) -> None:
+        self.board.resync()  # slips from here on are the fine loop's
         self._fine.configure(self._fine_config())
         self._fine.start(t_s, x, x, self._board_v)
         self._sat_since = None
-        self._phase = _Phase.FINE
+        self._go(_Phase.FINE, reason)
         if self._target is None:
             self._target = x  # hold where we are
         else:
@@ -805,28 +837,23 @@ class Firmware:
         else:
             self._flags &= ~_Flag.SATURATED
             self._sat_since = None
-        if (
-            self._mode is _Mode.AUTO
-            and self._target is not None
-            and self._sat_since is not None
-            and t_s - self._sat_since >= self._pv["handover.saturation_time"]
-            # the rest error, not the measured one: saturated, the stage is deflected
-            # ~140 nm, so the remaining measured error can be small while the target is
-            # still out of reach; at least fine_enter, so that coarse really steps
-            and abs(self._target - self._estimator.rest_position(x))
-            > max(self._pv["handover.coarse_enter"], self._pv["handover.fine_enter"])
+        if self._mode is _Mode.AUTO and self._target is not None and should_hand_back(
+            None if self._sat_since is None else t_s - self._sat_since, self._pv["handover.saturation_time"],
+            self._target - self._estimator.rest_position(x), self._pv["handover.coarse_enter"], self._fine_enter,
         ):
             self._flags &= ~_Flag.SATURATED
             self._sat_since = None
-            self._phase = _Phase.COARSE
-            self._c["handovers_to_coarse"] += 1
-            return self._coarse_tick(t_s, x, self._estimator.rest_position(x), self._stop_drive)
+            if not self._handover("handovers_to_coarse"):
+                return DriveDC(fine.step(t_s, x, self._board_v), fine.ramp_s)  # failed: hold here
+            rest = self._estimator.rest_position(x)
+            self._enter_coarse(rest, "saturated")
+            return self._coarse_tick(t_s, x, rest, self._stop_drive)
         return DriveDC(volts, fine.ramp_s)
 
     def _coarse_tick(self, t_s: float, x: float, rest: float, stop: Drive) -> Drive:
         target = self._target
         if target is None:
-            self._phase = _Phase.COARSE_STOPPING
+            self._go(_Phase.COARSE_STOPPING, "no_target")
             return stop
         if not self._sawtooth_active and abs(self._board_v) > self._pre_ramp_v:
             # A DC level that takes more than a quarter tick to ramp down (fine saturated at
@@ -846,14 +873,19 @@ class Firmware:
             amp_running = running.amplitude_v
             committed = math.copysign(alpha * max(abs(amp_running) - u0, 0.0), amp_running)
         e_pred = target - rest - committed
+        abs_e = abs(e_pred)
+        if self._stall.stalled(t_s, rest):
+            self._fail_move(ErrorCode.MOVE_NO_STEPS)
+            return stop
         cmd = self._coarse_law(e_pred, cfg)
+        if abs_e > self._last_step_window:
+            cmd = planned_last_step(e_pred, cmd, cfg)
         amp = cmd.amplitude_v
         # outward of a soft limit? (_limit_stop; the test written out)
         if (amp > 0.0 and x >= self._soft_max) or (amp < 0.0 and x <= self._soft_min):
             self._stop_at_limit(amp)
             return stop
         nxt = math.copysign(alpha * max(abs(amp) - u0, 0.0), amp)
-        abs_e = abs(e_pred)
         if nxt != 0.0 and cmd.frequency_hz > 0.0:
             # The board runs f / f_tick periods before the next tick can change anything:
             # at a slow tick (wall clock, 1-2 kHz) a 10 kHz sawtooth would run 5-10 steps
@@ -861,10 +893,10 @@ class Firmware:
             f_cap = _TICK_TRAVEL_FRACTION * abs_e / (abs(nxt) * self.tick_s)
             if cmd.frequency_hz > f_cap:
                 cmd = SawtoothCommand(amp, f_cap)
-        # arrived: inside the hand-over window, or a further step would not reduce |e|
-        arrived = abs_e <= self._fine_enter or abs(e_pred - nxt) >= abs_e
+        # arrived: inside the last-step window, or a further step would not reduce |e|
+        arrived = abs_e <= self._last_step_window or abs(e_pred - nxt) >= abs_e
         if arrived:
-            self._phase = _Phase.COARSE_STOPPING
+            self._go(_Phase.COARSE_STOPPING, "arrived")
             self._last_saw = None
             return stop
         self._last_saw = cmd
@@ -877,27 +909,53 @@ class Firmware:
             return prev
         return DriveSawtooth(amp, freq, rise)
 
+    def _on_periods(self, n: int, completed: SawtoothCommand | None) -> None:
+        """The board completed ``n`` sawtooth periods since the last sample, running
+        ``completed`` (None: not commanded by the coarse loop). Feeds the stall guard."""
+        ph = self._phase
+        if ph is not _Phase.COARSE and ph is not _Phase.COARSE_STOPPING:
+            return
+        self._c["coarse_periods"] += n
+        if completed is not None:
+            cfg = self._coarse_cfg
+            self._stall.ran(n, cfg.alpha_m_per_v * max(abs(completed.amplitude_v) - cfg.u0_v, 0.0))
+
+    def _handover(self, counter: str) -> bool:
+        """Count a coarse <-> fine hand-over; past ``handover.max_per_move`` in one move,
+        the move fails (MOVE_HUNTING). True if it may proceed."""
+        self._c[counter] += 1
+        if not self._budget.spend() and self._flags & _Flag.MOVING:
+            self._fail_move(ErrorCode.MOVE_HUNTING)
+            return False
+        return True
+
+    def _fail_move(self, code: ErrorCode) -> None:
+        """End the move without its target, with a named reason (``code``, in last_error
+        and the MOVE_FAILED flag): stepping stops at the end of its period and fine holds
+        where the stage is. Never a silent loop or a timeout."""
+        self._last_error = code
+        self._c["moves_failed"] += 1
+        self._halt()
+        self._flags |= _Flag.MOVE_FAILED
+
     def _after_coarse(self, t_s: float, x: float, stop: Drive) -> Drive:
-        """The sawtooth has ended at 0 V. In AUTO, a target still out of the fine reach is
-        re-centred by stepping again (at most ``_MAX_RESTEPS`` times per move) rather than
-        handed to a fine loop that could only saturate and hand it back."""
-        if self._mode is _Mode.AUTO:
-            if (self._target is not None and self._resteps < _MAX_RESTEPS
-                    and abs(self._target - self._estimator.rest_position(x)) > self.fine_reach_m):
-                self._resteps += 1
-                self._c["arrival_resteps"] += 1
-                self._phase = _Phase.COARSE
-                return self._coarse_tick(t_s, x, self._estimator.rest_position(x), stop)
-            handover = self._target is not None
-            self._start_fine(t_s, x)
-            if handover:
-                self._c["handovers_to_fine"] += 1
+        """The sawtooth has ended at 0 V (:func:`~firmware_py.supervisor.after_coarse`)."""
+        rest = self._estimator.rest_position(x)
+        target = self._target
+        nxt, reason = after_coarse(self._mode is _Mode.AUTO, self._mode is _Mode.FINE, target is not None,
+                                   0.0 if target is None else target - rest, self.fine_reach_m, self._resteps)
+        if nxt is _Phase.COARSE:
+            self._resteps += 1
+            self._c["arrival_resteps"] += 1
+            self._enter_coarse(rest, reason)
+            return self._coarse_tick(t_s, x, rest, stop)
+        if nxt is _Phase.FINE:
+            self._start_fine(t_s, x, reason)
+            if reason == "handover":
+                self._handover("handovers_to_fine")  # past the bound: fails, fine holds here
             return self._fine_tick(t_s, x)
-        if self._mode is _Mode.FINE:
-            self._start_fine(t_s, x)
-            return self._fine_tick(t_s, x)
-        self._phase = _Phase.OFF
-        if self._mode is _Mode.COARSE and self._target is not None:
+        self._go(_Phase.OFF, reason)
+        if self._mode is _Mode.COARSE and target is not None:
             self._complete_move()
         return stop
 

@@ -24,6 +24,8 @@ class Counters:
     handovers_to_fine: int = 0  #: auto: coarse -> fine hand-overs
     handovers_to_coarse: int = 0  #: auto: fine -> coarse hand-backs (fine saturated)
     arrival_resteps: int = 0  #: auto: coarse arrived out of the fine reach and stepped again
+    coarse_periods: int = 0  #: sawtooth periods the board reported run while coarse stepped
+    moves_failed: int = 0  #: moves ended with MOVE_HUNTING or MOVE_NO_STEPS
     board_timeouts: int = 0  #: exchanges that raised TimeoutError
     invalid_samples: int = 0  #: samples with valid = False
     nacks: int = 0  #: commands refused

@@ -10,7 +10,8 @@ small tree on builtins, chained with ``from``:
 * :class:`PositionerError` (base)
   * :class:`ConnectionFailed` (also ``ConnectionError``): no link, no answer, wrong schema
   * :class:`CommandRefused`: the firmware nacked; ``.code`` is the stable ErrorCode
-  * :class:`MoveFailed`: a move ended without reaching its target (fault, stop, limit)
+  * :class:`MoveFailed`: a move ended without reaching its target (fault, stop, limit, or
+    the firmware's named failure: MOVE_HUNTING, MOVE_NO_STEPS)
   * :class:`MoveTimeout` (also ``TimeoutError``): ``wait`` ran out of time
 
 Values are SI floats (m, V, Hz, s) or strings with unit suffixes (``"1.5um"``).
@@ -119,6 +120,8 @@ class Status:
             return "fault"
         if f & StatusFlag.MOVING:
             return "moving"
+        if f & StatusFlag.MOVE_FAILED:
+            return "move-failed"
         if self.mode == Mode.OPEN_LOOP:
             return "open-loop"
         if self.mode == Mode.IDLE:
@@ -149,6 +152,13 @@ def _length(value: float | str, name: str) -> float:
         raise ValueError(str(exc)) from None
 
 
+#: why the firmware failed a move, by the ErrorCode it reports in last_error
+_MOVE_FAILURES = {
+    ErrorCode.MOVE_HUNTING: "more coarse/fine hand-overs than handover.max_per_move",
+    ErrorCode.MOVE_NO_STEPS: "coarse periods ran but the stage did not step",
+}
+
+
 class MoveStatus:
     """A move in progress (ophyd's Status idea). ``wait`` returns the final :class:`Status`."""
 
@@ -172,6 +182,12 @@ class MoveStatus:
             self.final = st
             raise MoveFailed(f"move to {self.target_m * 1e9:.1f} nm failed: {st.state} "
                              f"(last error {st.last_error.name})", st)
+        if st.flags & StatusFlag.MOVE_FAILED and not st.moving:
+            # the firmware gave up with a named reason (MOVE_HUNTING, MOVE_NO_STEPS)
+            self.final = st
+            raise MoveFailed(f"move to {self.target_m * 1e9:.1f} nm failed: {st.last_error.name} "
+                             f"({_MOVE_FAILURES.get(st.last_error, 'see last_error')}), holding at "
+                             f"{st.position_m * 1e9:.1f} nm", st)
         # done = the firmware says the move completed (MOVING cleared by reaching the
         # target): never a momentary flag alone (odemis #2473)
         if not st.moving and (st.moves_done - self._moves_done) & 0xFFFF >= 1 and st.on_target:

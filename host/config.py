@@ -15,10 +15,12 @@ Layout (every section and key optional; anything not listed is refused by name):
     "fine.kp" = 2.0e8
     "ontarget.window" = 5e-9
 
-    [board]
+    [board]                                # the same table as a stage file (`sim move --stage`)
     seed = 0
     listen = "socket://127.0.0.1:7701"
-    [board.physics]                        # any field of virtual_board.BoardConfig
+    alpha_m_per_v = 1.8e-9                 # any field of virtual_board.BoardConfig, SI numbers
+    plant_gain_scale = 1.2
+    [board.physics]                        # the same fields (older files); not both places
     noise_rms_m = 1e-9
 
 Values are SI numbers, or strings with unit suffixes where a quantity is expected
@@ -37,6 +39,7 @@ from typing import Any
 from host.units import UnitError, parse_quantity
 from protocol.params import PARAMS_BY_NAME, validate_value
 from virtual_board.config import BoardConfig
+from virtual_board.stage import config_from_table
 
 __all__ = ["ConfigError", "StackConfig", "load_config", "parse_config", "UNIT_DIMENSIONS"]
 
@@ -60,17 +63,17 @@ class StackConfig:
     firmware_params: dict[str, float] = field(default_factory=dict)
     board_seed: int | None = None
     board_listen: str | None = None
-    board_physics: dict[str, float] = field(default_factory=dict)
+    board_physics: dict[str, Any] = field(default_factory=dict)
 
     def board_config(self, **overrides: Any) -> BoardConfig:
         """The board's physics with this file's values (and ``overrides``) applied."""
-        return BoardConfig.from_mapping({**self.board_physics, **overrides})
+        return config_from_table({**self.board_physics, **overrides})
 
 
 _SECTIONS: dict[str, set[str]] = {
     "host": {"port"},
     "firmware": {"tick_hz", "board", "listen", "node_id", "params"},
-    "board": {"seed", "listen", "physics"},
+    "board": {"seed", "listen", "physics"} | {f.name for f in fields(BoardConfig)},
 }
 
 
@@ -130,19 +133,22 @@ def parse_config(data: dict[str, Any]) -> StackConfig:
         except ValueError as exc:
             raise ConfigError(f"firmware.params.{exc}") from None
 
-    physics: dict[str, float] = {}
     raw_physics = board.get("physics", {})
     if not isinstance(raw_physics, dict):
         raise ConfigError("[board.physics] must be a table")
     known = {f.name for f in fields(BoardConfig)}
-    for name, value in raw_physics.items():
+    for name in raw_physics:
         if name not in known:
             raise ConfigError(f"unknown key board.physics.{name!r} (not a board parameter)")
-        physics[name] = _number(value, f"board.physics.{name}", -math.inf, math.inf)
-    try:
-        BoardConfig.from_mapping(physics)
+    direct = {k: v for k, v in board.items() if k in known}
+    both = sorted(set(direct) & set(raw_physics))
+    if both:
+        raise ConfigError(f"board.{both[0]} is given in [board] and in [board.physics]: keep one")
+    physics: dict[str, Any] = {**raw_physics, **direct}
+    try:  # the one board-table parser, shared with stage files (virtual_board.stage)
+        config_from_table(physics)
     except ValueError as exc:
-        raise ConfigError(f"board.physics: {exc}") from None
+        raise ConfigError(f"board: {exc}") from None
 
     seed = board.get("seed")
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63):
@@ -171,6 +177,12 @@ def load_config(path: str | Path) -> StackConfig:
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"config file {str(path)!r} not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {str(path)!r} is a directory") from None
+    except OSError as exc:
+        raise ConfigError(f"config file {str(path)!r}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {str(path)!r} is not UTF-8 TOML text") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {str(path)!r}: {exc}") from None
     return parse_config(data)

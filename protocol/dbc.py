@@ -26,6 +26,8 @@ SENDERS: dict[Direction, tuple[str, str]] = {
     Direction.FW_TO_HOST: ("FIRMWARE", "HOST"),
     Direction.FW_TO_BOARD: ("FIRMWARE", "BOARD"),
     Direction.BOARD_TO_FW: ("BOARD", "FIRMWARE"),
+    # simulation only: the virtual board's ground truth to a judge (never on a real bus)
+    Direction.BOARD_TO_OBSERVER: ("BOARD", "OBSERVER"),
 }
 
 
@@ -77,7 +79,7 @@ def generate_dbc(nodes: Sequence[int] = (0,)) -> str:
         "",
         "BS_:",
         "",
-        "BU_: HOST FIRMWARE BOARD",
+        "BU_: HOST FIRMWARE BOARD OBSERVER",
         "",
     ]
     comments: list[str] = []
@@ -92,7 +94,8 @@ def generate_dbc(nodes: Sequence[int] = (0,)) -> str:
             tx, rx = _ends(m.direction)
             receivers = ",".join(rx)
             out.append(f"BO_ {frame_id} {prefix}{m.name}: {can_dlc(m.id)} {tx[0]}")
-            comments.append(f'CM_ BO_ {frame_id} "{_quote(m.doc)} [{m.reliability.value}; {m.direction.describe()}]";')
+            sim = "; simulation only" if m.direction.simulation_only else ""
+            comments.append(f'CM_ BO_ {frame_id} "{_quote(m.doc)} [{m.reliability.value}; {m.direction.describe()}{sim}]";')
             for f, start in zip(m.fields, m.bit_offsets(), strict=True):
                 out.append(_signal(f, start, receivers))
                 if f.doc:

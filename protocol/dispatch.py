@@ -8,16 +8,20 @@ and the replies it collects for the requests it sends). :func:`uncovered` names 
 messages a handler table misses, so that adding a row to the table without a handler on
 the receiving side fails a test instead of answering UNKNOWN_MESSAGE at run time.
 
-The four receiving roles:
+The five receiving roles:
 
-========================  ===================  ===============================================
-role                      receives             handlers registered by
-========================  ===================  ===============================================
-``firmware-from-host``    ``HOST_TO_FW``       :class:`firmware_py.host_server.FirmwareServer`
-``firmware-from-board``   ``BOARD_TO_FW``      :class:`firmware_py.board_link.LinkBoardPort`
-``board``                 ``FW_TO_BOARD``      :class:`virtual_board.server.BoardServer`
-``host``                  ``FW_TO_HOST``       :class:`host.client.Positioner`
-========================  ===================  ===============================================
+========================  =====================  ===============================================
+role                      receives               handlers registered by
+========================  =====================  ===============================================
+``firmware-from-host``    ``HOST_TO_FW``         :class:`firmware_py.host_server.FirmwareServer`
+``firmware-from-board``   ``BOARD_TO_FW``        :class:`firmware_py.board_link.LinkBoardPort`
+``board``                 ``FW_TO_BOARD``        :class:`virtual_board.server.BoardServer`
+``host``                  ``FW_TO_HOST``         :class:`host.client.Positioner`
+``observer``              ``BOARD_TO_OBSERVER``  :class:`host.sim.truth.TruthClient`
+========================  =====================  ===============================================
+
+The observer exists only in simulation (:attr:`~protocol.messages.Direction.simulation_only`):
+a judge on the host side that reads the virtual board's ground truth on a link of its own.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ RECEIVES: dict[str, Direction] = {
     "firmware-from-board": Direction.BOARD_TO_FW,
     "board": Direction.FW_TO_BOARD,
     "host": Direction.FW_TO_HOST,
+    "observer": Direction.BOARD_TO_OBSERVER,  # simulation only
 }
 
 #: answered by the Peer itself on every link: the handshake and the acknowledgements

@@ -99,6 +99,8 @@ def _message_section(m: MessageSpec) -> list[str]:
     ]
     if m.replies:
         facts.append("replies: " + ", ".join(f"`{r}`" for r in m.replies))
+    if m.direction.simulation_only:
+        facts.append("**simulation only** (a real board need not implement it; the firmware never uses it)")
     out.append(m.doc)
     out.append("")
     out.append("; ".join(facts) + ".")
@@ -132,9 +134,9 @@ def _examples() -> list[str]:
         ("firmware -> board: DRIVE_DC -12.5 V over 50 us (stream seq 7)",
          make("DRIVE_DC", seq=7, volts=-12.5, ramp_time=50e-6)),
         ("firmware -> board: ADVANCE to t = 1 ms (request seq 3)", make("ADVANCE", seq=3, time_ns=1_000_000)),
-        ("board -> firmware: BOARD_SAMPLE, 81 counts, 12.345 V, 3 slips, valid (reply seq 3)",
-         make("BOARD_SAMPLE", seq=3, counts=81, voltage=12.345, slip_events=3, valid=True, sawtooth_active=False,
-              faults=0)),
+        ("board -> firmware: BOARD_SAMPLE, 81 counts, 12.345 V, 3 periods run, valid, generator RUNNING "
+         "(reply seq 3)",
+         make("BOARD_SAMPLE", seq=3, counts=81, voltage=12.345, periods=3, valid=True, generator=2, faults=0)),
     ]
     out = [
         "Each example gives the message, then the serial frame (`7E LEN SEQ ID payload CRC_lo CRC_hi`),",
@@ -170,6 +172,11 @@ def _param_table() -> list[str]:
     return rows
 
 
+def _free_ids() -> str:
+    free = [str(i) for i in range(MAX_MSG_ID + 1) if i not in {m.id for m in MESSAGES}]
+    return f"{', '.join(free)} {'is' if len(free) == 1 else 'are'} free" if free else "all are taken"
+
+
 def generate_protocol_md() -> str:
     """The complete PROTOCOL.md text (deterministic)."""
     pol = RetransmitPolicy()
@@ -177,7 +184,8 @@ def generate_protocol_md() -> str:
     summary = ["| id | name | direction | class | bytes | replies |", "|---:|---|---|---|---:|---|"]
     for m in MESSAGES:
         summary.append(
-            f"| {m.id} | [`{m.name}`](#{m.id}-{m.name.lower()}) | {m.direction.describe()} | "
+            f"| {m.id} | [`{m.name}`](#{m.id}-{m.name.lower()}) | {m.direction.describe()}"
+            f"{' (simulation only)' if m.direction.simulation_only else ''} | "
             f"{m.reliability.value} | {m.size} | {', '.join(m.replies)} |"
         )
     lines = [
@@ -194,6 +202,13 @@ def generate_protocol_md() -> str:
         "a byte stream (serial port, pty, TCP) with the framing below, or a CAN bus with one message",
         "per frame. The *commander* is the host (towards the firmware) or the firmware (towards the",
         "board); the *device* is the other end.",
+        "",
+        "A fourth party exists only in simulation: an **observer** (a judge or test on the host side)",
+        "connects to the virtual board's own observer port and receives its ground truth",
+        "(`BOARD_TRUTH`, the true body position), on which closed-loop figures are judged. Messages",
+        "to it are marked *simulation only*: a real board need not implement them and the firmware",
+        "never sends or receives them. The observer identifies itself with `IDENTIFY` (role host) as",
+        "a commander does; it sends nothing else.",
         "",
         "## 1. Encoding of fields",
         "",
@@ -299,7 +314,8 @@ def generate_protocol_md() -> str:
         "...",
         "```",
         "",
-        "Direction bits: host->fw 1, fw->host 2, fw->board 4, board->fw 8.",
+        "Direction bits: host->fw 1, fw->host 2, fw->board 4, board->fw 8, board->observer 16"
+        " (simulation only).",
         "",
         "## 6. Timing rules",
         "",
@@ -324,7 +340,30 @@ def generate_protocol_md() -> str:
         "* Ticks: the firmware exchanges one DRIVE_* + ADVANCE/BOARD_SAMPLE with the board per",
         "  tick: 20 kHz in lock-step, 2 kHz on the wall clock by default (`info.tick_hz`).",
         "* One host connection at a time on a TCP listener: a new connection replaces the old.",
-        "* Wrapping counters (`slip_events`, `clamp_count`, ...) are compared modulo their width.",
+        "* Wrapping counters (`periods`, `clamp_count`, ...) are compared modulo their width.",
+        "",
+        "### The sawtooth generator on the wire (`BOARD_SAMPLE.generator`, `.periods`)",
+        "",
+        "* `IDLE`: no period in progress (DC output, or a sawtooth parked at 0 V by f = 0 or",
+        "  U = 0). `PRE_RAMP`: a `DRIVE_SAWTOOTH` arrived while the output was at a DC level other",
+        "  than 0 V; the board ramps it to 0 V below the stick limit and **no period has run**.",
+        "  `RUNNING`: a period is in progress and another will follow; parameters sent now take",
+        "  effect when it ends (at 0 V). `FINISHING`: a `DRIVE_STOP` arrived during a period; that",
+        "  period completes, then the generator is `IDLE` at 0 V.",
+        "* `periods` counts periods that ran to their end at 0 V (a whole rise and fall), modulo",
+        "  256; `BOARD_COUNTERS.period_count` is the same count, modulo 2^32. The count moves at",
+        "  the instant of a period's end, so a sample taken after a boundary includes it. A",
+        "  receiver unwraps `periods` by differences modulo 256 while samples come less than",
+        "  256 periods apart (12.8 ms at 20 kHz), and re-anchors on `period_count` after longer",
+        "  gaps (the firmware: after 5 ms without a sample and every 100 ms).",
+        "* A controller books the step of a period only while `generator` is `RUNNING` or",
+        "  `FINISHING` (a period is in progress) and counts it as run when `periods` moves. A",
+        "  `PRE_RAMP` sample means no step yet: booking one then was the supervisor bug of",
+        "  issue 9.",
+        "* `generator` replaces the older `sawtooth_active` bit (active = not `IDLE`); the slip",
+        "  count moved from the sample to `BOARD_COUNTERS.slip_count` (a real board cannot sense",
+        "  slips; the virtual board reports its emulated ones there, and the firmware only",
+        "  counts them).",
         "",
         "## 7. Messages",
         "",
@@ -347,7 +386,7 @@ def generate_protocol_md() -> str:
     lines += ["## 8. Worked examples", "", *_examples()]
     lines += ["## 9. Error codes (`ErrorCode`)", "", *_enum_table(enums.ErrorCode), ""]
     lines += ["## 10. Enumerations", ""]
-    for enum in (Role, enums.Mode, enums.StatusFlag, enums.BoardMode, enums.BoardFault):
+    for enum in (Role, enums.Mode, enums.StatusFlag, enums.BoardMode, enums.GeneratorState, enums.BoardFault):
         lines += [f"### `{enum.__name__}`", "", (enum.__doc__ or "").strip().splitlines()[0], ""]
         lines += _enum_table(enum)
         lines.append("")
@@ -360,8 +399,7 @@ def generate_protocol_md() -> str:
         "",
         *_param_table(),
         "",
-        f"Message ids 0..{MAX_MSG_ID} are available; "
-        f"{', '.join(str(i) for i in range(MAX_MSG_ID + 1) if i not in {m.id for m in MESSAGES})} are free.",
+        f"Message ids 0..{MAX_MSG_ID} are available; " + _free_ids() + ".",
         "",
     ]
     assert all(m.reliability in Reliability for m in MESSAGES)

@@ -35,6 +35,7 @@ class StatusFlag(IntFlag):
     ESTOP = 1 << 8  #: emergency stop latched
     SENSOR_INVALID = 1 << 9  #: the interferometer reported an invalid sample
     COARSE_ACTIVE = 1 << 10  #: the sawtooth generator is running
+    MOVE_FAILED = 1 << 11  #: the last move ended without its target (last_error says why); cleared by the next move
 
 
 class ErrorCode(IntEnum):
@@ -53,6 +54,8 @@ class ErrorCode(IntEnum):
     BUSY = 10  #: a conflicting operation is in progress
     NOT_CONNECTED = 11  #: a required link (board) is not up
     INTERNAL = 12  #: unexpected firmware error (a bug; reported, never silent)
+    MOVE_HUNTING = 13  #: move failed: more coarse/fine hand-overs than supervisor.max_handovers
+    MOVE_NO_STEPS = 14  #: move failed: coarse periods ran but the stage did not step
 
 
 class BoardMode(IntEnum):
@@ -61,6 +64,15 @@ class BoardMode(IntEnum):
     DC = 0  #: holding or ramping a DC level
     SAWTOOTH = 1  #: the board's sawtooth generator is running
     SAFE_RAMP = 2  #: ramping to 0 V within the stick limit (stop or watchdog)
+
+
+class GeneratorState(IntEnum):
+    """What the board's sawtooth generator is doing (BOARD_SAMPLE, BOARD_STATUS)."""
+
+    IDLE = 0  #: not running: DC output (or parked at 0 V)
+    PRE_RAMP = 1  #: moving a DC level to 0 V below the stick limit before the first period
+    RUNNING = 2  #: a period is in progress and another follows (parameters latch at its end)
+    FINISHING = 3  #: the last period after a stop: it completes at 0 V, then IDLE
 
 
 class BoardFault(IntFlag):

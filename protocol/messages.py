@@ -33,7 +33,7 @@ from types import MappingProxyType
 from typing import Any
 
 from protocol.codegen import flag_mask, generate
-from protocol.enums import BoardFault, BoardMode, ErrorCode, Mode, StatusFlag
+from protocol.enums import BoardFault, BoardMode, ErrorCode, GeneratorState, Mode, StatusFlag
 from protocol.errors import DecodeError, EncodeError
 from protocol.framing import (
     CRC_C,
@@ -102,6 +102,10 @@ class Direction(IntFlag):
     FW_TO_HOST = 2
     FW_TO_BOARD = 4
     BOARD_TO_FW = 8
+    #: the virtual board to a simulation observer (a host-side judge or test, on its own
+    #: link): SIMULATION ONLY. It carries the emulator's ground truth, which a real board
+    #: cannot know; a real board need not implement it and the firmware never sees it.
+    BOARD_TO_OBSERVER = 16
 
     def describe(self) -> str:
         """``"host->fw, fw->board"`` style text for docs."""
@@ -110,8 +114,14 @@ class Direction(IntFlag):
             Direction.FW_TO_HOST: "fw->host",
             Direction.FW_TO_BOARD: "fw->board",
             Direction.BOARD_TO_FW: "board->fw",
+            Direction.BOARD_TO_OBSERVER: "board->observer",
         }
         return ", ".join(text for bit, text in names.items() if self & bit)
+
+    @property
+    def simulation_only(self) -> bool:
+        """Only a simulation has this message (it goes to an observer): real devices skip it."""
+        return bool(self & Direction.BOARD_TO_OBSERVER)
 
 
 class Reliability(Enum):
@@ -436,18 +446,22 @@ _TABLE: tuple[MessageSpec, ...] = (
     MessageSpec(9, "BOARD_SAMPLE", B2F, REPLY, (
         Field("counts", "i32", "count", doc="interferometer position in counts of 1.24 nm"),
         Field("voltage", "i16", "V", VOLT_SCALE_V, -160.0, 160.0, "amplifier output at the sample instant"),
-        Field("slip_events", "u8", doc="running count of contact slips, modulo 256"),
+        Field("periods", "u8", doc="sawtooth periods completed (run to their end at 0 V) since power-up, "
+                                   "modulo 256; unwrap with BOARD_COUNTERS.period_count"),
         Field("valid", "b1", doc="false on an interferometer dropout"),
-        Field("sawtooth_active", "b1", doc="the sawtooth generator is running"),
-        Field("faults", "u6", enum=BoardFault, doc="BoardFault bits"),
-    ), "Interferometer sample at the time of the ADVANCE it answers."),
-    MessageSpec(10, "GET_BOARD_STATUS", F2B, REQ, (), "Ask for BOARD_STATUS.", replies=("BOARD_STATUS",)),
+        Field("generator", "u2", enum=GeneratorState,
+              doc="sawtooth generator: IDLE, PRE_RAMP (DC level to 0 V first), RUNNING, FINISHING (last period)"),
+        Field("faults", "u5", enum=BoardFault, doc="BoardFault bits (3 defined, 2 reserved)"),
+    ), "Interferometer sample at the time of the ADVANCE it answers, with the generator's state. The "
+       "slip count is not here: a real board cannot sense slips (BOARD_COUNTERS carries the emulator's)."),
+    MessageSpec(10, "GET_BOARD_STATUS", F2B, REQ, (), "Ask for BOARD_STATUS and BOARD_COUNTERS.",
+                replies=("BOARD_STATUS", "BOARD_COUNTERS")),
     MessageSpec(11, "BOARD_STATUS", B2F, REPLY, (
         Field("mode", "u8", enum=BoardMode, doc="what the amplifier is doing"),
         Field("faults", "u8", enum=BoardFault, doc="BoardFault bits (CLAMPED is cleared by this read)"),
         Field("clamp_count", "u16", doc="commands clamped to +-150 V, modulo 65536"),
-        Field("slip_count", "u32", doc="contact slips since power-up, modulo 2^32"),
-    ), "Board status."),
+        Field("generator", "u8", enum=GeneratorState, doc="sawtooth generator state, as on BOARD_SAMPLE"),
+    ), "Board status, part 1 (followed by BOARD_COUNTERS)."),
     MessageSpec(12, "CLEAR_BOARD_FAULT", F2B, CMD, (), "Clear latched board faults (WATCHDOG, SENSOR)."),
     # ---- firmware commands (host -> firmware) -------------------------------------------
     MessageSpec(13, "MOVE_ABS", H2F, CMD, (_position("position", "absolute target"),),
@@ -504,6 +518,19 @@ _TABLE: tuple[MessageSpec, ...] = (
         Field("voltage", "i16", "V", VOLT_SCALE_V, -160.0, 160.0, "commanded output"),
         Field("mode", "u8", enum=Mode, doc="control mode"),
     ), "Telemetry sample, part 2; pair it with the TELEMETRY whose time_us mod 256 equals time_tag."),
+    MessageSpec(30, "BOARD_COUNTERS", B2F, REPLY, (
+        Field("slip_count", "u32", doc="contact slips since power-up, modulo 2^32 (the emulator's: a real "
+                                       "board may report 0)"),
+        Field("period_count", "u32", doc="sawtooth periods completed since power-up, modulo 2^32 "
+                                         "(BOARD_SAMPLE.periods is its low byte)"),
+    ), "Board status, part 2: the running counters."),
+    # ---- simulation only (board -> observer) --------------------------------------------
+    MessageSpec(31, "BOARD_TRUTH", Direction.BOARD_TO_OBSERVER, TLM, (
+        Field("time_us", "u32", "us", doc="board time of the sample, wraps every 71.6 min"),
+        _position("position", "true body position w + x_sub (contact slip + sub-step deflection)"),
+    ), "Simulation only: the virtual board's ground truth, streamed to an observer (a host-side judge) "
+       "on its own link after IDENTIFY, at a fixed period of board time. A real board need not implement "
+       "it and the firmware never uses it: closed-loop figures are judged on it (SPEC section 6)."),
 )
 
 for _m in _TABLE:

@@ -75,6 +75,14 @@ _ROWS: tuple[Param, ...] = (
           "position) exceeds this and handover.fine_enter"),
     Param(22, "handover.saturation_time", "s", "float", 0.0, 1.0, 1.0e-3,
           "fine output must stay saturated this long before handing back to coarse"),
+    Param(23, "handover.max_per_move", "", "int", 0, 100, 3,
+          "auto: coarse <-> fine hand-overs allowed per move; one more fails the move (MOVE_HUNTING)"),
+    Param(24, "coarse.stall_periods", "", "int", 1, 10_000, 40,
+          "coarse periods that may run without the stage moving half their predicted steps before "
+          "the move fails (MOVE_NO_STEPS)"),
+    Param(25, "coarse.last_step_window", "m", "float", 0.0, 1e-6, 30e-9,
+          "auto: the last coarse period is planned (U = U0 + d/alpha) for a predicted error above this; "
+          "below it fine takes over from mid-stroke"),
     # on-target definition, SPEC §6
     Param(30, "ontarget.window", "m", "float", 0.0, 1e-3, 2.48e-9, "on-target window (+-), default 2 counts; once on target the flag holds until 2 x the window"),
     Param(31, "ontarget.settle_time", "s", "float", 0.0, 10.0, 0.2e-3, "time inside the window to be on target"),

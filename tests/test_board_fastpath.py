@@ -180,14 +180,16 @@ def test_read_is_sample_as_a_plain_tuple() -> None:
                 out.append(board.read())
             else:
                 s = board.sample()
-                out.append((s.counts, s.valid, s.voltage_v, s.slip_events, s.sawtooth_active, s.faults))
+                out.append((s.counts, s.valid, s.voltage_v, s.periods, s.generator, s.faults))
         return out
 
     got, want = run("read"), run("sample")
     assert got == want
-    for counts, valid, volts, slips, active, faults in got:
-        assert type(counts) is int and type(slips) is int and type(faults) is int
-        assert type(valid) is bool and type(active) is bool and type(volts) is float
+    for counts, valid, volts, periods, generator, faults in got:
+        assert type(counts) is int and type(periods) is int and type(faults) is int and type(generator) is int
+        assert type(valid) is bool and type(volts) is float
+    assert {g for *_, g, _ in got} == {0, 2}  # running, then idle after the watchdog's safe ramp
+    assert [p for _, _, _, p, _, _ in got][-1] > 0
     assert got[-1][5] == BoardFault.WATCHDOG | BoardFault.CLAMPED
     assert any(not r[1] for r in got) and any(r[4] for r in got)
 

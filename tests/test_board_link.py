@@ -28,17 +28,22 @@ def _port() -> tuple[LinkBoardPort, VirtualBoard, BoardServer]:
     return port, board, server
 
 
-def test_slip_count_survives_gaps_that_wrap_the_8_bit_counter() -> None:
+def test_period_count_survives_gaps_that_wrap_the_8_bit_counter() -> None:
     port, board, server = _port()
     try:
         port.exchange(0.0, DriveSawtooth(150.0, 10_000.0))
-        # 50 ms without a sample: 500 slips, the 8-bit counter wraps almost twice
+        # 50 ms without a sample: 500 periods, the 8-bit counter wraps almost twice
         s = port.exchange(0.05, DriveSawtooth(150.0, 10_000.0))
-        assert board.contact.slip_events == 500
-        assert s.slip_events == board.contact.slip_events
+        assert board.amplifier.periods_completed == 500 == board.contact.slip_events
+        assert s.periods == 500 and s.slip_events == 500  # (the slip count is read with the anchor)
         for k in range(1, 200):  # then per-tick unwrapping at 20 kHz
             s = port.exchange(0.05 + k * 5e-5, DriveSawtooth(150.0, 10_000.0))
-        assert s.slip_events == board.contact.slip_events
+            assert s.periods == board.amplifier.periods_completed
+        assert s.periods == 599
+        assert s.slip_events == 500  # not refreshed per tick: the next anchor (100 ms) or resync()
+        port.resync()
+        s = port.exchange(0.05 + 200 * 5e-5, DriveSawtooth(150.0, 10_000.0))
+        assert s.slip_events == board.contact.slip_events == 600
     finally:
         port.close()
         server.close()

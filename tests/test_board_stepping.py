@@ -103,18 +103,61 @@ def test_inverted_sawtooth_steps_backwards_and_slow_triangle_does_not_step() -> 
     assert tri.slip_events == 0 and abs(tri.displacement_nm) < 1e-3
 
 
-def test_sine_within_stick_limit_does_not_drift_but_fast_sine_does() -> None:
-    def sine(amp: float, f: float) -> float:
-        board = make_board(seed=5, noise_m=0.0)
-        n = 64
-        for k in range(1, 20 * n + 1):
-            t = k / (f * n)
-            board.drive_dc(amp * math.sin(2 * math.pi * f * t), 1 / (f * n))
-            board.advance_to(t)
-        return board.contact.w
+def _sine(amp: float, f: float, **overrides: float) -> tuple[VirtualBoard, list[tuple[int, float, float]]]:
+    """20 periods of a sine, 64 DC ramps a period (each ramped over its sample interval).
+    Returns the board and the fast edges as the step law sees them: runs of consecutive
+    samples steeper than the stick limit with one sign, each as (sign of dU, swing V from
+    the board's output, slip of the contact m over the run)."""
+    board = make_board(seed=5, noise_m=0.0, **overrides)
+    stick = board.config.stick_limit_v_per_s
+    n = 64
+    edges: list[list[float]] = []
+    sign_prev, v_prev = 0, 0.0
+    for k in range(1, 20 * n + 1):
+        t = k / (f * n)
+        w_before = board.contact.w
+        board.drive_dc(amp * math.sin(2 * math.pi * f * t), 1 / (f * n))
+        board.advance_to(t)
+        v = board.amplifier.v
+        slope = (v - v_prev) * f * n
+        sign = (1 if slope > 0.0 else -1) if abs(slope) > stick else 0
+        if sign and sign == sign_prev:
+            edges[-1][1] += abs(v - v_prev)
+            edges[-1][2] += board.contact.w - w_before
+        elif sign:
+            edges.append([sign, abs(v - v_prev), board.contact.w - w_before])
+        sign_prev, v_prev = sign, v
+    return board, [(int(e[0]), e[1], e[2]) for e in edges]
 
-    assert sine(75.0, 2_000.0) == 0.0  # peak slope 9.4e5 V/s
-    assert sine(150.0, 5_000.0) != 0.0  # peak slope 4.7e6 V/s: slips every half period
+
+def test_sine_within_stick_limit_does_not_drift_but_fast_sine_slips_by_the_step_law() -> None:
+    """75 V at 2 kHz (peak slope 9.4e5 V/s) sticks. 150 V at 5 kHz (peak slope 4.7e6 V/s,
+    beyond the gross-slip slope, beta = 1) has one fast edge around every zero crossing,
+    where the slope exceeds the stick limit: 20 falling and 19 rising edges of 277.16 V
+    (of the 64-sample chords) and a half rising edge of 138.58 V at the start and at the
+    end, 41 in all. Each slips the contact against its swing by the step law,
+    -sgn(dU) alpha (swing - U0) (1 + eps), |eps| <= the friction variation (10 %):
+    measured 0.98-1.10 of the law. Without the friction map the net slip is exactly the
+    sum, which for whole periods is alpha U0 = 54.775 nm (the full edges cancel, the two
+    half edges lose U0 each)."""
+    still, edges = _sine(75.0, 2_000.0)
+    assert still.contact.w == 0.0 and still.contact.slip_events == 0 and edges == []
+
+    board, edges = _sine(150.0, 5_000.0)
+    cfg = board.config
+    assert board.contact.slip_events == len(edges) == 41  # one slip event per physical edge
+    assert [e[0] for e in edges] == [1] + [-1, 1] * 20
+    for i, (sign, swing, slip) in enumerate(edges):
+        assert swing == pytest.approx(138.58 if i in (0, 40) else 277.16, abs=0.01)
+        law = -sign * cfg.alpha_m_per_v * (swing - cfg.u0_v)
+        assert slip / law == pytest.approx(1.0, abs=cfg.friction_variation), (i, slip, law)
+    assert board.contact.w == pytest.approx(sum(e[2] for e in edges), abs=1e-15)
+
+    flat, flat_edges = _sine(150.0, 5_000.0, friction_variation=0.0)
+    assert len(flat_edges) == 41
+    for sign, swing, slip in flat_edges:
+        assert slip == pytest.approx(-sign * cfg.alpha_m_per_v * (swing - cfg.u0_v), rel=1e-9)
+    assert flat.contact.w == pytest.approx(cfg.alpha_m_per_v * cfg.u0_v, rel=1e-6)  # 54.775 nm
 
 
 @settings(max_examples=80, deadline=None)

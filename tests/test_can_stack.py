@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import time
 from collections import Counter
 from enum import Enum
 from typing import Any
@@ -286,19 +287,38 @@ def test_up_can_runs_until_stopped_and_a_second_process_view_connects() -> None:
 @pytest.mark.wallclock
 def test_wall_clock_two_axes_at_the_default_tick() -> None:
     """The stack on the wall clock (500 Hz, gains designed for it): both axes reach
-    their targets although this shared machine makes the threads miss some ticks."""
+    their targets although this shared machine makes the threads miss some ticks.
+
+    Judged on the boards' true positions: the firmware's reported position and its
+    ON_TARGET flag are its own noisy reading (the flag implies the reading is within
+    2.48 nm). Each executive's schedule follows the wall clock: a slot never runs before
+    its time, and missed slots are counted, so the slots elapsed cover the run; they are
+    read from the final statistics the runtime returns when it stops."""
+    t_start = time.perf_counter()
     with CanStack(_channel(), axes=2, lockstep=False) as stack:
+        t_ready = time.perf_counter()
         assert stack.tick_hz == 500.0
         a, b = stack.positioner(0), stack.positioner(1)
         assert a.get_param("fine.kp") == pytest.approx(stack.firmware(0).params["fine.kp"], rel=1e-6)
         ma, mb = a.move_to("100nm"), b.move_to("-20um")
-        sa, sb = ma.wait(10), mb.wait(10)
-        assert abs(sa.position_m - 100 * NM) <= 5 * NM and sa.on_target
-        assert abs(sb.position_m + 20e-6) <= 5 * NM and sb.on_target
+        assert ma.wait(10).on_target
+        assert abs(_true_position(stack, 0) - 100 * NM) <= 5 * NM
+        assert mb.wait(10).on_target
+        assert abs(_true_position(stack, 1) + 20e-6) <= 5 * NM
+        for axis in (0, 1):
+            assert stack.firmware(axis).status().counters.faults == 0
+        time.sleep(0.5)  # the executives run on, holding
+        t_stop = time.perf_counter()
+        stack.stop()
+        t_end = time.perf_counter()
         for axis in (0, 1):
             stats = stack.stats(axis)
             # missed ticks are counted, not bounded: they depend on the machine's other load
-            # (9 % at load 2.5, over 50 % with three test runs at once); the moves end anyway
-            assert stats.ticks_run > 20 and stats.ticks_run + stats.missed_ticks == stats.slots, stats
-            assert stack.firmware(axis).status().counters.faults == 0
+            # (9 % at load 2.5, over 50 % with three test runs at once); the moves end anyway.
+            # Measured here: 0.09-0.14 s to the second arrival (true errors 0.1-1.9 nm),
+            # then 300-340 slots elapsed at the stop, 0-9 of them missed.
+            assert 0 < stats.ticks_run <= stats.slots, stats
+            assert stats.slots <= stack.tick_hz * (t_end - t_start) + 1, stats  # never ahead of time
+            # never behind it but for the stall of the firmware thread's last slot (0.2 s allowed)
+            assert stats.slots >= stack.tick_hz * (t_stop - t_ready - 0.2), stats
         assert stack.errors() == []

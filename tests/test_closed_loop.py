@@ -5,25 +5,49 @@ from __future__ import annotations
 
 import json
 import random
+from typing import Any
 
 import pytest
 
 from firmware_py.firmware import Phase
 from host.sim.lockstep import build_lockstep, run_moves
+from host.sim.metrics import segment_timeout_s
 from protocol.enums import ErrorCode, Mode, StatusFlag
 from virtual_board import BoardConfig
 
 LIMITER_V_PER_S = 1.0e6  # the firmware's default fine.rate_limit
 
 
-def _check_fine_step(report: dict, settle_ms: float = 1.5) -> None:
+#: the chapter's PI answers a 100 nm step with Kp x 100 nm = 38.4 V before any integration
+FIRST_PI_COMMAND_V = 383_749_529.0 * 100e-9
+
+
+def _check_arrivals(report: dict[str, Any], *, coarse: bool) -> None:
+    """Every target reached with |final error| <= 2.5 nm, both on the board's true position
+    (SPEC §6: the tracker is fed w + x_sub). With the +-2.48 nm window a reached target
+    implies the 2.5 nm bound; the figures that do not follow from ``reached`` are the
+    voltage ones: the board's own record of its largest |output| (kept by the amplifier
+    on every piece it produces) stays within the +-150 V clamp, the firmware never asked
+    the board for more (the board counts every clamped command), and the record is live:
+    a coarse move runs its sawtooth at exactly the clamp, a fine step at least at the PI's
+    first command. The hold after the on-target flag is checked on the true position by
+    :func:`test_on_target_flag_agrees_with_the_true_position`."""
+    for r in report["targets"]:
+        assert r["reached"], r
+        assert abs(r["final_error_nm"]) <= 2.5, r
+    assert report["board_clamp_count"] == 0
+    if coarse:
+        assert report["max_abs_voltage_v"] == 150.0
+    else:
+        assert FIRST_PI_COMMAND_V < report["max_abs_voltage_v"] <= 150.0
+
+
+def _check_fine_step(report: dict[str, Any], settle_ms: float = 1.5) -> None:
+    _check_arrivals(report, coarse=False)
     (r,) = report["targets"]
-    assert r["reached"]
     assert r["settle_time_ms"] <= settle_ms
     assert r["overshoot_nm"] <= 5.0
-    assert abs(r["final_error_nm"]) <= 2.5
     assert report["fine_slip_events"] == 0
-    assert report["max_abs_voltage_v"] <= 150.0
     assert 0.0 < report["max_fine_slew_v_per_s"] <= LIMITER_V_PER_S
 
 
@@ -53,15 +77,13 @@ def test_two_dof_fine_controller_settles_in_half_a_millisecond() -> None:
 @pytest.mark.parametrize("controller", ["uf", "bc"])
 def test_coarse_moves_1mm_and_minus_3mm(controller: str, record_property: pytest.RecordProperty) -> None:
     report, _ = run_moves([1e-3, -3e-3], controller=controller, seed=3)
+    _check_arrivals(report, coarse=True)
     for r in report["targets"]:
-        assert r["reached"]
-        assert abs(r["final_error_nm"]) <= 2.5
         assert r["efficiency"] >= 0.8
     # exactly one coarse -> fine hand-over per arrival, never back: no hunting
     assert report["handovers_to_fine"] == 2
     assert report["handovers_to_coarse"] == 0
     assert report["fine_slip_events"] == 0
-    assert report["max_abs_voltage_v"] <= 150.0
     for r in report["targets"]:
         record_property(f"{controller}_{r['target_nm']:.0f}nm_settle_ms", r["settle_time_ms"])
         record_property(f"{controller}_{r['target_nm']:.0f}nm_final_error_nm", r["final_error_nm"])
@@ -72,10 +94,10 @@ def test_breguet_clavel_compared_with_uf() -> None:
     the comparison: with the firmware's step prediction both arrive within 1 % of each other."""
     uf, _ = run_moves([1e-3], controller="uf", seed=4)
     bc, _ = run_moves([1e-3], controller="bc", seed=4)
+    _check_arrivals(uf, coarse=True)
+    _check_arrivals(bc, coarse=True)
     a, b = uf["targets"][0], bc["targets"][0]
-    assert a["reached"] and b["reached"]
     assert b["settle_time_ms"] == pytest.approx(a["settle_time_ms"], rel=0.01)
-    assert abs(b["final_error_nm"]) <= 2.5 and abs(a["final_error_nm"]) <= 2.5
 
 
 @pytest.mark.slow
@@ -83,8 +105,8 @@ def test_ten_seeded_random_targets_within_5mm_all_reached() -> None:
     rng = random.Random(2026)
     targets = [rng.uniform(-5e-3, 5e-3) for _ in range(10)]
     report, _ = run_moves(targets, seed=5)
-    assert [r["reached"] for r in report["targets"]] == [True] * 10
-    assert max(abs(r["final_error_nm"]) for r in report["targets"]) <= 2.5
+    assert len(report["targets"]) == 10
+    _check_arrivals(report, coarse=True)
     assert report["handovers_to_coarse"] == 0 and report["fine_slip_events"] == 0
 
 
@@ -94,6 +116,37 @@ def test_same_seed_gives_identical_json() -> None:
     c, _ = run_moves([100e-9, 20e-6], seed=8, jitter=0.1)
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
     assert json.dumps(a, sort_keys=True) != json.dumps(c, sort_keys=True)
+
+
+@pytest.mark.parametrize(("target", "seed"), [(100e-9, 1), (20e-6, 3)])  # a fine step / a coarse move
+def test_on_target_flag_agrees_with_the_true_position(target: float, seed: int) -> None:
+    """The firmware raises ON_TARGET from its noisy interferometer reading; judged on the
+    board's true position it is within 2.5 nm when the flag rises and stays there for a
+    20 ms hold, without slipping, and the board never output (or was asked for) more
+    than 150 V. Measured (seeds as here): |e| at the flag 1.03 nm / 0.32 nm, over the hold
+    at most 1.17 nm / 0.87 nm."""
+    with build_lockstep(seed=seed) as stack:
+        fw, board, ex = stack.firmware, stack.board, stack.executive
+        assert fw.set_mode(Mode.AUTO) is ErrorCode.OK
+        ex.run(20)
+        assert fw.move_abs(target) is ErrorCode.OK
+        for _ in range(int(segment_timeout_s(target) * 20_000)):
+            ex.run(1)
+            if fw.status().flags & StatusFlag.ON_TARGET:
+                break
+        else:
+            pytest.fail("no ON_TARGET within the SPEC §6 segment timeout")
+        errors_m = [target - (board.contact.w + board.plant.x_sub())]
+        w, slips = board.contact.w, board.contact.slip_events
+        for _ in range(400):  # 20 ms of hold
+            ex.run(1)
+            errors_m.append(target - (board.contact.w + board.plant.x_sub()))
+        assert max(abs(e) for e in errors_m) <= 2.5e-9
+        assert board.contact.w == w and board.contact.slip_events == slips
+        assert fw.status().flags & StatusFlag.ON_TARGET
+        status = board.status()
+        assert status.clamp_count == 0
+        assert FIRST_PI_COMMAND_V < status.max_abs_voltage_v <= 150.0
 
 
 @pytest.mark.parametrize("when_ms", [0.3, 150.0])  # mid fine step / mid coarse move
@@ -134,7 +187,8 @@ def test_sim_move_cli_json_and_plot(tmp_path, capsys: pytest.CaptureFixture[str]
     assert set(r) >= {"target_nm", "reached", "settle_time_ms", "overshoot_nm", "final_error_nm",
                       "move_time_ms", "efficiency"}
     assert set(data) >= {"max_abs_voltage_v", "max_fine_slew_v_per_s", "fine_slip_events", "faults"}
-    assert r["target_nm"] == pytest.approx(100.0) and r["reached"]
+    assert r["target_nm"] == pytest.approx(100.0)
+    _check_arrivals(data, coarse=False)
     assert png.stat().st_size > 10_000
     assert main(["sim", "move", "--target", "300mm"]) == 2
     assert "outside" in capsys.readouterr().err
@@ -149,8 +203,7 @@ def test_wall_clock_tick_rates_in_lockstep_reach_every_target(tick_hz: float) ->
 
     report, _ = run_moves([100e-9, 1e-3, 0.5e-3, 0.0, -2e-3, 10e-6], tick_hz=tick_hz,
                           params=firmware_gains(tick_hz), seed=1)
-    for r in report["targets"]:
-        assert r["reached"], r
-        assert abs(r["final_error_nm"]) <= 2.5
+    assert len(report["targets"]) == 6
+    _check_arrivals(report, coarse=True)
     assert report["handovers_to_fine"] == 5 and report["handovers_to_coarse"] == 0
     assert report["fine_slip_events"] == 0

@@ -1,6 +1,11 @@
 """host.analysis.design and ``stickslip design``: margins checked against python-control, the sampled
 loop against scipy's first-order hold, the z-domain PI against the firmware's PIController, the
-proposals against the closed-loop poles; steps are the firmware's FineLoop on the virtual board."""
+proposals against the closed-loop poles; steps are the firmware's FineLoop on the virtual board.
+
+python-control (``control``, in the ``test`` extra) is the independent reference for the margins
+only: the tests that call it take the ``ct`` fixture and skip, each by itself, without it; the rest
+(numbers, scipy cross-checks, poles, steps, CLI) need only the package's own dependencies.
+"""
 
 from __future__ import annotations
 
@@ -18,17 +23,22 @@ from host.cli import main
 from virtual_board import BoardConfig
 from virtual_board.plant import SubStepPlant, state_space
 
-ct = pytest.importorskip("control")
-
 KP, KI = d.CHAPTER_KP, d.CHAPTER_KI
 
 
-def _ct_loop_continuous(kp: float, ki: float) -> Any:
+@pytest.fixture
+def ct() -> Any:
+    """python-control, the independent reference for the margins (skips the test without it)."""
+    return pytest.importorskip(
+        "control", reason="python-control is the margins' reference: pip install 'stickslip[test]'")
+
+
+def _ct_loop_continuous(ct: Any, kp: float, ki: float) -> Any:
     a, b, c, dd = state_space()
     return ct.tf([kp, kp * ki], [1.0, 0.0]) * ct.tf(ct.ss(a, b, c, dd))
 
 
-def _ct_loop_discrete(kp: float, ki: float, tick_hz: float) -> Any:
+def _ct_loop_discrete(ct: Any, kp: float, ki: float, tick_hz: float) -> Any:
     """Independent sampled loop: python-control's FOH (triangle hold, scipy's expm) delayed
     by one tick = the ramp over the next tick; Tustin PI as a transfer function."""
     a, b, c, dd = state_space()
@@ -40,15 +50,19 @@ def _ct_loop_discrete(kp: float, ki: float, tick_hz: float) -> Any:
     return pi * delay * p_foh
 
 
-def test_continuous_margins_match_python_control() -> None:
+def test_continuous_margins_match_python_control(ct: Any) -> None:
     m = d.continuous_margins(KP, KI)
-    gm, pm, wpc, wgc = ct.margin(_ct_loop_continuous(KP, KI))
-    assert m.stable
+    gm, pm, wpc, wgc = ct.margin(_ct_loop_continuous(ct, KP, KI))
     assert m.phase_margin_deg == pytest.approx(pm, abs=0.05)
     assert m.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=0.05)
     assert m.crossover_rad_s == pytest.approx(wgc, rel=1e-3)
     assert m.phase_crossover_rad_s == pytest.approx(wpc, rel=1e-3)
-    # the numbers themselves, and that they are not the chapter's 60 deg / 50 dB
+
+
+def test_continuous_margins_of_the_chapter_gains() -> None:
+    """The numbers themselves, and that they are not the chapter's 60 deg / 50 dB."""
+    m = d.continuous_margins(KP, KI)
+    assert m.stable
     assert m.phase_margin_deg == pytest.approx(80.24, abs=0.05)
     assert m.gain_margin_db == pytest.approx(41.83, abs=0.05)
     assert m.crossover_rad_s == pytest.approx(2697.3, rel=1e-3)
@@ -96,9 +110,9 @@ def test_z_domain_pi_is_the_firmware_pi(tick: float) -> None:
 
 
 @pytest.mark.parametrize("tick", [20e3, 2e3])
-def test_discrete_margins_match_python_control(tick: float) -> None:
+def test_discrete_margins_match_python_control(ct: Any, tick: float) -> None:
     m = d.discrete_margins(KP, KI, tick, "tustin")
-    gm, pm, wpc, wgc = ct.margin(_ct_loop_discrete(KP, KI, tick))
+    gm, pm, wpc, wgc = ct.margin(_ct_loop_discrete(ct, KP, KI, tick))
     assert m.phase_margin_deg == pytest.approx(pm, abs=0.05)
     assert m.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=0.05)
     assert m.crossover_rad_s == pytest.approx(wgc, rel=1e-3)
@@ -170,10 +184,7 @@ def test_proposed_gains_slow_ticks(
     assert m.phase_margin_deg >= 60.0 and m.gain_margin_db >= 10.0
     assert m.phase_margin_deg == pytest.approx(pm, abs=0.1)
     assert m.gain_margin_db == pytest.approx(gm, abs=0.1)
-    # independent phase margin of the proposed loop (python-control ignores a phase
-    # crossover exactly at Nyquist, where the 1 kHz GM sits: check the GM with the poles)
-    _, pm_ct, _, _ = ct.margin(_ct_loop_discrete(p_kp, p_ki, tick))
-    assert pm_ct == pytest.approx(m.phase_margin_deg, abs=0.1)
+    # the GM checked with the closed-loop poles (python-control's check of the PM below)
     k = 10 ** (m.gain_margin_db / 20)
     assert np.max(np.abs(d.discrete_closed_loop_poles(p_kp * k * 0.98, p_ki, tick))) < 1.0
     assert np.max(np.abs(d.discrete_closed_loop_poles(p_kp * k * 1.02, p_ki, tick))) > 1.0
@@ -181,6 +192,18 @@ def test_proposed_gains_slow_ticks(
     s = d.simulate_step(p_kp, p_ki, tick, duration_s=0.1)
     assert s.settle_time_s == pytest.approx(settle, abs=1e-9)
     assert s.overshoot_m <= d.ON_TARGET_M
+
+
+@pytest.mark.parametrize("tick", [1e3, 2e3])
+def test_proposed_gains_phase_margin_matches_python_control(
+    ct: Any, proposals: dict[float, tuple[float, float, d.Margins]], tick: float
+) -> None:
+    """Independent phase margin of the proposed loop (python-control ignores a phase
+    crossover exactly at Nyquist, where the 1 kHz GM sits: the GM is checked with the
+    poles in test_proposed_gains_slow_ticks)."""
+    p_kp, p_ki, m = proposals[tick]
+    _, pm_ct, _, _ = ct.margin(_ct_loop_discrete(ct, p_kp, p_ki, tick))
+    assert pm_ct == pytest.approx(m.phase_margin_deg, abs=0.1)
 
 
 def test_chapter_step_at_20khz_meets_issue_limits() -> None:

@@ -18,6 +18,7 @@ from firmware_py.board_link import LinkBoardPort
 from firmware_py.host_server import FirmwareServer
 from host.client import Positioner
 from host.sim.lockstep import LockstepStack, build_lockstep, connect_board
+from host.sim.truth import TruthClient
 from protocol.dispatch import RECEIVES, peer_handled, required, uncovered
 from protocol.enums import ErrorCode
 from protocol.links.inprocess import InProcessLink
@@ -34,8 +35,11 @@ class Roles:
     stack: LockstepStack
     server: FirmwareServer
     axis: Positioner
+    truth: TruthClient
 
     def handlers(self, role: str) -> set[str]:
+        if role == "observer":  # simulation only: the judge on the board's observer port
+            return set(self.truth.handlers)
         if role == "firmware-from-host":
             return set(self.server.handlers)
         if role == "firmware-from-board":
@@ -57,9 +61,15 @@ def roles() -> Iterator[Roles]:
     assert server.peer is not None
     fw_end.set_handler(server.peer.handle)  # the host's frames reach the firmware at once
     axis = Positioner(link=host_end, timeout=0.5)
+    judge_end, board_end = InProcessLink.pair("truth")
+    board_peer = Peer(board_end, role=Role.BOARD)
+    board_end.set_handler(board_peer.handle)
+    truth = TruthClient(link=judge_end)
     try:
-        yield Roles(stack, server, axis)
+        yield Roles(stack, server, axis, truth)
     finally:
+        truth.close()
+        board_peer.close()
         axis.close()
         server.detach()
         stack.close()
@@ -76,8 +86,9 @@ def test_required_sets_follow_the_table() -> None:
                                                "GET_BOARD_STATUS", "CLEAR_BOARD_FAULT"}
     assert required(Direction.BOARD_TO_FW) == {"HEARTBEAT"}
     assert required(Direction.FW_TO_HOST) == {"HEARTBEAT", "TELEMETRY", "TELEMETRY_AUX"}
+    assert required(Direction.BOARD_TO_OBSERVER) == {"BOARD_TRUTH"}  # simulation only
     assert "GET_STATUS" in required(Direction.HOST_TO_FW) and "IDENTIFY" not in required(Direction.HOST_TO_FW)
-    assert {"BOARD_SAMPLE", "BOARD_STATUS", "STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "PARAM_VALUE",
+    assert {"BOARD_SAMPLE", "BOARD_STATUS", "BOARD_COUNTERS", "STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "PARAM_VALUE",
             "IDENTIFY", "IDENTIFY_REPLY", "ACK", "NACK"} == peer_handled()
     # every message of the table is received by some role (nothing is dead on arrival)
     everything = set().union(*(required(d) for d in RECEIVES.values())) | peer_handled()
@@ -89,6 +100,7 @@ def test_required_sets_follow_the_table() -> None:
     ("board", Direction.FW_TO_BOARD, Reliability.STREAM),
     ("host", Direction.FW_TO_HOST, Reliability.TELEMETRY),
     ("firmware-from-board", Direction.BOARD_TO_FW, Reliability.TELEMETRY),
+    ("observer", Direction.BOARD_TO_OBSERVER, Reliability.TELEMETRY),
 ])
 def test_a_new_message_without_a_handler_fails_coverage(roles: Roles, role: str, direction: Direction,
                                                         reliability: Reliability) -> None:

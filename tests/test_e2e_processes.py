@@ -6,8 +6,13 @@ One module-scoped stack serves every test (start-up costs about 1.5 s); the last
 stops it and checks that nothing outlives it: processes, our file descriptors (pipes,
 sockets, ptys), child processes of this test process, the host listening port.
 
+Moves are judged as SPEC §6 says, on the board's ground truth, not on the firmware's own
+on-target flag nor the interferometer: a judge (host.sim.truth) reads BOARD_TRUTH from the
+board's simulation-only observer port and feeds host.sim.metrics.SegmentTracker. Reached =
+within +-2.48 nm (+-2 counts) for 5 ms before 2 d / v_max + 50 ms of board time.
+
 Wall-clock bounds are loose on purpose (a noisy 2-core machine); what must hold is
-asserted tightly: the measured final error (<= 5 nm), the state words, refusal codes.
+asserted tightly: reached on truth in SPEC §6's window, the state words, refusal codes.
 """
 
 from __future__ import annotations
@@ -27,7 +32,9 @@ from pathlib import Path
 
 import pytest
 
-from host.client import CommandRefused, MoveFailed, MoveStatus, MoveTimeout, Positioner, Status
+from host.client import CommandRefused, Positioner, Status
+from host.sim.metrics import DEFAULT_WINDOW_M, TargetResult, segment_timeout_s
+from host.sim.truth import TruthClient, TruthSample, judge_move
 from host.stack.processes import Stack
 from protocol.enums import ErrorCode, Mode
 
@@ -91,6 +98,7 @@ class _Fixture:
         self.stack.start()
         self.start_s = time.monotonic() - self.t_start
         self.url = self.stack.host_url
+        self.truth_url = self.stack.truth_url
         self.pids = list(self.stack.pids)
 
     def env(self) -> dict[str, str]:
@@ -113,26 +121,24 @@ def e2e(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_Fixture]:
         fx.stack.stop()
 
 
-def _held_error(p: Positioner, reads: int = 11, every_s: float = 0.01) -> tuple[float, list[float]]:
-    """Median |position - target| over ``reads`` status reads (m), and all of them: the
-    interferometer has noise and single-count steps, so one sample is not "the" error."""
-    errors = []
-    for _ in range(reads):
+def _judged(truth: TruthClient, p: Positioner, target_m: float) -> TargetResult:
+    """Move to ``target_m`` and judge it on the ground truth (SPEC §6 window, dwell, timeout)."""
+    result = judge_move(truth, lambda: p.move_to(target_m), target_m)
+    if not result.reached:
         st = p.status()
-        errors.append(abs(st.position_m - st.target_m))
-        time.sleep(every_s)
-    return sorted(errors)[len(errors) // 2], errors
+        pytest.fail(f"not reached on truth: {result}; firmware: {st.state}, flags {st.flag_names}", pytrace=False)
+    return result
 
 
-def _wait(p: Positioner, ms: MoveStatus, timeout: float) -> Status:
-    """``ms.wait`` with the axis' flags in the failure message (a stuck or faulted move
-    should say how it was stuck)."""
-    try:
-        return ms.wait(timeout=timeout)
-    except (MoveFailed, MoveTimeout) as exc:
-        st = p.status()
-        pytest.fail(f"{exc}; flags {st.flag_names}, {st.voltage_v:.1f} V, "
-                    f"error {(st.position_m - st.target_m) * 1e9:.1f} nm", pytrace=False)
+def _truth_hold(truth: TruthClient, target_m: float, seconds: float = 0.1) -> tuple[float, list[float]]:
+    """Median |true position - target| over ``seconds`` of the truth stream (m), and all of them."""
+    samples: list[TruthSample] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        samples += truth.poll(0.01)
+    errors = sorted(abs(s.position_m - target_m) for s in samples)
+    assert len(errors) >= 0.5 * seconds / 0.5e-3, len(errors)  # a sample every 0.5 ms of board time
+    return errors[len(errors) // 2], errors
 
 
 def _read_on_target(p: Positioner, within_s: float = 1.0) -> Status:
@@ -156,34 +162,36 @@ def test_stack_starts_as_two_processes(e2e: _Fixture) -> None:
     assert e2e.stack.alive()
     assert e2e.url.startswith("socket://127.0.0.1:")
     assert e2e.stack.board_url.startswith("/dev/pts/")  # the board serves on a pty
+    assert e2e.stack.truth_url.startswith("socket://127.0.0.1:")  # and its observer port
+    assert e2e.stack.info()["truth"] == e2e.stack.truth_url
     assert e2e.start_s < 20.0
 
 
 def test_client_moves_100nm_and_1mm(e2e: _Fixture) -> None:
-    with Positioner(e2e.url) as p:
+    """Both moves reached on the ground truth within SPEC §6's window before its timeout,
+    and held there; the firmware's own state words agree."""
+    with Positioner(e2e.url) as p, TruthClient(e2e.stack.truth_url) as truth:
         assert p.get_param("info.tick_hz") == pytest.approx(2000.0)
         start = p.position
-        # 100 nm fine step
-        t0 = time.monotonic()
-        st = _wait(p, p.move_to(start + 100e-9), 3.0)
-        settle_s = time.monotonic() - t0
-        assert st.on_target
+        # 100 nm fine step: settles in ~10 ms (timeout 50.1 ms), overshoot ~15-40 nm at 2 kHz
+        fine = _judged(truth, p, start + 100e-9)
+        assert abs(fine.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
+        assert fine.settle_time_ms is not None and fine.settle_time_ms < segment_timeout_s(100e-9) * 1e3
+        assert fine.overshoot_nm < 60.0, fine
+        err, errors = _truth_hold(truth, start + 100e-9)  # and it holds there, on truth
+        assert err <= DEFAULT_WINDOW_M, errors
+        st = p.status()
         assert abs(st.target_m - (start + 100e-9)) < 1e-12
-        assert abs(st.position_m - st.target_m) <= TOL_M, st.as_dict()
-        assert settle_s < 1.0, f"100 nm step settled in {settle_s:.3f} s"
-        err, errors = _held_error(p)  # and it holds there
-        assert err <= TOL_M, errors
 
-        # 1 mm coarse move (stepping, then fine)
+        # 1 mm coarse move (stepping, then fine): ~0.57 s, timeout 2 d / v_max + 50 ms = 1.16 s
         target = start + 100e-9 + 1e-3
-        t0 = time.monotonic()
-        st = _wait(p, p.move_to(target), 5.0)
-        move_s = time.monotonic() - t0
-        assert st.on_target
-        assert abs(st.position_m - target) <= TOL_M, st.as_dict()
-        assert move_s < 3.0, f"1 mm move took {move_s:.3f} s"
-        err, errors = _held_error(p)
-        assert err <= TOL_M, errors
+        coarse = _judged(truth, p, target)
+        assert abs(coarse.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
+        assert coarse.settle_time_ms is not None and coarse.settle_time_ms < segment_timeout_s(1e-3) * 1e3
+        assert coarse.overshoot_nm < 2_000.0, coarse  # the last steps: at most ~10 of <= 180 nm
+        assert coarse.efficiency is not None and coarse.efficiency > 0.4  # d / v_max over the move time
+        err, errors = _truth_hold(truth, target)
+        assert err <= DEFAULT_WINDOW_M, errors
         st = _read_on_target(p)
         assert st.mode is Mode.AUTO and st.state == "on-target", st.as_dict()
         assert st.slip_events > 0  # it really stepped
@@ -212,13 +220,13 @@ def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
     r = e2e.cli("status", "--port", e2e.url, "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["state"] == "estop"
 
-    with Positioner(e2e.url) as p:
+    with Positioner(e2e.url) as p, TruthClient(e2e.stack.truth_url) as truth:
         p.clear()
         st = p.status()
         assert st.state == "idle" and not st.fault and st.mode is Mode.IDLE
-        # moving again works after clear (the client re-enters AUTO)
-        st = _wait(p, p.move_to(st.position_m + 50e-9), 3.0)
-        assert abs(st.position_m - st.target_m) <= TOL_M, st.as_dict()
+        # moving again works after clear (the client re-enters AUTO): reached on truth
+        again = _judged(truth, p, st.position_m + 50e-9)
+        assert abs(again.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
 
 
 def test_cli_move_status_param_against_the_stack(e2e: _Fixture) -> None:
@@ -232,6 +240,9 @@ def test_cli_move_status_param_against_the_stack(e2e: _Fixture) -> None:
     assert abs(data["requested_target_m"] - target) < 1e-12
     assert abs(data["error_m"]) <= TOL_M
     assert data["elapsed_s"] < 1.0
+    with TruthClient(e2e.stack.truth_url) as truth:  # the CLI's "on-target" is true on the truth too
+        err, errors = _truth_hold(truth, target, 0.05)
+        assert err <= DEFAULT_WINDOW_M, errors
 
     r = e2e.cli("move", "-50nm", "--rel", "--port", e2e.url)
     assert r.returncode == 0, r.stderr
@@ -403,3 +414,7 @@ def test_killing_the_stack_leaves_nothing_behind(e2e: _Fixture) -> None:
     with socket.socket() as s, pytest.raises(ConnectionRefusedError):
         s.settimeout(1.0)
         s.connect((host, int(port)))
+    truth_host, _, truth_port = e2e.truth_url[len("socket://"):].rpartition(":")
+    with socket.socket() as s, pytest.raises(ConnectionRefusedError):  # the observer port too
+        s.settimeout(1.0)
+        s.connect((truth_host, int(truth_port)))

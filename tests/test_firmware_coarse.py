@@ -16,6 +16,7 @@ from protocol.params import param
 CFG = CoarseConfig()
 E_STAR = U0 / CFG.ku_v_per_m  # 87.5 nm
 FINE_ENTER = param("handover.fine_enter").default
+LAST_STEP_WINDOW = param("coarse.last_step_window").default
 
 
 def test_uf_law_numbers() -> None:
@@ -49,8 +50,15 @@ def test_default_gains_satisfy_the_written_argument() -> None:
 @settings(max_examples=200, deadline=None)
 @given(e0=st.floats(-5e-3, 5e-3), friction=st.floats(-0.1, 0.1))
 def test_discrete_step_map_converges_monotonically_into_the_band(e0: float, friction: float) -> None:
-    """e_{n+1} = e_n - s(U(e_n)): never changes sign, ends in [e*, fine_enter] once |e| > e*."""
+    """e_{n+1} = e_n - s(U(e_n)) with s = alpha' (K_U e - U0) (alpha' = alpha (1 + friction)):
+    e_{n+1} - e* = (1 - alpha' K_U) (e_n - e*) with 0 < 1 - alpha' K_U < 1, so from
+    |e0| > e* the error shrinks monotonically, never changes sign, never enters the band
+    (|e| < e*) and comes to rest on its edge e* = U0/K_U, where U = U0 steps no more; the
+    first error inside the hand-over window lies in [e*, fine_enter]. From |e0| <= e* the
+    amplitude is inside the dead zone: no step at all. (From 5 mm the saturated 150 V
+    steps take up to ~31,000 iterations.)"""
     e = e0
+    first_in_window: float | None = None
     for _ in range(100_000):
         cmd = uf_law(e, CFG)
         s = step_prediction(cmd, ALPHA * (1.0 + friction), U0)
@@ -60,8 +68,18 @@ def test_discrete_step_map_converges_monotonically_into_the_band(e0: float, fric
         assert e_next * e > 0 or e == 0.0  # no overshoot of the target
         assert abs(e_next) < abs(e)
         e = e_next
+        if first_in_window is None and abs(e) <= FINE_ENTER:
+            first_in_window = e
+    else:
+        pytest.fail(f"the step map from e0={e0!r} did not come to rest")
     if abs(e0) > E_STAR:
-        assert E_STAR * (1 - 1e-9) <= abs(e) <= FINE_ENTER or abs(e) <= E_STAR * 1.0001
+        assert abs(e) == pytest.approx(E_STAR, rel=1e-12)  # at rest on the band's edge (measured: exactly)
+        assert e * e0 > 0
+        if abs(e0) > FINE_ENTER:
+            assert first_in_window is not None
+            assert E_STAR * (1 - 1e-12) <= abs(first_in_window) <= FINE_ENTER
+    else:
+        assert e == e0  # inside the band: U below the dead zone, no step
 
 
 def _coarse_move(law: CoarseLaw, target: float, friction: float = 0.0) -> tuple[Firmware, FakeBoard]:
@@ -87,9 +105,10 @@ def test_uf_closed_loop_ends_in_the_band_without_overshoot(target: float) -> Non
     e = target - board.w  # at rest (0 V): position = w
     assert abs(board.v) == 0.0
     assert e * target > 0  # never crossed the target
-    # inside the band's edge and the window; the last step's +-10 % friction error adds
-    # at most 0.1 x alpha (K_U F - U0) = 2 nm beyond the window (docs/coarse_control.md)
-    assert E_STAR * 0.999 <= abs(e) <= FINE_ENTER + 10e-9
+    # the last period is planned (U = U0 + d / alpha) for the predicted error d: it ends
+    # inside the last-step window, give or take the +-10 % friction error of that step,
+    # at most 0.1 x alpha (150 V - U0) = 18 nm (docs/coarse_control.md)
+    assert abs(e) <= LAST_STEP_WINDOW + 0.1 * ALPHA * (150.0 - U0)
 
 
 def test_bc_closed_loop_ends_within_the_window() -> None:

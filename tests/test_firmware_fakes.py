@@ -18,7 +18,19 @@ import math
 import random
 from dataclasses import dataclass
 
-from firmware_py.board_port import COUNT_M, BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
+from firmware_py.board_port import (
+    COUNT_M,
+    GEN_FINISHING,
+    GEN_IDLE,
+    GEN_PRE_RAMP,
+    GEN_RUNNING,
+    BoardPort,
+    BoardSample,
+    Drive,
+    DriveDC,
+    DriveSawtooth,
+    DriveStop,
+)
 
 G = 0.947e-9
 P = 5_132.0
@@ -44,6 +56,7 @@ class FakeBoard(BoardPort):
         self.x_sub = 0.0
         self.w = 0.0
         self.slips = 0
+        self.periods = 0  # sawtooth periods completed
         self.noise_m = noise_m
         self.friction = friction
         self._rng = random.Random(seed)
@@ -124,6 +137,7 @@ class FakeBoard(BoardPort):
                     factor = 1.0 + self.friction * math.sin(2 * math.pi * self.w / 1e-6)
                     self.w += math.copysign(ALPHA * max(swing - U0, 0.0) * factor, self._saw.amp)
                     self.slips += 1
+                    self.periods += 1
                     self.v = 0.0
                     if self._stop:
                         self._stop, self._saw, self._mode = False, None, "dc"
@@ -156,6 +170,15 @@ class FakeBoard(BoardPort):
         return (self._mode == "saw" and self._saw is not None) or self._mode == "to_saw"
 
     @property
+    def generator(self) -> int:
+        """GeneratorState value, as BOARD_SAMPLE reports it."""
+        if self._mode == "to_saw":
+            return GEN_PRE_RAMP
+        if self._mode == "saw" and self._saw is not None:
+            return GEN_FINISHING if self._stop else GEN_RUNNING
+        return GEN_IDLE
+
+    @property
     def position(self) -> float:
         return self.w + self.x_sub
 
@@ -169,7 +192,7 @@ class FakeBoard(BoardPort):
         self.log.append((t_s, self.v, self.sawtooth_active, drive))
         noise = self._rng.gauss(0.0, self.noise_m) if self.noise_m > 0.0 else 0.0
         counts = round((self.position + noise) / COUNT_M)
-        return BoardSample(t_s, counts, i not in self.invalid, self.v, self.slips, self.sawtooth_active)
+        return BoardSample(t_s, counts, i not in self.invalid, self.v, self.periods, self.generator, 0, self.slips)
 
 
 # ---------------------------------------------------------------------- the fake's own tests

@@ -1,8 +1,16 @@
-"""Fine mode: PI discretisation, anti-windup, clamp, rate limiter, 2-DOF feedforward."""
+"""Fine mode: PI discretisation, anti-windup, clamp, rate limiter, 2-DOF feedforward.
+
+Most tests run the FineLoop on ``test_firmware_fakes.FakeBoard``, whose plant is the
+first-order model the 2-DOF controller itself uses; those isolate the controller's own
+arithmetic. The ``*_on_the_virtual_board`` tests run the same FineLoop against the real
+emulator (``virtual_board.VirtualBoard``: the chapter's fourth-order sub-step plant, DAC,
+slew, stick/slip contact, interferometer) and judge it on the board's true position.
+"""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -13,7 +21,10 @@ from test_firmware_fakes import FakeBoard
 from firmware_py.board_port import COUNT_M, DriveDC
 from firmware_py.feedforward import SubStepModel, plan_profile
 from firmware_py.fine import RATE_MARGIN, FineConfig, FineLoop, FineOutput
+from host.sim.lockstep import DirectBoardPort
 from protocol.enums import FineController
+from virtual_board import BoardConfig, VirtualBoard
+from virtual_board.plant import SubStepPlant
 
 TS = 50e-6
 KP, KI = 383_749_529.0, 7_940.0
@@ -39,8 +50,50 @@ def closed_loop(loop: FineLoop, board: FakeBoard, target: float, n: int) -> tupl
 
 
 def settle_time(ts: np.ndarray, xs: np.ndarray, target: float) -> float:
+    """Time from the setpoint change (t = 0) until |x - target| <= WINDOW for good (inf: not settled)."""
     outside = np.nonzero(np.abs(xs - target) > WINDOW)[0]
-    return 0.0 if len(outside) == 0 else float(ts[outside[-1] + 1])
+    if len(outside) == 0:
+        return 0.0
+    return float(ts[outside[-1] + 1]) if outside[-1] + 1 < len(ts) else math.inf
+
+
+@dataclass
+class BoardRun:
+    """A FineLoop step on the virtual board: per tick the time, the board's true position
+    (w + x_sub, SPEC §6) and the loop's output; the board at the end."""
+
+    ts: np.ndarray
+    xs: np.ndarray
+    outs: list[FineOutput]
+    board: VirtualBoard
+    max_slope_v_per_s: float
+
+    def overshoot(self, target: float) -> float:
+        """Largest excursion past ``target`` (the step starts at 0), m, >= 0."""
+        return max(0.0, float(np.max((self.xs - target) * math.copysign(1.0, target))))
+
+
+def board_closed_loop(cfg: FineConfig, target: float, n: int, *, noise_m: float, seed: int) -> BoardRun:
+    """``closed_loop`` on a seeded VirtualBoard (default stage, watchdog off) through a
+    BoardPort; tick k exchanges the drive computed at k-1."""
+    board = VirtualBoard(replace(BoardConfig(), noise_rms_m=noise_m, watchdog_timeout_s=0.0), seed=seed)
+    port = DirectBoardPort(board)
+    loop = FineLoop(cfg, TS)
+    s = port.exchange(0.0, None)
+    loop.start(0.0, 0.0, s.counts * COUNT_M, s.voltage_v)
+    loop.set_target(target)
+    board.amplifier.take_max_rate()
+    drive: DriveDC | None = None
+    ts, xs, outs = [], [], []
+    for k in range(1, n + 1):
+        t = k * TS
+        s = port.exchange(t, drive)
+        out = loop.update(t, s.counts * COUNT_M, s.voltage_v)
+        drive = DriveDC(out.volts, out.ramp_s)
+        ts.append(t)
+        xs.append(board.contact.w + board.plant.x_sub())
+        outs.append(out)
+    return BoardRun(np.array(ts), np.array(xs), outs, board, board.amplifier.take_max_rate())
 
 
 def test_pi_discretisation_numbers() -> None:
@@ -83,6 +136,12 @@ def test_pi_step_100nm_chapter_gains() -> None:
 
 
 def test_two_dof_step_100nm_settles_within_half_a_millisecond_without_slip() -> None:
+    """On the fake, whose plant *is* the controller's model (first order, 0.947 nm/V,
+    5,132 rad/s, no DAC; counts of 1.24 nm): shows that the planned profile
+    alone carries the step, the feedback seeing only quantisation, and that the
+    feedforward's steady level is target / model gain. It does not show the behaviour on
+    the real plant (fourth order, other poles, DAC, contact): see
+    ``test_two_dof_step_100nm_on_the_virtual_board``."""
     board = FakeBoard()
     cfg = FineConfig(controller=FineController.TWO_DOF)
     ts, xs, outs = closed_loop(FineLoop(cfg, TS), board, 100e-9, 40)
@@ -96,12 +155,58 @@ def test_two_dof_step_100nm_settles_within_half_a_millisecond_without_slip() -> 
 
 
 def test_two_dof_residual_with_model_error() -> None:
-    """10 % model gain error: the PI on the residual still converges, no slip."""
+    """10 % model gain error against the fake's exact first-order plant: the PI on the
+    residual still converges, no slip. The same on the real plant:
+    ``test_two_dof_with_model_error_on_the_virtual_board``."""
     board = FakeBoard()
     cfg = FineConfig(controller=FineController.TWO_DOF, model_gain_m_per_v=1.04e-9)
     ts, xs, _ = closed_loop(FineLoop(cfg, TS), board, 100e-9, 60)
     assert abs(xs[-1] - 100e-9) < 1e-9
     assert board.slips == 0
+
+
+@pytest.mark.parametrize(("noise_m", "seed"), [(0.0, 0), (1e-9, 1), (1e-9, 2), (1e-9, 3)])
+def test_two_dof_step_100nm_on_the_virtual_board(noise_m: float, seed: int) -> None:
+    """The 2-DOF FineLoop against the real emulator, figures on the true position.
+
+    Settles within 0.5 ms (measured 0.45 ms = the 8-tick profile + the one-tick drive
+    delay, every seed) and no sooner than the rate-limited profile's 0.4 ms; twice as
+    fast as the PI alone on the same board and seed (0.90-0.95 ms). Overshoot measured
+    0.81 nm without noise, 0.74-1.01 nm with 1 nm RMS: below one count (1.24 nm) without
+    noise, inside the on-target window with it. No slip, slope below the rate limit.
+    Without noise the loop comes to rest within half a count (measured -0.20 nm), and the
+    feedback adds at most 1.33 V to the feedforward's 143 V peak (< 2 V asserted; the PI
+    alone needs 108 V): the first-order model explains the fourth-order plant."""
+    target = 100e-9
+    two_dof = board_closed_loop(FineConfig(controller=FineController.TWO_DOF), target, 200,
+                                noise_m=noise_m, seed=seed)
+    pi = board_closed_loop(FineConfig(), target, 200, noise_m=noise_m, seed=seed)
+    settle = settle_time(two_dof.ts, two_dof.xs, target)
+    assert 0.4e-3 <= settle <= 0.5e-3
+    assert settle < settle_time(pi.ts, pi.xs, target)
+    assert two_dof.overshoot(target) < (1.24e-9 if noise_m == 0.0 else WINDOW)
+    assert two_dof.board.contact.slip_events == 0 and two_dof.board.contact.w == 0.0
+    assert two_dof.max_slope_v_per_s <= FineConfig().rate_limit_v_per_s
+    status = two_dof.board.status()
+    assert status.max_abs_voltage_v <= 150.0 and status.clamp_count == 0
+    assert abs(two_dof.xs[-1] - target) <= (0.62e-9 if noise_m == 0.0 else WINDOW)
+    if noise_m == 0.0:
+        assert max(abs(o.p_v) + abs(o.i_v) for o in two_dof.outs) < 2.0
+    assert two_dof.outs[-1].ff_v == pytest.approx(target / FineConfig().model_gain_m_per_v)
+
+
+def test_two_dof_with_model_error_on_the_virtual_board() -> None:
+    """Model gain 1.04 nm/V against the plant's 0.947 (+10 %): the feedforward falls 9 %
+    short, the PI on the residual makes it up. Measured (no noise): settles in 0.65 ms,
+    overshoot 0.05 nm, at rest -0.19 nm, no slip."""
+    target = 100e-9
+    run = board_closed_loop(FineConfig(controller=FineController.TWO_DOF, model_gain_m_per_v=1.04e-9),
+                            target, 200, noise_m=0.0, seed=0)
+    assert settle_time(run.ts, run.xs, target) <= 1.0e-3
+    assert run.overshoot(target) < 1.24e-9
+    assert abs(run.xs[-1] - target) <= 0.62e-9
+    assert run.board.contact.slip_events == 0
+    assert run.max_slope_v_per_s <= FineConfig().rate_limit_v_per_s
 
 
 def test_rate_limit_disabled_sends_bare_jumps_that_slip() -> None:
@@ -181,6 +286,9 @@ def test_rate_limit_never_exceeded(kind: FineController, rate: float, targets: l
     rate=st.floats(1e5, 1.5e6),
 )
 def test_profile_respects_limits_and_lands_exactly(u0: float, target: float, rate: float) -> None:
+    """The planner's own contract, checked with its own model (SubStepModel.advance): rate
+    and voltage limits hold and the *model* lands exactly. Whether the real plant lands is
+    ``test_profile_lands_the_real_plant``."""
     model = SubStepModel(0.947e-9, 5_132.0)
     m0 = model.gain_m_per_v * u0  # at rest
     samples, exact = plan_profile(model, u0, m0, target, TS, rate, 145.0, max_ticks=100)
@@ -196,6 +304,38 @@ def test_profile_respects_limits_and_lands_exactly(u0: float, target: float, rat
         assert (samples[-1] if samples else u0) == pytest.approx(target / 0.947e-9, abs=1e-6)
     else:
         assert abs(target / 0.947e-9) > 145.0 or len(samples) >= 1
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    u0=st.floats(-140.0, 140.0),
+    target=st.floats(-145e-9, 145e-9),
+    rate=st.floats(1e5, 1.5e6),
+)
+def test_profile_lands_the_real_plant(u0: float, target: float, rate: float) -> None:
+    """The profile planned on the first-order model, played open loop into the real
+    fourth-order sub-step plant (at rest at u0) as the board plays it (one linear ramp per
+    tick): one tick after the profile ends x_sub is within 0.01 nm of the target, and at
+    rest within 0.002 nm. The residue is the model's: the plant's static gain 0.946991
+    nm/V against 0.947 (1.3 pm at 145 V) and its fast poles (-194,086 rad/s: e^-9.7 of
+    their lag left after a tick). Measured over 3000 random draws: 0.0036 nm and 0.0013
+    nm; at the profile's last sample itself the lag is up to 0.18 nm."""
+    model = SubStepModel(0.947e-9, 5_132.0)
+    samples, exact = plan_profile(model, u0, model.gain_m_per_v * u0, target, TS, rate, 145.0, max_ticks=100)
+    plant = SubStepPlant()
+    plant.advance(0.05, u0)  # 256 time constants: at rest at u0
+    prev = u0
+    for u in samples:
+        plant.advance(TS, prev, (u - prev) / TS)
+        prev = u
+    plant.advance(TS, prev)
+    if exact:
+        assert abs(plant.x_sub() - target) <= 0.01e-9
+        plant.advance(0.02, prev)
+        assert abs(plant.x_sub() - target) <= 0.002e-9
+    else:  # the fallback ramp: to the voltage limit if the target is beyond it, else to U_ss
+        u_ss = target / model.gain_m_per_v
+        assert prev == pytest.approx(math.copysign(min(abs(u_ss), 145.0), u_ss))
 
 
 def test_substep_model_is_exact_for_ramps() -> None:

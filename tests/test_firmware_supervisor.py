@@ -3,6 +3,7 @@ soft limits, command validation (every ErrorCode, nothing half-applied), determi
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from collections.abc import Callable
@@ -148,7 +149,12 @@ def test_stop_in_coarse_ends_sawtooth_at_zero_and_holds_in_fine() -> None:
     fw.run_for(clock, 100)
     assert fw.stop() == ErrorCode.OK
     assert run_until(fw, clock, lambda: fw.status().phase == "fine", 2_000, 1)
-    assert not board.sawtooth_active and board.log[-2][1] == 0.0 or abs(board.v) < 1.0
+    # the sawtooth ended at the end of its period, at exactly 0 V, and fine took over there
+    assert not board.sawtooth_active
+    first_idle = next(i for i in range(len(board.log) - 1, 0, -1)
+                      if board.log[i - 1][2] and not board.log[i][2])
+    assert board.log[first_idle][1] == 0.0
+    assert abs(board.v) < 1.0
     st = fw.status()
     assert not st.flags & StatusFlag.MOVING and st.counters.moves_completed == 0
     hold = st.target_m
@@ -373,10 +379,15 @@ def test_fine_slew_never_exceeds_the_limiter_in_auto() -> None:
         fw.move_abs(tgt)
         run_until(fw, clock, lambda: fw.status().flags & StatusFlag.ON_TARGET, 20_000)
     limit = param("fine.rate_limit").default
-    dc_slopes = [abs(r) for t0, h, v0, r in board.pieces if h > 0]
-    # everything the fine loop or the safe ramps made is below the limiter; only the
-    # sawtooth's fast edges (not pieces in the fake: instantaneous) are faster
-    assert max(dc_slopes) <= max(limit, 150.0 * 10_000.0) * (1 + 1e-9) < STICK
+    # the pieces the fine loop drove: those after an exchange that sent a DC drive
+    sent = [(t, d) for t, _, _, d in board.log if d is not None]
+    times = [t for t, _ in sent]
+    fine_slopes = [abs(r) for t0, h, v0, r in board.pieces
+                   if h > 0 and (k := bisect.bisect_right(times, t0 + 1e-15) - 1) >= 0
+                   and isinstance(sent[k][1], DriveDC)]
+    assert len(fine_slopes) > 50
+    assert max(fine_slopes) <= limit * (1 + 1e-9) < STICK
+    assert max(fine_slopes) >= 0.5 * limit  # (the moves do use the limiter)
     assert fw.status().counters.fine_slip_events == 0
 
 

@@ -255,11 +255,11 @@ def test_device_nacks_intact_but_undecodable_frames(kind: str) -> None:
         device = Peer(b, role=Role.FIRMWARE, handler=lambda m: None)
         assert isinstance(a, StreamLink)
         with serving(device):
-            a.write_raw(encode_frame(3, 31, b""))  # unknown message id
+            a.write_raw(encode_frame(3, 200, b""))  # unknown message id (all 5-bit ids are in use)
             a.write_raw(encode_frame(4, 13, b"\x00"))  # MOVE_ABS with 1 byte
             nacks = [_recv(a), _recv(a)]
         assert [(n["ref_seq"], n["ref_id"], n["error"]) for n in nacks] == [
-            (3, 31, ErrorCode.UNKNOWN_MESSAGE),
+            (3, 200, ErrorCode.UNKNOWN_MESSAGE),
             (4, 13, ErrorCode.BAD_LENGTH),
         ]
 
@@ -323,8 +323,8 @@ def test_in_process_synchronous_delivery() -> None:
 
         def board(m: Message) -> None:  # answers in the sender's thread, before send() returns
             got.append(m)
-            b.send(make("BOARD_SAMPLE", counts=1, voltage=0.0, slip_events=0, valid=True,
-                        sawtooth_active=False, faults=0, seq=m.seq))
+            b.send(make("BOARD_SAMPLE", counts=1, voltage=0.0, periods=0, valid=True,
+                        generator=0, faults=0, seq=m.seq))
 
         b.set_handler(board)
         a.send(make("ADVANCE", time_ns=50_000, seq=1))

@@ -1,5 +1,9 @@
 """The stack as OS processes: ``stickslip up`` lifecycle, cross-process lock-step, and the
-main job ``stickslip demo``. Wall-clock tests: few, bounded, tolerant."""
+main job ``stickslip demo``. Wall-clock tests: few, bounded, tolerant.
+
+Moves are judged on the board's ground truth (SPEC §6: within +-2.48 nm for 5 ms before
+2 d / v_max + 50 ms of board time), read from the board's simulation-only observer port
+(host.sim.truth), never on the firmware's own on-target flag."""
 
 from __future__ import annotations
 
@@ -14,7 +18,10 @@ from pathlib import Path
 import pytest
 
 from host.client import Positioner
+from host.sim.metrics import DEFAULT_WINDOW_M, segment_timeout_s
+from host.sim.truth import TruthClient, judge_move
 from host.stack.processes import Stack
+from host.stack.state import truth_url
 
 pytestmark = pytest.mark.wallclock
 
@@ -42,9 +49,12 @@ def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> Non
         assert line.startswith("stickslip up: host socket://127.0.0.1:"), line
         data = json.loads(state.read_text())
         assert data["pid"] == proc.pid and len(data["pids"]) == 2 and data["tick_hz"] == "2000"
-        with Positioner(data["host"]) as axis:
-            status = axis.move_to("150nm").wait(timeout=10)
-            assert abs(status.position_m - 150e-9) <= 5e-9
+        url = truth_url(data)  # the judge finds the board's observer port in the state file
+        assert url is not None and url.startswith("socket://127.0.0.1:")
+        with Positioner(data["host"]) as axis, TruthClient(url) as truth:
+            result = judge_move(truth, lambda: axis.move_to("150nm"), 150e-9)
+            assert result.reached, result
+            assert abs(result.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
         deadline = time.monotonic() + 5
@@ -62,29 +72,59 @@ def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> Non
 
 
 def test_cross_process_lockstep_stack_moves() -> None:
-    with Stack(lockstep=True) as stack, Positioner(stack.host_url) as axis:
+    """Lock-step across processes, judged on truth in board time (the firmware's virtual
+    clock): the chapter's gains at 20 kHz settle a 100 nm step in a few ms."""
+    with Stack(lockstep=True) as stack, Positioner(stack.host_url) as axis, \
+            TruthClient(stack.truth_url) as truth:
         assert stack.info()["tick_hz"] == "20000" and stack.info()["lockstep"] == "1"
-        fine = axis.move_to("100nm").wait(timeout=20)
-        assert abs(fine.position_m - 100e-9) <= 5e-9
-        coarse = axis.move_to("200um").wait(timeout=30)
-        assert abs(coarse.position_m - 200e-6) <= 5e-9
-        assert coarse.slip_events > 1000  # about 200 um / 180 nm sawtooth steps
+        fine = judge_move(truth, lambda: axis.move_to("100nm"), 100e-9)
+        assert fine.reached and fine.settle_time_ms is not None, fine
+        assert fine.settle_time_ms < 50.0 and abs(fine.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
+        coarse = judge_move(truth, lambda: axis.move_to("200um"), 200e-6)
+        assert coarse.reached and abs(coarse.final_error_nm) <= DEFAULT_WINDOW_M * 1e9, coarse
+        assert axis.status().slip_events > 1000  # about 200 um / 180 nm sawtooth steps
     assert all(_gone(p) for p in stack.pids) if stack.pids else True
 
 
 def test_demo_json_reaches_every_target_within_60_s() -> None:
+    """Nominal stage: every target reached on truth (SPEC §6), exit 0."""
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "host.cli", "demo", "--json"], capture_output=True, text=True,
                           timeout=120)
     wall = time.monotonic() - t0
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.returncode == 0, proc.stderr[-2000:] + proc.stdout[-2000:]
     report = json.loads(proc.stdout)
     assert report["all_reached"] is True
+    assert report["judge"]["window_nm"] == pytest.approx(2.48) and report["judge"]["dwell_ms"] == 5.0
+    assert report["judge"]["truth_samples"] > 2000  # every 0.5 ms of board time over > 1.5 s of moves
     targets = [r["target_nm"] for r in report["targets"]]
     assert targets == pytest.approx([100.0, 1e6, -5e5, 0.0])
     for r in report["targets"]:
-        assert r["reached"] and abs(r["final_error_nm"]) <= 2.5
+        assert r["reached"] and abs(r["final_error_nm"]) <= 2.48, r
+        assert r["settle_time_ms"] < segment_timeout_s(r["distance_nm"] * 1e-9) * 1e3  # 2 d / v_max + 50 ms
+        assert r["overshoot_nm"] >= 0.0
     assert report["targets"][0]["slip_events"] == 0  # the fine step never slips
     assert report["targets"][1]["slip_events"] > 5000  # 1 mm of ~180 nm steps
     assert report["stack"]["tick_hz"] == "2000"
+    assert wall < 60.0
+
+
+def test_demo_json_exits_1_when_truth_says_a_target_was_missed(tmp_path: Path) -> None:
+    """A stage whose dead zone U0 is the amplifier's 150 V limit cannot step: the coarse
+    targets are missed on truth (whatever the firmware says), the fine ones reached, exit 1.
+    Bounded: each missed segment ends at its SPEC timeout (1.16 s, 1.72 s of board time)."""
+    stage = tmp_path / "nostep.toml"
+    stage.write_text("[board.physics]\nu0_v = 150.0\n")
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "host.cli", "demo", "--json", "--config", str(stage)],
+                          capture_output=True, text=True, timeout=120)
+    wall = time.monotonic() - t0
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    report = json.loads(proc.stdout)
+    assert report["all_reached"] is False
+    reached = [r["reached"] for r in report["targets"]]
+    assert reached == [True, False, False, True]  # 100 nm and back to ~0 in fine reach; 1 mm, -0.5 mm not
+    missed = report["targets"][1]
+    assert missed["settle_time_ms"] is None and abs(missed["final_error_nm"]) > 0.99e6  # it never left
+    assert missed["slip_events"] < 1000  # a few periods tried, no 5000 steps
     assert wall < 60.0

@@ -76,7 +76,9 @@ def test_cli_decodes_serial_and_can(capsys: pytest.CaptureFixture[str]) -> None:
         (["7e 00 00 0f 00 00"], "CRC mismatch"),
         (["01 02"], "does not start with 0x7E"),
         (["--can", "0x800", "00"], "not an 11-bit"),
-        (["--can", "0x1f"], "unknown message id 31"),
+        (["--can", "0x1f"], "BOARD_TRUTH: payload is 0 bytes, expected 8 (BAD_LENGTH)"),
+        # every 5-bit id is taken (31 = BOARD_TRUTH): an unknown id needs a serial frame
+        (["7e 00 00 20 31 18"], "unknown message id 32"),
     ],
 )
 def test_cli_decode_errors_exit_2_with_one_line(

@@ -44,8 +44,11 @@ def test_dlc_and_seq_byte() -> None:
     assert back.seq == 9 and back.node == 3 and back["position"] == pytest.approx(1e-7)
     with pytest.raises(DecodeError, match="expected 5"):
         decode_can(arb, data[:-1])
-    with pytest.raises(DecodeError, match="unknown message id 31"):
+    # every 5-bit message id is taken (31 = BOARD_TRUTH): on CAN a wrong length is what is left
+    with pytest.raises(DecodeError, match="BOARD_TRUTH: payload is 0 bytes, expected 8"):
         decode_can(31, b"")
+    with pytest.raises(DecodeError, match="not an 11-bit id"):
+        decode_can(0x800, b"")
 
 
 def test_dbc_loads_and_lists_every_message() -> None:

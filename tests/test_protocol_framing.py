@@ -215,7 +215,7 @@ def test_decode_frame_agrees_with_parse_then_decode_on_every_frame() -> None:
 
 
 def test_decode_frame_hands_back_a_frame_that_does_not_decode() -> None:
-    unknown = encode_frame(9, 31, b"")  # id 31 is not in the table
+    unknown = encode_frame(9, 200, b"")  # id 200 is not in the table
     wrong_length = encode_frame(9, 5, b"\x00")  # DRIVE_DC carries 8 bytes
     out_of_range = encode_frame(9, 5, (2**31 - 1).to_bytes(4, "little", signed=True) + bytes(4))  # volts >> 150 V
     for bad in (unknown, wrong_length, out_of_range):
@@ -242,7 +242,7 @@ def test_decode_frame_answers_as_parse_frame_on_every_offset_of_garbage() -> Non
 def test_a_decoding_deframer_yields_what_a_framing_one_decodes() -> None:
     rng = np.random.default_rng(23)
     frames = [FRAMES[i] for i in rng.integers(0, len(FRAMES), 2000)]
-    frames.insert(500, encode_frame(3, 31, b"\x01"))  # intact but undecodable: stays a Frame
+    frames.insert(500, encode_frame(3, 200, b"\x01"))  # intact but undecodable: stays a Frame
     stream = b"".join(rng.integers(0, 256, int(rng.integers(0, 20)), dtype=np.uint8).tobytes() + f for f in frames)
     plain: Deframer[Frame] = Deframer()
     decoding: Deframer[Message | Frame] = Deframer(decode_frame)

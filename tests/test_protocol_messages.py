@@ -161,9 +161,9 @@ def test_integer_fields_refuse_fractions_and_enums_refuse_unknown_values() -> No
     with pytest.raises(EncodeError, match="SET_MODE.mode: 99 is not a Mode"):
         make("SET_MODE", mode=99)
     with pytest.raises(EncodeError, match="BOARD_SAMPLE.faults.*bits outside BoardFault"):
-        make("BOARD_SAMPLE", counts=0, voltage=0, slip_events=0, valid=True, sawtooth_active=False, faults=8)
+        make("BOARD_SAMPLE", counts=0, voltage=0, periods=0, valid=True, generator=0, faults=8)
     with pytest.raises(EncodeError, match="valid: 2 is not a bool"):
-        make("BOARD_SAMPLE", counts=0, voltage=0, slip_events=0, valid=2, sawtooth_active=False, faults=0)
+        make("BOARD_SAMPLE", counts=0, voltage=0, periods=0, valid=2, generator=0, faults=0)
 
 
 def test_missing_and_unknown_fields_are_refused() -> None:
@@ -176,8 +176,9 @@ def test_missing_and_unknown_fields_are_refused() -> None:
 
 
 def test_decode_refusals_carry_the_nack_code() -> None:
+    unused = next(i for i in range(256) if i not in M.BY_ID)
     with pytest.raises(DecodeError) as exc:
-        decode(31, b"")
+        decode(unused, b"")
     assert exc.value.code is ErrorCode.UNKNOWN_MESSAGE
     with pytest.raises(DecodeError) as exc:
         decode(M.BY_NAME["MOVE_ABS"].id, b"\x00\x00\x00")

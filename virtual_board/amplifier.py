@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from protocol.enums import BoardMode
+from protocol.enums import BoardMode, GeneratorState
 from virtual_board.config import BoardConfig
 
 __all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ"]
@@ -45,6 +45,10 @@ GENERATOR_MAX_HZ = 50_000.0
 _DC = BoardMode.DC
 _SAWTOOTH = BoardMode.SAWTOOTH
 _SAFE_RAMP = BoardMode.SAFE_RAMP
+_IDLE = int(GeneratorState.IDLE)
+_PRE_RAMP = int(GeneratorState.PRE_RAMP)
+_RUNNING = int(GeneratorState.RUNNING)
+_FINISHING = int(GeneratorState.FINISHING)
 
 
 @dataclass(frozen=True, slots=True)
@@ -172,6 +176,22 @@ class Amplifier:
         if self.mode is _SAWTOOTH:
             return self._saw is not None and not self._saw.parked
         return self._after_ramp is not None
+
+    @property
+    def generator(self) -> int:
+        """The generator's :class:`~protocol.enums.GeneratorState` value: IDLE (DC, or
+        parked at 0 V), PRE_RAMP (a DC level ramping to 0 V before the first period: no
+        period runs yet), RUNNING (a period in progress, another follows) or FINISHING (the
+        period in progress is the last: a stop was asked). A plain int: read every tick."""
+        mode = self.mode
+        if mode is _SAWTOOTH:
+            saw = self._saw
+            if saw is None or saw.parked:
+                return _IDLE
+            return _FINISHING if self._stop_requested else _RUNNING
+        if mode is _SAFE_RAMP and self._after_ramp is not None:
+            return _PRE_RAMP
+        return _IDLE
 
     # ----------------------------------------------------------------- waveform
     def _ramp_to(self, target: float, rate: float) -> None:

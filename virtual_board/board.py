@@ -39,9 +39,10 @@ from virtual_board.plant import SERIES_ABS_A, SubStepPlant
 
 __all__ = ["VirtualBoard", "BoardSnapshot", "BoardStatus", "BoardReading"]
 
-#: What :meth:`VirtualBoard.read` returns: (counts of 1.24 nm, valid, voltage V,
-#: slip events, sawtooth active, BoardFault bits as int). A plain tuple, built per tick.
-BoardReading = tuple[int, bool, float, int, bool, int]
+#: What :meth:`VirtualBoard.read` returns, the fields of BOARD_SAMPLE: (counts of 1.24 nm,
+#: valid, voltage V, sawtooth periods completed, GeneratorState value, BoardFault bits as
+#: int). A plain tuple, built per tick.
+BoardReading = tuple[int, bool, float, int, int, int]
 
 _WATCHDOG = int(BoardFault.WATCHDOG)
 _CLAMPED = int(BoardFault.CLAMPED)
@@ -53,13 +54,15 @@ class BoardSnapshot:
     """What the board reports at ``t_s``, plus the emulator's ground truth.
 
     Reported (on the wire): ``counts`` (1.24 nm), ``valid``, ``voltage_v`` (V),
-    ``slip_events``, ``sawtooth_active``, ``faults`` (BoardFault bits).
+    ``periods`` (sawtooth periods completed), ``generator`` (GeneratorState value),
+    ``faults`` (BoardFault bits); the emulator's counters ``slip_events`` (BOARD_COUNTERS)
+    and ``sawtooth_active`` (generator not IDLE).
     Ground truth (for metrics, tools and tests only, SPEC §6): ``position_m`` = w + x_sub,
     ``x_sub_m``, ``w_m`` (m); ``t_s`` is board time (s).
 
     Not to be confused with :class:`firmware_py.board_port.BoardSample`, what the firmware
-    sees: only the reported fields, as they came over the link (slip count unwrapped from
-    the wire's 8 bits), and never the ground truth, which a real board cannot know. The
+    sees: only the reported fields, as they came over the link (period count unwrapped
+    from the wire's 8 bits), and never the ground truth, which a real board cannot know. The
     per-tick protocol path uses :meth:`VirtualBoard.read` instead of building either.
     """
 
@@ -70,6 +73,8 @@ class BoardSnapshot:
     slip_events: int
     sawtooth_active: bool
     faults: int
+    periods: int
+    generator: int
     position_m: float
     x_sub_m: float
     w_m: float
@@ -87,6 +92,8 @@ class BoardStatus:
     clamp_count: int
     max_abs_voltage_v: float
     sawtooth_active: bool
+    periods: int = 0  #: sawtooth periods completed since power-up
+    generator: int = 0  #: GeneratorState value
 
 
 class VirtualBoard:
@@ -96,7 +103,8 @@ class VirtualBoard:
         self.config = config or BoardConfig()
         self.seed = int(seed)
         self.amplifier = Amplifier(self.config)
-        self.plant = SubStepPlant()
+        # the stage's own plant (its mismatch from the chapter's model, SPEC §3.3)
+        self.plant = SubStepPlant(self.config.plant_gain_scale, self.config.plant_pole_scale)
         self.contact = Contact(self.config, self.seed)
         self.sensor = Interferometer(self.config, self.seed)
         self._t = 0.0
@@ -165,10 +173,9 @@ class VirtualBoard:
                                          + c2 * (0.5 + ac / 6.0 + ac2 / 24.0 + ac2 * ac / 120.0))
                 else:
                     z2 = ec * z2 + g2 * ((ec - 1.0) * (u0 + rate * il2) - rh)
-                # Contact.on_piece: its stick branch inlined, a fast edge goes through it
-                if -stick <= rate <= stick:
-                    contact._edge_sign = 0
-                else:
+                # Contact.on_piece: its stick branch with no edge open inlined (nothing to
+                # do); a fast piece, and a slow one while an edge may go on, go through it
+                if not -stick <= rate <= stick or contact._edge_sign:
                     contact.on_piece(h, rate)
             t = limit if h >= limit - t else t + h
         plant._z0, plant._z1, plant._z2 = z0, z1, z2
@@ -176,12 +183,11 @@ class VirtualBoard:
 
     def read(self) -> BoardReading:
         """The interferometer reading at the present board time and what the wire reports
-        with it: (counts, valid, voltage_v, slip_events, sawtooth_active, faults); one
-        noise draw. The cheap per-tick form of :meth:`sample` (no ground truth)."""
-        contact = self.contact
-        counts, valid = self.sensor.read(self._t, contact.w + self.plant.x_sub())
+        with it (:data:`BoardReading`: counts, valid, voltage_v, periods, generator,
+        faults); one noise draw. The cheap per-tick form of :meth:`sample` (no ground truth)."""
+        counts, valid = self.sensor.read(self._t, self.contact.w + self.plant.x_sub())
         amp = self.amplifier
-        return counts, valid, amp.v, contact.slip_events, amp.sawtooth_active, self._faults
+        return counts, valid, amp.v, amp.periods_completed, amp.generator, self._faults
 
     def sample(self) -> BoardSnapshot:
         """Snapshot at the present board time: the reading (one noise draw, the same one
@@ -198,6 +204,8 @@ class VirtualBoard:
             slip_events=self.contact.slip_events,
             sawtooth_active=self.amplifier.sawtooth_active,
             faults=self._faults,
+            periods=self.amplifier.periods_completed,
+            generator=self.amplifier.generator,
             position_m=position,
             x_sub_m=x_sub,
             w_m=w,
@@ -252,4 +260,6 @@ class VirtualBoard:
             clamp_count=amp.clamp_count,
             max_abs_voltage_v=amp.max_abs_v,
             sawtooth_active=amp.sawtooth_active,
+            periods=amp.periods_completed,
+            generator=amp.generator,
         )

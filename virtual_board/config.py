@@ -51,6 +51,15 @@ class BoardConfig:
     """Slope at which slip is complete (ours, 2 x stick limit). Between the two the
     contact is in the elastoplastic break-away region (chapter (1.3), Fig. 1.6): a fraction
     beta of the step-law slip happens, beta rising smoothly from 0 to 1."""
+    contact_relax_s: float = 5e-6
+    """Relaxation time of the contact (ours, s): a fast edge stays one edge across holds
+    or slow pieces shorter than this, so a fast fall cut into short pieces slips like the
+    same fall unbroken. 5 us is the contact's mechanical settling: the sub-step model's
+    fast mode (1/194,086 rad/s = 5.2 us) and the period of its 203 kHz resonance (4.9 us).
+    It is far above what a DAC or the segmenting of the waveform can insert into an edge
+    (ns), and far below the rise of a 10 kHz sawtooth (94 us at the default rise
+    fraction), so successive periods stay separate edges. 0 = every hold ends an edge.
+    See ``virtual_board/contact.py``."""
 
     # --- friction map, SPEC §2.2 ----------------------------------------------------------
     friction_variation: float = 0.10
@@ -59,6 +68,16 @@ class BoardConfig:
     friction_cell_m: float = 200e-9
     """Correlation length of the friction map: one random value per cell, linearly
     interpolated (ours: about one full step)."""
+
+    # --- stage mismatch, SPEC §3.3 ("the stage it drives may differ") ---------------------
+    plant_gain_scale: float = 1.0
+    """Multiplies the sub-step model's static gain x_sub/U (dimensionless, [0.1, 10]; 1 =
+    the chapter's 0.947 nm/V): a stage whose piezo deflects more or less per volt."""
+    plant_pole_scale: float = 1.0
+    """Multiplies the magnitude of every pole of the sub-step model (dimensionless,
+    [0.1, 10]; 1 = the chapter's): a stiffer (> 1) or softer (< 1) stage, time constants
+    divided by it, damping ratios and static gain unchanged. Both ranges hold any draw of
+    ``virtual_board.stage.draw_mismatch`` (+-90 %) around 1."""
 
     # --- interferometer, SPEC §2.4 --------------------------------------------------------
     count_m: float = 1.24e-9
@@ -94,6 +113,9 @@ class BoardConfig:
             ("safe_ramp_v_per_s", self.safe_ramp_v_per_s, 1e2, 1e9),
             ("friction_variation", self.friction_variation, 0.0, 0.5),
             ("friction_cell_m", self.friction_cell_m, 1e-9, 1e-3),
+            ("contact_relax_s", self.contact_relax_s, 0.0, 20e-6),
+            ("plant_gain_scale", self.plant_gain_scale, 0.1, 10.0),
+            ("plant_pole_scale", self.plant_pole_scale, 0.1, 10.0),
             ("count_m", self.count_m, 1e-12, 1e-6),
             ("noise_rms_m", self.noise_rms_m, 0.0, 1e-6),
             ("latency_s", self.latency_s, 0.0, 0.1),

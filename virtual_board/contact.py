@@ -10,8 +10,21 @@ them, deciding from the voltage waveform alone (never from a controller's mode):
   amplifier output (it is the deformation of actuator and asperity); ``w`` is the
   accumulated slip (plastic) displacement of the contact.
 * Stick criterion: the slope of the voltage. A piece whose |dU/dt| is at or below the
-  stick limit never slips (w stays constant). Consecutive pieces steeper than the stick
-  limit with the same sign form one fast *edge*; each edge is one slip event.
+  stick limit never slips (w stays constant). Pieces steeper than the stick limit with the
+  same sign form one fast *edge*; each edge is one slip event.
+* An edge is a physical event, not a list of pieces: it goes on across a hold or a slow
+  piece (one that alone would stick) as long as the contact has not relaxed, i.e. for
+  less than the relaxation time ``contact_relax_s`` (5 us) since the edge's last fast
+  piece, and as long as the edge's mean slope from its start (holds included) stays above
+  the stick limit. So a fast fall cut into short pieces (5 x 30 V with 10 ns holds) slips
+  like the same fall unbroken, while a staircase of small fast steps whose mean slope
+  sticks (a slow ramp written step by step) never merges into a slip, and successive
+  sawtooth periods (a rise of ~94 us at 10 kHz between falls) stay separate edges. The
+  voltage covered by the bridged slow pieces counts in the edge's swing (the edge is the
+  whole fall), and once an edge has bridged a hold its break-away fraction is driven by
+  the lesser of its steepest slope and its mean slope (a chopped edge is no faster than
+  it averages); slip is plastic, so a bridged edge never runs w back. An edge that never
+  bridges a hold is computed exactly as before (the bit-identical fast path).
 * Step law: an edge of swing dU slips the contact by
 
       dw = -sgn(dU) * beta(s_max) * alpha * max(|dU| - U0, 0) * (1 + eps(w_edge))
@@ -135,13 +148,18 @@ class Contact:
         self.w: float = 0.0
         self.slip_events: int = 0
         # sign of the fast edge in progress (0: none). VirtualBoard.advance_to inlines the
-        # stick branch of on_piece (clear it, nothing else), which is every piece but the
-        # fast edges, so a change to that branch must be mirrored there.
+        # stick branch of on_piece for the usual case (no edge open: nothing to do), which
+        # is every piece but the fast edges and the few after them, so a change to that
+        # branch must be mirrored there.
         self._edge_sign = 0
-        self._swing = 0.0
+        self._swing = 0.0  # V covered by the edge: its fast pieces and bridged slow ones
         self._max_slope = 0.0
         self._applied = 0.0
         self._factor = 1.0
+        self._elapsed = 0.0  # s from the edge's start to the end of its last fast piece
+        self._quiet = 0.0  # s of slow pieces since the edge's last fast piece
+        self._bridge = 0.0  # V those slow pieces covered, signed in the edge's direction
+        self._bridged = False  # the edge went on across a hold (mean-slope cap, no run-back)
 
     def friction_factor(self, x_m: float) -> float:
         """1 + eps(x): the friction map's step multiplier at contact position ``x_m``."""
@@ -155,7 +173,8 @@ class Contact:
         stick = cfg.stick_limit_v_per_s
         slope = abs(rate)
         if slope <= stick:
-            self._edge_sign = 0  # stick: any edge in progress has ended
+            if self._edge_sign:
+                self._hold(h, rate)
             return
         sign = 1 if rate > 0.0 else -1
         if sign != self._edge_sign:
@@ -164,15 +183,47 @@ class Contact:
             self._max_slope = 0.0
             self._applied = 0.0
             self._factor = self.friction_factor(self.w)
+            self._elapsed = self._quiet = self._bridge = 0.0
+            self._bridged = False
             self.slip_events += 1
+        elif self._quiet:  # the same edge after a hold shorter than the relaxation time
+            self._swing += self._bridge
+            self._elapsed += self._quiet
+            self._quiet = self._bridge = 0.0
+            self._bridged = True
         # a fast edge: once per sawtooth period on the per-tick path, hence no max() and
         # no call for the usual full break-away (beta = 1 from the gross-slip slope on)
         swing = self._swing = self._swing + slope * h
+        self._elapsed += h
         if slope > self._max_slope:
             self._max_slope = slope
         gross = cfg.gross_slip_v_per_s
-        beta = 1.0 if self._max_slope >= gross else break_away_fraction(self._max_slope, stick, gross)
+        s = self._max_slope
+        if self._bridged and swing < s * self._elapsed:
+            s = swing / self._elapsed  # a chopped edge breaks away as fast as it averages
+        beta = 1.0 if s >= gross else break_away_fraction(s, stick, gross)
         dead = swing - cfg.u0_v
         target = -sign * beta * cfg.alpha_m_per_v * (dead if dead > 0.0 else 0.0) * self._factor
+        if self._bridged and abs(target) <= abs(self._applied):
+            return  # slip is plastic: a lower mean slope does not run the contact back
         self.w += target - self._applied
         self._applied = target
+
+    def _hold(self, h: float, rate: float) -> None:
+        """A slow piece (``h`` s at ``rate`` V/s, |rate| <= stick limit) while an edge is open:
+        the edge ends once the contact has relaxed (``contact_relax_s`` of slow pieces
+        since its last fast piece) or once its mean slope from its start, this piece
+        included, has dropped to the stick limit (then the waveform is a slow one
+        written in steps). Otherwise the piece is bridged if a fast piece of the same
+        sign follows. Once met, either condition stays met under further slow pieces
+        (quiet time only grows; a slow piece adds at most stick x h to the swing and
+        exactly stick x h to the right-hand side), so where the board's time grid cuts a
+        slow piece changes nothing."""
+        cfg = self._cfg
+        quiet = self._quiet + h
+        bridge = self._bridge + self._edge_sign * rate * h
+        if quiet > cfg.contact_relax_s or self._swing + bridge <= cfg.stick_limit_v_per_s * (self._elapsed + quiet):
+            self._edge_sign = 0  # relaxed: any edge in progress has ended
+            return
+        self._quiet = quiet
+        self._bridge = bridge

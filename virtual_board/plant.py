@@ -68,12 +68,18 @@ C13 = -1_580_462_303.0
 D1 = -1.5e-6
 
 
-def state_space() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(A, B, C, D) of (1.5)/(1.8) with the x_sub output only: A 4x4, B 4x1, C 1x4, D 1x1."""
-    a = np.array(
+def state_space(
+    gain_scale: float = 1.0, pole_scale: float = 1.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C, D) of (1.5)/(1.8) with the x_sub output only: A 4x4, B 4x1, C 1x4, D 1x1.
+
+    ``pole_scale`` k and ``gain_scale`` g give the mismatched stage of
+    :class:`SubStepPlant`: A -> k A, B -> g k B, i.e. G(s) -> g G(s/k) (the defaults, 1,
+    return the chapter's matrices bit for bit)."""
+    a = pole_scale * np.array(
         [[0.0, 1.0, 0.0, 0.0], [A21, A22, A23, 0.0], [0.0, 0.0, 0.0, 1.0], [A41, A42, A43, 0.0]]
     )
-    b = np.array([[0.0], [B2], [0.0], [B4]])
+    b = (gain_scale * pole_scale) * np.array([[0.0], [B2], [0.0], [B4]])
     c = np.array([[1.0, 0.0, 1.0, 0.0]])
     d = np.array([[0.0]])
     return a, b, c, d
@@ -135,12 +141,23 @@ class SubStepPlant:
     and input coefficients, and the segment length (s) below which the complex mode
     takes the series. The board's fused loop reads these and ``_z0.._z2`` directly (one
     attribute load per call instead of a method call per piece).
+
+    A stage that differs from the model (``BoardConfig.plant_gain_scale`` g and
+    ``plant_pole_scale`` k, dimensionless): x_sub/U = g G(s/k), the chapter's model with
+    its static gain times g and every pole (and zero) times k, i.e. time constants over k
+    with the same damping ratios. The stage is A -> k A, B -> g k B (:func:`state_space`):
+    the eigenvectors are those of A, so the scaling is applied to the modal data exactly
+    (eigenvalues times k, modal input coefficients times g k) rather than by a second
+    eigendecomposition; with g = k = 1 every number is the chapter's, bit for bit.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, gain_scale: float = 1.0, pole_scale: float = 1.0) -> None:
+        if not (math.isfinite(gain_scale) and gain_scale > 0.0 and math.isfinite(pole_scale) and pole_scale > 0.0):
+            raise ValueError(f"plant scales must be finite and > 0, got gain {gain_scale!r}, poles {pole_scale!r}")
         a, b, c, _ = state_space()
         lam, v = np.linalg.eig(a)
         w = np.linalg.inv(v)
+        lam = pole_scale * lam  # eig(k A) = k eig(A), same eigenvectors (x 1.0 is exact)
         self._lam: tuple[complex, ...] = tuple(complex(x) for x in lam)
         real = [i for i, x in enumerate(lam) if x.imag == 0.0]
         upper = [i for i, x in enumerate(lam) if x.imag > 0.0]
@@ -150,7 +167,7 @@ class SubStepPlant:
         # imaginary dust on their rows, which cannot reach x_sub (their C V entries are real)
         self._idx: tuple[int, int, int] = (real[0], real[1], upper[0])
         r0, r1, p = self._idx
-        bm = w @ b[:, 0]
+        bm = (gain_scale * pole_scale) * (w @ b[:, 0])  # W (g k B)
         cv = (c @ v)[0]
         l0, l1, l2 = float(lam[r0].real), float(lam[r1].real), complex(lam[p])
         b0, b1, b2 = float(bm[r0].real), float(bm[r1].real), complex(bm[p])
@@ -167,9 +184,10 @@ class SubStepPlant:
         self._z0 = 0.0
         self._z1 = 0.0
         self._z2 = 0j
+        a, b, c, _ = state_space(gain_scale, pole_scale)
         a_inv = np.linalg.inv(a)
         self.dc_gain_m_per_v: float = float(-(c @ a_inv @ b)[0, 0])
-        """Static gain x_sub/U (m/V), 0.947e-9 for the chapter's numbers."""
+        """Static gain x_sub/U (m/V), 0.947e-9 for the chapter's numbers (times gain_scale)."""
 
     @property
     def eigenvalues(self) -> tuple[complex, ...]:

@@ -2,7 +2,7 @@
 
 :class:`BoardServer` answers the firmware's messages with a :class:`VirtualBoard`:
 DRIVE_DC / DRIVE_SAWTOOTH (stream), DRIVE_STOP and CLEAR_BOARD_FAULT (commands),
-ADVANCE -> BOARD_SAMPLE and GET_BOARD_STATUS -> BOARD_STATUS (requests). Every valid
+ADVANCE -> BOARD_SAMPLE and GET_BOARD_STATUS -> BOARD_STATUS + BOARD_COUNTERS (requests). Every valid
 message feeds the board's link watchdog.
 
 Two time bases, chosen at construction, never inside the physics:
@@ -27,6 +27,7 @@ from protocol.links.base import Link
 from protocol.messages import BY_NAME, Message, Role, make
 from protocol.peer import Handler, HandlerResult, Peer
 from virtual_board.board import VirtualBoard
+from virtual_board.observer import TruthStream
 
 __all__ = ["BoardServer"]
 
@@ -46,10 +47,13 @@ class BoardServer:
         *,
         clock: Callable[[], float] | None = None,
         node_id: int = 0,
+        truth: TruthStream | None = None,
     ) -> None:
         self.board = board
         self.clock = clock
         self.node_id = node_id
+        #: the simulation-only observer port (virtual_board.observer), or None
+        self.truth = truth
         self.messages = 0
         self._pack_sample = BY_NAME["BOARD_SAMPLE"].pack  # positional: the reply of every tick
         #: one handler per firmware->board message (protocol.dispatch checks the coverage)
@@ -61,6 +65,8 @@ class BoardServer:
             "ADVANCE": self._advance,
             "GET_BOARD_STATUS": self._status,
         }
+        if truth is not None:  # only then: the plain ADVANCE stays the lock-step hot path
+            self.handlers["ADVANCE"] = self._advance_observed
         self.peer = Peer(link, role=Role.BOARD, node_id=node_id, handlers=self.handlers)
 
     @property
@@ -117,21 +123,31 @@ class BoardServer:
                 board.advance_to(msg.values["time_ns"] * 1e-9)  # refuses going back in time
             except ValueError as exc:
                 raise NackError(f"ADVANCE into the past: {exc}", ErrorCode.OUT_OF_RANGE, 0) from exc
-        counts, valid, volts, slips, active, faults = board.read()
+        counts, valid, volts, periods, generator, faults = board.read()
         if not -160.0 <= volts <= 160.0:  # the field's range (the amplifier never leaves +-150 V)
             volts = max(-160.0, min(160.0, volts))
-        slips &= 0xFF
+        periods &= 0xFF
         # the reply already echoes the request's seq and carries our node: sent as it is
-        return Message("BOARD_SAMPLE", {"counts": counts, "voltage": volts, "slip_events": slips, "valid": valid,
-                                        "sawtooth_active": active, "faults": faults}, msg.seq, self.node_id,
-                       self._pack_sample(counts, volts, slips, valid, active, faults))
+        return Message("BOARD_SAMPLE", {"counts": counts, "voltage": volts, "periods": periods, "valid": valid,
+                                        "generator": generator, "faults": faults}, msg.seq, self.node_id,
+                       self._pack_sample(counts, volts, periods, valid, generator, faults))
 
     def _status(self, msg: Message) -> HandlerResult:
         board = self._arrived()
         st = board.status()
         board.clear_clamped()
-        return make("BOARD_STATUS", mode=st.mode, faults=st.faults, clamp_count=st.clamp_count & 0xFFFF,
-                    slip_count=st.slip_events & 0xFFFFFFFF)
+        return [make("BOARD_STATUS", mode=st.mode, faults=st.faults, clamp_count=st.clamp_count & 0xFFFF,
+                     generator=st.generator),
+                make("BOARD_COUNTERS", slip_count=st.slip_events & 0xFFFFFFFF,
+                     period_count=st.periods & 0xFFFFFFFF)]
+
+    def _advance_observed(self, msg: Message) -> HandlerResult:
+        """ADVANCE with an observer port: the sample, then the ground truth offered at the
+        same board instant (the instants the firmware samples the board; no noise draw)."""
+        reply = self._advance(msg)
+        assert self.truth is not None
+        self.truth.offer(self.board)
+        return reply
 
     def housekeeping(self) -> None:
         """Integrate to the present (wall-clock mode): lets the watchdog act on a quiet link."""

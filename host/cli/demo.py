@@ -4,22 +4,27 @@ Starts the stack as it runs for real -- the virtual board and the firmware as tw
 processes talking the framed protocol over a pty, the firmware on the wall clock at
 2 kHz with gains designed for that rate -- connects the Python client over loopback TCP,
 and runs a short scripted session: a 100 nm fine step, a 1 mm coarse move, -0.5 mm and
-back to 0. It prints a table (target, settle time, final error, slips) and exits 0 only
-if every target was reached.
+back to 0. It prints a table (target, reached, settle time, final error, overshoot, slips,
+what the firmware said) and exits 0 only if every target was reached.
 
-Figures are what a host can see: settle time is the wall time from the move command
-until the firmware reports the move complete (on target within +-2 counts for its
-settle time), observed by polling status every ~2 ms; final error is the mean measured
-(interferometer) position over 20 ms after arrival, minus the target; slips are the
+"Reached" and the figures are judged as SPEC §6 says, on the board's ground truth, not on
+the firmware's own on-target flag nor the interferometer: the judge reads the board's true
+position from its simulation-only observer port (BOARD_TRUTH every 0.5 ms of board time,
+:mod:`host.sim.truth`) and feeds it to :class:`host.sim.metrics.SegmentTracker`. A target
+is reached when the true position stays within +-2 counts (+-2.48 nm) for a 5 ms dwell
+before the timeout 2 d / v_max + 50 ms (board time); settle time runs from the setpoint
+change to entering the window for the last time; final error is target - true position at
+the end of the segment; overshoot is the largest excursion past the target. Slips are the
 board's slip counter over the move (0 for a fine step; one per sawtooth period in coarse
-mode).
+mode). The firmware's verdict is reported beside the judge's, never instead of it.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 from host.cli.common import CliError, emit, seed_type
@@ -31,24 +36,63 @@ DEMO_TARGETS_M = (100e-9, 1e-3, -0.5e-3, 0.0)
 _TELEMETRY_HZ = 1_000.0
 
 
-def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0) -> dict[str, Any]:
-    """Run the session on a fresh process stack; returns the report (and stops the stack)."""
-    from host.client import MoveFailed, MoveTimeout, Positioner
+class _FirmwareVerdict:
+    """What the firmware says about one move, reported beside the judge's verdict (never
+    instead of it): ``said`` is moving, on-target, failed or refused."""
+
+    def __init__(self, axis: Any, collect: Callable[[], None]) -> None:
+        self.axis = axis
+        self.collect = collect
+        self.move: Any = None
+        self.said = "moving"
+        self.reason = ""
+        self._polled = 0.0
+
+    def command(self, target_m: float) -> None:
+        self.move = self.axis.move_to(target_m)
+
+    def poll(self) -> None:
+        """Between the judge's polls: telemetry, and every ~5 ms (a round trip) the move's status."""
+        from host.client import MoveFailed
+
+        self.collect()
+        now = time.monotonic()
+        if self.move is None or self.move.done or now - self._polled < 0.005:
+            return
+        self._polled = now
+        try:
+            if self.move.poll() is not None:
+                self.said = "on-target"
+        except MoveFailed as exc:
+            self.said, self.reason = "failed", str(exc)
+
+
+def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
+             config: str | None = None) -> dict[str, Any]:
+    """Run the session on a fresh process stack; returns the report (and stops the stack).
+
+    ``config``: a TOML file as for ``stickslip up`` (``[board.physics]`` changes the stage,
+    e.g. one that cannot step); ``timeout_s``: wall-clock bound on a silent truth stream.
+    Raises :class:`~host.sim.truth.TruthError` if the board's ground truth goes silent.
+    """
+    from host.client import CommandRefused, Positioner
+    from host.sim.metrics import DEFAULT_DWELL_S, DEFAULT_WINDOW_M, TargetResult
+    from host.sim.truth import TruthClient, judge_move
     from host.stack.processes import Stack
 
     t_start = time.monotonic()
     rows: list[dict[str, Any]] = []
     trace: dict[str, list[float]] = {"t_s": [], "position_m": [], "target_m": [], "voltage_v": []}
-    with Stack(lockstep=lockstep, seed=seed) as stack, Positioner(stack.host_url) as axis:
+    with Stack(lockstep=lockstep, seed=seed, config=config) as stack, Positioner(stack.host_url) as axis, \
+            TruthClient(stack.truth_url) as truth:
         info = stack.info()
         axis.set_param("telemetry.rate_hz", _TELEMETRY_HZ)
         t0_us: int | None = None
         wrap = 0
         last_us = 0
 
-        def collect() -> list[float]:
+        def collect() -> None:
             nonlocal t0_us, wrap, last_us
-            positions = []
             for s in axis.pending_telemetry():
                 if t0_us is None:
                     t0_us = s.time_us
@@ -59,49 +103,30 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0) 
                 trace["position_m"].append(s.position_m)
                 trace["target_m"].append(s.target_m)
                 trace["voltage_v"].append(s.voltage_v)
-                positions.append(s.position_m)
-            return positions
 
         for target in DEMO_TARGETS_M:
             before = axis.status()
-            t_cmd = time.monotonic()
-            move = axis.move_to(target)
-            reached, reason, settle = False, "", None
-            deadline = t_cmd + max(timeout_s, 2.0 * move.expected_time_s + 2.0)
+            fw = _FirmwareVerdict(axis, collect)
             try:
-                while True:
-                    collect()
-                    st = move.poll()
-                    if st is not None:
-                        settle = time.monotonic() - t_cmd
-                        reached = True
-                        break
-                    if time.monotonic() > deadline:
-                        raise MoveTimeout(f"not on target within {deadline - t_cmd:.1f} s")
-                    time.sleep(0.002)
-            except (MoveFailed, MoveTimeout) as exc:
-                reason = str(exc)
-            # final error: mean measured position over 20 ms after arrival
-            samples: list[float] = []
-            t_end = time.monotonic() + 0.02
-            while time.monotonic() < t_end:
-                samples += collect()
-                time.sleep(0.002)
+                row = judge_move(truth, partial(fw.command, target), target, on_poll=fw.poll,
+                                 stall_s=timeout_s).as_dict()
+            except CommandRefused as exc:  # nothing moved: not reached, nothing to judge
+                row = {name: None for name in TargetResult.__dataclass_fields__}
+                row |= {"target_nm": target * 1e9, "reached": False}
+                fw.said, fw.reason = "refused", str(exc)
             after = axis.status()
-            final = (statistics.fmean(samples) if samples else after.position_m) - target
-            rows.append({
-                "target_nm": target * 1e9,
-                "reached": reached,
-                "settle_time_ms": None if settle is None else settle * 1e3,
-                "final_error_nm": final * 1e9,
+            rows.append(row | {
                 "slip_events": (after.slip_events - before.slip_events) & 0xFFFF,
-                "reason": reason,
+                "firmware": fw.said,
+                "reason": fw.reason,
             })
         collect()
         status = axis.status()
     return {
         "targets": rows,
         "all_reached": all(r["reached"] for r in rows),
+        "judge": {"source": "board ground truth (BOARD_TRUTH)", "window_nm": DEFAULT_WINDOW_M * 1e9,
+                  "dwell_ms": DEFAULT_DWELL_S * 1e3, "truth_samples": truth.received},
         "stack": {k: info.get(k) for k in ("tick_hz", "kp", "ki", "lockstep")},
         "tick_overruns": status.tick_overruns,
         "faults": status.faults,
@@ -111,11 +136,12 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0) 
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from host.sim.truth import TruthError
     from host.stack.processes import StackError
 
     try:
-        report = run_demo(lockstep=args.lockstep, seed=args.seed)
-    except StackError as exc:
+        report = run_demo(lockstep=args.lockstep, seed=args.seed, config=args.config)
+    except (StackError, TruthError) as exc:
         raise CliError(str(exc), code=3) from None
     trace = report.pop("trace")
     if args.plot:
@@ -124,12 +150,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         plot_trace(trace["t_s"], trace["position_m"], trace["target_m"], trace["voltage_v"], args.plot,
                    title="stickslip demo (board and firmware processes, 2 kHz wall clock)",
                    position_label="position (interferometer, via telemetry)")
-    rows = [("target", "settle time    final error   slips")]
+    rows = [("target", "reached  settle time   final error   overshoot   slips  firmware")]
     for r in report["targets"]:
-        settle = f"{r['settle_time_ms']:8.1f} ms" if r["settle_time_ms"] is not None else "  not reached"
+        settle = f"{r['settle_time_ms']:8.1f} ms" if r["settle_time_ms"] is not None else "         --"
+        final = f"{r['final_error_nm']:+8.2f} nm" if r["final_error_nm"] is not None else "         --"
+        over = f"{r['overshoot_nm']:7.2f} nm" if r["overshoot_nm"] is not None else "        --"
         rows.append((f"{r['target_nm'] / 1e3:10.3f} um",
-                     f"{settle}   {r['final_error_nm']:+8.2f} nm   {r['slip_events']:5d}"
-                     + (f"   {r['reason']}" if r["reason"] else "")))
+                     f"{'yes' if r['reached'] else 'NO ':7}  {settle}   {final}  {over}   {r['slip_events']:5d}  "
+                     f"{r['firmware']}" + (f" ({r['reason']})" if r["reason"] else "")))
+    judge = report["judge"]
+    rows.append(("judge", f"board ground truth, SPEC §6: within +-{judge['window_nm']:.2f} nm for "
+                          f"{judge['dwell_ms']:g} ms before 2 d / v_max + 50 ms"))
     st = report["stack"]
     rows.append(("stack", f"board + firmware processes over a pty, tick {st['tick_hz']} Hz, "
                           f"Kp {st['kp']} V/m, Ki {st['ki']} 1/s"))
@@ -145,4 +176,5 @@ def register(sub: Any) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--lockstep", action="store_true", help="cross-process lock-step instead of wall clock")
     p.add_argument("--seed", type=seed_type, default=0, help="board seed (friction map, noise)")
+    p.add_argument("--config", help="TOML config file, as for `up` ([board.physics] changes the stage)")
     p.set_defaults(func=_cmd_demo)

@@ -112,6 +112,26 @@ def _cmd_freqresp(args: argparse.Namespace) -> int:
     return emit(args, data, rows)
 
 
+def _stage(args: argparse.Namespace) -> Any:
+    """The stage ``sim move`` drives: ``--stage`` file (default nominal), then a
+    ``--mismatch`` draw around it chosen by ``--seed``; None for the nominal stage. Only
+    the board is built from it (the firmware keeps its nominal parameters)."""
+    from virtual_board.stage import draw_mismatch, load_stage
+
+    config = None
+    if args.stage is not None:
+        try:
+            config = load_stage(args.stage)
+        except ValueError as exc:
+            raise CliError(f"--stage: {exc}") from None
+    if args.mismatch is not None:
+        try:
+            config = draw_mismatch(args.mismatch, args.seed, config)
+        except ValueError as exc:
+            raise CliError(f"--mismatch: {exc}") from None
+    return config
+
+
 def _cmd_move(args: argparse.Namespace) -> int:
     from host.sim.lockstep import run_moves
 
@@ -127,6 +147,7 @@ def _cmd_move(args: argparse.Namespace) -> int:
     dwell = parse_quantity(args.dwell, "time", name="--dwell")
     if not 0.0 < dwell <= 1.0:
         raise CliError(f"--dwell: {args.dwell!r} outside (0, 1 s]")
+    stage = _stage(args)
     total = 0.0
     position = 0.0
     for t in targets:
@@ -139,7 +160,7 @@ def _cmd_move(args: argparse.Namespace) -> int:
     report, trace = run_moves(
         targets, controller=args.controller, fine_controller=args.fine, tick_hz=tick, noise_m=_noise(args),
         jitter=args.jitter, rate_limit=not args.no_rate_limit, seed=args.seed, dwell_s=dwell,
-        trace_every=trace_every,
+        trace_every=trace_every, board_config=stage,
     )
     if args.plot and trace is not None:
         from host.analysis.plots import plot_trace
@@ -203,6 +224,12 @@ def register(sub: Any) -> None:
     p.add_argument("--no-rate-limit", action="store_true", help="disable the fine-mode rate limiter (slips)")
     p.add_argument("--dwell", default="5ms", help="time on target that ends a segment (default 5 ms)")
     p.add_argument("--plot", metavar="PNG", help="draw position, target and voltage (Fig. 1.12a)")
+    p.add_argument("--stage", metavar="FILE.toml",
+                   help="the stage the board emulates: a [board] table of BoardConfig fields "
+                        "(the firmware keeps its nominal model; --noise-nm overrides the file's noise)")
+    p.add_argument("--mismatch", type=float, metavar="X",
+                   help="draw alpha, U0, plant gain and poles, friction variation uniformly within "
+                        "+-X (relative, 0..0.9) of nominal (or of --stage), the draw chosen by --seed")
     _common(p)
     p.set_defaults(func=_cmd_move)
 

@@ -3,6 +3,9 @@
 * ``board``: the virtual driver board serving the protocol on a pty it creates (default;
   its path is printed), a loopback TCP port, or a CAN bus. Wall clock by default;
   ``--lockstep``: board time moves only with the firmware's ADVANCE messages.
+  ``--truth socket://127.0.0.1:0``: also open the simulation-only observer port that streams
+  the board's ground truth (BOARD_TRUTH) to a judge (virtual_board.observer); its URL is
+  in the ready line as ``truth=``. The stack (``up``, ``demo``) always opens it.
 * ``firmware``: the controller at a fixed tick on the wall clock (default 2 kHz, which
   this machine holds; fine gains designed for that rate by ``stickslip design``), or on
   a virtual clock with ``--lockstep`` (default 20 kHz, the chapter's gains).
@@ -98,6 +101,7 @@ def _cmd_board(args: argparse.Namespace) -> int:
     from protocol.links.stream import PtyMasterLink
     from protocol.links.tcp import TcpServer
     from virtual_board import VirtualBoard
+    from virtual_board.observer import TruthStream
     from virtual_board.server import BoardServer, wall_clock
 
     cfg = _load_config(args)
@@ -138,7 +142,19 @@ def _cmd_board(args: argparse.Namespace) -> int:
     else:
         raise CliError(f"--listen: {listen!r} is not pty, socket://127.0.0.1:PORT or can:IFACE:CHANNEL?node=N")
     node_id = _node_id(args.node_id, fixed)
-    _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)}")
+    truth: TruthStream | None = None  # the observer port (simulation only), if asked for
+    if args.truth:
+        truth_host, _, truth_port = args.truth[len("socket://"):].rpartition(":")
+        if not args.truth.startswith("socket://") or truth_host not in ("127.0.0.1", "localhost"):
+            _close_links(fixed, tcp)
+            raise CliError(f"--truth: {args.truth!r} is not socket://127.0.0.1:PORT (loopback only)")
+        try:
+            truth = TruthStream("127.0.0.1", int(truth_port), node_id=node_id)
+        except (ValueError, OSError) as exc:
+            _close_links(fixed, tcp)
+            raise CliError(f"--truth: cannot listen on {args.truth!r}: {exc}") from None
+    _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)}"
+           + (f" truth={truth.url}" if truth is not None else ""))
     try:
         while not stop():
             if fixed is not None:
@@ -151,7 +167,7 @@ def _cmd_board(args: argparse.Namespace) -> int:
                     if clock is not None:
                         board.advance_to(max(board.t_s, clock()))
                     continue
-            server = BoardServer(board, link, clock=clock, node_id=node_id)
+            server = BoardServer(board, link, clock=clock, node_id=node_id, truth=truth)
 
             def done(conn: Link[Any] = link) -> bool:
                 return stop() or conn.closed
@@ -167,7 +183,17 @@ def _cmd_board(args: argparse.Namespace) -> int:
     finally:
         if tcp is not None:
             tcp.close()
+        if truth is not None:
+            truth.close()
     return 0
+
+
+def _close_links(link: Link[Any] | None, tcp: Any) -> None:
+    """Release what ``board`` opened before a late option error."""
+    if link is not None:
+        link.close()
+    if tcp is not None:
+        tcp.close()
 
 
 # ---------------------------------------------------------------------- firmware
@@ -340,6 +366,9 @@ def register(sub: Any) -> None:
     p.add_argument("--lockstep", action="store_true", help="board time moves only with ADVANCE")
     p.add_argument("--node-id", type=int, default=None,
                    help="node id the board announces (default: the CAN URL's ?node=, else 0)")
+    p.add_argument("--truth", metavar="socket://127.0.0.1:PORT", default=None,
+                   help="simulation only: stream the ground truth (BOARD_TRUTH) to an observer on this "
+                        "loopback port (0 = any free one; default: off)")
     p.add_argument("--config", help="TOML config file")
     p.set_defaults(func=_cmd_board)
 

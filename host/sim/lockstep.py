@@ -24,13 +24,14 @@ from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, Drive
 from firmware_py.clocks import VirtualClock
 from firmware_py.executive import Executive
 from firmware_py.firmware import Firmware, Phase
-from host.sim.metrics import DEFAULT_DWELL_S, SegmentTracker, TargetResult
-from protocol.enums import ErrorCode, Mode
+from host.sim.metrics import DEFAULT_DWELL_S, SegmentTracker, v_max_m_per_s
+from protocol.enums import ErrorCode, Mode, StatusFlag
 from protocol.links.inprocess import InProcessLink
 from protocol.messages import Role
 from protocol.peer import Peer
 from virtual_board import BoardConfig, VirtualBoard
 from virtual_board.server import BoardServer
+from virtual_board.stage import stage_summary
 
 __all__ = ["LockstepStack", "connect_board", "build_lockstep", "run_moves", "DirectBoardPort", "Trace"]
 
@@ -54,7 +55,7 @@ class DirectBoardPort(BoardPort):
         elif isinstance(drive, DriveStop):
             b.drive_stop(drive.ramp_rate_v_per_s)
         b.advance_to(t_s)
-        return BoardSample(t_s, *b.read())
+        return BoardSample(t_s, *b.read(), b.contact.slip_events)
 
 
 @dataclass
@@ -196,12 +197,18 @@ def run_moves(
     params: Mapping[str, float] | None = None,
     trace_every: int | None = None,
     via_protocol: bool = True,
+    board_config: BoardConfig | None = None,
 ) -> tuple[dict[str, Any], Trace | None]:
     """Run absolute targets in sequence in AUTO mode; return (report, trace).
 
     The report is what ``stickslip sim move --json`` prints (SPEC §6 figures per target,
     run-wide voltage, fine-mode slew and slips, faults), and is identical for identical
     arguments. ``via_protocol=False`` calls the board directly (benchmark baseline only).
+    ``board_config``: the stage the board emulates (default nominal; e.g. from
+    :func:`virtual_board.stage.load_stage` or :func:`~virtual_board.stage.draw_mismatch`);
+    ``noise_m`` replaces its noise. Only the board gets it: the firmware keeps its own
+    nominal parameters (SPEC §3.3, mismatch). The report's ``config.stage`` lists the
+    stage's values that may differ from the model.
     """
     if controller not in ("uf", "bc"):
         raise ValueError(f"controller {controller!r} is not 'uf' or 'bc'")
@@ -215,7 +222,7 @@ def run_moves(
     merged.update(params or {})
     trace = Trace(every=trace_every) if trace_every else None
     with build_lockstep(tick_hz=tick_hz, seed=seed, noise_m=noise_m, jitter=jitter, params=merged,
-                        via_protocol=via_protocol) as stack:
+                        board_config=board_config, via_protocol=via_protocol) as stack:
         fw, board = stack.firmware, stack.board
         monitor = _Monitor(stack, trace)
         stack.executive.add_task("host-monitor", monitor, period_ticks=1, priority=100)
@@ -224,7 +231,9 @@ def run_moves(
             raise RuntimeError(f"firmware refused AUTO mode: {code.name}")
         stack.executive.advance(int(round(tick_hz * 1e-3)))  # 1 ms at rest: first samples, filters primed
         window = fw.params["ontarget.window"]
-        results: list[TargetResult | dict[str, Any]] = []
+        # the judge's speed limit is the stage's (SPEC §6), not the firmware's model
+        v_max = v_max_m_per_s(board.config.alpha_m_per_v, board.config.u0_v, board.config.v_limit_v)
+        results: list[dict[str, Any]] = []
         for target in targets_m:
             position = board.contact.w + board.plant.x_sub()
             code = fw.move_abs(target)
@@ -232,17 +241,35 @@ def run_moves(
                 results.append({"target_nm": target * 1e9, "reached": False, "refused": code.name})
                 continue
             monitor.target = target
-            tracker = SegmentTracker(board.t_s, position, target, window_m=window, dwell_s=dwell_s)
+            tracker = SegmentTracker(board.t_s, position, target, window_m=window, dwell_s=dwell_s, v_max=v_max)
             monitor.tracker = tracker
             chunk = max(1, int(tick_hz * 1e-3))
+            before, fine_slips = fw.status().counters, monitor.fine_slips
+            failed = ""
             while not tracker.done:
                 stack.executive.advance(chunk)
-            results.append(tracker.result())
+                st = fw.status()
+                if st.flags & StatusFlag.MOVE_FAILED:  # the firmware gave up, with a reason
+                    failed = st.last_error.name
+                    break
+            after = fw.status().counters
+            # the judge's figures (truth, SPEC §6) and what the supervisor did for this target
+            row = tracker.result().as_dict()
+            row.update({
+                "handovers": (after.handovers_to_fine - before.handovers_to_fine
+                              + after.handovers_to_coarse - before.handovers_to_coarse),
+                "arrival_resteps": after.arrival_resteps - before.arrival_resteps,
+                "fine_slip_events": monitor.fine_slips - fine_slips,
+                "failed": failed,
+            })
+            if failed:
+                row["reached"] = False
+            results.append(row)
             monitor.tracker = None
         status = fw.status()
         bstatus = board.status()
         report: dict[str, Any] = {
-            "targets": [r.as_dict() if isinstance(r, TargetResult) else r for r in results],
+            "targets": results,
             "max_abs_voltage_v": bstatus.max_abs_voltage_v,
             "max_fine_slew_v_per_s": monitor.max_fine_slew,
             "fine_slip_events": monitor.fine_slips,
@@ -258,7 +285,7 @@ def run_moves(
             "config": {
                 "controller": controller, "fine_controller": fine_controller, "tick_hz": tick_hz,
                 "noise_nm": noise_m * 1e9, "jitter": jitter, "rate_limit": rate_limit, "seed": seed,
-                "dwell_ms": dwell_s * 1e3,
+                "dwell_ms": dwell_s * 1e3, "stage": stage_summary(board.config),
             },
         }
     return report, trace

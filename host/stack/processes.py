@@ -6,7 +6,9 @@ stdout (``BOARD_READY url=...`` / ``FIRMWARE_READY host=... tick_hz=...``) and s
 SIGTERM. :class:`Stack` waits for both ready lines (bounded), and on :meth:`Stack.stop`
 sends SIGTERM, waits, then SIGKILLs whatever is left and closes every pipe: nothing
 outlives it. The board serves on a pty it creates (the firmware opens its slave path),
-the firmware on a loopback TCP port for hosts.
+the firmware on a loopback TCP port for hosts. The board also opens its simulation-only
+observer port (``--truth``, an ephemeral loopback port): :attr:`Stack.truth_url` is where a
+judge (:class:`host.sim.truth.TruthClient`) reads the board's ground truth, SPEC §6.
 """
 
 from __future__ import annotations
@@ -79,6 +81,8 @@ class Stack:
         self.firmware: _Child | None = None
         self.host_url = ""
         self.board_url = ""
+        self.truth_url = ""
+        """The board's observer port (``socket://127.0.0.1:PORT``): BOARD_TRUTH for a judge."""
         self.logs: dict[str, str] = {}
         """stderr of each child, captured when it stops (its last lines are its statistics)."""
 
@@ -130,13 +134,16 @@ class Stack:
     def start(self, timeout: float = 30.0) -> Stack:
         """Start both processes and wait until they serve (raises :class:`StackError`)."""
         try:
-            board_args = ["board", "--listen", "pty", "--seed", str(self.seed), *self.extra_board]
+            board_args = ["board", "--listen", "pty", "--seed", str(self.seed), "--truth", "socket://127.0.0.1:0",
+                          *self.extra_board]
             if self.lockstep:
                 board_args.append("--lockstep")
             if self.config:
                 board_args += ["--config", self.config]
             self.board = self._spawn("board", board_args)
-            self.board_url = self._wait_ready(self.board, "BOARD_READY", timeout)["url"]
+            board_ready = self._wait_ready(self.board, "BOARD_READY", timeout)
+            self.board_url = board_ready["url"]
+            self.truth_url = board_ready.get("truth", "")
             fw_args = ["firmware", "--board", self.board_url, "--listen", f"socket://127.0.0.1:{self.host_port}",
                        *self.extra_firmware]
             if self.lockstep:
@@ -183,7 +190,7 @@ class Stack:
 
     def info(self) -> dict[str, Any]:
         fw = self.firmware.ready if self.firmware else {}
-        return {"host": self.host_url, "board": self.board_url, "pids": self.pids, **fw}
+        return {"host": self.host_url, "board": self.board_url, "truth": self.truth_url, "pids": self.pids, **fw}
 
     def __enter__(self) -> Stack:
         return self.start()

@@ -2,7 +2,8 @@
 
 A small JSON file: ``$STICKSLIP_STATE`` if set, else ``$XDG_RUNTIME_DIR/stickslip/up.json``,
 else ``~/.cache/stickslip/up.json``. Written by ``up`` when the stack is ready, removed
-when it stops. ``--port`` on the command line always wins.
+when it stops. ``--port`` on the command line always wins. Besides the host URL it carries
+``truth``, the board's simulation-only observer port (ground truth for a judge, SPEC §6).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["state_path", "write_state", "read_state", "clear_state", "default_port"]
+__all__ = ["state_path", "write_state", "read_state", "clear_state", "default_port", "truth_url"]
 
 
 def state_path() -> Path:
@@ -68,3 +69,11 @@ def default_port() -> str | None:
     data = read_state()
     url = data.get("host") if data else None
     return url if isinstance(url, str) else None
+
+
+def truth_url(data: dict[str, Any] | None = None) -> str | None:
+    """The board's observer port (``socket://127.0.0.1:PORT``) of the advertised stack
+    (``data``, else the state file), or None if there is none."""
+    data = read_state() if data is None else data
+    url = data.get("truth") if data else None
+    return url if isinstance(url, str) and url else None

@@ -1,0 +1,159 @@
+"""The judge across processes: the board's ground truth over its observer port, SPEC §6.
+
+Closed-loop figures are computed on the board's true body position, never on the
+interferometer the controller sees. In one process the judge reads the board object
+(:mod:`host.sim.lockstep`); when board, firmware and host are OS processes
+(:class:`host.stack.processes.Stack`, ``stickslip up``) it connects a :class:`TruthClient`
+to the board's simulation-only observer port (:mod:`virtual_board.observer`), which streams
+``BOARD_TRUTH`` (board time, true position at 0.1 nm) every 0.5 ms of board time.
+:func:`judge_move` then feeds that stream to the one judge, :class:`~host.sim.metrics.SegmentTracker`.
+
+Time base: samples carry board time (the firmware's virtual clock in lock-step, the board's
+monotonic clock on the wall clock), and so does every figure. A segment starts at the board
+time of the newest sample drained just before the setpoint command is sent, so a settle time
+is over-estimated by at most one stream period plus the link latency (well under 1 ms on
+loopback): the judge errs against the controller, never for it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from host.sim.metrics import DEFAULT_DWELL_S, DEFAULT_WINDOW_M, SegmentTracker, TargetResult
+from protocol.errors import LinkError, ProtocolError
+from protocol.links import Link, open_link
+from protocol.messages import Message, Role
+from protocol.peer import Peer
+
+__all__ = ["TruthSample", "TruthClient", "TruthError", "judge_move"]
+
+_US_WRAP = 1 << 32
+
+
+class TruthError(RuntimeError):
+    """No ground truth: the observer port does not answer, or its stream went silent."""
+
+
+class TruthSample(NamedTuple):
+    """One BOARD_TRUTH: board time (s, unwrapped) and true body position (m)."""
+
+    t_s: float
+    position_m: float
+
+
+class TruthClient:
+    """An observer on the board's observer port ``url`` (``socket://127.0.0.1:PORT``), or
+    on an open ``link`` (tests).
+
+    Connects and identifies itself (IDENTIFY, role host; the board must answer as a board);
+    raises :class:`TruthError` if it cannot. Use it as a context manager, or close it.
+    """
+
+    def __init__(self, url: str | None = None, *, link: Link[Any] | None = None, timeout_s: float = 0.5,
+                 retries: int = 5) -> None:
+        if (url is None) == (link is None):
+            raise ValueError("give exactly one of url or link")
+        self.url = url or (link.name if link is not None else "")
+        self._pending: list[TruthSample] = []
+        self.latest: TruthSample | None = None
+        """The newest sample received (None before the first)."""
+        self.received = 0
+        self._wrap = 0
+        self._last_us = -1
+        if link is None:
+            try:
+                link = open_link(self.url)
+            except (ProtocolError, ValueError, OSError) as exc:
+                raise TruthError(f"cannot open the board's observer port {url!r}: {exc}") from exc
+        #: the observer role's handlers (protocol.dispatch checks the coverage)
+        self.handlers = {"BOARD_TRUTH": self._on_truth}
+        self.peer = Peer(link, role=Role.HOST, handlers=self.handlers)
+        try:
+            # the board answers between its firmware's ticks: allow for a slow start-up
+            self.peer.handshake(timeout=timeout_s, retries=retries, expected_role=Role.BOARD)
+        except (ProtocolError, OSError) as exc:
+            self.peer.close()
+            raise TruthError(f"no board identified itself on {self.url!r}: {exc}") from exc
+
+    def _on_truth(self, msg: Message) -> None:
+        us = msg.values["time_us"]
+        if us < self._last_us:  # u32 microseconds wrapped (every 71.6 min)
+            self._wrap += _US_WRAP
+        self._last_us = us
+        sample = TruthSample((us + self._wrap) * 1e-6, msg.values["position"])
+        self._pending.append(sample)
+        self.latest = sample
+        self.received += 1
+
+    def poll(self, timeout_s: float = 0.0) -> list[TruthSample]:
+        """The samples that arrived since the last call, in order (waiting up to
+        ``timeout_s`` for the first if there are none). Raises :class:`TruthError` if the
+        link failed."""
+        try:
+            if timeout_s > 0.0 and not self._pending:
+                self.peer.serve(timeout_s, stop=lambda: bool(self._pending))
+            self.peer.pump()
+        except (LinkError, OSError) as exc:
+            raise TruthError(f"observer link {self.url!r} failed: {exc}") from exc
+        out, self._pending = self._pending, []
+        return out
+
+    def close(self) -> None:
+        """Close the link (idempotent)."""
+        self.peer.close()
+
+    def __enter__(self) -> TruthClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def judge_move(
+    truth: TruthClient,
+    command: Callable[[], Any],
+    target_m: float,
+    *,
+    window_m: float = DEFAULT_WINDOW_M,
+    dwell_s: float = DEFAULT_DWELL_S,
+    poll_s: float = 0.002,
+    stall_s: float = 2.0,
+    on_poll: Callable[[], None] | None = None,
+) -> TargetResult:
+    """Judge one setpoint change on the ground truth, SPEC §6.
+
+    Drains the stream, starts a segment at the newest sample (its time and true position),
+    calls ``command()`` (which sends the setpoint; an exception it raises propagates, and
+    nothing is judged), then feeds every sample to a :class:`SegmentTracker` until the
+    segment ends: settled within ``window_m`` (m) for ``dwell_s`` (s), or its timeout
+    2 d / v_max + 50 ms of board time. ``on_poll()`` runs between polls (every ``poll_s``
+    s of wall time: telemetry, the firmware's status). Raises :class:`TruthError` if no
+    sample arrives for ``stall_s`` s of wall time (a stopped board or firmware: board time
+    stands still, so the segment would never time out).
+    """
+    truth.poll()
+    start = truth.latest
+    if start is None:
+        first = truth.poll(stall_s)
+        if not first:
+            raise TruthError(f"no ground truth from {truth.url!r} within {stall_s:g} s")
+        start = first[-1]
+    tracker = SegmentTracker(start.t_s, start.position_m, target_m, window_m=window_m, dwell_s=dwell_s)
+    command()
+    heard = time.monotonic()
+    while True:
+        samples = truth.poll()
+        now = time.monotonic()
+        if samples:
+            heard = now
+            for s in samples:
+                if tracker.update(s.t_s, s.position_m):
+                    return tracker.result()
+        elif now - heard > stall_s:
+            raise TruthError(f"ground truth from {truth.url!r} silent for {stall_s:g} s "
+                             f"(board time {tracker.t0:.6f} s + {(truth.latest or start).t_s - tracker.t0:.3f} s)")
+        if on_poll is not None:
+            on_poll()
+        time.sleep(poll_s)

@@ -1,0 +1,249 @@
+"""The judge's ground truth across processes: the board's simulation-only observer port
+(virtual_board.observer.TruthStream) and its client (host.sim.truth.TruthClient).
+
+What must hold: the stream's position equals the board's own ``sample().position_m`` to
+the field's resolution (0.1 nm, so within half of it), its time is board time to the us,
+one sample per period of board time, taken at the firmware's ADVANCE instants, without an
+interferometer noise draw (a seeded run is unchanged), and a judge that stops reading
+never stalls the board.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from host.sim.metrics import DEFAULT_WINDOW_M
+from host.sim.truth import TruthClient, TruthError, judge_move
+from protocol.links.inprocess import InProcessLink
+from protocol.messages import BY_NAME, POSITION_SCALE_M, Direction, Role
+from protocol.peer import Peer
+from virtual_board import VirtualBoard
+from virtual_board.observer import DEFAULT_PERIOD_S, TruthStream
+from virtual_board.server import BoardServer
+
+#: half a count of the BOARD_TRUTH position field (0.1 nm): rounding, plus float slack
+HALF_LSB_M = 0.5 * POSITION_SCALE_M + 1e-15
+TICK_S = 50e-6  # a 20 kHz firmware's ADVANCE spacing
+
+
+def _connect(stream: TruthStream) -> TruthClient:
+    """A TruthClient on ``stream``: the board side is serviced from a thread only for the
+    handshake (TruthClient blocks until the board answers), then the test drives it."""
+    done = threading.Event()
+
+    def service() -> None:
+        while not done.is_set():
+            stream.service()
+            time.sleep(0.001)
+
+    thread = threading.Thread(target=service, name="truth-handshake")
+    thread.start()
+    try:
+        return TruthClient(stream.url)
+    finally:
+        done.set()
+        thread.join()
+
+
+@pytest.fixture
+def observed() -> Iterator[tuple[VirtualBoard, TruthStream, TruthClient]]:
+    board = VirtualBoard(seed=7)
+    with TruthStream() as stream:
+        client = _connect(stream)
+        try:
+            yield board, stream, client
+        finally:
+            client.close()
+
+
+def _collect(client: TruthClient, n: int, within_s: float = 5.0) -> list[tuple[float, float]]:
+    """At least ``n`` samples, or what arrived within ``within_s``."""
+    out: list[tuple[float, float]] = []
+    deadline = time.monotonic() + within_s
+    while len(out) < n and time.monotonic() < deadline:
+        out += client.poll(0.05)
+    return out
+
+
+def _drain(client: TruthClient, quiet_s: float = 0.3) -> list[tuple[float, float]]:
+    """Everything that arrives until the link has been quiet for ``quiet_s``."""
+    out: list[tuple[float, float]] = []
+    while batch := client.poll(quiet_s):
+        out += batch
+    return out
+
+
+def test_the_message_is_simulation_only_and_fits_a_can_frame() -> None:
+    spec = BY_NAME["BOARD_TRUTH"]
+    assert spec.id == 31 and spec.size == 8
+    assert spec.direction is Direction.BOARD_TO_OBSERVER and spec.direction.simulation_only
+    assert not any(m.direction.simulation_only for m in BY_NAME.values() if m.name != "BOARD_TRUTH")
+    assert "Simulation only" in spec.doc and "firmware never uses it" in spec.doc
+
+
+def test_stream_position_equals_the_boards_own_sample(observed: tuple[VirtualBoard, TruthStream,
+                                                                      TruthClient]) -> None:
+    """A sawtooth (slips: w moves) then a DC ramp (x_sub moves): each streamed sample is the
+    board's true position at that instant to 0.05 nm, and its time to 1 us."""
+    board, stream, client = observed
+    assert stream.connected
+    expected: list[tuple[float, float]] = []
+    board.drive_sawtooth(120.0, 2_000.0)
+    t = 0.0
+    for k in range(1, 201):  # 10 ms of 50 us ticks: 20 sawtooth periods, 20 samples
+        if k == 120:
+            board.drive_dc(40.0, 1e-3)
+        t = k * TICK_S
+        board.advance_to(t)
+        before = stream.sent
+        stream.offer(board)
+        if stream.sent > before:
+            expected.append((board.t_s, board.sample().position_m))
+    got = _collect(client, len(expected))
+    assert len(expected) == round(10e-3 / DEFAULT_PERIOD_S) == 20
+    assert len(got) == len(expected)
+    for (t_s, x), (gt, gx) in zip(expected, got, strict=True):
+        assert gt == pytest.approx(round(t_s * 1e6) * 1e-6, abs=1e-12)
+        assert abs(gx - x) <= HALF_LSB_M, (t_s, gx, x)
+    # it really moved: sawtooth steps of ~130 nm, and the stream saw them
+    assert got[-1][1] - got[0][1] > 1e-6
+    # one sample per period of board time
+    gaps = {round((b[0] - a[0]) * 1e6) for a, b in zip(got, got[1:], strict=False)}
+    assert gaps == {round(DEFAULT_PERIOD_S * 1e6)}
+
+
+def test_streaming_takes_no_noise_draw() -> None:
+    """The observer reads w and x_sub: the interferometer's seeded sequence is the same
+    with and without it (a seeded lock-step run stays bit-identical)."""
+    def readings(stream: TruthStream | None) -> list[int]:
+        board = VirtualBoard(seed=3)
+        board.drive_dc(30.0, 1e-3)
+        out = []
+        for k in range(1, 41):
+            board.advance_to(k * TICK_S)
+            if stream is not None:
+                stream.offer(board)
+            out.append(board.read()[0])
+        return out
+
+    with TruthStream(period_s=TICK_S) as stream:
+        client = _connect(stream)
+        try:
+            observed = readings(stream)
+            assert len(_collect(client, 40)) == 40
+        finally:
+            client.close()
+    assert observed == readings(None)
+
+
+def test_the_board_server_streams_at_its_advance_instants() -> None:
+    """Through the protocol: BoardServer(truth=...) offers the truth after each ADVANCE, so
+    the stream's times are ADVANCE times (every 10th of a 20 kHz firmware's)."""
+    board = VirtualBoard(seed=1)
+    fw_end, board_end = InProcessLink.pair("board")
+    with TruthStream() as stream:
+        server = BoardServer(board, board_end, truth=stream)
+        fw = Peer(fw_end, role=Role.FIRMWARE)
+        board_end.set_handler(server.peer.handle)
+        fw_end.set_handler(fw.handle)
+        client = _connect(stream)
+        try:
+            fw.handshake(expected_role=Role.BOARD)
+            fw.send("DRIVE_DC", volts=50.0, ramp_time=2e-3)
+            for k in range(1, 61):
+                (sample,) = fw.request("ADVANCE", time_ns=k * 50_000)
+                assert sample.name == "BOARD_SAMPLE"
+            got = _collect(client, 6)
+            truth_now = board.sample().position_m
+        finally:
+            client.close()
+            fw.close()
+            server.close()
+    assert [round(t * 1e6) for t, _ in got] == [50 + 500 * i for i in range(6)]
+    assert got[-1][1] > 20e-9  # 50 V x 0.947 nm/V on the way up
+    assert abs(got[-1][1] - truth_now) < 5e-9  # the last sample is 0.5 ms old
+
+
+def test_a_judge_that_stops_reading_never_stalls_the_board(observed: tuple[VirtualBoard, TruthStream,
+                                                                          TruthClient]) -> None:
+    """Frames beyond the queue are dropped whole: offers stay fast, and what is read
+    afterwards is still a clean frame stream (no undecodable frames)."""
+    board, stream, client = observed
+    stream.period_s = 1e-6  # every offer sends
+    t0 = time.monotonic()
+    k = 0
+    while stream.dropped_frames == 0 and k < 100_000:
+        k += 1
+        board.advance_to(k * 1e-6)
+        stream.offer(board)
+    assert stream.dropped_frames > 0, "the socket never filled"
+    assert time.monotonic() - t0 < 5.0  # ~20k offers: the socket queue is kept small
+    got = _drain(client)
+    assert client.peer.link.stats.rx_invalid == 0
+    assert len(got) >= 1000
+    assert all(b[0] > a[0] for a, b in zip(got, got[1:], strict=False))
+
+
+def test_a_new_observer_replaces_the_old(observed: tuple[VirtualBoard, TruthStream, TruthClient]) -> None:
+    board, stream, first = observed
+    second = _connect(stream)
+    try:
+        for k in range(1, 21):
+            board.advance_to(k * TICK_S)
+            stream.offer(board)
+        assert len(_collect(second, 2)) >= 2
+        with pytest.raises(TruthError):  # the old one's link was closed by the board
+            for _ in range(50):
+                first.poll(0.02)
+    finally:
+        second.close()
+
+
+def test_judge_move_reports_a_silent_stream_and_a_refused_observer() -> None:
+    with TruthStream() as stream:
+        client = _connect(stream)
+        try:
+            with pytest.raises(TruthError, match="no ground truth"):
+                judge_move(client, lambda: None, 1e-7, stall_s=0.1)
+        finally:
+            client.close()
+        # nobody services the port: the handshake times out with a named error
+        with pytest.raises(TruthError, match="no board identified itself"):
+            TruthClient(stream.url, timeout_s=0.05, retries=1)
+
+
+def _held_at(volts: float, seed: int) -> float:
+    """Where a board of ``seed`` holds at ``volts`` after a 1 ms ramp (m): a DC target."""
+    board = VirtualBoard(seed=seed)
+    board.drive_dc(volts, 1e-3)
+    board.advance_to(0.05)
+    return board.sample().position_m
+
+
+def test_judge_move_on_the_stream_uses_spec_windows(observed: tuple[VirtualBoard, TruthStream,
+                                                                   TruthClient]) -> None:
+    """A DC step judged on the stream with SPEC §6's window: reached (within +-2.48 nm for
+    5 ms), settle time from the command's board time, final error on truth."""
+    board, stream, client = observed
+    stream.period_s = TICK_S
+    t = [0.0]
+
+    def run(ticks: int) -> None:
+        for _ in range(ticks):
+            t[0] += TICK_S
+            board.advance_to(t[0])
+            stream.offer(board)
+
+    run(4)
+    target = _held_at(60.0, seed=7)
+    assert target == pytest.approx(60.0 * 0.947e-9, rel=0.01)  # the sub-step model's DC gain
+    result = judge_move(client, lambda: board.drive_dc(60.0, 1e-3), target, on_poll=lambda: run(20), poll_s=0.0)
+    assert result.reached and result.settle_time_ms is not None
+    assert abs(result.final_error_nm) <= DEFAULT_WINDOW_M * 1e9 == pytest.approx(2.48)
+    assert result.distance_nm == pytest.approx(target * 1e9, abs=0.1)  # judged from rest at 0
+    assert 0.9 <= result.settle_time_ms <= 3.0  # a 1 ms ramp, then the 817 Hz mode settles
+    assert result.overshoot_nm < 2.0  # a ramp of 10x the dominant time constant barely overshoots
