@@ -129,6 +129,9 @@ _MODE_FLAGS_CLEARED_ON_MOVE = _Flag.LIMIT_MIN | _Flag.LIMIT_MAX
 _STRUCTURAL = {param("fine.controller").id}  # not writable while a move is in progress
 
 
+#: the stall guard is asked once this many periods have run since its last progress
+_STALL_BATCH = 8
+
 #: coarse starts from a DC level only if ramping it to 0 V takes less than this share of a tick
 _PRE_RAMP_TICKS = 0.25
 
@@ -219,6 +222,7 @@ class Firmware:
         self._resteps = 0  # re-centring steps of the present move
         self._budget = HandoverBudget(int(self._pv["handover.max_per_move"]))  # the hunting guard
         self._stall = StallGuard(int(self._pv["coarse.stall_periods"]), 0.0)  # limits set by _cache_params
+        self._stall_check = False  # periods completed since the guard was last asked
         self._c: dict[str, int] = {name: 0 for name in Counters.__dataclass_fields__}
         self._cache_params()
 
@@ -281,6 +285,8 @@ class Firmware:
         self._host_timeout = pv["watchdog.host_timeout"]
         self._fine_enter = pv["handover.fine_enter"]
         self._last_step_window = pv["coarse.last_step_window"]
+        # the longest step of the model: within it, the last period is planned
+        self._one_step_m = self._coarse_cfg.alpha_m_per_v * max(0.0, self._coarse_cfg.u_max_v - self._coarse_cfg.u0_v)
         self._budget.limit = int(pv["handover.max_per_move"])
         self._stall.max_periods = int(pv["coarse.stall_periods"])
         # a coarse episode with no period run for as long as that many take at f_min has stalled too
@@ -525,6 +531,12 @@ class Firmware:
             fault_reason=self._fault_reason,
             counters=Counters(**c),
         )
+
+    @property
+    def move_failure(self) -> ErrorCode | None:
+        """Why the last move failed (MOVE_HUNTING, MOVE_NO_STEPS), None if it did not
+        (cheap: for runners that check every millisecond; :meth:`status` builds a snapshot)."""
+        return self._last_error if self._flags & _Flag.MOVE_FAILED else None
 
     def transitions(self) -> dict[str, int]:
         """Every phase change so far, counted as ``"from->to:reason": n``."""
@@ -874,11 +886,14 @@ class Firmware:
             committed = math.copysign(alpha * max(abs(amp_running) - u0, 0.0), amp_running)
         e_pred = target - rest - committed
         abs_e = abs(e_pred)
-        if self._stall.stalled(t_s, rest):
+        stall = self._stall
+        # the guard's answer changes only when periods complete or time runs out: ask then
+        if (self._stall_check or t_s - stall.t_s > stall.max_idle_s) and stall.stalled(t_s, rest):
             self._fail_move(ErrorCode.MOVE_NO_STEPS)
             return stop
+        self._stall_check = False
         cmd = self._coarse_law(e_pred, cfg)
-        if abs_e > self._last_step_window:
+        if self._last_step_window < abs_e <= self._one_step_m:
             cmd = planned_last_step(e_pred, cmd, cfg)
         amp = cmd.amplitude_v
         # outward of a soft limit? (_limit_stop; the test written out)
@@ -919,6 +934,11 @@ class Firmware:
         if completed is not None:
             cfg = self._coarse_cfg
             self._stall.ran(n, cfg.alpha_m_per_v * max(abs(completed.amplitude_v) - cfg.u0_v, 0.0))
+        # ask the guard every _STALL_BATCH periods (progress over a batch is far above the
+        # estimator's error), and at its limit
+        stall = self._stall
+        if stall.periods >= _STALL_BATCH or stall.periods >= stall.max_periods:
+            self._stall_check = True
 
     def _handover(self, counter: str) -> bool:
         """Count a coarse <-> fine hand-over; past ``handover.max_per_move`` in one move,

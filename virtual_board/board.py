@@ -129,6 +129,7 @@ class VirtualBoard:
         plant = self.plant
         contact = self.contact
         stick = self.config.stick_limit_v_per_s
+        relax = self.config.contact_relax_s
         exp, cexp, series = math.exp, cmath.exp, SERIES_ABS_A
         l0, l1, l2, il0, il1, il2, g0, g1, g2, b0, b1, b2, h2 = plant._modes
         z0, z1, z2 = plant._z0, plant._z1, plant._z2
@@ -173,10 +174,17 @@ class VirtualBoard:
                                          + c2 * (0.5 + ac / 6.0 + ac2 / 24.0 + ac2 * ac / 120.0))
                 else:
                     z2 = ec * z2 + g2 * ((ec - 1.0) * (u0 + rate * il2) - rh)
-                # Contact.on_piece: its stick branch with no edge open inlined (nothing to
-                # do); a fast piece, and a slow one while an edge may go on, go through it
-                if not -stick <= rate <= stick or contact._edge_sign:
+                # Contact.on_piece: its stick branch inlined. No edge open: nothing to do;
+                # an open edge and a slow piece longer than the relaxation time: the edge
+                # has ended (Contact._hold's first test, the usual rise after a fall). A
+                # fast piece, or a short slow one inside an edge, goes through on_piece.
+                if not -stick <= rate <= stick:
                     contact.on_piece(h, rate)
+                elif contact._edge_sign:
+                    if h > relax:
+                        contact._edge_sign = 0
+                    else:
+                        contact.on_piece(h, rate)
             t = limit if h >= limit - t else t + h
         plant._z0, plant._z1, plant._z2 = z0, z1, z2
         self._t = t

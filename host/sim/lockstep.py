@@ -25,7 +25,7 @@ from firmware_py.clocks import VirtualClock
 from firmware_py.executive import Executive
 from firmware_py.firmware import Firmware, Phase
 from host.sim.metrics import DEFAULT_DWELL_S, SegmentTracker, v_max_m_per_s
-from protocol.enums import ErrorCode, Mode, StatusFlag
+from protocol.enums import ErrorCode, Mode
 from protocol.links.inprocess import InProcessLink
 from protocol.messages import Role
 from protocol.peer import Peer
@@ -248,9 +248,9 @@ def run_moves(
             failed = ""
             while not tracker.done:
                 stack.executive.advance(chunk)
-                st = fw.status()
-                if st.flags & StatusFlag.MOVE_FAILED:  # the firmware gave up, with a reason
-                    failed = st.last_error.name
+                failure = fw.move_failure
+                if failure is not None:  # the firmware gave up, with a reason
+                    failed = failure.name
                     break
             after = fw.status().counters
             # the judge's figures (truth, SPEC §6) and what the supervisor did for this target
