@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
 from protocol.errors import LinkTimeout, NackError
-from protocol.messages import Message, Role
+from protocol.messages import Message, Role, spec
 from protocol.peer import Handler, HandlerResult, Peer
 
 __all__ = ["LinkBoardPort"]
@@ -29,6 +29,9 @@ __all__ = ["LinkBoardPort"]
 _MAX_UNWRAP_GAP_S = 5e-3
 #: re-anchor on the 32-bit counter at least this often (s)
 _ANCHOR_S = 0.1
+#: the per-tick request, and its generated positional encoder (range checks included)
+_ADVANCE = spec("ADVANCE")
+_pack_advance = _ADVANCE.pack
 
 
 class LinkBoardPort(BoardPort):
@@ -98,8 +101,9 @@ class LinkBoardPort(BoardPort):
             if kind is not None and drive is not None:
                 self._sent, self._sent_t = drive, t_s
                 self.drives_sent += 1
-            (reply,) = peer.request("ADVANCE", time_ns=max(0, round(t_s * 1e9)), timeout=self.timeout_s,
-                                    retries=self.retries)
+            ns = max(0, round(t_s * 1e9))
+            (reply,) = peer.request_encoded(_ADVANCE, {"time_ns": ns}, _pack_advance(ns),
+                                            timeout=self.timeout_s, retries=self.retries)
         except (LinkTimeout, NackError) as exc:
             raise TimeoutError(f"board did not answer: {exc}") from exc
         v = reply.values

@@ -49,6 +49,7 @@ from protocol.messages import (
     MESSAGES,
     SCHEMA_HASH,
     Message,
+    MessageSpec,
     Reliability,
     Role,
     make,
@@ -187,7 +188,14 @@ class Peer:
         s = _BY_NAME.get(name) or spec(name)
         if s.reliability is not _REQUEST:
             raise ProtocolError(f"{name} is not a request")
-        payload = s.encode(values)  # once, also when repeated
+        return self.request_encoded(s, values, s.encode(values), timeout=timeout, retries=retries)
+
+    def request_encoded(self, s: MessageSpec, values: Mapping[str, Any], payload: bytes, *, timeout: float = 0.25,
+                        retries: int = 3) -> list[Message]:
+        """:meth:`request` for a caller that holds the request's spec and has encoded its
+        ``values`` already (``payload``, e.g. with the spec's generated ``pack``): a
+        per-tick request skips the name lookup and the encoding from a mapping."""
+        name = s.name
         node = self._node
         wanted = len(s.replies)
         for attempt in range(retries + 1):
