@@ -1,25 +1,24 @@
-"""The firmware: supervisor, safety and command API composed over the fine and coarse
-loops (SPEC §3.4). A protocol adapter calls the command methods; the executive calls
-:meth:`Firmware.tick` once per tick.
+"""The firmware: the tick, the I/O and the command API of one axis, composed over the fine
+and coarse loops (SPEC §3.4). A protocol adapter calls the command methods; the executive
+calls :meth:`Firmware.tick` once per tick. *What* to do between phases (the state machine,
+its guards and reasons) is :mod:`firmware_py.supervisor`; this module does it.
 
 Tick (``tick(t_s)``): exchange the drive computed last tick for the sample at ``t_s``
-(``BoardPort.exchange``), run the watchdogs, the supervisor phase and the on-target
-test, and compute the drive for the next tick. A drive is sent on *every* tick (the
-board's link watchdog sees traffic); repeated drives are idempotent on the board (DC
-commands ramp from the present output, sawtooth parameters latch at period boundaries,
-stop is a state). Everything is a function of the sample stream and the commands: same
-inputs, same outputs.
+(``BoardPort.exchange``), read the generator's state and completed-period count from the
+sample, run the watchdogs, the present phase's law and the on-target test, and compute the
+drive for the next tick. Repeated drives are idempotent on the board (DC commands ramp
+from the present output, sawtooth parameters latch at period boundaries, stop is a state).
+Everything is a function of the sample stream and the commands: same inputs, same outputs.
 
-Modes and phases. ``Mode`` is what the host chose; the *phase* is what the supervisor
-is doing for it:
+Phases (``Phase``, drawn in :mod:`firmware_py.supervisor`):
 
 * ``off``: output to 0 V (``DriveStop``, ``safety.stop_ramp_rate``). IDLE, OPEN_LOOP
   before a command, COARSE when not stepping.
 * ``fine_wait``: a sawtooth is still running; ``DriveStop`` ends it at 0 V at the end of
   its period, then ``fine`` starts bumplessly from the board's output (FINE, AUTO).
 * ``fine``: the fine loop (:class:`firmware_py.fine.FineLoop`) on the DC output.
-* ``coarse``: the coarse law (:mod:`firmware_py.coarse`) on the rest-position error.
-* ``coarse_stopping``: ``DriveStop`` sent, waiting for ``sawtooth_active`` False.
+* ``coarse``: the coarse law (:mod:`firmware_py.coarse`) on the predicted rest error.
+* ``coarse_stopping``: ``DriveStop`` sent, waiting for the generator to be IDLE.
 * ``open_dc`` / ``open_sawtooth``: open-loop commands (OPEN_LOOP).
 * FAULT: ramp to 0 V at ``safety.stop_ramp_rate`` (a DC ramp from the present output,
   also if a sawtooth was running: a ``DriveStop`` would finish the period with its fast,
@@ -27,28 +26,21 @@ is doing for it:
 
 Coarse latency compensation. The board latches sawtooth parameters at the period
 boundary, which (rise fraction 1) is the instant of the slip, so the period in progress
-was commanded before the last step was seen. The supervisor therefore works on the
+was commanded before the last step was seen. The coarse tick therefore works on the
 *predicted* error e_pred = e_rest - s_hat, s_hat = alpha (|U_p| - U0) the step of the
-period in progress (amplitude U_p: the command sent before the board's output was seen
-to fall back, i.e. a new period start; ``coarse.alpha``, ``coarse.u0``).
+period in progress (``coarse.alpha``, ``coarse.u0``: the firmware's own model, never the
+stage's). There is a period in progress only while BOARD_SAMPLE.generator is RUNNING or
+FINISHING; its parameters U_p are those sent on the tick before the generator started or
+the board's period count moved. A PRE_RAMP sample (the board ramping a DC level to 0 V)
+books no step. Coarse also starts the generator from 0 V itself when a DC level would take
+more than a quarter tick to ramp down (``DriveStop`` below the stick limit first).
 
-AUTO hand-over (hysteresis, no hunting). Coarse -> fine when |e_pred| <=
-``handover.fine_enter``, or when the next step would not reduce |e_pred| (U/f dead zone;
-Breguet-Clavel within half a step): stop the sawtooth (the period in progress completes,
-hence the prediction), wait until it has ended at 0 V, start fine bumplessly, plan the
-move to the target. The fine loop thus starts within its reach (docs/coarse_control.md).
-If the period's step fell short and the rest error is still beyond the fine reach once the
-sawtooth has ended, coarse steps again (re-centring, at most 3 times per move, counted in
-``arrival_resteps``) instead of starting a fine loop that could only saturate. Coarse starts
-the generator from 0 V: a DC level that would take more than a quarter tick to ramp down is
-first ramped to 0 V with ``DriveStop``, so every period the board reports active has run.
-Fine -> coarse
-only when the fine output has stayed clamped for ``handover.saturation_time`` with the
-rest error |target - rest position| > max(``handover.coarse_enter``,
-``handover.fine_enter``): the target is outside the fine reach (the measured error alone
-can be a few nm while the clamped stage is deflected ~140 nm). A new target in
-AUTO stays in fine if the fine loop can reach it (|e_rest| <= reach =
-min(fine.ff_voltage_limit, fine.voltage_limit) x fine.model_gain), else goes coarse.
+Arrival (:func:`firmware_py.coarse.planned_last_step`): within one full step of the target
+the last period is U = U0 + d / alpha, so fine starts next to the target at 0 V; the move
+is handed over once |e_pred| <= ``coarse.last_step_window`` or no step would reduce it.
+The hunting guard (``handover.max_per_move``) and the stall guard
+(``coarse.stall_periods``) end a move that cannot finish with MOVE_HUNTING or
+MOVE_NO_STEPS in ``last_error`` and the MOVE_FAILED flag, holding where the stage is.
 
 Safety. Soft travel limits refuse targets outside (``SOFT_LIMIT``) and stop stepping or
 open-loop sawtooth that crosses a limit outward (``LIMIT_MIN``/``LIMIT_MAX``, cleared by

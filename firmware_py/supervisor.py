@@ -4,25 +4,26 @@
 is what the supervisor does for it. :class:`~firmware_py.firmware.Firmware` runs the tick
 and the I/O and asks the functions below what to do; every phase change goes through
 :meth:`Supervisor.go`, which checks it against :data:`TRANSITIONS` and counts it by
-``(from, to, reason)``. The coarse <-> fine cycle (AUTO)::
+``(from, to, reason)``. The coarse <-> fine cycle (AUTO); every way from COARSE to FINE
+passes COARSE_STOPPING, because the generator must end its period at 0 V first::
 
-                 move in reach                generator IDLE
-        OFF ─────────────────────► FINE_WAIT ─────────────────────► FINE ◄──────────────┐
-         │ ▲                            │ (a sawtooth still runs:            │  saturated│
-         │ │ halt, set_mode, fault      │  DriveStop ends it at 0 V)         │  for      │
-         │ │                            │ move out of reach                  │  satur-   │
-         │ │  move out of reach         ▼                                    │  ation_   │ handover:
-         └─┼─────────────────────────► COARSE ◄────────────────────────────┘  time, or │ generator
-           │                         │  ▲    new target out of reach                    │ IDLE and the
-           │    arrived (planned     │  │ recentre: target still out of fine reach      │ target within
-           │    last step ran), halt,│  │ (at most MAX_RESTEPS per move)                │ fine reach
-           │    stall, limit, hunting▼  │                                               │
-           └──── coarse done ◄──── COARSE_STOPPING ───────────────────────────────────┘
-                 (mode COARSE/IDLE)   waits for generator IDLE (FINISHING: the last
-                                      period completes and is counted as run)
+       OFF ── move in reach ──► FINE_WAIT ── generator IDLE ──► FINE
+        │                           │                          │ ▲
+        │ move out of reach         │ move out of reach        │ │ handover (target in
+        ▼                           ▼                          │ │ fine reach) or hold
+      COARSE ◄──────────────────────┴── saturated, or new ─────┘ │
+        │  ▲                              target out of reach     │
+        │  │ recentre (still out of fine reach, <= MAX_RESTEPS)   │
+        │  │                                                      │
+        │  └──────────────────┐                                   │
+        └─ arrived, halt ──► COARSE_STOPPING ─────────────────────┘
+           stall, limit,      (waits for generator IDLE: the last,
+           hunting            FINISHING period completes and is run)
+                                  │
+                                  └── coarse done (mode COARSE / IDLE) ──► OFF
 
     OPEN_DC, OPEN_SAWTOOTH: OPEN_LOOP only; halt or set_mode returns to OFF.
-    FAULT (any phase): OFF, safe ramp, latched until clear_fault.
+    FAULT (from any phase): OFF, safe ramp, latched until clear_fault.
 
 Guards (the reasons, and where they are decided):
 
