@@ -189,3 +189,34 @@ def test_the_sample_carries_generator_state_and_periods() -> None:
         assert s.generator == GeneratorState.PRE_RAMP and s.periods == 0 and 0.0 < s.voltage_v < 100.0
         s = port.exchange(3e-3, DriveSawtooth(150.0, 5_000.0))
         assert s.generator == GeneratorState.RUNNING and s.periods == board.amplifier.periods_completed > 0
+
+
+# ------------------------------------------------------------------ the reason reaches the user
+def test_the_client_raises_move_failed_with_the_firmware_s_reason() -> None:
+    from host.client import MoveFailed, MoveStatus, Status
+
+    class _Axis:
+        def status(self) -> Status:
+            return Status(position_m=5e-6, target_m=20e-6, mode=Mode.AUTO, flags=StatusFlag.MOVE_FAILED,
+                          last_error=ErrorCode.MOVE_NO_STEPS, voltage_v=0.0, frequency_hz=0.0, slip_events=0,
+                          faults=0, tick_overruns=0, moves_done=0)
+
+    mv = MoveStatus(_Axis(), 20e-6, 20e-6, 0)  # type: ignore[arg-type]
+    with pytest.raises(MoveFailed, match="MOVE_NO_STEPS .coarse periods ran but the stage did not step"):
+        mv.poll()
+    assert mv.done and _Axis().status().state == "move-failed"
+
+
+def test_sim_move_reports_the_reason_and_exits_1(tmp_path: object, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+    from pathlib import Path
+
+    from host.cli import main
+
+    stage = Path(str(tmp_path)) / "nostep.toml"
+    stage.write_text("[board]\nu0_v = 149.0\n")
+    assert main(["sim", "move", "--target", "20um", "--stage", str(stage), "--json"]) == 1
+    row = json.loads(capsys.readouterr().out)["targets"][0]
+    assert row["failed"] == "MOVE_NO_STEPS" and row["reached"] is False
+    assert main(["sim", "move", "--target", "20um", "--stage", str(stage)]) == 1
+    assert "failed: MOVE_NO_STEPS" in capsys.readouterr().out

@@ -173,6 +173,10 @@ def _cmd_move(args: argparse.Namespace) -> int:
             rows.append((f"{r['target_nm']:.1f} nm", f"refused: {r['refused']}"))
             continue
         settle = "not reached" if not r["reached"] else f"settled {r['settle_time_ms']:.3f} ms"
+        if r.get("failed"):
+            settle = f"failed: {r['failed']}"
+        elif r.get("handovers"):
+            settle += f", {r['handovers']} hand-over{'s' if r['handovers'] > 1 else ''}"
         eff = "" if r["efficiency"] is None else f", efficiency {r['efficiency']:.3f}"
         rows.append((f"{r['target_nm']:.1f} nm", f"{settle}, overshoot {r['overshoot_nm']:.2f} nm, "
                      f"final error {r['final_error_nm']:.2f} nm{eff}"))
