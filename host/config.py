@@ -31,7 +31,6 @@ one :class:`ConfigError` naming the key, and nothing is half-applied.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -39,7 +38,7 @@ from typing import Any
 from host.units import UnitError, parse_quantity
 from protocol.params import PARAMS_BY_NAME, validate_value
 from virtual_board.config import BoardConfig
-from virtual_board.stage import config_from_table
+from virtual_board.stage import config_from_table, read_toml
 
 __all__ = ["ConfigError", "StackConfig", "load_config", "parse_config", "UNIT_DIMENSIONS"]
 
@@ -173,16 +172,7 @@ def parse_config(data: dict[str, Any]) -> StackConfig:
 def load_config(path: str | Path) -> StackConfig:
     """Read and validate a TOML file."""
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} not found") from None
-    except IsADirectoryError:
-        raise ConfigError(f"config file {str(path)!r} is a directory") from None
-    except OSError as exc:
-        raise ConfigError(f"config file {str(path)!r}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"config file {str(path)!r} is not UTF-8 TOML text") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {str(path)!r}: {exc}") from None
+        data = read_toml(path, f"config file {str(path)!r}")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     return parse_config(data)

@@ -265,5 +265,5 @@ def test_stack_config_accepts_the_stage_table(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="is a directory"):
         load_config(tmp_path)
     f.write_bytes(b"\xff\xfe\x00\x01")
-    with pytest.raises(ConfigError, match="not UTF-8 TOML text"):
+    with pytest.raises(ConfigError, match="not a TOML text file"):
         load_config(f)

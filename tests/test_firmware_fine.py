@@ -10,6 +10,7 @@ slew, stick/slip contact, interferometer) and judge it on the board's true posit
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -18,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_firmware_fakes import FakeBoard
 
-from firmware_py.board_port import COUNT_M, DriveDC
+from firmware_py.board_port import COUNT_M, BoardPort, DriveDC
 from firmware_py.feedforward import SubStepModel, plan_profile
 from firmware_py.fine import RATE_MARGIN, FineConfig, FineLoop, FineOutput
 from host.sim.lockstep import DirectBoardPort
@@ -31,8 +32,11 @@ KP, KI = 383_749_529.0, 7_940.0
 WINDOW = 2.48e-9
 
 
-def closed_loop(loop: FineLoop, board: FakeBoard, target: float, n: int) -> tuple[np.ndarray, np.ndarray, list[FineOutput]]:
-    """Run ``n`` ticks: tick k exchanges the drive computed at k-1 (the BoardPort contract)."""
+def closed_loop(loop: FineLoop, board: BoardPort, target: float, n: int,
+                truth: Callable[[], float] | None = None) -> tuple[np.ndarray, np.ndarray, list[FineOutput]]:
+    """Run ``n`` ticks: tick k exchanges the drive computed at k-1 (the BoardPort contract).
+    ``truth`` gives the board's true position per tick (default: the fake's ``position``)."""
+    position = truth if truth is not None else (lambda: board.position)  # type: ignore[attr-defined]
     s = board.exchange(0.0, None)
     loop.start(0.0, 0.0, s.counts * COUNT_M, s.voltage_v)
     loop.set_target(target)
@@ -44,7 +48,7 @@ def closed_loop(loop: FineLoop, board: FakeBoard, target: float, n: int) -> tupl
         out = loop.update(t, s.counts * COUNT_M, s.voltage_v)
         drive = DriveDC(out.volts, out.ramp_s)
         ts.append(t)
-        xs.append(board.position)
+        xs.append(position())
         outs.append(out)
     return np.array(ts), np.array(xs), outs
 
@@ -77,23 +81,10 @@ def board_closed_loop(cfg: FineConfig, target: float, n: int, *, noise_m: float,
     """``closed_loop`` on a seeded VirtualBoard (default stage, watchdog off) through a
     BoardPort; tick k exchanges the drive computed at k-1."""
     board = VirtualBoard(replace(BoardConfig(), noise_rms_m=noise_m, watchdog_timeout_s=0.0), seed=seed)
-    port = DirectBoardPort(board)
-    loop = FineLoop(cfg, TS)
-    s = port.exchange(0.0, None)
-    loop.start(0.0, 0.0, s.counts * COUNT_M, s.voltage_v)
-    loop.set_target(target)
     board.amplifier.take_max_rate()
-    drive: DriveDC | None = None
-    ts, xs, outs = [], [], []
-    for k in range(1, n + 1):
-        t = k * TS
-        s = port.exchange(t, drive)
-        out = loop.update(t, s.counts * COUNT_M, s.voltage_v)
-        drive = DriveDC(out.volts, out.ramp_s)
-        ts.append(t)
-        xs.append(board.contact.w + board.plant.x_sub())
-        outs.append(out)
-    return BoardRun(np.array(ts), np.array(xs), outs, board, board.amplifier.take_max_rate())
+    ts, xs, outs = closed_loop(FineLoop(cfg, TS), DirectBoardPort(board), target, n,
+                               truth=lambda: board.contact.w + board.plant.x_sub())
+    return BoardRun(ts, xs, outs, board, board.amplifier.take_max_rate())
 
 
 def test_pi_discretisation_numbers() -> None:

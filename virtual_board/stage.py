@@ -31,7 +31,7 @@ import numpy as np
 
 from virtual_board.config import BoardConfig
 
-__all__ = ["load_stage", "config_from_table", "draw_mismatch", "stage_summary", "MISMATCH_KEYS", "MAX_MISMATCH"]
+__all__ = ["load_stage", "read_toml", "config_from_table", "draw_mismatch", "stage_summary", "MISMATCH_KEYS", "MAX_MISMATCH"]
 
 #: the BoardConfig fields :func:`draw_mismatch` draws, in the order of the draws
 MISMATCH_KEYS = ("alpha_m_per_v", "u0_v", "plant_gain_scale", "plant_pole_scale", "friction_variation")
@@ -57,16 +57,13 @@ def config_from_table(table: Mapping[str, object], base: BoardConfig | None = No
     return BoardConfig.from_mapping({**asdict(base or BoardConfig()), **values})
 
 
-def load_stage(path: str | Path) -> BoardConfig:
-    """Read a stage file (see the module docstring) into a BoardConfig.
-
-    Raises ValueError, one line starting ``stage file '<path>':``, for a missing file, a
-    directory, a binary or non-TOML file, a missing ``[board]`` table, another top-level
-    key, an unknown ``[board]`` key or a value out of range."""
-    where = f"stage file {str(path)!r}"
+def read_toml(path: str | Path, where: str) -> dict[str, object]:
+    """The parsed TOML document at ``path``; every way a file can be wrong (missing, a
+    directory, unreadable, binary, not TOML) is one ValueError starting ``where:``. Shared
+    by stage files and the stack's ``--config`` (host/config.py)."""
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            return tomllib.load(fh)
     except FileNotFoundError:
         raise ValueError(f"{where}: not found") from None
     except IsADirectoryError:
@@ -77,6 +74,16 @@ def load_stage(path: str | Path) -> BoardConfig:
         raise ValueError(f"{where}: not a TOML text file (not UTF-8; binary?)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{where}: not valid TOML ({exc})") from None
+
+
+def load_stage(path: str | Path) -> BoardConfig:
+    """Read a stage file (see the module docstring) into a BoardConfig.
+
+    Raises ValueError, one line starting ``stage file '<path>':``, for a missing file, a
+    directory, a binary or non-TOML file, a missing ``[board]`` table, another top-level
+    key, an unknown ``[board]`` key or a value out of range."""
+    where = f"stage file {str(path)!r}"
+    data = read_toml(path, where)
     for key in data:
         if key != "board":
             raise ValueError(f"{where}: unknown top-level key {key!r} (a stage file has only a [board] table)")
