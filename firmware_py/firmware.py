@@ -121,6 +121,9 @@ _MODE_FLAGS_CLEARED_ON_MOVE = _Flag.LIMIT_MIN | _Flag.LIMIT_MAX
 _STRUCTURAL = {param("fine.controller").id}  # not writable while a move is in progress
 
 
+#: a clamped fine loop still closes in while |error| drops this far below its best (2 counts, m)
+_SAT_PROGRESS_M = 2 * COUNT_M
+
 #: the stall guard is asked once this many periods have run since its last progress
 _STALL_BATCH = 8
 
@@ -204,7 +207,8 @@ class Firmware:
         self._host_activity = True
         self._drive: Drive | None = None
         self._last_saw: SawtoothCommand | None = None
-        self._sat_since: float | None = None
+        self._sat_since: float | None = None  # when the fine output clamped without closing in
+        self._sat_best = 0.0  # the smallest |error| seen since (m)
         self._open_dc: tuple[float, float] = (0.0, 0.0)
         self._open_dc_t0: float | None = None
         self._open_saw = DriveSawtooth(0.0, 0.0, 1.0)
@@ -836,8 +840,13 @@ class Firmware:
         volts = fine.step(t_s, x, self._board_v)  # telemetry builds the FineOutput if asked
         if fine.saturated:
             self._flags |= _Flag.SATURATED
-            if self._sat_since is None:
-                self._sat_since = t_s
+            # the saturation clock runs only while the clamped stage has stopped closing in:
+            # on a stage weaker or slower than the model the clamp is often transient, and
+            # the target still comes (a hand-back then would be a needless round trip)
+            target = self._target
+            e = abs(target - x) if target is not None else 0.0
+            if self._sat_since is None or e < self._sat_best - _SAT_PROGRESS_M:
+                self._sat_since, self._sat_best = t_s, e
         else:
             self._flags &= ~_Flag.SATURATED
             self._sat_since = None
@@ -848,7 +857,7 @@ class Firmware:
             self._flags &= ~_Flag.SATURATED
             self._sat_since = None
             if not self._handover("handovers_to_coarse"):
-                return DriveDC(fine.step(t_s, x, self._board_v), fine.ramp_s)  # failed: hold here
+                return DriveDC(volts, fine.ramp_s)  # the move failed: fine holds where it is
             rest = self._estimator.rest_position(x)
             self._enter_coarse(rest, "saturated")
             return self._coarse_tick(t_s, x, rest, self._stop_drive)

@@ -13,7 +13,7 @@ passes COARSE_STOPPING, because the generator must end its period at 0 V first::
         ▼                           ▼                          │ │ fine reach) or hold
       COARSE ◄──────────────────────┴── saturated, or new ─────┘ │
         │  ▲                              target out of reach     │
-        │  │ recentre (still out of fine reach, <= MAX_RESTEPS)   │
+        │  │ recentre (beyond half the fine reach, <= MAX_RESTEPS)│
         │  │                                                      │
         │  └──────────────────┐                                   │
         └─ arrived, halt ──► COARSE_STOPPING ─────────────────────┘
@@ -50,10 +50,12 @@ from collections import Counter
 from enum import Enum
 
 __all__ = ["Phase", "TRANSITIONS", "Supervisor", "HandoverBudget", "StallGuard", "MAX_RESTEPS",
-           "route_move", "after_coarse", "should_hand_back"]
+           "RECENTRE_FRACTION", "route_move", "after_coarse", "should_hand_back"]
 
-#: re-centring steps per move when coarse arrives out of the fine reach (then fine takes it)
+#: re-centring steps per move when coarse arrives away from mid-stroke (then fine takes it)
 MAX_RESTEPS = 3
+#: coarse hands over to fine only within this share of the fine reach of the target
+RECENTRE_FRACTION = 0.5
 
 
 class Phase(Enum):
@@ -192,11 +194,13 @@ def route_move(auto: bool, phase: Phase, e_rest: float, fine_reach: float, fine_
 
 def after_coarse(auto: bool, fine_mode: bool, has_target: bool, e_rest: float, fine_reach: float,
                  resteps: int) -> tuple[Phase, str]:
-    """The sawtooth has ended at 0 V: where next? In AUTO a target still out of the fine
-    reach is re-centred by stepping again (at most :data:`MAX_RESTEPS` per move) rather than
-    handed to a fine loop that could only saturate and hand it back."""
+    """The sawtooth has ended at 0 V: where next? In AUTO a target farther than half the
+    fine reach (``fine_reach`` is the firmware model's) is re-centred by stepping again (at
+    most :data:`MAX_RESTEPS` per move): fine then starts near mid-stroke with reach to spare
+    on both sides. On a stage whose fine stroke is shorter than the model's, handing over at
+    the model's full reach would end clamped short of the target, then hand back."""
     if auto:
-        if has_target and resteps < MAX_RESTEPS and abs(e_rest) > fine_reach:
+        if has_target and resteps < MAX_RESTEPS and abs(e_rest) > RECENTRE_FRACTION * fine_reach:
             return _CO, "recentre"
         return _FINE, "handover" if has_target else "hold"
     if fine_mode:

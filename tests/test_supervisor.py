@@ -63,6 +63,8 @@ def test_decisions() -> None:
     assert after_coarse(True, False, True, 300e-9, reach, 0) == (Phase.COARSE, "recentre")
     assert after_coarse(True, False, True, 300e-9, reach, 3) == (Phase.FINE, "handover")  # re-centring is bounded
     assert after_coarse(True, False, True, 20e-9, reach, 0) == (Phase.FINE, "handover")
+    assert after_coarse(True, False, True, -0.51 * reach, reach, 0) == (Phase.COARSE, "recentre")  # mid-stroke
+    assert after_coarse(True, False, True, -0.49 * reach, reach, 0) == (Phase.FINE, "handover")
     assert after_coarse(True, False, False, 0.0, reach, 0) == (Phase.FINE, "hold")
     assert after_coarse(False, False, True, 0.0, reach, 0) == (Phase.OFF, "coarse_done")
     assert not should_hand_back(None, 1e-3, 1e-6, 130e-9, 120e-9)
