@@ -19,7 +19,7 @@ board's running slip count, which is not on the sample (a real board cannot sens
 from __future__ import annotations
 
 from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
-from protocol.errors import LinkTimeout, NackError
+from protocol.errors import LinkError, LinkTimeout, NackError
 from protocol.messages import Message, Role, spec
 from protocol.peer import Handler, HandlerResult, Peer
 
@@ -60,6 +60,7 @@ class LinkBoardPort(BoardPort):
         self._t_prev: float | None = None
         self._t_anchor = -1.0
         self._resync = False
+        self._clear_pending = False
         #: the board's last HEARTBEAT: (uptime s, BoardMode value, BoardFault bits), None before
         self.board_heartbeat: tuple[float, int, int] | None = None
         #: one handler per board->firmware message the Peer does not consume itself
@@ -101,11 +102,16 @@ class LinkBoardPort(BoardPort):
             if kind is not None and drive is not None:
                 self._sent, self._sent_t = drive, t_s
                 self.drives_sent += 1
+            if self._clear_pending:
+                peer.command("CLEAR_BOARD_FAULT", timeout=max(self.timeout_s * (self.retries + 1), 0.05))
+                self._clear_pending = False
             ns = max(0, round(t_s * 1e9))
             (reply,) = peer.request_encoded(_ADVANCE, {"time_ns": ns}, _pack_advance(ns),
                                             timeout=self.timeout_s, retries=self.retries)
         except (LinkTimeout, NackError) as exc:
             raise TimeoutError(f"board did not answer: {exc}") from exc
+        except LinkError as exc:  # closed, lost or garbled: the board watchdog's business, not a crash
+            raise TimeoutError(f"board link failed: {exc}") from exc
         v = reply.values
         raw = v["periods"]
         t_prev, self._t_prev = self._t_prev, t_s
@@ -123,6 +129,10 @@ class LinkBoardPort(BoardPort):
     def resync(self) -> None:
         """Anchor on BOARD_COUNTERS at the next exchange (fresh slip count)."""
         self._resync = True
+
+    def clear_faults(self) -> None:
+        """Send CLEAR_BOARD_FAULT before the next exchange's ADVANCE."""
+        self._clear_pending = True
 
     def _anchor(self, t_s: float, raw: int) -> None:
         """Take the running counts from BOARD_COUNTERS (u32: no wrap ambiguity)."""

@@ -96,6 +96,10 @@ class BoardPort(ABC):
         DAC reconstruction of SPEC §2.3). Raises ``TimeoutError`` if the board does not
         answer (the firmware's board watchdog counts these)."""
 
+    @abstractmethod
+    def clear_faults(self) -> None:
+        """Clear the board's latched faults (WATCHDOG, LEASE) with the next exchange."""
+
     def resync(self) -> None:  # noqa: B027 - optional hook
         """Read the board's running counters (slips) again on the next exchange: the
         firmware asks at phase changes so that what it counts is attributed to a phase."""

@@ -89,7 +89,7 @@ from firmware_py.supervisor import (
     route_move,
     should_hand_back,
 )
-from protocol.enums import CoarseLaw, ErrorCode, FineController, Mode, StatusFlag
+from protocol.enums import BoardFault, CoarseLaw, ErrorCode, FineController, Mode, StatusFlag
 from protocol.params import PARAMS, param
 
 __all__ = ["Firmware", "Phase", "MAX_SAWTOOTH_HZ", "MAX_RAMP_S"]
@@ -115,9 +115,12 @@ class _Flag:
     SENSOR_INVALID = int(StatusFlag.SENSOR_INVALID)
     COARSE_ACTIVE = int(StatusFlag.COARSE_ACTIVE)
     MOVE_FAILED = int(StatusFlag.MOVE_FAILED)
+    BOARD_FAULT = int(StatusFlag.BOARD_FAULT)
 
 
 _MODE_FLAGS_CLEARED_ON_MOVE = _Flag.LIMIT_MIN | _Flag.LIMIT_MAX
+#: board fault bits that mean "the board stopped driving on its own": the firmware faults
+_BOARD_LATCHED = int(BoardFault.WATCHDOG | BoardFault.LEASE)
 _STRUCTURAL = {param("fine.controller").id}  # not writable while a move is in progress
 
 
@@ -413,7 +416,8 @@ class Firmware:
         self._mode = _Mode.IDLE
         self._go(_Phase.OFF, "fault_cleared")
         self._fault_reason = ""
-        self._flags &= ~(_Flag.FAULT | _Flag.ESTOP | _Flag.BOARD_WATCHDOG)
+        self._flags &= ~(_Flag.FAULT | _Flag.ESTOP | _Flag.BOARD_WATCHDOG | _Flag.BOARD_FAULT)
+        self.board.clear_faults()  # the board's latched bits go with the next exchange
         return ErrorCode.OK
 
     def set_mode(self, mode: Mode | int) -> ErrorCode:
@@ -685,7 +689,11 @@ class Firmware:
             self._host_link_lost()
         # board watchdog: no valid sample for watchdog.board_timeout (_board_link_down)
         if self._mode is not _Mode.FAULT and t_s - self._last_valid_t > self._board_timeout:
-            self._enter_fault("board_watchdog", _Flag.BOARD_WATCHDOG)
+            self._enter_fault("board_watchdog", _Flag.BOARD_WATCHDOG, ErrorCode.BOARD_LOST)
+        # the board stopped driving on its own (its watchdog or drive lease): never resumed
+        # silently; clear_fault clears the board's bits too
+        if sample is not None and sample.faults & _BOARD_LATCHED and self._mode is not _Mode.FAULT:
+            self._enter_fault("board_fault", _Flag.BOARD_FAULT, ErrorCode.BOARD_FAULT)
         if self._mode is _Mode.FAULT:
             self._drive = self._safe_ramp_drive()
             return
@@ -733,7 +741,11 @@ class Firmware:
         if self._flags & _Flag.MOVING or self._phase in (_Phase.COARSE, _Phase.OPEN_SAWTOOTH):
             self._halt()
 
-    def _enter_fault(self, reason: str, flag: int) -> None:
+    def _enter_fault(self, reason: str, flag: int, code: ErrorCode | None = None) -> None:
+        """Latch FAULT for ``reason`` (also in status: fault_reason, the flag, and ``code`` in
+        last_error when given, so that a host sees the name)."""
+        if code is not None:
+            self._last_error = code
         self._mode = _Mode.FAULT
         self._go(_Phase.OFF, "fault")
         self._target = None

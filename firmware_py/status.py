@@ -42,7 +42,7 @@ class FirmwareStatus:
     flags: StatusFlag
     last_error: ErrorCode  #: code of the last refused command (OK if none)
     phase: str  #: supervisor phase (off, fine_wait, fine, coarse, coarse_stopping, open_dc, open_sawtooth)
-    fault_reason: str  #: "" unless in FAULT ("estop", "board_watchdog")
+    fault_reason: str  #: "" unless in FAULT ("estop", "board_watchdog", "board_fault")
     counters: Counters
 
 

@@ -36,6 +36,7 @@ class StatusFlag(IntFlag):
     SENSOR_INVALID = 1 << 9  #: the interferometer reported an invalid sample
     COARSE_ACTIVE = 1 << 10  #: the sawtooth generator is running
     MOVE_FAILED = 1 << 11  #: the last move ended without its target (last_error says why); cleared by the next move
+    BOARD_FAULT = 1 << 12  #: the board reported a latched fault (its watchdog or drive lease): fault, never resumed silently
 
 
 class ErrorCode(IntEnum):
@@ -56,6 +57,8 @@ class ErrorCode(IntEnum):
     INTERNAL = 12  #: unexpected firmware error (a bug; reported, never silent)
     MOVE_HUNTING = 13  #: move failed: more coarse/fine hand-overs than supervisor.max_handovers
     MOVE_NO_STEPS = 14  #: move failed: coarse periods ran but the stage did not step
+    BOARD_LOST = 15  #: fault: no valid board sample for watchdog.board_timeout (link lost, closed or garbled)
+    BOARD_FAULT = 16  #: fault: the board latched WATCHDOG or LEASE (it stopped driving on its own)
 
 
 class BoardMode(IntEnum):
@@ -81,6 +84,7 @@ class BoardFault(IntFlag):
     WATCHDOG = 1 << 0  #: no valid command within the link watchdog timeout
     CLAMPED = 1 << 1  #: a command beyond +-150 V was clamped (sticky until read)
     SENSOR = 1 << 2  #: interferometer dropout or glitch injected
+    LEASE = 1 << 3  #: no drive refresh within the lease: the board ended the drive and ramped to 0 V
 
 
 class FineController(IntEnum):

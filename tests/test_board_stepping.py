@@ -216,7 +216,7 @@ def test_stop_ends_the_sawtooth_at_zero_volts_at_the_period_end() -> None:
 
 
 def test_watchdog_ramps_to_zero_without_slip_and_latches() -> None:
-    board = VirtualBoard(BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.01), seed=1)
+    board = VirtualBoard(BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.01, drive_lease_s=0.0), seed=1)
     board.drive_dc(120.0, 2e-4)
     s = _at(board, 0.009)
     assert s.voltage_v == pytest.approx(120.0, abs=0.01) and s.faults == 0

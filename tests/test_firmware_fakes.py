@@ -57,6 +57,7 @@ class FakeBoard(BoardPort):
         self.w = 0.0
         self.slips = 0
         self.periods = 0  # sawtooth periods completed
+        self.faults_cleared = 0  # clear_faults() calls
         self.noise_m = noise_m
         self.friction = friction
         self._rng = random.Random(seed)
@@ -168,6 +169,9 @@ class FakeBoard(BoardPort):
     @property
     def sawtooth_active(self) -> bool:
         return (self._mode == "saw" and self._saw is not None) or self._mode == "to_saw"
+
+    def clear_faults(self) -> None:
+        self.faults_cleared += 1
 
     @property
     def generator(self) -> int:

@@ -12,7 +12,10 @@ Link watchdog: once armed by the first command, if no command arrives (drive com
 and :meth:`note_command`, which a protocol server calls for every valid frame) for
 ``watchdog_timeout_s`` of board time, the output ramps to 0 V at the safe slope (no slip;
 a stick-slip stage holds by friction at 0 V) and the WATCHDOG fault latches until
-:meth:`clear_faults`.
+:meth:`clear_faults`. Drive lease: a drive command is good for ``drive_lease_s`` (5 ms) of
+board time; if none follows while the output is driven, the board ends the drive the same
+way (also mid-period: the safe ramp is slow, it never slips) and latches LEASE, so a dead
+or stalled firmware leaves at most ~9 um of blind travel.
 
 Speed. Lock-step simulation advances the board once per 20 kHz control tick, one to three
 voltage pieces per tick, so :meth:`VirtualBoard.advance_to` is the hot path of every
@@ -30,7 +33,7 @@ import cmath
 import math
 from dataclasses import dataclass
 
-from protocol.enums import BoardFault, BoardMode
+from protocol.enums import BoardFault, BoardMode, GeneratorState
 from virtual_board.amplifier import Amplifier
 from virtual_board.config import BoardConfig
 from virtual_board.contact import Contact
@@ -45,6 +48,8 @@ __all__ = ["VirtualBoard", "BoardSnapshot", "BoardStatus", "BoardReading"]
 BoardReading = tuple[int, bool, float, int, int, int]
 
 _WATCHDOG = int(BoardFault.WATCHDOG)
+_LEASE = int(BoardFault.LEASE)
+_GEN_IDLE = int(GeneratorState.IDLE)
 _CLAMPED = int(BoardFault.CLAMPED)
 _INF = math.inf
 
@@ -110,6 +115,7 @@ class VirtualBoard:
         self._t = 0.0
         self._faults = 0  # BoardFault bits as a plain int (IntFlag arithmetic is slow)
         self._last_command_t: float | None = None
+        self._lease_t: float | None = None  # when the last drive command arrived (the lease's start)
 
     # ----------------------------------------------------------------- time
     @property
@@ -133,17 +139,29 @@ class VirtualBoard:
         exp, cexp, series = math.exp, cmath.exp, SERIES_ABS_A
         l0, l1, l2, il0, il1, il2, g0, g1, g2, b0, b1, b2, h2 = plant._modes
         z0, z1, z2 = plant._z0, plant._z1, plant._z2
-        # the watchdog deadline is fixed for the whole call (no command arrives inside it)
-        deadline = _INF
-        timeout = self.config.watchdog_timeout_s
-        if timeout > 0.0 and self._last_command_t is not None and not self._faults & _WATCHDOG:
-            deadline = self._last_command_t + timeout
+        # the watchdog's and the lease's deadlines are fixed for the whole call (no command
+        # arrives inside it); ``deadline`` is the earlier of the two
+        watchdog = lease = _INF
+        cfg = self.config
+        if cfg.watchdog_timeout_s > 0.0 and self._last_command_t is not None and not self._faults & _WATCHDOG:
+            watchdog = self._last_command_t + cfg.watchdog_timeout_s
+        if cfg.drive_lease_s > 0.0 and self._lease_t is not None:
+            lease = self._lease_t + cfg.drive_lease_s
+        deadline = watchdog if watchdog < lease else lease
         while t < t_s:
             limit = t_s
             if deadline <= t:
-                self._faults |= _WATCHDOG
-                amp.safe_ramp()
-                deadline = _INF
+                if watchdog <= t:
+                    self._faults |= _WATCHDOG
+                    amp.safe_ramp()
+                    watchdog = _INF
+                if lease <= t:
+                    self._lease_t = None
+                    lease = _INF
+                    if amp.v != 0.0 or amp.generator != _GEN_IDLE:  # something is driven: end it
+                        self._faults |= _LEASE
+                        amp.safe_ramp()
+                deadline = watchdog if watchdog < lease else lease
             elif deadline < limit:
                 limit = deadline
             h, u0, rate = step(limit - t)
@@ -226,7 +244,7 @@ class VirtualBoard:
 
     def drive_dc(self, volts: float, ramp_s: float = 0.0) -> None:
         """DC output: go to ``volts`` (clamped to +-150 V, counted) over ``ramp_s`` s."""
-        self._last_command_t = self._t  # note_command, inlined: once per fine-mode tick
+        self._last_command_t = self._lease_t = self._t  # note_command, inlined: once per fine-mode tick
         amp = self.amplifier
         before = amp.clamp_count
         amp.command_dc(volts, ramp_s)
@@ -235,7 +253,7 @@ class VirtualBoard:
 
     def drive_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None = None) -> None:
         """Run the sawtooth generator (signed amplitude V, frequency Hz, rise fraction 0..1)."""
-        self._last_command_t = self._t  # note_command, inlined: once per coarse-mode tick
+        self._last_command_t = self._lease_t = self._t  # note_command, inlined: once per coarse-mode tick
         amp = self.amplifier
         before = amp.clamp_count
         amp.command_sawtooth(amplitude_v, frequency_hz, rise_fraction)
@@ -244,7 +262,7 @@ class VirtualBoard:
 
     def drive_stop(self, ramp_rate_v_per_s: float | None = None) -> None:
         """Stop: sawtooth ends its period at 0 V; DC ramps to 0 V at the given slope (V/s)."""
-        self.note_command()
+        self._last_command_t = self._lease_t = self._t
         self.amplifier.command_stop(ramp_rate_v_per_s)
 
     def clear_faults(self) -> None:

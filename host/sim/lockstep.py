@@ -57,6 +57,9 @@ class DirectBoardPort(BoardPort):
         b.advance_to(t_s)
         return BoardSample(t_s, *b.read(), b.contact.slip_events)
 
+    def clear_faults(self) -> None:
+        self.board.clear_faults()
+
 
 @dataclass
 class LockstepStack:
