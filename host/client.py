@@ -64,9 +64,10 @@ class ConnectionFailed(PositionerError, ConnectionError):
 class CommandRefused(PositionerError):
     """The firmware refused a command; ``code`` is its :class:`ErrorCode`."""
 
-    def __init__(self, message: str, code: ErrorCode) -> None:
+    def __init__(self, message: str, code: ErrorCode, reason: str = "") -> None:
         super().__init__(message)
         self.code = code
+        self.reason = reason  #: for FAULT_ACTIVE: which fault (Status.fault_reason), else ""
 
 
 class MoveFailed(PositionerError):
@@ -133,6 +134,22 @@ class Status:
         return "holding"
 
     @property
+    def fault_reason(self) -> str:
+        """Why the firmware is in FAULT, from the flags that latched with it: BOARD_LOST (no
+        board sample within watchdog.board_timeout), BOARD_FAULT (the board stopped driving
+        on its own: its watchdog or drive lease), ESTOP; "" when not in fault."""
+        f = self.flags
+        if not f & StatusFlag.FAULT:
+            return ""
+        if f & StatusFlag.ESTOP:
+            return "ESTOP"
+        if f & StatusFlag.BOARD_WATCHDOG:
+            return "BOARD_LOST"
+        if f & StatusFlag.BOARD_FAULT:
+            return "BOARD_FAULT"
+        return "FAULT"
+
+    @property
     def flag_names(self) -> list[str]:
         return [f.name.lower() for f in StatusFlag if f.name and self.flags & f]
 
@@ -140,6 +157,7 @@ class Status:
         return {
             "state": self.state, "position_m": self.position_m, "target_m": self.target_m,
             "mode": self.mode.name.lower(), "flags": self.flag_names, "last_error": self.last_error.name,
+            "fault_reason": self.fault_reason,
             "voltage_v": self.voltage_v, "frequency_hz": self.frequency_hz, "slip_events": self.slip_events,
             "faults": self.faults, "tick_overruns": self.tick_overruns, "moves_done": self.moves_done,
         }
@@ -181,7 +199,7 @@ class MoveStatus:
         if st.fault:
             self.final = st
             raise MoveFailed(f"move to {self.target_m * 1e9:.1f} nm failed: {st.state} "
-                             f"(last error {st.last_error.name})", st)
+                             f"({st.fault_reason}, last error {st.last_error.name})", st)
         if st.flags & StatusFlag.MOVE_FAILED and not st.moving:
             # the firmware gave up with a named reason (MOVE_HUNTING, MOVE_NO_STEPS)
             self.final = st
@@ -278,7 +296,12 @@ class Positioner:
         try:
             self._peer.command(name, timeout=self.timeout, **values)
         except NackError as exc:
-            raise CommandRefused(f"{name} refused: {exc.code.name}", exc.code) from exc
+            reason = ""
+            if exc.code is ErrorCode.FAULT_ACTIVE:  # say which fault (the flags keep it)
+                with contextlib.suppress(PositionerError):
+                    reason = self.status().fault_reason
+            why = f" (fault: {reason}; `clear` after fixing it)" if reason else ""
+            raise CommandRefused(f"{name} refused: {exc.code.name}{why}", exc.code, reason) from exc
         except (LinkTimeout, LinkError, OSError) as exc:
             raise ConnectionFailed(f"{name}: {exc}") from exc
 

@@ -86,6 +86,8 @@ def _root_cause(exc: BaseException) -> str:
 # ---------------------------------------------------------------------- errors and connection
 def _refusal(what: str, exc: CommandRefused, detail: str = "") -> CliError:
     hint = _HINTS.get(exc.code, "")
+    if exc.reason:
+        detail = "; ".join(x for x in (f"the fault: {exc.reason}", detail) if x)
     tail = "; ".join(x for x in (detail, hint) if x)
     code = EXIT_BAD_INPUT if exc.code in _RANGE_CODES else EXIT_FAILED
     return CliError(f"{what} refused by the firmware: {exc.code.name}" + (f" ({tail})" if tail else ""), code)
