@@ -96,6 +96,8 @@ __all__ = ["Firmware", "Phase", "MAX_SAWTOOTH_HZ", "MAX_RAMP_S"]
 
 #: open-loop sawtooth frequency limit (the coarse.f_max parameter's range)
 MAX_SAWTOOTH_HZ = PARAMS[param("coarse.f_max").id].maximum
+#: lowest non-zero open-loop sawtooth frequency: the DRIVE_SAWTOOTH field's resolution (Hz)
+MIN_SAWTOOTH_HZ = 1e-3
 #: longest open-loop DC ramp accepted, s
 MAX_RAMP_S = 10.0
 
@@ -481,7 +483,8 @@ class Firmware:
         rp = PARAMS[param("coarse.rise_fraction").id]
         if not (math.isfinite(amplitude_v) and abs(amplitude_v) <= self._pv["fine.voltage_limit"]):
             return self._nack(ErrorCode.OUT_OF_RANGE)
-        if not (math.isfinite(frequency_hz) and 0.0 <= frequency_hz <= MAX_SAWTOOTH_HZ):
+        if not (math.isfinite(frequency_hz) and (frequency_hz == 0.0 or MIN_SAWTOOTH_HZ <= frequency_hz
+                                                   <= MAX_SAWTOOTH_HZ)):
             return self._nack(ErrorCode.OUT_OF_RANGE)
         if not (math.isfinite(rise_fraction) and rp.minimum <= rise_fraction <= rp.maximum):
             return self._nack(ErrorCode.OUT_OF_RANGE)

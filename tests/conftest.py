@@ -24,6 +24,7 @@ try:
         max_examples=60,
         deadline=None,
         database=None,  # no .hypothesis directory, no files left open between tests
+        derandomize=True,  # the same examples on every run and machine: seeded, like every lock-step test
         suppress_health_check=[HealthCheck.too_slow],
     )
     settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "stickslip"))

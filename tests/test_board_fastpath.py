@@ -119,7 +119,7 @@ def test_fused_loop_is_bit_identical_to_the_model_classes(seed: int) -> None:
     # slew: slips), sawtooths up to 30 kHz (slipping rises above ~10 kHz), stops, long
     # waits that trip the watchdog, and sub-ns steps
     rng = random.Random(seed)
-    cfg = BoardConfig(watchdog_timeout_s=2e-3, drive_lease_s=0.0, noise_rms_m=0.0)
+    cfg = BoardConfig(watchdog_timeout_s=2e-3, drive_lease_periods=0, noise_rms_m=0.0)
     fused, ref = VirtualBoard(cfg, seed=seed), VirtualBoard(cfg, seed=seed)
     t = 0.0
     watchdog_fired = False
@@ -169,7 +169,7 @@ def test_advance_to_integrates_only_and_read_draws_noise_once() -> None:
 
 def test_read_is_sample_as_a_plain_tuple() -> None:
     def run(take: str) -> list[tuple[object, ...]]:
-        board = VirtualBoard(BoardConfig(watchdog_timeout_s=1e-3, drive_lease_s=0.0, dropout_probability=0.05,
+        board = VirtualBoard(BoardConfig(watchdog_timeout_s=1e-3, drive_lease_periods=0, dropout_probability=0.05,
                                          glitch_probability=0.05, latency_s=2e-4), seed=8)
         board.drive_dc(200.0, 0.0)  # clamped: CLAMPED bit
         board.drive_sawtooth(120.0, 4_000.0)

@@ -1,8 +1,8 @@
-"""The board bounds what it does alone (issue 10, items 1-2): a drive is a lease of
-``drive_lease_s`` (5 ms) of board time; a firmware that stops refreshing it (killed,
-stalled) leaves at most ~9 um of blind travel, the board ramps to 0 V without a slip and
-latches LEASE, and the firmware faults on it (BOARD_FAULT) instead of resuming silently.
-Judged on the board's true position (SPEC §6)."""
+"""The board bounds what it does alone (issue 10, items 1-2): a sawtooth drive is a lease of
+``drive_lease_periods`` (100) periods; a firmware that stops refreshing it (killed,
+stalled) leaves at most 100 steps (18 um) of blind travel, the board ramps to 0 V without a
+slip and latches LEASE, and the firmware faults on it (BOARD_FAULT) instead of resuming
+silently. Judged on the board's true position (SPEC §6)."""
 
 from __future__ import annotations
 
@@ -14,60 +14,51 @@ from host.sim.lockstep import build_lockstep
 from protocol.enums import BoardFault, ErrorCode, GeneratorState, Mode, StatusFlag
 from virtual_board import BoardConfig, VirtualBoard
 
-LEASE = BoardConfig().drive_lease_s
-#: full speed: 10 kHz x alpha (150 V - U0) = 1.8 mm/s
-V_MAX = 1e4 * BoardConfig().alpha_m_per_v * (150.0 - BoardConfig().u0_v)
+LEASE = BoardConfig().drive_lease_periods
+#: one full step: alpha (150 V - U0) = 180 nm
+STEP = BoardConfig().alpha_m_per_v * (150.0 - BoardConfig().u0_v)
 
 
 def _truth(board: VirtualBoard) -> float:
     return board.contact.w + board.plant.x_sub()
 
 
-def test_an_unrefreshed_sawtooth_ends_within_the_lease_without_a_slip() -> None:
+@pytest.mark.parametrize("frequency_hz", [10_000.0, 1_000.0])
+def test_an_unrefreshed_sawtooth_ends_within_the_lease_without_a_slip(frequency_hz: float) -> None:
     board = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=1)
-    board.drive_sawtooth(150.0, 10_000.0)
-    board.advance_to(1e-3)
-    assert board.amplifier.generator == GeneratorState.RUNNING
-    start_w, t = board.contact.w, 1e-3
-    while board.amplifier.v != 0.0 or board.amplifier.generator != GeneratorState.IDLE or t < 2 * LEASE:
+    board.drive_sawtooth(150.0, frequency_hz)
+    t = 0.0
+    while board.amplifier.generator != GeneratorState.IDLE and t < 1.0:
         t += 50e-6
         board.advance_to(t)
-    slips_after = board.contact.slip_events
+    assert board.amplifier.periods_completed == LEASE  # ended with the lease's last period
+    assert t == pytest.approx(LEASE / frequency_hz, abs=2e-4)
+    slips = board.contact.slip_events
+    assert slips == LEASE
     board.advance_to(t + 0.1)
-    assert board.contact.slip_events == slips_after  # 0 slips once the lease has expired
+    assert board.contact.slip_events == slips  # 0 slips once the lease has expired
     assert board.status().faults & BoardFault.LEASE
-    travel = board.contact.w - start_w
-    # at most the lease's worth of steps at full speed (from the last command at t = 0)
-    assert 0.0 < travel <= V_MAX * LEASE + 200e-9
+    # at most the lease's steps (+ the friction map's 10 %)
+    assert 0.9 * LEASE * STEP <= board.contact.w <= 1.1 * LEASE * STEP <= 20e-6
     assert abs(board.amplifier.v) == 0.0 and board.status().max_abs_voltage_v <= 150.0
 
 
-def test_a_refreshed_drive_runs_on_and_an_idle_board_never_faults() -> None:
+def test_a_refreshed_drive_runs_on_and_a_dc_level_is_not_leased() -> None:
     board = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=1)
-    for k in range(1, 31):  # refreshed every 1 ms (the firmware's default): 30 ms of stepping
+    for k in range(1, 31):  # refreshed every 1 ms (the firmware's default): 300 periods
         board.drive_sawtooth(150.0, 10_000.0)
         board.advance_to(k * 1e-3)
     assert not board.status().faults & BoardFault.LEASE
     assert board.amplifier.periods_completed >= 299
-    idle = VirtualBoard(BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.0), seed=1)
-    idle.drive_stop()
-    idle.advance_to(1.0)  # nothing driven: nothing to end
-    assert idle.status().faults == 0
+    dc = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=1)
+    dc.drive_dc(100.0, 1e-4)
+    dc.advance_to(0.2)  # a DC level does not step: it is the watchdog's (0.3 s), not the lease's
+    assert dc.amplifier.v == 100.0 and dc.status().faults == 0
+    dc.advance_to(0.4)
+    assert dc.amplifier.v == 0.0 and dc.status().faults & BoardFault.WATCHDOG and dc.contact.slip_events == 0
 
 
-def test_an_unrefreshed_dc_level_ramps_to_zero_below_the_stick_limit() -> None:
-    board = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=1)
-    board.drive_dc(100.0, 1e-4)
-    board.advance_to(LEASE * 0.9)
-    assert board.amplifier.v == 100.0
-    board.amplifier.take_max_rate()
-    board.advance_to(LEASE + 1e-3)
-    assert board.amplifier.v == 0.0 and board.status().faults & BoardFault.LEASE
-    assert board.amplifier.take_max_rate() <= board.config.safe_ramp_v_per_s * (1 + 1e-9)
-    assert board.contact.slip_events == 0
-
-
-@pytest.mark.parametrize("seconds_dead", [10e-3, 1.0])
+@pytest.mark.parametrize("seconds_dead", [20e-3, 1.0])
 def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds_dead: float) -> None:
     """The firmware stops ticking mid-move (killed, or SIGSTOPped and continued); the board
     runs on alone. Blind travel <= 20 um on truth; when the firmware comes back it sees
@@ -83,7 +74,7 @@ def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds
         x_dead, t_dead = _truth(board), board.t_s
         board.advance_to(t_dead + seconds_dead)  # the firmware is gone; board time goes on
         blind = abs(_truth(board) - x_dead)
-        assert blind <= 20e-6
+        assert 0.5 * LEASE * STEP <= blind <= 20e-6  # (it was 539 um with the watchdog alone)
         slips = board.contact.slip_events
         board.advance_to(board.t_s + 10e-3)
         assert board.contact.slip_events == slips

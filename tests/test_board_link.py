@@ -15,7 +15,7 @@ from virtual_board.server import BoardServer
 
 
 def _port() -> tuple[LinkBoardPort, VirtualBoard, BoardServer]:
-    board = VirtualBoard(BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.0, drive_lease_s=0.0), seed=1)
+    board = VirtualBoard(BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.0, drive_lease_periods=0), seed=1)
     fw_end, board_end = InProcessLink.pair("t")
     server = BoardServer(board, board_end)
 

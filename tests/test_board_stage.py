@@ -17,7 +17,7 @@ from virtual_board import BoardConfig, VirtualBoard
 from virtual_board.plant import SubStepPlant, state_space
 from virtual_board.stage import MISMATCH_KEYS, draw_mismatch, load_stage
 
-QUIET = BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.0, drive_lease_s=0.0)
+QUIET = BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.0, drive_lease_periods=0)
 
 
 def _board(**changes: Any) -> VirtualBoard:

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from host.sim.openloop import make_board, run_ramp, run_sawtooth, run_vstep, speedmap, step_law_m
 from protocol.enums import BoardFault, BoardMode
 from virtual_board import BoardConfig, BoardSnapshot, VirtualBoard
+from virtual_board.amplifier import GENERATOR_MIN_HZ
 from virtual_board.contact import FrictionMap
 
 AMPLITUDES = (50.0, 75.0, 100.0, 150.0)
@@ -163,7 +164,8 @@ def test_sine_within_stick_limit_does_not_drift_but_fast_sine_slips_by_the_step_
 @settings(max_examples=80, deadline=None)
 @given(st.lists(st.one_of(
     st.tuples(st.just("dc"), st.floats(-1e4, 1e4), st.floats(0, 1e-3)),
-    st.tuples(st.just("saw"), st.floats(-1e4, 1e4), st.floats(0, 50e3), st.floats(0, 1)),
+    st.tuples(st.just("saw"), st.floats(-1e4, 1e4), st.one_of(st.floats(0, 50e3), st.floats(0, 1e-3)),
+              st.floats(0, 1)),
     st.tuples(st.just("stop"),),
     st.tuples(st.just("wait"), st.floats(1e-7, 2e-3)),
 ), max_size=25))
@@ -175,6 +177,10 @@ def test_amplifier_never_exceeds_150_volts(ops: list[tuple]) -> None:  # type: i
             board.drive_dc(op[1], op[2])
             asked_beyond += abs(op[1]) > 150
         elif op[0] == "saw":
+            if 0.0 < op[2] < GENERATOR_MIN_HZ:  # no period fits: refused, nothing applied
+                with pytest.raises(ValueError, match="sawtooth frequency"):
+                    board.drive_sawtooth(op[1], op[2], op[3])
+                continue
             board.drive_sawtooth(op[1], op[2], op[3])
             asked_beyond += abs(op[1]) > 150
         elif op[0] == "stop":
@@ -216,7 +222,7 @@ def test_stop_ends_the_sawtooth_at_zero_volts_at_the_period_end() -> None:
 
 
 def test_watchdog_ramps_to_zero_without_slip_and_latches() -> None:
-    board = VirtualBoard(BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.01, drive_lease_s=0.0), seed=1)
+    board = VirtualBoard(BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.01, drive_lease_periods=0), seed=1)
     board.drive_dc(120.0, 2e-4)
     s = _at(board, 0.009)
     assert s.voltage_v == pytest.approx(120.0, abs=0.01) and s.faults == 0

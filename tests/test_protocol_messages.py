@@ -161,7 +161,7 @@ def test_integer_fields_refuse_fractions_and_enums_refuse_unknown_values() -> No
     with pytest.raises(EncodeError, match="SET_MODE.mode: 99 is not a Mode"):
         make("SET_MODE", mode=99)
     with pytest.raises(EncodeError, match="BOARD_SAMPLE.faults.*bits outside BoardFault"):
-        make("BOARD_SAMPLE", counts=0, voltage=0, periods=0, valid=True, generator=0, faults=8)
+        make("BOARD_SAMPLE", counts=0, voltage=0, periods=0, valid=True, generator=0, faults=16)
     with pytest.raises(EncodeError, match="valid: 2 is not a bool"):
         make("BOARD_SAMPLE", counts=0, voltage=0, periods=0, valid=2, generator=0, faults=0)
 

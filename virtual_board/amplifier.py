@@ -32,13 +32,16 @@ from dataclasses import dataclass, field
 from protocol.enums import BoardMode, GeneratorState
 from virtual_board.config import BoardConfig
 
-__all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ"]
+__all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ", "GENERATOR_MIN_HZ"]
 
 #: Highest sawtooth frequency the generator accepts (Hz): the generator's hardware limit,
 #: which is also the range of the protocol's DRIVE_SAWTOOTH frequency field. It is wider
 #: than anything the firmware commands (its coarse.f_max, 20 kHz, where stepping has long
 #: saturated), so that the board can be characterised beyond the firmware's range.
 GENERATOR_MAX_HZ = 50_000.0
+#: Lowest non-zero frequency (Hz): the DRIVE_SAWTOOTH field's resolution (1 mHz, a period of
+#: 1000 s). Below it a period does not fit a float (1/f overflows and the edges become NaN).
+GENERATOR_MIN_HZ = 1e-3
 
 # members bound once: the hot path compares modes by identity (``mode`` only ever holds
 # one of these), which skips the enum class attribute lookup on every piece
@@ -123,8 +126,10 @@ class Amplifier:
             rise_fraction = self._cfg.default_rise_fraction
         if not (math.isfinite(rise_fraction) and 0.0 <= rise_fraction <= 1.0):
             raise ValueError(f"rise fraction {rise_fraction!r} outside [0, 1]")
-        if not (math.isfinite(frequency_hz) and 0.0 <= frequency_hz <= GENERATOR_MAX_HZ):
-            raise ValueError(f"sawtooth frequency {frequency_hz!r} Hz outside [0, {GENERATOR_MAX_HZ:g}]")
+        if not (math.isfinite(frequency_hz) and (frequency_hz == 0.0 or GENERATOR_MIN_HZ <= frequency_hz
+                                                   <= GENERATOR_MAX_HZ)):
+            raise ValueError(f"sawtooth frequency {frequency_hz!r} Hz is not 0 or in [{GENERATOR_MIN_HZ:g}, "
+                             f"{GENERATOR_MAX_HZ:g}]")
         amplitude = self._level(amplitude_v)
         frequency, rise = float(frequency_hz), float(rise_fraction)
         self._stop_requested = False

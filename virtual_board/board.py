@@ -12,10 +12,10 @@ Link watchdog: once armed by the first command, if no command arrives (drive com
 and :meth:`note_command`, which a protocol server calls for every valid frame) for
 ``watchdog_timeout_s`` of board time, the output ramps to 0 V at the safe slope (no slip;
 a stick-slip stage holds by friction at 0 V) and the WATCHDOG fault latches until
-:meth:`clear_faults`. Drive lease: a drive command is good for ``drive_lease_s`` (5 ms) of
-board time; if none follows while the output is driven, the board ends the drive the same
-way (also mid-period: the safe ramp is slow, it never slips) and latches LEASE, so a dead
-or stalled firmware leaves at most ~9 um of blind travel.
+:meth:`clear_faults`. Drive lease: a drive command is good for ``drive_lease_periods``
+(100) sawtooth periods; if none follows, the board ends the sawtooth the same way (also
+mid-period: the safe ramp is slow, it never slips) and latches LEASE, so a dead or stalled
+firmware leaves at most 100 steps (18 um) of blind travel.
 
 Speed. Lock-step simulation advances the board once per 20 kHz control tick, one to three
 voltage pieces per tick, so :meth:`VirtualBoard.advance_to` is the hot path of every
@@ -49,6 +49,7 @@ BoardReading = tuple[int, bool, float, int, int, int]
 
 _WATCHDOG = int(BoardFault.WATCHDOG)
 _LEASE = int(BoardFault.LEASE)
+_NEVER = 1 << 62  # a period count no lease reaches
 _GEN_IDLE = int(GeneratorState.IDLE)
 _CLAMPED = int(BoardFault.CLAMPED)
 _INF = math.inf
@@ -115,7 +116,7 @@ class VirtualBoard:
         self._t = 0.0
         self._faults = 0  # BoardFault bits as a plain int (IntFlag arithmetic is slow)
         self._last_command_t: float | None = None
-        self._lease_t: float | None = None  # when the last drive command arrived (the lease's start)
+        self._lease_end = _NEVER  # periods_completed at which the present drive's lease ends
 
     # ----------------------------------------------------------------- time
     @property
@@ -139,31 +140,25 @@ class VirtualBoard:
         exp, cexp, series = math.exp, cmath.exp, SERIES_ABS_A
         l0, l1, l2, il0, il1, il2, g0, g1, g2, b0, b1, b2, h2 = plant._modes
         z0, z1, z2 = plant._z0, plant._z1, plant._z2
-        # the watchdog's and the lease's deadlines are fixed for the whole call (no command
-        # arrives inside it); ``deadline`` is the earlier of the two
-        watchdog = lease = _INF
-        cfg = self.config
-        if cfg.watchdog_timeout_s > 0.0 and self._last_command_t is not None and not self._faults & _WATCHDOG:
-            watchdog = self._last_command_t + cfg.watchdog_timeout_s
-        if cfg.drive_lease_s > 0.0 and self._lease_t is not None:
-            lease = self._lease_t + cfg.drive_lease_s
-        deadline = watchdog if watchdog < lease else lease
+        # the watchdog deadline is fixed for the whole call (no command arrives inside it)
+        deadline = _INF
+        timeout = self.config.watchdog_timeout_s
+        if timeout > 0.0 and self._last_command_t is not None and not self._faults & _WATCHDOG:
+            deadline = self._last_command_t + timeout
+        lease_end = self._lease_end  # the period count at which the drive lease ends
         while t < t_s:
             limit = t_s
             if deadline <= t:
-                if watchdog <= t:
-                    self._faults |= _WATCHDOG
-                    amp.safe_ramp()
-                    watchdog = _INF
-                if lease <= t:
-                    self._lease_t = None
-                    lease = _INF
-                    if amp.v != 0.0 or amp.generator != _GEN_IDLE:  # something is driven: end it
-                        self._faults |= _LEASE
-                        amp.safe_ramp()
-                deadline = watchdog if watchdog < lease else lease
+                self._faults |= _WATCHDOG
+                amp.safe_ramp()
+                deadline = _INF
             elif deadline < limit:
                 limit = deadline
+            if amp.periods_completed >= lease_end:  # (one compare per piece)
+                self._lease_end = lease_end = _NEVER
+                if amp.generator != _GEN_IDLE:
+                    self._faults |= _LEASE
+                    amp.safe_ramp()
             h, u0, rate = step(limit - t)
             if h > 0.0:
                 # SubStepPlant.advance, inlined (same expressions, same order: bit-identical)
@@ -244,8 +239,9 @@ class VirtualBoard:
 
     def drive_dc(self, volts: float, ramp_s: float = 0.0) -> None:
         """DC output: go to ``volts`` (clamped to +-150 V, counted) over ``ramp_s`` s."""
-        self._last_command_t = self._lease_t = self._t  # note_command, inlined: once per fine-mode tick
+        self._last_command_t = self._t  # note_command, inlined: once per fine-mode tick
         amp = self.amplifier
+        self._renew_lease()
         before = amp.clamp_count
         amp.command_dc(volts, ramp_s)
         if amp.clamp_count != before:
@@ -253,8 +249,9 @@ class VirtualBoard:
 
     def drive_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None = None) -> None:
         """Run the sawtooth generator (signed amplitude V, frequency Hz, rise fraction 0..1)."""
-        self._last_command_t = self._lease_t = self._t  # note_command, inlined: once per coarse-mode tick
+        self._last_command_t = self._t  # note_command, inlined: once per coarse-mode tick
         amp = self.amplifier
+        self._renew_lease()
         before = amp.clamp_count
         amp.command_sawtooth(amplitude_v, frequency_hz, rise_fraction)
         if amp.clamp_count != before:
@@ -262,8 +259,13 @@ class VirtualBoard:
 
     def drive_stop(self, ramp_rate_v_per_s: float | None = None) -> None:
         """Stop: sawtooth ends its period at 0 V; DC ramps to 0 V at the given slope (V/s)."""
-        self._last_command_t = self._lease_t = self._t
+        self.note_command()
+        self._renew_lease()
         self.amplifier.command_stop(ramp_rate_v_per_s)
+
+    def _renew_lease(self) -> None:
+        n = self.config.drive_lease_periods
+        self._lease_end = self.amplifier.periods_completed + n if n > 0 else _NEVER
 
     def clear_faults(self) -> None:
         """Clear latched faults (the output stays where the safe ramp left it)."""

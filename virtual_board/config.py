@@ -100,13 +100,15 @@ class BoardConfig:
     own board-link timeout (0.2 s), so the firmware notices a dead link first; long
     enough that a loaded 2-core laptop's scheduling stalls do not trip it."""
 
-    drive_lease_s: float = 5e-3
-    """A drive is a lease (SPEC §2.5): without a new DRIVE_DC, DRIVE_SAWTOOTH or DRIVE_STOP
-    for this long of board time while the output is driven (a level other than 0 V, or the
-    generator not idle), the board ends the drive itself: output to 0 V at
-    safe_ramp_v_per_s (below the stick limit: no slip, also mid-period) and the LEASE fault
-    latches until cleared. 5 ms (ours): 5 x the firmware's 1 ms refresh, and at most 9 um
-    of blind travel at full speed (10 kHz x 180 nm steps). 0 disables (open-loop studies)."""
+    drive_lease_periods: int = 100
+    """A sawtooth drive is a lease (SPEC §2.5): once this many periods have run since the last
+    DRIVE_DC, DRIVE_SAWTOOTH or DRIVE_STOP, the board ends the sawtooth itself: output to
+    0 V at safe_ramp_v_per_s from wherever it is in the period (below the stick limit: no
+    slip) and the LEASE fault latches until cleared. 100 (ours): at most 100 full steps,
+    18 um, of blind travel after a firmware stops, at any frequency, while a firmware
+    that refreshes every 1 ms can stall 10 ms at 10 kHz before it trips. Counted in periods,
+    not time, because the travel is. A DC level is the watchdog's (it does not step).
+    0 disables (open-loop studies)."""
 
     def __post_init__(self) -> None:
         checks: list[tuple[str, float, float, float]] = [
@@ -131,7 +133,7 @@ class BoardConfig:
             ("glitch_probability", self.glitch_probability, 0.0, 1.0),
             ("glitch_m", self.glitch_m, 0.0, 1e-3),
             ("watchdog_timeout_s", self.watchdog_timeout_s, 0.0, 60.0),
-            ("drive_lease_s", self.drive_lease_s, 0.0, 1.0),
+            ("drive_lease_periods", self.drive_lease_periods, 0, 1_000_000),
         ]
         for name, value, lo, hi in checks:
             if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):

@@ -31,7 +31,7 @@ SETTLE_S = 5e-3
 def make_board(seed: int = 0, noise_m: float = 1e-9, **overrides: Any) -> VirtualBoard:
     """A board for an open-loop study: watchdog and drive lease off (the study drives the
     board directly, no firmware refreshes it), given seed and sensor noise."""
-    cfg = replace(BoardConfig(), watchdog_timeout_s=0.0, drive_lease_s=0.0, noise_rms_m=noise_m, **overrides)
+    cfg = replace(BoardConfig(), watchdog_timeout_s=0.0, drive_lease_periods=0, noise_rms_m=noise_m, **overrides)
     return VirtualBoard(cfg, seed=seed)
 
 
