@@ -194,11 +194,15 @@ def test_read_is_sample_as_a_plain_tuple() -> None:
     assert any(not r[1] for r in got) and any(r[4] for r in got)
 
 
-def test_sawtooth_so_slow_that_the_period_overflows_stays_at_zero_volts() -> None:
-    # f = 5e-324 Hz: 1/f overflows, the edge times are NaN; the generator must still hand
-    # out pieces of the requested length at 0 V (found by the 150 V hypothesis test)
+def test_a_sawtooth_so_slow_that_no_period_fits_is_refused_and_nothing_applied() -> None:
+    # f = 5e-324 Hz: 1/f overflows and the edge times would be NaN (found by the 150 V
+    # hypothesis test, with rise fractions 0 and 1). Below the wire's 1 mHz the generator
+    # refuses the command; the board goes on as before
     board = VirtualBoard(BoardConfig(noise_rms_m=0.0, watchdog_timeout_s=0.0), seed=0)
-    board.drive_sawtooth(1.0, 5e-324, 0.0)
+    board.drive_dc(20.0, 1e-4)
+    for rise in (0.0, 1.0):
+        with pytest.raises(ValueError, match="sawtooth frequency 5e-324 Hz is not 0 or in"):
+            board.drive_sawtooth(1.0, 5e-324, rise)
     board.advance_to(0.001953125)
     s = board.sample()
-    assert s.t_s == 0.001953125 and s.voltage_v == 0.0 and s.slip_events == 0
+    assert s.t_s == 0.001953125 and s.voltage_v == 20.0 and s.slip_events == 0 and s.generator == 0
