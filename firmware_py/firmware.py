@@ -123,6 +123,7 @@ class _Flag:
 _MODE_FLAGS_CLEARED_ON_MOVE = _Flag.LIMIT_MIN | _Flag.LIMIT_MAX
 #: board fault bits that mean "the board stopped driving on its own": the firmware faults
 _BOARD_LATCHED = int(BoardFault.WATCHDOG | BoardFault.LEASE)
+_BOARD_WATCHDOG = int(BoardFault.WATCHDOG)
 _STRUCTURAL = {param("fine.controller").id}  # not writable while a move is in progress
 
 
@@ -224,6 +225,7 @@ class Firmware:
         self._budget = HandoverBudget(int(self._pv["handover.max_per_move"]))  # the hunting guard
         self._stall = StallGuard(int(self._pv["coarse.stall_periods"]), 0.0)  # limits set by _cache_params
         self._stall_check = False  # periods completed since the guard was last asked
+        self._lease_tripped = False  # the board's LEASE bit is up (counted once, clear requested)
         self._c: dict[str, int] = {name: 0 for name in Counters.__dataclass_fields__}
         self._cache_params()
 
@@ -693,10 +695,22 @@ class Firmware:
         # board watchdog: no valid sample for watchdog.board_timeout (_board_link_down)
         if self._mode is not _Mode.FAULT and t_s - self._last_valid_t > self._board_timeout:
             self._enter_fault("board_watchdog", _Flag.BOARD_WATCHDOG, ErrorCode.BOARD_LOST)
-        # the board stopped driving on its own (its watchdog or drive lease): never resumed
-        # silently; clear_fault clears the board's bits too
-        if sample is not None and sample.faults & _BOARD_LATCHED and self._mode is not _Mode.FAULT:
-            self._enter_fault("board_fault", _Flag.BOARD_FAULT, ErrorCode.BOARD_FAULT)
+        # the board stopped driving on its own. Its watchdog (no traffic for 0.3 s: the
+        # firmware was gone) latches FAULT, never resumed silently (clear_fault clears the
+        # board's bits too). A lease alone (the firmware late by > 100 periods, < 0.3 s) only
+        # ended a sawtooth safely at 0 V: counted (lease_trips), the bit cleared, and stepping
+        # goes on from where the stage is
+        if sample is not None:
+            bits = sample.faults & _BOARD_LATCHED
+            if bits and self._mode is not _Mode.FAULT:
+                if bits & _BOARD_WATCHDOG:
+                    self._enter_fault("board_fault", _Flag.BOARD_FAULT, ErrorCode.BOARD_FAULT)
+                elif not self._lease_tripped:
+                    self._lease_tripped = True
+                    c["lease_trips"] += 1
+                    self.board.clear_faults()
+            elif not bits:
+                self._lease_tripped = False
         if self._mode is _Mode.FAULT:
             self._drive = self._safe_ramp_drive()
             return

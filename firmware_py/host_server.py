@@ -135,8 +135,7 @@ class FirmwareServer:
         position = _pos(st.position_m)
         c = st.counters
         return [
-            make("STATUS", position=position, mode=st.mode, flags=int(st.flags) & 0x7FF,
-                 last_error=st.last_error),
+            make("STATUS", position=position, mode=st.mode, flags=int(st.flags), last_error=st.last_error),
             make("STATUS_TARGET", target=_pos(st.target_m, position), voltage=_volts(tel.voltage_v),
                  frequency=min(65535, max(0, int(round(tel.frequency_hz))))),
             make("STATUS_COUNTERS", slip_events=c.slip_events & 0xFFFF, faults=c.faults & 0xFFFF,

@@ -26,6 +26,7 @@ class Counters:
     arrival_resteps: int = 0  #: auto: coarse arrived out of the fine reach and stepped again
     coarse_periods: int = 0  #: sawtooth periods the board reported run while coarse stepped
     moves_failed: int = 0  #: moves ended with MOVE_HUNTING or MOVE_NO_STEPS
+    lease_trips: int = 0  #: the board ended a sawtooth whose lease the firmware was too late to renew
     board_timeouts: int = 0  #: exchanges that raised TimeoutError
     invalid_samples: int = 0  #: samples with valid = False
     nacks: int = 0  #: commands refused

@@ -1,12 +1,11 @@
 """The board bounds what it does alone (issue 10, items 1-2): a sawtooth drive is a lease of
 ``drive_lease_periods`` (100) periods; a firmware that stops refreshing it (killed,
 stalled) leaves at most 100 steps (18 um) of blind travel, the board ramps to 0 V without a
-slip and latches LEASE, and the firmware faults on it (BOARD_FAULT) instead of resuming
+slip and latches LEASE. A firmware that was only late counts the trip and steps on; one
+that was gone long enough for the board's watchdog faults (BOARD_FAULT) instead of resuming
 silently. Judged on the board's true position (SPEC §6)."""
 
 from __future__ import annotations
-
-from dataclasses import replace
 
 import pytest
 
@@ -61,10 +60,11 @@ def test_a_refreshed_drive_runs_on_and_a_dc_level_is_not_leased() -> None:
 @pytest.mark.parametrize("seconds_dead", [20e-3, 1.0])
 def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds_dead: float) -> None:
     """The firmware stops ticking mid-move (killed, or SIGSTOPped and continued); the board
-    runs on alone. Blind travel <= 20 um on truth; when the firmware comes back it sees
-    the board's LEASE bit and faults with BOARD_FAULT, it does not resume the move."""
-    cfg = replace(BoardConfig(), watchdog_timeout_s=60.0)  # only the lease acts here
-    with build_lockstep(seed=3, board_config=cfg) as stack:
+    runs on alone. Blind travel <= 20 um on truth, 0 slips after the lease. Back after 20 ms
+    (late, the board's watchdog did not trip): the lease trip is counted and stepping goes
+    on to the target. Back after 1 s: the board's watchdog has tripped and the firmware
+    latches FAULT with BOARD_FAULT; it does not resume the move."""
+    with build_lockstep(seed=3, board_config=BoardConfig()) as stack:
         fw, board, ex = stack.firmware, stack.board, stack.executive
         assert fw.set_mode(Mode.AUTO) == ErrorCode.OK
         ex.advance(20)
@@ -79,19 +79,28 @@ def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds
         board.advance_to(board.t_s + 10e-3)
         assert board.contact.slip_events == slips
         assert board.amplifier.v == 0.0
-        # the firmware comes back (SIGCONT): its next sample carries LEASE
+        # the firmware comes back (SIGCONT): its next sample carries the board's bits
         stack.clock.wait_until(int(round(board.t_s * 1e9)))
         ex.advance(int(round(board.t_s * 20_000.0)) - ex.slot + 2)
         st = fw.status()
+        if seconds_dead < board.config.watchdog_timeout_s:
+            assert st.mode == Mode.AUTO and st.counters.lease_trips == 1 and not st.flags & StatusFlag.FAULT
+            for _ in range(2000):
+                ex.advance(20)
+                if fw.status().counters.moves_completed:
+                    break
+            assert abs(_truth(board) - 1e-3) <= 2.48e-9 and fw.status().counters.lease_trips == 1
+            assert not board.status().faults & BoardFault.LEASE
+            return
         assert st.mode == Mode.FAULT and st.flags & StatusFlag.BOARD_FAULT
         assert st.last_error is ErrorCode.BOARD_FAULT and st.fault_reason == "board_fault"
         x_fault = _truth(board)
-        ex.advance(4000)  # 200 ms later: still where it stopped (safe ramp, no stepping)
+        ex.advance(4000)  # 200 ms later: still where it stopped (no stepping)
         assert abs(_truth(board) - x_fault) < 200e-9
-        # the way back: clear (the board's bit goes too), then a move works again
+        # the way back: clear (the board's bits go too), then a move works again
         assert fw.clear_fault() == ErrorCode.OK
         ex.advance(4)
-        assert not board.status().faults & BoardFault.LEASE
+        assert board.status().faults & (BoardFault.WATCHDOG | BoardFault.LEASE) == 0
         assert fw.set_mode(Mode.AUTO) == ErrorCode.OK and fw.move_abs(_truth(board) + 200e-9) == ErrorCode.OK
         ex.advance(400)
         assert fw.status().mode == Mode.AUTO and not fw.status().flags & StatusFlag.FAULT

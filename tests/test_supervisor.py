@@ -222,3 +222,38 @@ def test_sim_move_reports_the_reason_and_exits_1(tmp_path: object, capsys: pytes
     assert row["failed"] == "MOVE_NO_STEPS" and row["reached"] is False
     assert main(["sim", "move", "--target", "20um", "--stage", str(stage)]) == 1
     assert "failed: MOVE_NO_STEPS" in capsys.readouterr().out
+
+
+def test_a_failed_move_and_a_board_fault_reach_the_client_over_the_protocol() -> None:
+    """STATUS carries every StatusFlag bit (it once masked off MOVE_FAILED and BOARD_FAULT)."""
+    from dataclasses import replace as _replace
+
+    from firmware_py.host_server import FirmwareServer
+    from host.client import MoveFailed, Positioner
+    from protocol.links.inprocess import InProcessLink
+
+    with build_lockstep(seed=2, board_config=_replace(BoardConfig(), u0_v=149.0)) as stack:
+        server = FirmwareServer(stack.firmware)
+        host_end, fw_end = InProcessLink.pair("host")
+        server.attach(fw_end)
+        assert server.peer is not None
+        fw_end.set_handler(server.peer.handle)
+        p = Positioner(link=host_end, timeout=0.5)
+        try:
+            stack.executive.advance(20)
+            mv = p.move_to("20um")
+            stack.executive.advance(20_000)  # 1 s: the stall guard ends it long before
+            st = p.status()
+            assert st.flags & StatusFlag.MOVE_FAILED and st.state == "move-failed"
+            assert st.last_error is ErrorCode.MOVE_NO_STEPS
+            with pytest.raises(MoveFailed, match="MOVE_NO_STEPS"):
+                mv.poll()
+            # now a board fault: the firmware silent for 0.4 s, the board's watchdog trips
+            stack.board.advance_to(stack.board.t_s + 0.4)
+            stack.clock.wait_until(int(round(stack.board.t_s * 1e9)))  # (the stall: slots are missed)
+            stack.executive.advance(int(round(stack.board.t_s * 20_000)) - stack.executive.slot + 2)
+            st = p.status()
+            assert st.fault and st.flags & StatusFlag.BOARD_FAULT and st.fault_reason == "BOARD_FAULT"
+        finally:
+            p.close()
+            server.detach()
