@@ -701,7 +701,8 @@ class Firmware:
         # ended a sawtooth safely at 0 V: counted (lease_trips), the bit cleared, and stepping
         # goes on from where the stage is
         if sample is not None:
-            bits = sample.faults & _BOARD_LATCHED
+            faults = sample.faults  # (a BoardFault: test it as an int, IntFlag & costs ~1 us)
+            bits = int(faults) & _BOARD_LATCHED if faults else 0
             if bits and self._mode is not _Mode.FAULT:
                 if bits & _BOARD_WATCHDOG:
                     self._enter_fault("board_fault", _Flag.BOARD_FAULT, ErrorCode.BOARD_FAULT)
@@ -709,7 +710,7 @@ class Firmware:
                     self._lease_tripped = True
                     c["lease_trips"] += 1
                     self.board.clear_faults()
-            elif not bits:
+            elif not bits and self._lease_tripped:
                 self._lease_tripped = False
         if self._mode is _Mode.FAULT:
             self._drive = self._safe_ramp_drive()
