@@ -241,7 +241,8 @@ class VirtualBoard:
         """DC output: go to ``volts`` (clamped to +-150 V, counted) over ``ramp_s`` s."""
         self._last_command_t = self._t  # note_command, inlined: once per fine-mode tick
         amp = self.amplifier
-        self._renew_lease()
+        n = self.config.drive_lease_periods  # _renew_lease, inlined
+        self._lease_end = amp.periods_completed + n if n > 0 else _NEVER
         before = amp.clamp_count
         amp.command_dc(volts, ramp_s)
         if amp.clamp_count != before:
@@ -251,7 +252,8 @@ class VirtualBoard:
         """Run the sawtooth generator (signed amplitude V, frequency Hz, rise fraction 0..1)."""
         self._last_command_t = self._t  # note_command, inlined: once per coarse-mode tick
         amp = self.amplifier
-        self._renew_lease()
+        n = self.config.drive_lease_periods  # _renew_lease, inlined
+        self._lease_end = amp.periods_completed + n if n > 0 else _NEVER
         before = amp.clamp_count
         amp.command_sawtooth(amplitude_v, frequency_hz, rise_fraction)
         if amp.clamp_count != before:
