@@ -19,12 +19,14 @@ class UnitError(ValueError):
 
 
 _LENGTH = {"pm": 1e-12, "nm": 1e-9, "um": 1e-6, "µm": 1e-6, "mm": 1e-3, "cm": 1e-2, "m": 1.0}
-_VOLTAGE = {"mv": 1e-3, "v": 1.0, "kv": 1e3}
-_FREQUENCY = {"hz": 1.0, "khz": 1e3, "mhz": 1e6}
+_VOLTAGE = {"mV": 1e-3, "V": 1.0, "kV": 1e3}
+_FREQUENCY = {"mHz": 1e-3, "Hz": 1.0, "kHz": 1e3, "MHz": 1e6}
 _TIME = {"ns": 1e-9, "us": 1e-6, "µs": 1e-6, "ms": 1e-3, "s": 1.0, "min": 60.0}
-_RATE = {"v/s": 1.0, "v/ms": 1e3, "v/us": 1e6, "v/µs": 1e6, "kv/s": 1e3, "mv/s": 1e-3}
+_RATE = {"V/s": 1.0, "V/ms": 1e3, "V/us": 1e6, "V/µs": 1e6, "kV/s": 1e3, "mV/s": 1e-3}
 
-#: dimension name -> (suffix table, SI unit name). Suffixes are matched case-insensitively.
+#: dimension name -> (suffix table, SI unit name). A suffix is matched as written (``mHz``
+#: is milli, ``MHz`` mega); another capitalisation is accepted only where it names one
+#: unit of the table (``khz``, ``v``), and refused where it could be two (``mhz``).
 DIMENSIONS: dict[str, tuple[dict[str, float], str]] = {
     "length": (_LENGTH, "m"),
     "voltage": (_VOLTAGE, "V"),
@@ -32,6 +34,25 @@ DIMENSIONS: dict[str, tuple[dict[str, float], str]] = {
     "time": (_TIME, "s"),
     "rate": (_RATE, "V/s"),
 }
+
+#: the Greek small letter mu (U+03BC), which keyboards type for micro, and the micro sign
+#: (U+00B5) that the tables use: the two look identical
+_GREEK_MU, _MICRO_SIGN = "\u03bc", "\u00b5"
+
+
+def _scale(suffix: str, table: dict[str, float], dimension: str, name: str, text: str) -> float:
+    """The factor of ``suffix`` in ``table`` (see :data:`DIMENSIONS` for the case rule)."""
+    suffix = suffix.replace(_GREEK_MU, _MICRO_SIGN)
+    if suffix in table:
+        return table[suffix]
+    same = [k for k in table if k.lower() == suffix.lower()]
+    if len(same) == 1:
+        return table[same[0]]
+    units = ", ".join(sorted(table))
+    if len(same) > 1:
+        raise UnitError(f"{name}: unit {suffix!r} in {text!r} is ambiguous: write {' or '.join(sorted(same))}")
+    raise UnitError(f"{name}: unit {suffix!r} in {text!r} is not a {dimension} unit ({units})")
+
 
 _NUMBER = re.compile(r"^\s*([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)\s*([^\s\d].*?)?\s*$")
 
@@ -54,14 +75,7 @@ def parse_quantity(text: str | float | int, dimension: str, *, name: str = "valu
             raise UnitError(f"{name}: cannot read {text!r} as a {dimension} (e.g. 100{_example(dimension)})")
         value = float(match.group(1))
         suffix = match.group(2)
-        if suffix is None:
-            scale = 1.0
-        else:
-            key = suffix.lower()
-            if key not in table:
-                units = ", ".join(sorted({k for k in table}))
-                raise UnitError(f"{name}: unit {suffix!r} in {text!r} is not a {dimension} unit ({units})")
-            scale = table[key]
+        scale = 1.0 if suffix is None else _scale(suffix, table, dimension, name, str(text))
     result = value * scale
     if not math.isfinite(result):
         raise UnitError(f"{name}: {text!r} is not a finite {dimension}")

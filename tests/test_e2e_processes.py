@@ -370,7 +370,11 @@ def test_cli_watch_streams_until_ctrl_c_and_restores_the_rate(e2e: _Fixture) -> 
         assert p.get_param("telemetry.rate_hz") == 0.0  # the stream was switched off again
 
 
-def test_ctrl_c_during_a_cli_move_stops_the_axis(e2e: _Fixture) -> None:
+@pytest.mark.parametrize(("sig", "status", "word"), [(signal.SIGINT, 130, "interrupted"),
+                                                     (signal.SIGTERM, 143, "terminated")])
+def test_ctrl_c_or_sigterm_during_a_cli_move_stops_the_axis(e2e: _Fixture, sig: signal.Signals, status: int,
+                                                            word: str) -> None:
+    """Ctrl-C, or SIGTERM (a supervisor or `kill`: `move` once ignored it, the axis kept going)."""
     with Positioner(e2e.url) as p:
         start = p.status().target_m
     goal = start + 5e-3  # ~3 s of stepping: certainly still moving when Ctrl-C comes
@@ -381,16 +385,16 @@ def test_ctrl_c_during_a_cli_move_stops_the_axis(e2e: _Fixture) -> None:
         seen = _read_until(proc, "moving to", timeout=15.0)
         if "moving to" in seen:
             time.sleep(0.4)
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
         _, err = proc.communicate(timeout=10.0)
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.communicate()  # reap it and close its pipes whatever happened
     assert "moving to" in seen, (seen, err)
-    assert proc.returncode == 130, err
+    assert proc.returncode == status, err
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and "interrupted" in lines[0] and "STOP" in lines[0]
+    assert len(lines) == 1 and word in lines[0] and "STOP" in lines[0]
     with Positioner(e2e.url) as p:
         time.sleep(0.05)  # a running sawtooth ends its period first
         a = p.status()

@@ -98,3 +98,17 @@ def test_bad_values_exit_2_with_one_line(argv: list[str]) -> None:
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "error" in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_prefixes_are_case_sensitive_and_the_greek_mu_is_micro() -> None:
+    """``1mHz`` was read as 1 MHz (issue 10): milli and mega differ only in case."""
+    from host.units import UnitError, parse_quantity
+
+    assert parse_quantity("1mHz", "frequency") == 1e-3
+    assert parse_quantity("1MHz", "frequency") == 1e6
+    assert parse_quantity("2khz", "frequency") == 2e3  # one unit spelled that way: accepted
+    with pytest.raises(UnitError, match=r"'mhz' in '1mhz' is ambiguous: write MHz or mHz"):
+        parse_quantity("1mhz", "frequency")
+    assert parse_quantity("0.1\u03bcm", "length") == pytest.approx(1e-7)  # Greek mu, as typed
+    assert parse_quantity("0.1\u00b5m", "length") == pytest.approx(1e-7)  # micro sign
+    assert parse_quantity("80v", "voltage") == 80.0 and parse_quantity("5mV", "voltage") == 5e-3

@@ -18,7 +18,8 @@ Exit status (errors are one line on stderr, never a traceback):
 * ``2``   bad input: unreadable value or unit, unknown parameter, a value outside its
   range -- also when the firmware refuses it as such (``OUT_OF_RANGE``, ``SOFT_LIMIT``)
 * ``3``   connection failure: no stack to talk to, unreachable port, no answer, link lost
-* ``130`` interrupted (Ctrl-C); ``move`` stopped the axis first. ``watch`` ends with 0
+* ``130`` interrupted (Ctrl-C); ``143`` terminated (SIGTERM, during ``move``); ``move``
+  stopped the axis first in both cases. ``watch`` ends with 0
   on Ctrl-C, its normal way to end.
 """
 
