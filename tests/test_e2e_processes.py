@@ -322,6 +322,28 @@ def test_cli_record_writes_a_csv_of_a_step_response(e2e: _Fixture) -> None:
     assert {row["mode"] for row in rows} <= {"auto", "fine", "coarse"}
 
 
+def test_sigterm_during_record_keeps_a_valid_file_marked_interrupted(e2e: _Fixture) -> None:
+    out = e2e.tmp / "term.csv"
+    out.write_text("an earlier recording\n")
+    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "record", "--seconds", "20s", "--rate", "200Hz",
+                             str(out), "--port", e2e.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=e2e.env(), cwd=REPO)
+    try:
+        time.sleep(2.5)  # connected and recording (startup takes ~1.5 s)
+        proc.send_signal(signal.SIGTERM)
+        stdout, err = proc.communicate(timeout=15.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+    assert proc.returncode == 143, err
+    text = out.read_text()
+    assert "# interrupted: yes (SIGTERM)" in text and "an earlier recording" not in text
+    rows = [line for line in text.splitlines() if line and not line.startswith("#")]
+    assert rows[0] == "time_s,position_m,target_m,voltage_v,mode" and len(rows) > 20
+    assert not list(e2e.tmp.glob(".term.csv.*"))  # no temporary left behind
+
+
 def _sigint_default() -> None:
     """In the child, before exec: Ctrl-C as a terminal delivers it. A test run started in
     the background of a non-interactive shell inherits SIGINT ignored, and Python then

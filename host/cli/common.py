@@ -5,8 +5,14 @@ never import the entry point (which may run as ``__main__``)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import signal
 import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 __all__ = ["CliError", "emit", "seed_type"]
@@ -42,3 +48,48 @@ def seed_type(text: str) -> int:
     if not 0 <= value < 2**63:
         raise argparse.ArgumentTypeError(f"seed {value} outside [0, 2^63)")
     return value
+
+
+class Terminated(Exception):
+    """SIGTERM arrived inside :func:`sigterm_interrupts`."""
+
+
+#: exit status after SIGTERM (128 + 15, as a shell reports a process SIGTERM killed)
+EXIT_TERMINATED = 143
+
+
+@contextlib.contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """Within the block SIGTERM raises :class:`Terminated`, so that a command ends the way
+    Ctrl-C ends it (``move`` stops the axis; ``record`` keeps what came) rather than dying
+    with the stage stepping or a file half-written. Main thread only (elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def raise_terminated(signum: int, frame: object) -> None:
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` all or nothing: a temporary file beside it (created
+    exclusively, not through a link), flushed to disk, then renamed over ``path``. A kill at
+    any moment leaves the old file or the new one, never a truncated one. Raises OSError."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise

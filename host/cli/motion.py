@@ -11,16 +11,12 @@ moving behind it).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
-import signal
 import sys
-import threading
 import time
-from collections.abc import Iterator
 from typing import IO, Any
 
-from host.cli.common import CliError, emit
+from host.cli.common import EXIT_TERMINATED, CliError, Terminated, emit, sigterm_interrupts
 from host.cli.connect import (
     _LINK_TIMEOUT_S,
     EXIT_BAD_INPUT,
@@ -132,32 +128,6 @@ def _cmd_move(args: argparse.Namespace) -> int:
             return _wait_move(args, p, ms, before, wait_s)
 
 
-class _Terminated(Exception):
-    """SIGTERM arrived while a move was being waited for."""
-
-
-#: exit status after SIGTERM (128 + 15, as a shell reports a process SIGTERM killed)
-EXIT_TERMINATED = 143
-
-
-@contextlib.contextmanager
-def _sigterm_interrupts() -> Iterator[None]:
-    """While a move is waited for, SIGTERM stops the axis as Ctrl-C does (a supervisor or
-    `kill` ending the CLI must not leave the stage stepping). Main thread only."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def raise_terminated(signum: int, frame: object) -> None:
-        raise _Terminated()
-
-    previous = signal.signal(signal.SIGTERM, raise_terminated)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: Status,
                wait_s: float | None) -> int:
     target = ms.target_m
@@ -174,17 +144,17 @@ def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: 
     progress.start(before)
     t0 = time.monotonic()
     try:
-        with _sigterm_interrupts():
+        with sigterm_interrupts():
             final = ms.wait(wait_s, on_progress=progress.update)
-    except (KeyboardInterrupt, _Terminated) as exc:
+    except (KeyboardInterrupt, Terminated) as exc:
         progress.finish()
         stopped = _stop_quietly(p)
         where = f" at {format_length(stopped.position_m)}" if stopped is not None else ""
         if args.json and stopped is not None:
             _print_json(_move_result(stopped, target, time.monotonic() - t0, before, "interrupted"))
-        what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
         print(f"stickslip: {what}: sent STOP, the axis holds{where}", file=sys.stderr)
-        return EXIT_TERMINATED if isinstance(exc, _Terminated) else EXIT_INTERRUPTED
+        return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
     except MoveTimeout as exc:
         progress.finish()
         stopped = _stop_quietly(p)

@@ -9,12 +9,13 @@ import argparse
 import contextlib
 import csv
 import datetime as _dt
+import io
 import time
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from host.cli.common import CliError
+from host.cli.common import EXIT_TERMINATED, CliError, Terminated, sigterm_interrupts, write_atomically
 from host.cli.connect import (
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -127,41 +128,47 @@ def _cmd_record(args: argparse.Namespace) -> int:
             ("move", "none" if move_m is None else f"{'by' if args.rel else 'to'} {move_m!r} m"),
         ]
         if interrupted:
-            meta.append(("interrupted", "yes (Ctrl-C): the recording is shorter than asked"))
+            meta.append(("interrupted", f"yes ({interrupted}): the recording is shorter than asked"))
         meta += [(f"param {name}", f"{value!r} {PARAMS_BY_NAME[name].unit}".rstrip())
                  for name, value in params.items()]
         meta.append(("columns", "time_s [s] firmware time since the first sample, position_m [m] measured, "
                                 "target_m [m], voltage_v [V] commanded piezo voltage, mode (control mode)"))
-        try:
-            with out.open("w", newline="") as fh:
-                fh.write(_csv_header(meta))
-                w = csv.writer(fh, lineterminator="\n")
-                w.writerow(_RECORD_COLUMNS)
-                for t, s in zip(times_us, samples, strict=True):
-                    w.writerow((f"{t * 1e-6:.6f}", f"{s.position_m:.12g}", f"{s.target_m:.12g}",
-                                f"{s.voltage_v:.6g}", s.mode.name.lower()))
+        body = io.StringIO()
+        body.write(_csv_header(meta))
+        w = csv.writer(body, lineterminator="\n")
+        w.writerow(_RECORD_COLUMNS)
+        for t, s in zip(times_us, samples, strict=True):
+            w.writerow((f"{t * 1e-6:.6f}", f"{s.position_m:.12g}", f"{s.target_m:.12g}",
+                        f"{s.voltage_v:.6g}", s.mode.name.lower()))
+        try:  # all or nothing: a kill while writing keeps any earlier recording whole
+            with sigterm_interrupts():
+                write_atomically(out, body.getvalue())
         except OSError as exc:
             raise CliError(f"record: cannot write {args.out}: {_one_line(exc)}", EXIT_FAILED) from None
         if args.json:
             _print_json({"path": str(out), "samples": len(samples), "span_s": span, "rate_hz": rate,
-                         "measured_rate_hz": measured, "gaps": gaps, "interrupted": interrupted})
+                         "measured_rate_hz": measured, "gaps": gaps, "interrupted": bool(interrupted),
+                         "interrupted_by": interrupted or None})
         else:
             print(f"wrote {out}: {len(samples)} samples over {span:.3f} s ({measured:.1f} Hz, {gaps} gaps)")
         if move_error is not None:
             raise CliError(f"record: {move_error}", EXIT_FAILED)
+    if interrupted == "SIGTERM":
+        return EXIT_TERMINATED
     return EXIT_INTERRUPTED if interrupted else 0
 
 
 def _collect(p: Positioner, rate: float, seconds: float, move_m: float | None,
-             rel: bool) -> tuple[list[TelemetrySample], bool, str | None]:
+             rel: bool) -> tuple[list[TelemetrySample], str, str | None]:
     """Samples for ``seconds``; with ``move_m``, a move starts after a tenth of the time
-    (pre-trigger, as PI's data recorder does). Ctrl-C stops the axis and keeps what came."""
+    (pre-trigger, as PI's data recorder does). Ctrl-C or SIGTERM stops the axis and keeps
+    what came; the second value says which ("" if neither)."""
     samples: list[TelemetrySample] = []
     move_at = time.monotonic() + min(0.1 * seconds, 0.5)
     moved = False
     move_error: str | None = None
     try:
-        with contextlib.closing(p.telemetry(rate, seconds)) as stream:
+        with sigterm_interrupts(), contextlib.closing(p.telemetry(rate, seconds)) as stream:
             for s in stream:
                 samples.append(s)
                 if move_m is not None and not moved and time.monotonic() >= move_at:
@@ -173,11 +180,11 @@ def _collect(p: Positioner, rate: float, seconds: float, move_m: float | None,
                             p.move_to(move_m)
                     except CommandRefused as exc:
                         move_error = f"--move refused by the firmware: {exc.code.name}"
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as exc:
         if moved:
             _stop_quietly(p)
-        return samples, True, move_error
-    return samples, False, move_error
+        return samples, "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C", move_error
+    return samples, "", move_error
 
 
 # ---------------------------------------------------------------------- plot

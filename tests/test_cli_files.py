@@ -1,0 +1,38 @@
+"""Files the CLI writes (issue 10, item 6): all or nothing. ``record`` once opened its
+output with ``open("w")``, so a kill at write time destroyed an earlier recording."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from host.cli.common import write_atomically
+
+
+def test_write_atomically_replaces_whole_or_not_at_all(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "run.csv"
+    out.write_text("the earlier recording\n")
+    write_atomically(out, "new\n" * 1000)
+    assert out.read_text() == "new\n" * 1000
+    assert [p.name for p in tmp_path.iterdir()] == ["run.csv"]  # no temporary left
+
+    def fail(fd: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", fail)  # the disk fails (or we are killed) mid-write
+    with pytest.raises(OSError, match="No space left"):
+        write_atomically(out, "half")
+    assert out.read_text() == "new\n" * 1000  # the earlier file is whole
+    assert [p.name for p in tmp_path.iterdir()] == ["run.csv"]
+
+
+def test_write_atomically_does_not_follow_a_planted_link(tmp_path: Path) -> None:
+    victim = tmp_path / "victim"
+    victim.write_text("keep me\n")
+    out = tmp_path / "run.csv"
+    (tmp_path / f".{out.name}.{os.getpid()}.tmp").symlink_to(victim)  # someone planted the temp name
+    with pytest.raises(OSError):
+        write_atomically(out, "data")
+    assert victim.read_text() == "keep me\n" and not out.exists()
