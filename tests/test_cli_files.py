@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from host.cli.common import write_atomically
+from host.files import write_atomically
 
 
 def test_write_atomically_replaces_whole_or_not_at_all(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -36,3 +36,25 @@ def test_write_atomically_does_not_follow_a_planted_link(tmp_path: Path) -> None
     with pytest.raises(OSError):
         write_atomically(out, "data")
     assert victim.read_text() == "keep me\n" and not out.exists()
+
+
+def test_the_state_file_is_private_atomic_and_a_stale_one_is_noticed(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    import json
+    import stat
+
+    from host.stack import state
+
+    path = tmp_path / "run" / "stickslip" / "up.json"
+    monkeypatch.setenv("STICKSLIP_STATE", str(path))
+    victim = tmp_path / "victim"
+    victim.write_text("keep me\n")
+    path.parent.mkdir(parents=True)
+    path.symlink_to(victim)  # planted where the state file goes
+    state.write_state({"pid": os.getpid(), "host": "socket://127.0.0.1:1"})
+    assert victim.read_text() == "keep me\n"  # replaced the link, did not write through it
+    assert not path.is_symlink() and stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+    assert state.running_stack() == {"pid": os.getpid(), "host": "socket://127.0.0.1:1"}
+    path.write_text(json.dumps({"pid": 2**22 + 12345, "host": "socket://127.0.0.1:2"}))  # a dead pid
+    assert state.running_stack() is None and not path.exists()  # stale: noticed and removed

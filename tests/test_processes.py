@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -49,6 +50,13 @@ def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> Non
         assert line.startswith("stickslip up: host socket://127.0.0.1:"), line
         data = json.loads(state.read_text())
         assert data["pid"] == proc.pid and len(data["pids"]) == 2 and data["tick_hz"] == "2000"
+        # the state file names the ports that move the stage: only its owner reads it
+        assert stat.S_IMODE(state.stat().st_mode) == 0o600
+        # a second `up` on the same state file refuses (it once took over, then deleted it)
+        second = subprocess.run([sys.executable, "-m", "host.cli", "up", "--host-port", "0"], env=env,
+                                capture_output=True, text=True, timeout=30)
+        assert second.returncode == 1 and f"already up (pid {proc.pid}" in second.stderr, second.stderr
+        assert json.loads(state.read_text())["pid"] == proc.pid
         url = truth_url(data)  # the judge finds the board's observer port in the state file
         assert url is not None and url.startswith("socket://127.0.0.1:")
         with Positioner(data["host"]) as axis, TruthClient(url) as truth:

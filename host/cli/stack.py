@@ -302,11 +302,15 @@ def _cmd_up(args: argparse.Namespace) -> int:
     import os
 
     from host.stack.processes import Stack, StackError
-    from host.stack.state import clear_state, write_state
+    from host.stack.state import clear_state, running_stack, write_state
 
     tick = parse_quantity(args.tick_hz, "frequency", name="--tick-hz") if args.tick_hz else None
     if not 0 <= args.host_port <= 65535:
         raise CliError(f"--host-port: {args.host_port} outside [0, 65535]")
+    running = running_stack()
+    if running is not None:  # taking over would leave the first stack running unadvertised
+        raise CliError(f"a stack is already up (pid {running.get('pid')}, host {running.get('host')}); stop it, "
+                       f"or give this one its own state file with STICKSLIP_STATE=PATH", code=1)
     if args.can:
         return _up_can(args, tick)
     stop = _Stop()

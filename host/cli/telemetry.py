@@ -15,7 +15,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from host.cli.common import EXIT_TERMINATED, CliError, Terminated, sigterm_interrupts, write_atomically
+from host.cli.common import EXIT_TERMINATED, CliError, Terminated, sigterm_interrupts
 from host.cli.connect import (
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -29,6 +29,7 @@ from host.cli.connect import (
     _time_arg,
 )
 from host.client import CommandRefused, Positioner, TelemetrySample
+from host.files import write_atomically
 from host.units import format_length, parse_quantity
 from protocol.params import PARAMS, PARAMS_BY_NAME
 

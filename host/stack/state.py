@@ -14,7 +14,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["state_path", "write_state", "read_state", "clear_state", "default_port", "truth_url"]
+from host.files import write_atomically
+
+__all__ = ["state_path", "write_state", "read_state", "clear_state", "running_stack", "default_port", "truth_url"]
 
 
 def state_path() -> Path:
@@ -27,12 +29,27 @@ def state_path() -> Path:
 
 
 def write_state(data: dict[str, Any]) -> Path:
+    """Advertise the stack: mode 0600 in a directory of mode 0700 (it names the ports that
+    move the stage), written all or nothing and never through a symlink planted in its
+    place (:func:`host.files.write_atomically`). Raises OSError."""
     path = state_path()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, sort_keys=True))
-    tmp.replace(path)
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    if path.parent.stat().st_uid == os.getuid():
+        os.chmod(path.parent, 0o700)
+    write_atomically(path, json.dumps(data, sort_keys=True), mode=0o600)
     return path
+
+
+def running_stack() -> dict[str, Any] | None:
+    """The stack advertised at :func:`state_path` if its process is alive (a second ``up``
+    refuses to start over it), else None; a stale file (its process gone) is removed."""
+    data = read_state()
+    if data is None:
+        with contextlib.suppress(OSError):
+            if state_path().is_file():
+                state_path().unlink()  # stale: its process is gone
+        return None
+    return data
 
 
 def read_state() -> dict[str, Any] | None:
