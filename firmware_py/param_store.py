@@ -7,7 +7,9 @@ unknown name or id raise ``KeyError``, bad values ``ValueError``; at run time
 Cross-parameter rules (checked on every write and on construction):
 
 * ``limits.soft_min`` < ``limits.soft_max``;
-* ``fine.ff_voltage_limit`` <= ``fine.voltage_limit``.
+* ``fine.ff_voltage_limit`` <= ``fine.voltage_limit``;
+* ``telemetry.rate_hz`` <= ``info.tick_hz`` (one sample per tick at most: a higher rate
+  was accepted and silently meant the tick rate).
 """
 
 from __future__ import annotations
@@ -85,4 +87,6 @@ class ParamStore:
             return "limits.soft_min must be below limits.soft_max"
         if v("fine.ff_voltage_limit") > v("fine.voltage_limit"):
             return "fine.ff_voltage_limit must not exceed fine.voltage_limit"
+        if v("telemetry.rate_hz") > v("info.tick_hz"):
+            return "telemetry.rate_hz must not exceed the tick rate info.tick_hz"
         return ""

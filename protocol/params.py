@@ -101,7 +101,8 @@ _ROWS: tuple[Param, ...] = (
           "TELEMETRY + TELEMETRY_AUX pairs per second to the host (0 = off; at most the tick rate)"),
     Param(81, "telemetry.heartbeat_hz", "Hz", "float", 0.0, 100.0, 10.0, "HEARTBEAT messages per second (0 = off)"),
     # read-only facts
-    Param(60, "info.tick_hz", "Hz", "float", 1.0, 1e6, 20_000.0, "firmware tick rate", writable=False),
+    Param(60, "info.tick_hz", "Hz", "float", 1.0, 1e6, 20_000.0, "firmware tick rate, read-only: 20 kHz in lock-step (the default shown), 2 kHz on the wall "
+          "clock unless --tick-hz says otherwise; read it, do not assume it", writable=False),
 )
 
 PARAMS: MappingProxyType[int, Param] = MappingProxyType({p.id: p for p in _ROWS})

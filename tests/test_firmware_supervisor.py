@@ -434,3 +434,12 @@ def test_parameters_written_at_run_time_act_on_the_next_tick() -> None:
     fw.estop()
     fw.run_for(clock, 1)
     assert board.log[-1][3] == DriveDC(0.0, abs(board.log[-2][1]) / 2e5)
+
+
+def test_a_telemetry_rate_above_the_tick_rate_is_refused() -> None:
+    """One sample per tick at most (issue 10: a higher rate was accepted)."""
+    fw, board, clock = make()
+    rate = param("telemetry.rate_hz").id
+    assert fw.set_param(rate, fw.tick_hz) == ErrorCode.OK
+    assert fw.set_param(rate, fw.tick_hz * 1.01) == ErrorCode.OUT_OF_RANGE
+    assert fw.params["telemetry.rate_hz"] == fw.tick_hz  # nothing half-applied
