@@ -18,8 +18,11 @@ board's running slip count, which is not on the sample (a real board cannot sens
 
 from __future__ import annotations
 
+import contextlib
+
 from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
-from protocol.errors import LinkError, LinkTimeout, NackError
+from protocol.enums import ErrorCode
+from protocol.errors import LinkError, LinkTimeout, NackError, SchemaMismatch
 from protocol.messages import Message, Role, spec
 from protocol.peer import Handler, HandlerResult, Peer
 
@@ -54,6 +57,8 @@ class LinkBoardPort(BoardPort):
         #: drives sent and unchanged drives not re-sent (refresh pending), for tests and stats
         self.drives_sent = 0
         self.drives_skipped = 0
+        #: handshakes repeated after the board refused us with SCHEMA_MISMATCH
+        self.reidentified = 0
         self._periods = 0  # running period count, unwrapped
         self._period_raw: int | None = None  # the last sample's 8-bit count
         self._slips = 0  # the board's slip count at the last anchor
@@ -108,7 +113,14 @@ class LinkBoardPort(BoardPort):
             ns = max(0, round(t_s * 1e9))
             (reply,) = peer.request_encoded(_ADVANCE, {"time_ns": ns}, _pack_advance(ns),
                                             timeout=self.timeout_s, retries=self.retries)
-        except (LinkTimeout, NackError) as exc:
+        except NackError as exc:
+            if exc.code is ErrorCode.SCHEMA_MISMATCH:
+                # the board refuses us since someone else's IDENTIFY (a stray client on the
+                # board link, a board restarted under us): identify again, so that the next
+                # exchange works and a board-lost fault can be cleared
+                self._reidentify()
+            raise TimeoutError(f"board refused: {exc}") from exc
+        except LinkTimeout as exc:
             raise TimeoutError(f"board did not answer: {exc}") from exc
         except LinkError as exc:  # closed, lost or garbled: the board watchdog's business, not a crash
             raise TimeoutError(f"board link failed: {exc}") from exc
@@ -125,6 +137,12 @@ class LinkBoardPort(BoardPort):
         # generator and faults stay the decoded enums (ints): no conversion per tick
         return BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._periods, v["generator"], v["faults"],
                            self._slips)
+
+    def _reidentify(self) -> None:
+        """Handshake again (counted in ``reidentified``); a failure is the next exchange's."""
+        self.reidentified += 1
+        with contextlib.suppress(LinkTimeout, NackError, LinkError, SchemaMismatch):
+            self.handshake(timeout_s=max(self.timeout_s, 0.05))
 
     def resync(self) -> None:
         """Anchor on BOARD_COUNTERS at the next exchange (fresh slip count)."""

@@ -104,3 +104,27 @@ def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds
         assert fw.set_mode(Mode.AUTO) == ErrorCode.OK and fw.move_abs(_truth(board) + 200e-9) == ErrorCode.OK
         ex.advance(400)
         assert fw.status().mode == Mode.AUTO and not fw.status().flags & StatusFlag.FAULT
+
+
+def test_a_stray_wrong_schema_identify_on_the_board_link_is_recovered_from() -> None:
+    """One wrong-schema IDENTIFY made the board refuse the firmware for good, and the
+    firmware's fault could never be cleared (issue 10). Now the firmware identifies again."""
+    from protocol.handshake import Identity, identity_message
+    from protocol.messages import SCHEMA_HASH, Role
+
+    with build_lockstep(seed=1) as stack:
+        fw, board, ex, server = stack.firmware, stack.board, stack.executive, stack.server
+        assert server is not None
+        assert fw.set_mode(Mode.AUTO) == ErrorCode.OK
+        ex.advance(40)
+        stray = Identity(Role.HOST, 0, schema_hash=SCHEMA_HASH ^ 1)
+        server.peer.handle(identity_message(stray, reply=False, seq=7))  # someone else's IDENTIFY on the board link
+        ex.advance(10)
+        port = stack.port
+        assert getattr(port, "reidentified", 0) == 1
+        ex.advance(100)
+        st = fw.status()
+        assert st.mode == Mode.AUTO and not st.flags & StatusFlag.FAULT  # the gap was 1 tick, not 0.2 s
+        assert fw.move_abs(_truth(board) + 100e-9) == ErrorCode.OK
+        ex.advance(400)
+        assert abs(_truth(board) - fw.status().target_m) < 2.48e-9
