@@ -59,6 +59,7 @@ class ErrorCode(IntEnum):
     MOVE_NO_STEPS = 14  #: move failed: coarse periods ran but the stage did not step
     BOARD_LOST = 15  #: fault: no valid board sample for watchdog.board_timeout (link lost, closed or garbled)
     BOARD_FAULT = 16  #: fault: the board latched WATCHDOG or LEASE (it stopped driving on its own)
+    BAD_SEQUENCE = 17  #: command SEQ is behind the expected one and not a duplicate of that command
 
 
 class BoardMode(IntEnum):

@@ -55,7 +55,7 @@ from protocol.messages import (
     make,
     spec,
 )
-from protocol.reliable import ReliableReceiver, ReliableSender, RetransmitPolicy
+from protocol.reliable import ReliableReceiver, ReliableSender, RetransmitPolicy, Verdict
 
 __all__ = ["Peer", "Handler", "HandlerResult"]
 
@@ -291,7 +291,8 @@ class Peer:
             if self._refused is not None:
                 self._reply(self._nack(msg.seq, BY_NAME[name].id, ErrorCode.SCHEMA_MISMATCH))
                 return None
-            answer = self.receiver.handle(msg, self._execute)
+            answer = self.receiver.handle(msg, self._execute,
+                                          lambda code: self._nack(msg.seq, BY_NAME[name].id, code))
             if answer is not None:
                 self._reply(answer)
             return None
@@ -414,7 +415,20 @@ class Peer:
         s = BY_ID.get(bad.msg_id)
         if s is not None and s.reliability in (Reliability.REPLY, Reliability.TELEMETRY):
             return
-        self._reply(self._nack(bad.seq, bad.msg_id, bad.error.code, bad.error.field_index))
+        nack = self._nack(bad.seq, bad.msg_id, bad.error.code, bad.error.field_index)
+        if s is not None and s.reliability is Reliability.COMMAND:
+            # a command frame refused before it could run (bad length, a field out of
+            # range) consumes its SEQ like any refusal: the commander moves on (§4)
+            answer = self.receiver.answer(bad.seq, bad.msg_id, lambda: nack,
+                                          lambda code: self._nack(bad.seq, bad.msg_id, code))
+            if answer is not None:
+                self._reply(answer)
+            return
+        if s is None and self.receiver.classify(bad.seq) is Verdict.NEW:
+            # an unknown id may have been meant as the next command: consume its SEQ so that
+            # a commander that counted it goes on (anything else is NACKed and forgotten)
+            self.receiver.answer(bad.seq, bad.msg_id, lambda: nack, lambda code: nack)
+        self._reply(nack)
 
     def close(self) -> None:
         """Close the link (idempotent)."""

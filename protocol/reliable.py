@@ -21,8 +21,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 
+from protocol.enums import ErrorCode
 from protocol.errors import LinkTimeout, ProtocolError
-from protocol.messages import Message
+from protocol.messages import _BY_NAME, Message
 
 __all__ = ["RetransmitPolicy", "Pending", "ReliableSender", "Verdict", "ReliableReceiver", "SEQ_MOD"]
 
@@ -174,10 +175,11 @@ class ReliableReceiver:
     def __init__(self, history: int = 32) -> None:
         self.history = history
         self._expected: int | None = None  # None: not synchronised, accept any sequence number
-        self._answers: OrderedDict[int, Message] = OrderedDict()
+        self._answers: OrderedDict[int, tuple[int, Message]] = OrderedDict()  # seq -> (msg id, answer)
         self.executed = 0
         self.duplicates = 0
         self.dropped = 0
+        self.refused = 0  #: NACKed BAD_SEQUENCE
 
     @property
     def expected(self) -> int | None:
@@ -198,21 +200,43 @@ class ReliableReceiver:
             return Verdict.DUPLICATE
         return Verdict.OUT_OF_ORDER
 
-    def handle(self, msg: Message, execute: Callable[[Message], Message]) -> Message | None:
+    def handle(self, msg: Message, execute: Callable[[Message], Message],
+               refuse: Callable[[ErrorCode], Message]) -> Message | None:
         """Run ``execute`` (which returns the ACK/NACK) once per command; the answer to send,
-        or None (out of order, or a duplicate too old to remember)."""
-        verdict = self.classify(msg.seq)
+        or None (ahead of the expected SEQ: dropped, the commander goes back). ``refuse(code)``
+        builds the NACK of a frame that is refused without being executed."""
+        return self.answer(msg.seq, _BY_NAME[msg.name].id, lambda: execute(msg), refuse)
+
+    def answer(self, seq: int, msg_id: int, execute: Callable[[], Message],
+               refuse: Callable[[ErrorCode], Message]) -> Message | None:
+        """The rule of PROTOCOL.md §4 for a command frame ``(seq, msg_id)`` that arrived intact:
+
+        * the expected SEQ: ``execute()`` once (its ACK or NACK), SEQ consumed;
+        * one of the last ``history`` SEQs *with the same message id*: a duplicate (its
+          answer was lost): the stored answer again, not executed again;
+        * behind otherwise (another command reusing an old SEQ, or one too old to
+          remember): NACK BAD_SEQUENCE, nothing executed, nothing consumed;
+        * ahead of the expected SEQ (a gap): None, dropped; the commander goes back.
+
+        A frame refused before execution (bad length, a field out of range, an unknown id)
+        is answered through here too, so it consumes its SEQ like any refusal."""
+        verdict = self.classify(seq)
         if verdict is Verdict.DUPLICATE:
-            self.duplicates += 1
-            return self._answers.get(msg.seq)
+            stored = self._answers.get(seq)
+            if stored is not None and stored[0] == msg_id:
+                self.duplicates += 1
+                return stored[1]
+            self.refused += 1
+            return refuse(ErrorCode.BAD_SEQUENCE)
         if verdict is Verdict.OUT_OF_ORDER:
             self.dropped += 1
             return None
-        answer = execute(msg)
-        self._expected = (msg.seq + 1) % SEQ_MOD
+        answer = execute()
+        self._expected = (seq + 1) % SEQ_MOD
         self.executed += 1
-        self._answers[msg.seq] = answer
-        self._answers.move_to_end(msg.seq)
+        self._answers[seq] = (msg_id, answer)
+        self._answers.move_to_end(seq)
         while len(self._answers) > self.history:
             self._answers.popitem(last=False)
         return answer
+

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import pytest
 
 from protocol.enums import ErrorCode
@@ -11,6 +13,12 @@ from protocol.links import InProcessLink
 from protocol.messages import SCHEMA_HASH, Message, Role, make
 from protocol.peer import Peer
 from protocol.reliable import ReliableReceiver, ReliableSender, RetransmitPolicy
+
+
+def _refuse(cmd: Message) -> Callable[[ErrorCode], Message]:
+    def nack(code: ErrorCode) -> Message:
+        return Message("NACK", {"ref_seq": cmd.seq, "ref_id": cmd.spec.id, "error": code, "field_index": 255}, cmd.seq)
+    return nack
 
 
 def _ack(cmd: Message) -> Message:
@@ -27,12 +35,12 @@ def test_lost_ack_leads_to_one_retransmit_and_exactly_one_execution() -> None:
         return _ack(m)
 
     cmd = tx.submit(make("MOVE_REL", distance=1e-6), now=0.0)
-    first_answer = rx.handle(cmd, execute)  # executed; this ACK is lost on the way back
+    first_answer = rx.handle(cmd, execute, _refuse(cmd))  # executed; this ACK is lost on the way back
     assert first_answer is not None and len(executed) == 1
     assert tx.poll(0.049) == []  # not yet due
     again = tx.poll(0.050)  # RTO expired: resend
     assert [m.seq for m in again] == [cmd.seq]
-    answer = rx.handle(again[0], execute)  # duplicate: replay, do not execute
+    answer = rx.handle(again[0], execute, _refuse(again[0]))  # duplicate: replay, do not execute
     assert answer == first_answer
     assert len(executed) == 1 and rx.duplicates == 1
     assert tx.on_answer(answer["ref_seq"], 0.051) is not None
@@ -49,16 +57,16 @@ def test_go_back_n_keeps_order_after_a_lost_command() -> None:
         return _ack(m)
 
     first = tx.submit(make("MOVE_ABS", position=-1e-9), 0.0)  # synchronises the receiver
-    tx.on_answer(rx.handle(first, execute)["ref_seq"], 0.001)  # type: ignore[index]
+    tx.on_answer(rx.handle(first, execute, _refuse(first))["ref_seq"], 0.001)  # type: ignore[index]
     sent = [tx.submit(make("MOVE_ABS", position=i * 1e-9), 0.0) for i in range(4)]
     assert not tx.can_submit()
     with pytest.raises(ProtocolError, match="in flight"):
         tx.submit(make("STOP"), 0.0)
     # the first of them is lost; the others arrive after a gap and are dropped
-    assert [rx.handle(m, execute) for m in sent[1:]] == [None, None, None]
+    assert [rx.handle(m, execute, _refuse(m)) for m in sent[1:]] == [None, None, None]
     assert rx.dropped == 3
     for m in tx.poll(1.0):  # go back: everything unacknowledged, in order
-        answer = rx.handle(m, execute)
+        answer = rx.handle(m, execute, _refuse(m))
         assert answer is not None
         tx.on_answer(answer["ref_seq"], 1.001)
     assert order == [-1e-9] + [i * 1e-9 for i in range(4)]
@@ -76,10 +84,10 @@ def test_out_of_order_and_duplicates_once_synchronised() -> None:
 
     msgs = [make("STOP", seq=s % 256) for s in range(250, 262)]  # wraps through 255 -> 0
     for m in msgs:
-        assert rx.handle(m, execute) is not None
+        assert rx.handle(m, execute, _refuse(m)) is not None
     assert count == 12 and rx.expected == 262 % 256
-    assert rx.handle(msgs[3], execute) == _ack(msgs[3])  # old: replayed
-    assert rx.handle(make("STOP", seq=100), execute) is None  # a gap: dropped
+    assert rx.handle(msgs[3], execute, _refuse(msgs[3])) == _ack(msgs[3])  # old: replayed
+    assert rx.handle(make("STOP", seq=100), execute, _refuse(make("STOP", seq=100))) is None  # a gap: dropped
     assert count == 12 and rx.dropped == 1
 
 
@@ -182,3 +190,56 @@ def test_telemetry_halves_are_joined_and_losses_counted() -> None:
     j.feed(head)
     assert j.feed(make("TELEMETRY_AUX", time_tag=7, target=0.0, voltage=0.0, mode=Mode.IDLE)) is None  # wrong tag
     assert j.samples == 1 and j.unpaired == 3
+
+
+# ------------------------------------------------------------------ the contract of §4, exactly
+def _device() -> tuple[Peer, InProcessLink, list[str]]:
+    host_link, dev_link = InProcessLink.pair("contract")
+    ran: list[str] = []
+
+    def run(m: Message) -> None:
+        ran.append(f"{m.name}:{m.seq}")
+
+    device = Peer(dev_link, role=Role.FIRMWARE, handlers={"MOVE_REL": run, "STOP": run, "MOVE_ABS": run})
+    dev_link.set_handler(device.handle)
+    return device, host_link, ran
+
+
+def _answers(link: InProcessLink) -> list[tuple[str, int, int]]:
+    out = []
+    while (m := link.recv(0)) is not None:
+        out.append((m.name, m["ref_seq"], int(m.values.get("error", 0))))
+    return out
+
+
+def test_a_frame_refused_before_execution_consumes_its_seq() -> None:
+    """A MOVE_ABS whose field is out of range is NACKed with the field's index *and* its SEQ
+    is used: the commander's next command (SEQ + 1) runs (it once waited for SEQ again)."""
+    device, host, ran = _device()
+    with device, host:
+        host.send(make("STOP", seq=10))
+        too_far = (2_100_000_000).to_bytes(4, "little", signed=True)  # 0.21 m: outside +-0.2 m
+        host._send_internal((11, make("MOVE_ABS", position=0.0).spec.id, too_far))
+        device.poll(0.1)
+        host.send(make("STOP", seq=12))
+        assert _answers(host) == [("ACK", 10, 0), ("NACK", 11, int(ErrorCode.OUT_OF_RANGE)), ("ACK", 12, 0)]
+        assert ran == ["STOP:10", "STOP:12"]
+        host._send_internal((11, make("MOVE_ABS", position=0.0).spec.id, too_far))  # its duplicate
+        device.poll(0.1)
+        assert _answers(host) == [("NACK", 11, int(ErrorCode.OUT_OF_RANGE))]
+
+
+def test_duplicates_are_matched_on_seq_and_message_id() -> None:
+    """A STOP that reuses an executed MOVE_REL's SEQ once got the MOVE_REL's ACK and was not
+    executed; now it is NACKed BAD_SEQUENCE. A true duplicate still gets the stored ACK."""
+    device, host, ran = _device()
+    with device, host:
+        host.send(make("MOVE_REL", distance=1e-6, seq=20))
+        host.send(make("STOP", seq=21))
+        host.send(make("MOVE_REL", distance=1e-6, seq=20))  # a retransmission: answered, not run again
+        host.send(make("STOP", seq=20))  # another command on an old SEQ
+        assert _answers(host) == [("ACK", 20, 0), ("ACK", 21, 0), ("ACK", 20, 0),
+                                  ("NACK", 20, int(ErrorCode.BAD_SEQUENCE))]
+        assert ran == ["MOVE_REL:20", "STOP:21"]
+        host.send(make("STOP", seq=22))  # the session goes on
+        assert _answers(host) == [("ACK", 22, 0)] and ran[-1] == "STOP:22"
