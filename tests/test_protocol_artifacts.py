@@ -87,3 +87,53 @@ def test_cli_decode_errors_exit_2_with_one_line(
     assert main(["protocol", "decode", *args]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
+
+
+def test_the_schema_hash_is_rebuilt_from_protocol_md_alone() -> None:
+    """An independent implementation of §5's recipe that reads only PROTOCOL.md (issue 10:
+    the hash could not be rebuilt from the document): the canonical text block hashes to
+    the hash the document states, and every message and field of §7's tables is in it."""
+    import hashlib
+    import re
+
+    doc = PROTOCOL_MD_PATH.read_text()
+    stated = int(re.search(r"schema hash \*\*0x([0-9a-f]{8})\*\*", doc).group(1), 16)  # type: ignore[union-attr]
+    block = doc.split("rebuilds the hash from this block and the tables of §7 alone):\n\n```text\n", 1)[1]
+    text = block.split("\n```", 1)[0] + "\n"
+    assert int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "big") == stated == SCHEMA_HASH
+    lines = text.splitlines()
+    messages = {int(ln.split()[0]): ln.split()[1] for ln in lines if not ln.startswith(" ")}
+    section7 = doc.split("## 7. Messages", 1)[1].split("## 8.", 1)[0]
+    headings = re.findall(r"^### (\d+) `(\w+)`", section7, re.M)
+    assert {int(i): n for i, n in headings} == messages
+    fields = {(ln.split()[0], ln.split()[1]) for ln in lines if ln.startswith("  ")}
+    rows = set(re.findall(r"^\| [\d.]+ \| `(\w+)` \| (\w+) \|", section7, re.M))
+    assert rows == fields
+
+
+def test_the_documented_nack_example_is_what_the_firmware_sends() -> None:
+    """§8's READ_ONLY example once showed field 1 while the firmware sends 255."""
+    from firmware_py.host_server import FirmwareServer
+    from host.sim.lockstep import build_lockstep
+    from protocol.doc import _examples
+    from protocol.links.inprocess import InProcessLink
+    from protocol.messages import Role
+    from protocol.peer import Peer
+
+    doc = "\n".join(_examples())
+    assert "SET_PARAM(param_id=60, value=5000)" in doc
+    assert "NACK(ref_seq=2, ref_id=23, error=ErrorCode.READ_ONLY, field_index=255)" in doc
+    with build_lockstep(seed=0) as stack:
+        server = FirmwareServer(stack.firmware)
+        host_end, fw_end = InProcessLink.pair("doc")
+        server.attach(fw_end)
+        assert server.peer is not None
+        fw_end.set_handler(server.peer.handle)
+        host = Peer(host_end, role=Role.HOST)
+        host.handshake()
+        host_end.send(make("SET_PARAM", seq=2, param_id=60, value=5000.0))
+        answer = host_end.recv(1.0)
+        assert answer is not None and answer.name == "NACK"
+        assert dict(answer.values) == {"ref_seq": 2, "ref_id": 23, "error": ErrorCode.READ_ONLY, "field_index": 255}
+        host.close()
+        server.detach()
