@@ -106,3 +106,25 @@ def test_advance_into_the_past_is_refused_and_changes_nothing() -> None:
     finally:
         peer.close()
         server.close()
+
+
+def test_the_board_sends_its_heartbeat_every_100_ms_of_board_time() -> None:
+    """PROTOCOL.md lists HEARTBEAT as board -> firmware; the board never sent one (issue 10)."""
+    from host.sim.lockstep import build_lockstep
+    from protocol.enums import BoardMode
+
+    with build_lockstep(seed=0) as stack:
+        assert isinstance(stack.port, LinkBoardPort)
+        beats: list[float] = []
+        original = stack.port._on_heartbeat
+
+        def count(msg: Message) -> None:
+            beats.append(msg["uptime"])
+            original(msg)
+
+        stack.port.handlers["HEARTBEAT"] = count
+        stack.port.peer.register({"HEARTBEAT": count})
+        stack.executive.advance(20_000 * 1 // 2)  # 0.5 s
+        assert len(beats) == 5 and beats == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4], abs=1e-4)
+        assert stack.port.board_heartbeat is not None
+        assert stack.port.board_heartbeat[1] == BoardMode.DC and stack.port.board_heartbeat[2] == 0

@@ -137,3 +137,38 @@ def test_the_documented_nack_example_is_what_the_firmware_sends() -> None:
         assert dict(answer.values) == {"ref_seq": 2, "ref_id": 23, "error": ErrorCode.READ_ONLY, "field_index": 255}
         host.close()
         server.detach()
+
+
+def test_wrong_direction_messages_are_handled_as_the_document_says() -> None:
+    """§5 "What a second client must know": a command or request in the wrong direction is
+    NACKed UNKNOWN_MESSAGE, a stream or reply dropped; the firmware powers up IDLE."""
+    from firmware_py.host_server import FirmwareServer
+    from host.sim.lockstep import build_lockstep
+    from protocol.enums import Mode
+    from protocol.links.inprocess import InProcessLink
+    from protocol.messages import Role
+    from protocol.peer import Peer
+
+    doc = PROTOCOL_MD_PATH.read_text()
+    assert "refused as if unknown: a command or request gets `NACK UNKNOWN_MESSAGE`" in doc
+    with build_lockstep(seed=0) as stack:
+        assert stack.firmware.status().mode == Mode.IDLE
+        server = FirmwareServer(stack.firmware)
+        host_end, fw_end = InProcessLink.pair("dir")
+        server.attach(fw_end)
+        assert server.peer is not None
+        fw_end.set_handler(server.peer.handle)
+        host = Peer(host_end, role=Role.HOST)
+        host.handshake()
+        sent = [make("DRIVE_DC", seq=5, volts=1.0, ramp_time=0.0), make("DRIVE_STOP", seq=0, ramp_rate=1000),
+                make("ADVANCE", seq=9, time_ns=5),
+                make("BOARD_SAMPLE", seq=1, counts=0, voltage=0.0, periods=0, valid=True, generator=0, faults=0)]
+        answers = []
+        for m in sent:
+            host_end.send(m)
+            a = host_end.recv(0.2)
+            answers.append(None if a is None else (a.name, a["ref_id"], a["error"]))
+        assert answers == [None, ("NACK", 7, ErrorCode.UNKNOWN_MESSAGE), ("NACK", 8, ErrorCode.UNKNOWN_MESSAGE), None]
+        assert stack.firmware.status().mode == Mode.IDLE  # nothing was applied
+        host.close()
+        server.detach()

@@ -3,7 +3,7 @@
 :class:`BoardServer` answers the firmware's messages with a :class:`VirtualBoard`:
 DRIVE_DC / DRIVE_SAWTOOTH (stream), DRIVE_STOP and CLEAR_BOARD_FAULT (commands),
 ADVANCE -> BOARD_SAMPLE and GET_BOARD_STATUS -> BOARD_STATUS + BOARD_COUNTERS (requests). Every valid
-message feeds the board's link watchdog.
+message feeds the board's link watchdog. It sends a HEARTBEAT every 100 ms of board time.
 
 Two time bases, chosen at construction, never inside the physics:
 
@@ -29,7 +29,10 @@ from protocol.peer import Handler, HandlerResult, Peer
 from virtual_board.board import VirtualBoard
 from virtual_board.observer import TruthStream
 
-__all__ = ["BoardServer"]
+__all__ = ["BoardServer", "HEARTBEAT_S"]
+
+#: the board's HEARTBEAT period (s of board time), as the firmware's default
+HEARTBEAT_S = 0.1
 
 
 def _refused(name: str, exc: ValueError) -> NackError:
@@ -68,6 +71,7 @@ class BoardServer:
         if truth is not None:  # only then: the plain ADVANCE stays the lock-step hot path
             self.handlers["ADVANCE"] = self._advance_observed
         self.peer = Peer(link, role=Role.BOARD, node_id=node_id, handlers=self.handlers)
+        self._next_heartbeat = 0.0  # board time of the next HEARTBEAT (s)
 
     @property
     def lockstep(self) -> bool:
@@ -128,6 +132,8 @@ class BoardServer:
                 board.advance_to(msg.values["time_ns"] * 1e-9)  # refuses going back in time
             except ValueError as exc:
                 raise NackError(f"ADVANCE into the past: {exc}", ErrorCode.OUT_OF_RANGE, 0) from exc
+        if board.t_s >= self._next_heartbeat:
+            self._heartbeat()
         counts, valid, volts, periods, generator, faults = board.read()
         if not -160.0 <= volts <= 160.0:  # the field's range (the amplifier never leaves +-150 V)
             volts = max(-160.0, min(160.0, volts))
@@ -157,6 +163,17 @@ class BoardServer:
     def housekeeping(self) -> None:
         """Integrate to the present (wall-clock mode): lets the watchdog act on a quiet link."""
         self._catch_up()
+        if self.board.t_s >= self._next_heartbeat:
+            self._heartbeat()
+
+    def _heartbeat(self) -> None:
+        """HEARTBEAT every :data:`HEARTBEAT_S` of board time (in lock-step from ADVANCE, on
+        the wall clock from :meth:`housekeeping`): uptime, BoardMode, BoardFault bits."""
+        board = self.board
+        t = board.t_s
+        self._next_heartbeat = t + HEARTBEAT_S
+        self.peer.send("HEARTBEAT", uptime=min(t, 4294967.295), mode=int(board.amplifier.mode),
+                       flags=board.status().faults & 0xFFFF)
 
     def serve(self, stop: Callable[[], bool], *, poll_s: float = 0.005) -> None:
         """Serve until ``stop()`` is true: dispatch arrivals, integrate between them."""
