@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import stat
 import subprocess
 import sys
@@ -136,3 +137,45 @@ def test_demo_json_exits_1_when_truth_says_a_target_was_missed(tmp_path: Path) -
     assert missed["settle_time_ms"] is None and abs(missed["final_error_nm"]) > 0.99e6  # it never left
     assert missed["slip_events"] < 1000  # a few periods tried, no 5000 steps
     assert wall < 60.0
+
+
+def test_killing_up_with_sigkill_leaves_no_orphans(tmp_path: Path) -> None:
+    """SIGKILL of `up` once left the board and firmware running, holding the port (issue
+    10): they watch a pipe from it and stop when it closes; the stale state file is noticed."""
+    from host.stack.state import running_stack
+
+    state = tmp_path / "up.json"
+    env = dict(os.environ, STICKSLIP_STATE=str(state), PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "up", "--host-port", "0"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("stickslip up: host socket://127.0.0.1:"), line
+        data = json.loads(state.read_text())
+        host, _, port = data["host"][len("socket://"):].rpartition(":")
+        proc.kill()
+        proc.wait(10)
+        deadline = time.monotonic() + 10
+        while not all(_gone(p) for p in data["pids"]) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert all(_gone(p) for p in data["pids"]), data["pids"]
+        with socket.socket() as s, pytest.raises(ConnectionRefusedError):
+            s.settimeout(1.0)
+            s.connect((host, int(port)))
+        old_env = os.environ.get("STICKSLIP_STATE")
+        os.environ["STICKSLIP_STATE"] = str(state)
+        try:
+            assert running_stack() is None and not state.exists()  # stale, noticed, removed
+        finally:
+            if old_env is None:
+                del os.environ["STICKSLIP_STATE"]
+            else:
+                os.environ["STICKSLIP_STATE"] = old_env
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for f in (proc.stdout, proc.stderr):
+            if f is not None:
+                f.close()

@@ -19,7 +19,10 @@ stdout, then logs to stderr.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
+import select
 import signal
 import sys
 import time
@@ -40,17 +43,36 @@ _CHAPTER_GAINS_MIN_HZ = 10_000.0
 
 
 class _Stop:
-    """SIGINT / SIGTERM set a flag; servers poll it between work items."""
+    """SIGINT / SIGTERM set a flag; servers poll it between work items. With
+    ``$STICKSLIP_WATCH_STDIN=1`` (a child of ``stickslip up``) the end of stdin counts too:
+    the parent holds the pipe's other end, so its death (even SIGKILL) stops the child
+    instead of leaving it an orphan holding the port."""
+
+    #: how often the parent's pipe is looked at (s)
+    WATCH_S = 0.05
 
     def __init__(self) -> None:
         self.flag = False
+        self.reason = ""
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._set)
+        self._watch = os.environ.get("STICKSLIP_WATCH_STDIN") == "1"
+        self._next_watch = 0.0
 
     def _set(self, signum: int, frame: Any) -> None:
         self.flag = True
+        self.reason = signal.Signals(signum).name
 
     def __call__(self) -> bool:
+        if self._watch and not self.flag and (now := time.monotonic()) >= self._next_watch:
+            self._next_watch = now + self.WATCH_S
+            with contextlib.suppress(OSError, ValueError):
+                ready, _, _ = select.select([sys.stdin.fileno()], [], [], 0)
+                if ready and not os.read(sys.stdin.fileno(), 4096):
+                    self.flag = True
+                    self.reason = "parent gone (stdin closed)"
+                    print(f"stickslip {sys.argv[1] if len(sys.argv) > 1 else ''}: {self.reason}: stopping",
+                          file=sys.stderr)
         return self.flag
 
 

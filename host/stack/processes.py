@@ -89,10 +89,12 @@ class Stack:
     # ------------------------------------------------------------------ lifecycle
     def _spawn(self, name: str, args: list[str]) -> _Child:
         stderr = tempfile.TemporaryFile()  # noqa: SIM115 - owned by _Child, closed in stop()
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # the child's stdin is a pipe only we write to: when we die (even SIGKILL) the kernel
+        # closes it, the child reads EOF and stops as on SIGTERM (firmware: ramp to 0 V)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", STICKSLIP_WATCH_STDIN="1")
         proc = subprocess.Popen(
             [sys.executable, "-m", "host.cli", *args],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=stderr, env=env,
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr, env=env,
             start_new_session=True,  # Ctrl-C in a terminal reaches us, not the children directly
         )
         return _Child(name, proc, stderr)
@@ -180,8 +182,10 @@ class Stack:
                     with contextlib.suppress(ProcessLookupError):
                         child.proc.kill()
                     child.proc.wait(timeout)
-            if child.proc.stdout is not None:
-                child.proc.stdout.close()
+            for pipe in (child.proc.stdin, child.proc.stdout):
+                if pipe is not None:
+                    with contextlib.suppress(OSError):
+                        pipe.close()
             with contextlib.suppress(OSError):
                 child.stderr.seek(0)
                 self.logs[child.name] = child.stderr.read().decode(errors="replace")
