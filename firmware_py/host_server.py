@@ -24,7 +24,11 @@ from protocol.links.base import Link
 from protocol.messages import Message, Role, make
 from protocol.peer import Handler, HandlerResult, Peer
 
-__all__ = ["FirmwareServer"]
+__all__ = ["FirmwareServer", "HOST_MESSAGES_PER_TICK"]
+
+#: host messages processed per tick at most; the rest waits for the next tick (at 2 kHz
+#: that is 16,000 a second, far above any client's need, and bounded work per tick)
+HOST_MESSAGES_PER_TICK = 8
 
 log = logging.getLogger("firmware_py.host_server")
 
@@ -91,10 +95,10 @@ class FirmwareServer:
         if peer is None:
             return
         try:
-            peer.pump()
+            peer.pump(max_messages=HOST_MESSAGES_PER_TICK)  # a budget: a flooder cannot starve control
             self._stream(peer, t_s)
         except (LinkClosed, LinkError) as exc:
-            log.info("host link %s closed: %s", peer.link.name, exc)
+            log.warning("host link %s closed: %s", peer.link.name, exc)
             self.disconnects += 1
             self.detach()
 

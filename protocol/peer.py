@@ -162,14 +162,19 @@ class Peer:
             wait = deadline - now if wake is None else min(deadline, wake) - now
             self._wait(max(0.0, wait))
 
-    def pump(self) -> None:
-        """Retransmit what is due and process what has arrived, without waiting."""
+    def pump(self, max_messages: int | None = None) -> int:
+        """Retransmit what is due and process what has arrived, without waiting: at most
+        ``max_messages`` (None: all; the rest waits in the link for the next pump, so a
+        flooding peer cannot take the caller's loop). Returns how many were processed."""
         self._retransmit(self.clock())
-        while True:
+        count = 0
+        while max_messages is None or count < max_messages:
             before = self.link.stats.rx_messages
             self._wait(0.0)
             if self.link.stats.rx_messages == before:
-                return
+                break
+            count += 1
+        return count
 
     def _retransmit(self, now: float) -> None:
         try:

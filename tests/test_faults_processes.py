@@ -52,3 +52,84 @@ def test_board_killed_the_firmware_faults_board_lost_and_keeps_serving(tmp_path:
         assert stack.firmware.proc.poll() is None
     finally:
         stack.stop()
+
+
+def _flood(url: str, payload: bytes, seconds: float, *, once: bool = False) -> tuple[int, str]:
+    """Write ``payload`` (repeatedly, or ``once``) to the host port for at most ``seconds``
+    and never read; returns (bytes written, how it ended)."""
+    import socket as _socket
+
+    host, _, port = url[len("socket://"):].rpartition(":")
+    written = 0
+    with _socket.create_connection((host, int(port)), timeout=2.0) as s:
+        s.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, 4096)  # and read nothing
+        end = time.monotonic() + seconds
+        view = memoryview(payload)
+        while time.monotonic() < end:
+            s.settimeout(max(0.05, end - time.monotonic()))
+            try:
+                n = s.send(view)
+            except TimeoutError:
+                continue  # the firmware reads at its own pace (a budget per tick)
+            except OSError as exc:
+                return written, f"closed by the firmware ({exc.__class__.__name__})"
+            written += n
+            if n < len(view):
+                view = view[n:]
+            elif once:
+                return written, "all written"
+            else:
+                view = memoryview(payload)
+    return written, "time up"
+
+
+def test_a_client_that_floods_and_never_reads_cannot_starve_the_hold(tmp_path: Path) -> None:
+    """Issue 10, item 3: requests flooded by a client that reads nothing (the firmware's
+    answers pile up) and 10 MB of garbage mixed with valid frames: the firmware works a
+    bounded number of host messages per tick, never blocks on a write, drops the client
+    when it stops reading, and the stage holds inside the on-target window on truth."""
+    import random
+
+    from host.sim.truth import TruthClient
+    from protocol.framing import encode_frame
+    from protocol.handshake import identity_message, local_identity
+    from protocol.messages import Role, frame_message, make
+
+    stack = Stack()
+    stack.start()
+    try:
+        with Positioner(stack.host_url) as p:
+            p.move_to("150nm").wait(10)
+            target = p.status().target_m
+        hello = frame_message(identity_message(local_identity(Role.HOST), reply=False, seq=1))
+        ask = b"".join(frame_message(make("GET_STATUS", seq=k & 0xFF)) for k in range(2000))
+        with TruthClient(stack.truth_url) as truth:
+            truth.poll(0.1)
+            written, how = _flood(stack.host_url, hello + ask, seconds=15.0)
+            samples = truth.poll(0.2)
+            rng = random.Random(4)
+            garbage = bytearray(rng.randbytes(10 * 1024 * 1024))
+            # valid frames hidden in it: BOARD_SAMPLEs (the wrong direction: dropped) and, every
+            # 64 KB, a GET_STATUS (answered: a few kB the non-reading socket can hold)
+            sample = encode_frame(3, 9, bytes(8))
+            status = encode_frame(3, 24, b"")
+            for at in range(0, len(garbage) - 16, 4096):
+                frame = status if at % 65536 == 0 else sample
+                garbage[at:at + len(frame)] = frame
+            g_written, g_how = _flood(stack.host_url, hello + bytes(garbage), seconds=20.0, once=True)
+            samples += truth.poll(0.3)
+        assert written > 10_000 and "closed by the firmware" in how, (written, how)  # not reading: dropped
+        assert g_written == len(hello) + 10 * 1024 * 1024 and g_how == "all written", (g_written, g_how)
+        errors = sorted(abs(s.position_m - target) for s in samples)
+        # held on truth as on target: the median inside the +-2.48 nm window, 99 % inside twice
+        # it (the on-target flag's own hysteresis; an idle 2 kHz hold with 1 nm noise reads
+        # p99 2.2 nm, max 3.3 nm; under this flood p99 2.3-2.4 nm, max 3.0-5.5 nm)
+        assert len(errors) > 500 and errors[len(errors) // 2] <= 2.48e-9, errors[len(errors) // 2]
+        assert errors[int(0.99 * len(errors))] <= 2 * 2.48e-9, errors[-20:]
+        assert stack.firmware is not None and stack.firmware.proc.poll() is None
+        with Positioner(stack.host_url) as p:  # and the next client is served, no fault
+            st = p.status()
+            assert not st.fault and st.flags & StatusFlag.ON_TARGET
+            assert not st.flags & (StatusFlag.BOARD_FAULT | StatusFlag.BOARD_WATCHDOG)  # no watchdog trip
+    finally:
+        stack.stop()

@@ -53,6 +53,7 @@ class LinkStats:
     tx_messages: int = 0
     rx_messages: int = 0
     tx_bytes: int = 0  #: payload-carrying bytes handed to the transport
+    tx_dropped: int = 0  #: telemetry not sent because the peer reads too slowly (latest wins)
     rx_invalid: int = 0  #: intact but undecodable units (see :class:`InvalidFrame`)
     rx_ignored: int = 0  #: units that are not ours (CAN error/remote/extended frames)
     recv_timeouts: int = 0

@@ -19,7 +19,7 @@ from typing import Any
 from protocol.errors import DecodeError, LinkClosed, LinkError
 from protocol.framing import Deframer, Frame
 from protocol.links.base import InvalidFrame, Link
-from protocol.messages import Message, decode, decode_frame, frame_message
+from protocol.messages import BY_NAME, Message, Reliability, decode, decode_frame, frame_message
 
 __all__ = ["StreamLink", "SerialLink", "SocketLink", "PtyMasterLink", "set_raw"]
 
@@ -123,23 +123,70 @@ class SerialLink(StreamLink):
         self.port.close()
 
 
+#: bytes a SocketLink queues for a slow reader before it drops telemetry (counted)
+OUT_SOFT_BYTES = 16 * 1024
+#: bytes queued for a peer that does not read at all: the link fails (the server disconnects)
+OUT_HARD_BYTES = 256 * 1024
+
+
 class SocketLink(StreamLink):
-    """A connected TCP socket (the server end of a ``socket://`` link), TCP_NODELAY set."""
+    """A connected TCP socket (the server end of a ``socket://`` link), TCP_NODELAY set.
+
+    Writes never block (the firmware serves hosts from its control loop): what the kernel
+    does not take is queued here and sent on the next write or read. Past
+    :data:`OUT_SOFT_BYTES` queued, telemetry is dropped (``stats.tx_dropped``); past
+    :data:`OUT_HARD_BYTES` the peer is not reading and the link fails with ``LinkError``.
+    """
 
     def __init__(self, sock: socket.socket, name: str | None = None) -> None:
         super().__init__(name or "tcp:{}:{}".format(*sock.getpeername()[:2]))
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        # a bounded kernel buffer, so that "the peer does not read" is found within a
+        # bounded backlog (loopback would otherwise buffer megabytes first)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, OUT_SOFT_BYTES * 4)
         sock.setblocking(False)
         self.sock = sock
+        self._out = bytearray()  # bytes the kernel has not taken yet
+
+    def send(self, msg: Message) -> None:
+        if len(self._out) > OUT_SOFT_BYTES and BY_NAME[msg.name].reliability is Reliability.TELEMETRY:
+            self.stats.tx_dropped += 1  # latest wins: a slow reader loses samples, not the loop
+            return
+        super().send(msg)
+
+    @property
+    def queued_bytes(self) -> int:
+        """Bytes waiting for the peer to read."""
+        return len(self._out)
+
+    def _flush(self) -> None:
+        while self._out:
+            try:
+                n = self.sock.send(self._out)
+            except BlockingIOError:
+                return
+            except OSError as exc:
+                raise LinkClosed(f"{self.name}: {exc}") from exc
+            del self._out[:n]
 
     def _write(self, data: bytes) -> None:
-        self.sock.setblocking(True)
-        try:
-            self.sock.sendall(data)
-        finally:
-            self.sock.setblocking(False)
+        self._flush()
+        if not self._out:
+            try:
+                n = self.sock.send(data)
+            except BlockingIOError:
+                n = 0
+            except OSError as exc:
+                raise LinkClosed(f"{self.name}: {exc}") from exc
+            data = data[n:]
+        if data:
+            if len(self._out) + len(data) > OUT_HARD_BYTES:
+                raise LinkError(f"{self.name}: the peer does not read ({len(self._out)} bytes queued)")
+            self._out += data
 
     def _read(self, timeout: float | None) -> bytes:
+        if self._out:
+            self._flush()
         try:
             data = self.sock.recv(_READ_CHUNK)
         except BlockingIOError:
