@@ -58,3 +58,19 @@ def test_the_state_file_is_private_atomic_and_a_stale_one_is_noticed(tmp_path: P
     assert state.running_stack() == {"pid": os.getpid(), "host": "socket://127.0.0.1:1"}
     path.write_text(json.dumps({"pid": 2**22 + 12345, "host": "socket://127.0.0.1:2"}))  # a dead pid
     assert state.running_stack() is None and not path.exists()  # stale: noticed and removed
+
+
+def test_up_refuses_a_bad_config_before_starting_anything(tmp_path: Path) -> None:
+    """It once started the board, waited 30 s for it and exited 3 ("board did not start")."""
+    import subprocess
+    import sys
+    import time
+
+    bad = tmp_path / "bin.toml"
+    bad.write_bytes(b"\xff\xfe\x00")
+    env = dict(os.environ, STICKSLIP_STATE=str(tmp_path / "up.json"))
+    t0 = time.monotonic()
+    run = subprocess.run([sys.executable, "-m", "host.cli", "up", "--config", str(bad)], capture_output=True,
+                         text=True, timeout=60, env=env)
+    assert run.returncode == 2 and "not a TOML text file" in run.stderr, run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1 and time.monotonic() - t0 < 10.0

@@ -329,6 +329,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     tick = parse_quantity(args.tick_hz, "frequency", name="--tick-hz") if args.tick_hz else None
     if not 0 <= args.host_port <= 65535:
         raise CliError(f"--host-port: {args.host_port} outside [0, 65535]")
+    _load_config(args)  # a bad --config is bad input (exit 2), before any process starts
     running = running_stack()
     if running is not None:  # taking over would leave the first stack running unadvertised
         raise CliError(f"a stack is already up (pid {running.get('pid')}, host {running.get('host')}); stop it, "
