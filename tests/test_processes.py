@@ -7,6 +7,7 @@ Moves are judged on the board's ground truth (SPEC §6: within +-2.48 nm for 5 m
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -15,7 +16,9 @@ import stat
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -40,8 +43,10 @@ def _gone(pid: int) -> bool:
         return True
 
 
-def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> None:
-    state = tmp_path / "up.json"
+@contextlib.contextmanager
+def _up(state: Path) -> Iterator[tuple[subprocess.Popen[str], dict[str, Any], dict[str, str]]]:
+    """`stickslip up` with its own state file, running: (process, advertised state, env).
+    Killed and its pipes closed on the way out, whatever happened."""
     env = dict(os.environ, STICKSLIP_STATE=str(state), PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "host.cli", "up", "--host-port", "0"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -49,7 +54,19 @@ def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> Non
         assert proc.stdout is not None
         line = proc.stdout.readline()
         assert line.startswith("stickslip up: host socket://127.0.0.1:"), line
-        data = json.loads(state.read_text())
+        yield proc, json.loads(state.read_text()), env
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for f in (proc.stdout, proc.stderr):
+            if f is not None:
+                f.close()
+
+
+def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> None:
+    state = tmp_path / "up.json"
+    with _up(state) as (proc, data, env):
         assert data["pid"] == proc.pid and len(data["pids"]) == 2 and data["tick_hz"] == "2000"
         # the state file names the ports that move the stage: only its owner reads it
         assert stat.S_IMODE(state.stat().st_mode) == 0o600
@@ -71,13 +88,6 @@ def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> Non
             time.sleep(0.05)
         assert all(_gone(p) for p in data["pids"])
         assert not state.exists()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for f in (proc.stdout, proc.stderr):
-            if f is not None:
-                f.close()
 
 
 def test_cross_process_lockstep_stack_moves() -> None:
@@ -139,20 +149,13 @@ def test_demo_json_exits_1_when_truth_says_a_target_was_missed(tmp_path: Path) -
     assert wall < 60.0
 
 
-def test_killing_up_with_sigkill_leaves_no_orphans(tmp_path: Path) -> None:
+def test_killing_up_with_sigkill_leaves_no_orphans(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """SIGKILL of `up` once left the board and firmware running, holding the port (issue
     10): they watch a pipe from it and stop when it closes; the stale state file is noticed."""
     from host.stack.state import running_stack
 
     state = tmp_path / "up.json"
-    env = dict(os.environ, STICKSLIP_STATE=str(state), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "up", "--host-port", "0"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line.startswith("stickslip up: host socket://127.0.0.1:"), line
-        data = json.loads(state.read_text())
+    with _up(state) as (proc, data, env):
         host, _, port = data["host"][len("socket://"):].rpartition(":")
         proc.kill()
         proc.wait(10)
@@ -163,19 +166,5 @@ def test_killing_up_with_sigkill_leaves_no_orphans(tmp_path: Path) -> None:
         with socket.socket() as s, pytest.raises(ConnectionRefusedError):
             s.settimeout(1.0)
             s.connect((host, int(port)))
-        old_env = os.environ.get("STICKSLIP_STATE")
-        os.environ["STICKSLIP_STATE"] = str(state)
-        try:
-            assert running_stack() is None and not state.exists()  # stale, noticed, removed
-        finally:
-            if old_env is None:
-                del os.environ["STICKSLIP_STATE"]
-            else:
-                os.environ["STICKSLIP_STATE"] = old_env
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for f in (proc.stdout, proc.stderr):
-            if f is not None:
-                f.close()
+        monkeypatch.setenv("STICKSLIP_STATE", str(state))
+        assert running_stack() is None and not state.exists()  # stale, noticed, removed

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -12,6 +15,7 @@ from protocol.dbc import DBC_PATH, generate_dbc
 from protocol.doc import PROTOCOL_MD_PATH, generate_protocol_md
 from protocol.enums import ErrorCode
 from protocol.framing import encode_frame
+from protocol.links.inprocess import InProcessLink
 from protocol.messages import MESSAGES, SCHEMA_HASH, encode, make
 from protocol.params import PARAMS
 
@@ -111,55 +115,52 @@ def test_the_schema_hash_is_rebuilt_from_protocol_md_alone() -> None:
     assert rows == fields
 
 
-def test_the_documented_nack_example_is_what_the_firmware_sends() -> None:
-    """§8's READ_ONLY example once showed field 1 while the firmware sends 255."""
+@contextlib.contextmanager
+def _firmware_and_host(name: str) -> Iterator[tuple[Any, InProcessLink]]:
+    """A lock-step firmware served on an in-process host link: (the stack, the host's end,
+    already IDENTIFY'd). Everything closed on the way out."""
     from firmware_py.host_server import FirmwareServer
     from host.sim.lockstep import build_lockstep
-    from protocol.doc import _examples
-    from protocol.links.inprocess import InProcessLink
     from protocol.messages import Role
     from protocol.peer import Peer
+
+    with build_lockstep(seed=0) as stack:
+        server = FirmwareServer(stack.firmware)
+        host_end, fw_end = InProcessLink.pair(name)
+        server.attach(fw_end)
+        assert server.peer is not None
+        fw_end.set_handler(server.peer.handle)
+        host = Peer(host_end, role=Role.HOST)
+        host.handshake()
+        try:
+            yield stack, host_end
+        finally:
+            host.close()
+            server.detach()
+
+
+def test_the_documented_nack_example_is_what_the_firmware_sends() -> None:
+    """§8's READ_ONLY example once showed field 1 while the firmware sends 255."""
+    from protocol.doc import _examples
 
     doc = "\n".join(_examples())
     assert "SET_PARAM(param_id=60, value=5000)" in doc
     assert "NACK(ref_seq=2, ref_id=23, error=ErrorCode.READ_ONLY, field_index=255)" in doc
-    with build_lockstep(seed=0) as stack:
-        server = FirmwareServer(stack.firmware)
-        host_end, fw_end = InProcessLink.pair("doc")
-        server.attach(fw_end)
-        assert server.peer is not None
-        fw_end.set_handler(server.peer.handle)
-        host = Peer(host_end, role=Role.HOST)
-        host.handshake()
+    with _firmware_and_host("doc") as (_, host_end):
         host_end.send(make("SET_PARAM", seq=2, param_id=60, value=5000.0))
         answer = host_end.recv(1.0)
         assert answer is not None and answer.name == "NACK"
         assert dict(answer.values) == {"ref_seq": 2, "ref_id": 23, "error": ErrorCode.READ_ONLY, "field_index": 255}
-        host.close()
-        server.detach()
-
 
 def test_wrong_direction_messages_are_handled_as_the_document_says() -> None:
     """§5 "What a second client must know": a command or request in the wrong direction is
     NACKed UNKNOWN_MESSAGE, a stream or reply dropped; the firmware powers up IDLE."""
-    from firmware_py.host_server import FirmwareServer
-    from host.sim.lockstep import build_lockstep
     from protocol.enums import Mode
-    from protocol.links.inprocess import InProcessLink
-    from protocol.messages import Role
-    from protocol.peer import Peer
 
     doc = PROTOCOL_MD_PATH.read_text()
     assert "refused as if unknown: a command or request gets `NACK UNKNOWN_MESSAGE`" in doc
-    with build_lockstep(seed=0) as stack:
+    with _firmware_and_host("dir") as (stack, host_end):
         assert stack.firmware.status().mode == Mode.IDLE
-        server = FirmwareServer(stack.firmware)
-        host_end, fw_end = InProcessLink.pair("dir")
-        server.attach(fw_end)
-        assert server.peer is not None
-        fw_end.set_handler(server.peer.handle)
-        host = Peer(host_end, role=Role.HOST)
-        host.handshake()
         sent = [make("DRIVE_DC", seq=5, volts=1.0, ramp_time=0.0), make("DRIVE_STOP", seq=0, ramp_rate=1000),
                 make("ADVANCE", seq=9, time_ns=5),
                 make("BOARD_SAMPLE", seq=1, counts=0, voltage=0.0, periods=0, valid=True, generator=0, faults=0)]
@@ -170,5 +171,3 @@ def test_wrong_direction_messages_are_handled_as_the_document_says() -> None:
             answers.append(None if a is None else (a.name, a["ref_id"], a["error"]))
         assert answers == [None, ("NACK", 7, ErrorCode.UNKNOWN_MESSAGE), ("NACK", 8, ErrorCode.UNKNOWN_MESSAGE), None]
         assert stack.firmware.status().mode == Mode.IDLE  # nothing was applied
-        host.close()
-        server.detach()
