@@ -130,9 +130,6 @@ _STRUCTURAL = {param("fine.controller").id}  # not writable while a move is in p
 #: a clamped fine loop still closes in while |error| drops this far below its best (2 counts, m)
 _SAT_PROGRESS_M = 2 * COUNT_M
 
-#: the stall guard is asked once this many periods have run since its last progress
-_STALL_BATCH = 8
-
 #: coarse starts from a DC level only if ramping it to 0 V takes less than this share of a tick
 _PRE_RAMP_TICKS = 0.25
 
@@ -224,7 +221,6 @@ class Firmware:
         self._resteps = 0  # re-centring steps of the present move
         self._budget = HandoverBudget(int(self._pv["handover.max_per_move"]))  # the hunting guard
         self._stall = StallGuard(int(self._pv["coarse.stall_periods"]), 0.0)  # limits set by _cache_params
-        self._stall_check = False  # periods completed since the guard was last asked
         self._lease_tripped = False  # the board's LEASE bit is up (counted once, clear requested)
         self._c: dict[str, int] = {name: 0 for name in Counters.__dataclass_fields__}
         self._cache_params()
@@ -917,12 +913,9 @@ class Firmware:
             committed = math.copysign(alpha * max(abs(amp_running) - u0, 0.0), amp_running)
         e_pred = target - rest - committed
         abs_e = abs(e_pred)
-        stall = self._stall
-        # the guard's answer changes only when periods complete or time runs out: ask then
-        if (self._stall_check or t_s - stall.t_s > stall.max_idle_s) and stall.stalled(t_s, rest):
+        if self._stall.check(t_s, rest):
             self._fail_move(ErrorCode.MOVE_NO_STEPS)
             return stop
-        self._stall_check = False
         cmd = self._coarse_law(e_pred, cfg)
         if self._last_step_window < abs_e <= self._one_step_m:
             cmd = planned_last_step(e_pred, cmd, cfg)
@@ -965,11 +958,6 @@ class Firmware:
         if completed is not None:
             cfg = self._coarse_cfg
             self._stall.ran(n, cfg.alpha_m_per_v * max(abs(completed.amplitude_v) - cfg.u0_v, 0.0))
-        # ask the guard every _STALL_BATCH periods (progress over a batch is far above the
-        # estimator's error), and at its limit
-        stall = self._stall
-        if stall.periods >= _STALL_BATCH or stall.periods >= stall.max_periods:
-            self._stall_check = True
 
     def _handover(self, counter: str) -> bool:
         """Count a coarse <-> fine hand-over; past ``handover.max_per_move`` in one move,

@@ -49,7 +49,7 @@ from __future__ import annotations
 from collections import Counter
 from enum import Enum
 
-__all__ = ["Phase", "TRANSITIONS", "Supervisor", "HandoverBudget", "StallGuard", "MAX_RESTEPS",
+__all__ = ["Phase", "TRANSITIONS", "Supervisor", "HandoverBudget", "StallGuard", "STALL_BATCH", "MAX_RESTEPS",
            "RECENTRE_FRACTION", "route_move", "after_coarse", "should_hand_back"]
 
 #: re-centring steps per move when coarse arrives away from mid-stroke (then fine takes it)
@@ -140,9 +140,18 @@ class HandoverBudget:
         return self.used <= self.limit
 
 
+#: the stall guard looks at progress once this many periods have run since its last progress
+#: (over a batch, the predicted travel is far above the rest estimate's error)
+STALL_BATCH = 8
+
+
 class StallGuard:
     """Does coarse stepping move the stage? Counts the periods the board reports as run
-    (and their predicted travel, m) since the rest position last moved by half of it."""
+    (and their predicted travel, m) since the rest position last moved by half of it.
+
+    The answer can change only when periods complete or time runs out, so :meth:`check`
+    (the coarse tick's call) asks :meth:`stalled` only then: every :data:`STALL_BATCH`
+    periods, at the limit, and once no period has run for ``max_idle_s``."""
 
     def __init__(self, max_periods: int, max_idle_s: float) -> None:
         self.max_periods = max_periods  #: periods without progress that fail the move
@@ -151,6 +160,7 @@ class StallGuard:
         self.t_s = 0.0
         self.periods = 0
         self.expected_m = 0.0
+        self.due = False  #: periods have completed that :meth:`check` has not looked at
 
     def start(self, t_s: float, rest_m: float) -> None:
         """Stepping (re)starts, or progress was seen, at ``t_s`` from ``rest_m``."""
@@ -162,6 +172,15 @@ class StallGuard:
         if step_m > 0.0:
             self.periods += n
             self.expected_m += n * step_m
+        if self.periods >= STALL_BATCH or self.periods >= self.max_periods:
+            self.due = True
+
+    def check(self, t_s: float, rest_m: float) -> bool:
+        """:meth:`stalled`, asked only when its answer can have changed (see the class doc)."""
+        if not (self.due or t_s - self.t_s > self.max_idle_s):
+            return False
+        self.due = False
+        return self.stalled(t_s, rest_m)
 
     def stalled(self, t_s: float, rest_m: float) -> bool:
         """True when stepping has stalled (see the class doc); progress restarts the count."""
