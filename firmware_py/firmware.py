@@ -90,6 +90,7 @@ from firmware_py.supervisor import (
     should_hand_back,
 )
 from protocol.enums import BoardFault, CoarseLaw, ErrorCode, FineController, Mode, StatusFlag
+from protocol.messages import spec
 from protocol.params import PARAMS, param
 
 __all__ = ["Firmware", "Phase", "MAX_SAWTOOTH_HZ", "MAX_RAMP_S"]
@@ -97,7 +98,7 @@ __all__ = ["Firmware", "Phase", "MAX_SAWTOOTH_HZ", "MAX_RAMP_S"]
 #: open-loop sawtooth frequency limit (the coarse.f_max parameter's range)
 MAX_SAWTOOTH_HZ = PARAMS[param("coarse.f_max").id].maximum
 #: lowest non-zero open-loop sawtooth frequency: the DRIVE_SAWTOOTH field's resolution (Hz)
-MIN_SAWTOOTH_HZ = 1e-3
+MIN_SAWTOOTH_HZ = next(f.scale for f in spec("DRIVE_SAWTOOTH").fields if f.name == "frequency")
 #: longest open-loop DC ramp accepted, s
 MAX_RAMP_S = 10.0
 

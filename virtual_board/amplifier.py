@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass, field
 
 from protocol.enums import BoardMode, GeneratorState
+from protocol.messages import spec
 from virtual_board.config import BoardConfig
 
 __all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ", "GENERATOR_MIN_HZ"]
@@ -39,9 +40,10 @@ __all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ", "GENERATOR_MIN_HZ"
 #: than anything the firmware commands (its coarse.f_max, 20 kHz, where stepping has long
 #: saturated), so that the board can be characterised beyond the firmware's range.
 GENERATOR_MAX_HZ = 50_000.0
-#: Lowest non-zero frequency (Hz): the DRIVE_SAWTOOTH field's resolution (1 mHz, a period of
-#: 1000 s). Below it a period does not fit a float (1/f overflows and the edges become NaN).
-GENERATOR_MIN_HZ = 1e-3
+#: Lowest non-zero frequency (Hz): the DRIVE_SAWTOOTH frequency field's resolution (1 mHz, a
+#: period of 1000 s), read from the table. Below it a period does not fit a float (1/f
+#: overflows and the edges become NaN).
+GENERATOR_MIN_HZ = next(f.scale for f in spec("DRIVE_SAWTOOTH").fields if f.name == "frequency")
 
 # members bound once: the hot path compares modes by identity (``mode`` only ever holds
 # one of these), which skips the enum class attribute lookup on every piece

@@ -53,7 +53,6 @@ class _Stop:
 
     def __init__(self) -> None:
         self.flag = False
-        self.reason = ""
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._set)
         self._watch = os.environ.get("STICKSLIP_WATCH_STDIN") == "1"
@@ -61,7 +60,6 @@ class _Stop:
 
     def _set(self, signum: int, frame: Any) -> None:
         self.flag = True
-        self.reason = signal.Signals(signum).name
 
     def __call__(self) -> bool:
         if self._watch and not self.flag and (now := time.monotonic()) >= self._next_watch:
@@ -70,9 +68,8 @@ class _Stop:
                 ready, _, _ = select.select([sys.stdin.fileno()], [], [], 0)
                 if ready and not os.read(sys.stdin.fileno(), 4096):
                     self.flag = True
-                    self.reason = "parent gone (stdin closed)"
-                    print(f"stickslip {sys.argv[1] if len(sys.argv) > 1 else ''}: {self.reason}: stopping",
-                          file=sys.stderr)
+                    print(f"stickslip {sys.argv[1] if len(sys.argv) > 1 else ''}: parent gone (stdin closed): "
+                          "stopping", file=sys.stderr)
         return self.flag
 
 

@@ -154,11 +154,6 @@ class SocketLink(StreamLink):
             return
         super().send(msg)
 
-    @property
-    def queued_bytes(self) -> int:
-        """Bytes waiting for the peer to read."""
-        return len(self._out)
-
     def _flush(self) -> None:
         while self._out:
             try:
