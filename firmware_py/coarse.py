@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from protocol.enums import CoarseLaw
 
 __all__ = ["SawtoothCommand", "CoarseConfig", "uf_law", "bc_law", "coarse_command", "law_function", "step_prediction",
-           "planned_last_step"]
+           "planned_last_step", "full_step_m"]
 
 
 @dataclass(slots=True)  # not frozen: built every coarse tick (frozen costs 5x); treat as immutable
@@ -99,7 +99,12 @@ def planned_last_step(error_m: float, command: SawtoothCommand, cfg: CoarseConfi
     away, or for a zero error, ``command`` (the law's) is returned as it is; the frequency
     is the law's either way."""
     e = abs(error_m)
-    alpha, u0 = cfg.alpha_m_per_v, cfg.u0_v
-    if e == 0.0 or e > alpha * (cfg.u_max_v - u0):
+    if e == 0.0 or e > full_step_m(cfg):
         return command
-    return SawtoothCommand(math.copysign(u0 + e / alpha, error_m), command.frequency_hz)
+    return SawtoothCommand(math.copysign(cfg.u0_v + e / cfg.alpha_m_per_v, error_m), command.frequency_hz)
+
+
+def full_step_m(cfg: CoarseConfig) -> float:
+    """The longest step of the model, alpha (U_max - U0) (m; 180 nm by default): within it
+    :func:`planned_last_step` plans the last period."""
+    return cfg.alpha_m_per_v * max(0.0, cfg.u_max_v - cfg.u0_v)

@@ -73,7 +73,7 @@ from firmware_py.board_port import (
     DriveStop,
 )
 from firmware_py.clocks import TickSource
-from firmware_py.coarse import CoarseConfig, SawtoothCommand, law_function, planned_last_step
+from firmware_py.coarse import CoarseConfig, SawtoothCommand, full_step_m, law_function, planned_last_step
 from firmware_py.executive import Executive, ExecutiveStats, OverrunEvent
 from firmware_py.feedforward import SubStepModel
 from firmware_py.fine import FineConfig, FineLoop
@@ -285,8 +285,8 @@ class Firmware:
         self._host_timeout = pv["watchdog.host_timeout"]
         self._fine_enter = pv["handover.fine_enter"]
         self._last_step_window = pv["coarse.last_step_window"]
-        # the longest step of the model: within it, the last period is planned
-        self._one_step_m = self._coarse_cfg.alpha_m_per_v * max(0.0, self._coarse_cfg.u_max_v - self._coarse_cfg.u0_v)
+        # within the model's longest step the last period is planned (tested inline per tick)
+        self._one_step_m = full_step_m(self._coarse_cfg)
         self._budget.limit = int(pv["handover.max_per_move"])
         self._stall.max_periods = int(pv["coarse.stall_periods"])
         # a coarse episode with no period run for as long as that many take at f_min has stalled too

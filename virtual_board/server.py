@@ -121,12 +121,7 @@ class BoardServer:
         return None
 
     def _advance(self, msg: Message) -> HandlerResult:
-        # _arrived(), written out: this is every tick's request
-        board = self.board
-        if self.clock is not None:
-            self._catch_up()
-        board.note_command()
-        self.messages += 1
+        board = self._arrived()
         if self.clock is None:  # lock-step: the firmware's clock says where board time is
             try:
                 board.advance_to(msg.values["time_ns"] * 1e-9)  # refuses going back in time
