@@ -203,7 +203,6 @@ class Firmware:
         self._t_first: float | None = None
         self._position: float | None = None
         self._board_v = 0.0
-        self._sawtooth_active = False  # the generator is not IDLE (BOARD_SAMPLE.generator)
         self._generator = GEN_IDLE  # GeneratorState value of the last sample
         self._periods: int | None = None  # periods the board has completed (running count)
         self._last_valid_t = 0.0  # (both set by the first tick)
@@ -463,7 +462,7 @@ class Firmware:
             return self._nack(ErrorCode.OUT_OF_RANGE)
         if not (math.isfinite(ramp_s) and 0.0 <= ramp_s <= MAX_RAMP_S):
             return self._nack(ErrorCode.OUT_OF_RANGE)
-        if self._sawtooth_active or self._phase is _Phase.OPEN_SAWTOOTH:
+        if self._generator != GEN_IDLE or self._phase is _Phase.OPEN_SAWTOOTH:
             return self._nack(ErrorCode.BUSY)
         self._open_dc = (volts, ramp_s)
         self._open_dc_t0 = None
@@ -638,7 +637,6 @@ class Firmware:
             self._generator = gen
             self._periods = periods = sample.periods
             self._board_v = volts
-            self._sawtooth_active = active
             # Which sawtooth period is the board running? Only RUNNING and FINISHING have a
             # period in progress (PRE_RAMP is the board's DC ramp to 0 V: nothing has run).
             # A new one began if the generator has just started or a period completed since
@@ -800,14 +798,14 @@ class Firmware:
             self._route_move(rest)
         ph = self._phase
         if ph is _Phase.FINE_WAIT:
-            if self._sawtooth_active:
+            if self._generator != GEN_IDLE:
                 return stop
             self._start_fine(t_s, x, "generator_idle")
             ph = self._phase
         if ph is _Phase.COARSE:
             return self._coarse_tick(t_s, x, rest, stop)
         if ph is _Phase.COARSE_STOPPING:
-            if self._sawtooth_active:
+            if self._generator != GEN_IDLE:
                 return stop
             return self._after_coarse(t_s, x, stop)
         if ph is _Phase.FINE:
@@ -895,7 +893,7 @@ class Firmware:
         if target is None:
             self._go(_Phase.COARSE_STOPPING, "no_target")
             return stop
-        if not self._sawtooth_active and abs(self._board_v) > self._pre_ramp_v:
+        if self._generator == GEN_IDLE and abs(self._board_v) > self._pre_ramp_v:
             # A DC level that takes more than a quarter tick to ramp down (fine saturated at
             # a fast tick): ramp it to 0 V below the stick limit first. Given a sawtooth now,
             # the board would do that ramp itself while reporting the generator active, and
