@@ -135,8 +135,10 @@ _SAT_PROGRESS_M = 2 * COUNT_M
 _PRE_RAMP_TICKS = 0.25
 
 
-#: at most this share of the predicted error is travelled between two ticks in coarse mode
-_TICK_TRAVEL_FRACTION = 0.5
+#: at most this share of the predicted error is travelled between two ticks in coarse mode:
+#: a quarter, so that a tick or two missed on a loaded machine (the board steps on with the
+#: last command) still ends short of the target or just past it, not microns past
+_TICK_TRAVEL_FRACTION = 0.25
 
 
 class _Phase:
@@ -927,7 +929,7 @@ class Firmware:
         if nxt != 0.0 and cmd.frequency_hz > 0.0:
             # The board runs f / f_tick periods before the next tick can change anything:
             # at a slow tick (wall clock, 1-2 kHz) a 10 kHz sawtooth would run 5-10 steps
-            # blind. Cap f so one tick travels at most half the predicted error.
+            # blind. Cap f so one tick travels at most a quarter of the predicted error.
             f_cap = _TICK_TRAVEL_FRACTION * abs_e / (abs(nxt) * self.tick_s)
             if cmd.frequency_hz > f_cap:
                 cmd = SawtoothCommand(amp, f_cap)
