@@ -7,7 +7,7 @@ task                  period  priority  does
 ====================  ======  ========  =====================================================
 ``control``           1       0         the control tick (board exchange, loops, supervisor)
 ``host``              1       10        host messages in, status/telemetry out (never blocks)
-``accept``            ~20 ms  20        a new host connection replaces the old (TCP listener)
+``accept``            ~20 ms  20        a new host connection becomes a session (TCP listener)
 ====================  ======  ========  =====================================================
 
 It runs until ``stop()`` is true, checked between chunks of slots, then ramps the output
@@ -37,8 +37,9 @@ log = logging.getLogger("firmware_py.runtime")
 
 
 class HostListener:
-    """Where hosts connect: a TCP listener (one client at a time, the newest wins) or a
-    fixed link (pty master, CAN bus) attached once."""
+    """Where hosts connect: a TCP listener (up to
+    :data:`~firmware_py.host_server.MAX_HOST_CLIENTS` sessions, at most one in control) or
+    a fixed link (pty master, CAN bus) attached once."""
 
     def __init__(self, *, tcp: TcpServer | None = None, link: Link[Any] | None = None) -> None:
         if (tcp is None) == (link is None):
@@ -76,13 +77,16 @@ class HostListener:
 
 
 class FirmwareRuntime:
-    """Run ``firmware`` on ``clock`` serving hosts from ``listener``."""
+    """Run ``firmware`` on ``clock`` serving hosts from ``listener``; ``token``: what TCP
+    hosts must present in their SESSION (None: no token)."""
 
-    def __init__(self, firmware: Firmware, clock: TickSource, listener: HostListener, *, node_id: int = 0) -> None:
+    def __init__(self, firmware: Firmware, clock: TickSource, listener: HostListener, *, node_id: int = 0,
+                 token: int | None = None) -> None:
         self.firmware = firmware
         self.clock = clock
         self.listener = listener
-        self.server = FirmwareServer(firmware, node_id=node_id)
+        # a fixed link (pty, CAN bus) is its own trust boundary: the token guards the TCP port
+        self.server = FirmwareServer(firmware, node_id=node_id, token=token if listener.tcp is not None else None)
         self.executive = Executive(clock)
         firmware.use_executive(self.executive)
         self.executive.add_task("control", firmware.tick, period_ticks=1, priority=0)

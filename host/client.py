@@ -4,8 +4,17 @@ What users of pipython, pylablib and ophyd expect: a context manager that connec
 checks the firmware's identity and schema; ``move_to`` / ``move_by`` that return at once
 with a :class:`MoveStatus` whose ``wait(timeout)`` blocks until the move has ended (on
 target, refused, stopped, or failed); ``position``, ``status()``, ``stop()``, ``estop()``,
-``clear()``, parameters by name with unit suffixes, and live telemetry. Errors form a
-small tree on builtins, chained with ``from``:
+``clear()``, parameters by name with unit suffixes, and live telemetry.
+
+Sessions (PROTOCOL.md "Sessions and access"): on connecting the client presents the
+stack's token (``token=``, else ``$STICKSLIP_TOKEN``, else the token of the running
+``stickslip up`` it connects to) and observes; its first command takes control of the
+axis when nobody else holds it. ``take_over=True`` takes control from another client
+(who is told). A client that closes, or dies, while a move it commanded runs stops that
+move; :meth:`Positioner.release` first to leave it running. :meth:`unlock` enters the
+engineering level that safety parameters outside their safe ranges need.
+
+Errors form a small tree on builtins, chained with ``from``:
 
 * :class:`PositionerError` (base)
   * :class:`ConnectionFailed` (also ``ConnectionError``): no link, no answer, wrong schema
@@ -13,6 +22,7 @@ small tree on builtins, chained with ``from``:
   * :class:`MoveFailed`: a move ended without reaching its target (fault, stop, limit, or
     the firmware's named failure: MOVE_HUNTING, MOVE_NO_STEPS)
   * :class:`MoveTimeout` (also ``TimeoutError``): ``wait`` ran out of time
+  * :class:`ControlLost`: another client took control (``take_over``) during a move
 
 Values are SI floats (m, V, Hz, s) or strings with unit suffixes (``"1.5um"``).
 A move in IDLE first switches the firmware to AUTO (coarse far away, fine near the
@@ -35,7 +45,7 @@ from typing import Any
 from host.config import UNIT_DIMENSIONS
 from host.sim.metrics import V_MAX_M_PER_S
 from host.units import UnitError, parse_quantity
-from protocol.enums import ErrorCode, Mode, StatusFlag
+from protocol.enums import Access, ErrorCode, Mode, SessionReason, SessionRequest, StatusFlag
 from protocol.errors import LinkError, LinkTimeout, NackError, ProtocolError, SchemaMismatch
 from protocol.links import open_link
 from protocol.links.base import Link
@@ -49,8 +59,16 @@ _SAMPLES_KEPT = 65_536
 
 __all__ = [
     "Positioner", "MoveStatus", "Status", "PositionerError", "ConnectionFailed", "CommandRefused",
-    "MoveFailed", "MoveTimeout", "TelemetrySample",
+    "MoveFailed", "MoveTimeout", "ControlLost", "TelemetrySample",
 ]
+
+#: what a refusal means, for the message of :class:`CommandRefused`
+_REFUSAL_HINTS = {
+    ErrorCode.TOKEN_REQUIRED: "this stack needs its token: token=, $STICKSLIP_TOKEN or the state file of `up`",
+    ErrorCode.CONTROL_HELD: "another client controls the axis; take_over=True (CLI: --take-over) takes it",
+    ErrorCode.LOCKED: "a safety parameter outside its safe range needs the engineering level: unlock() "
+                      "(CLI: --unlock)",
+}
 
 
 class PositionerError(Exception):
@@ -80,6 +98,10 @@ class MoveFailed(PositionerError):
 
 class MoveTimeout(PositionerError, TimeoutError):
     """A move did not end within the time allowed."""
+
+
+class ControlLost(PositionerError):
+    """Another client took control of the axis (SESSION TAKE_OVER); this one observes now."""
 
 
 @dataclass(frozen=True)
@@ -194,8 +216,12 @@ class MoveStatus:
 
     def poll(self) -> Status | None:
         """One status read: the final status if the move has ended well, else None.
-        Raises :class:`MoveFailed` if it ended badly."""
+        Raises :class:`MoveFailed` if it ended badly, :class:`ControlLost` if another
+        client took control meanwhile."""
         st = self.positioner.status()
+        lost = getattr(self.positioner, "control_lost", "")
+        if lost:
+            raise ControlLost(f"move to {self.target_m * 1e9:.1f} nm: {lost}")
         if st.fault:
             self.final = st
             raise MoveFailed(f"move to {self.target_m * 1e9:.1f} nm failed: {st.state} "
@@ -244,17 +270,39 @@ class Positioner:
     """A connection to one axis' firmware.
 
     ``url``: any link URL (``socket://127.0.0.1:7700``, a pty path, ``can:virtual:bus0?node=1``)
-    or give an open ``link``. ``node_id``: the axis' CAN node id (must match the
+    or give an open ``link``; with neither, ``$STICKSLIP_PORT`` or the stack that
+    ``stickslip up`` advertises. ``node_id``: the axis' CAN node id (must match the
     firmware's). ``timeout``: seconds per command before :class:`ConnectionFailed`.
+    ``token``: the stack's token (int or 12 hex digits; default: ``$STICKSLIP_TOKEN``, else
+    the advertised stack's when ``url`` is its port). ``take_over``: take control from
+    another client at once (it is told and becomes an observer).
     """
 
     def __init__(self, url: str | None = None, *, link: Link[Any] | None = None, node_id: int = 0,
-                 timeout: float = 2.0) -> None:
-        if (url is None) == (link is None):
-            raise ValueError("give exactly one of url or link")
+                 timeout: float = 2.0, token: int | str | None = None, take_over: bool = False) -> None:
+        from host.stack.state import default_port, default_token, parse_token
+
+        if url is not None and link is not None:
+            raise ValueError("give one of url or link, not both")
+        if url is None and link is None:
+            url = default_port()
+            if url is None:
+                raise ConnectionFailed("no stack to talk to: start one with `stickslip up`, set $STICKSLIP_PORT "
+                                       "or pass a URL")
         self.url = url or (link.name if link is not None else "")
         self.timeout = timeout
         self.last_status: Status | None = None
+        #: this connection's access (SESSION_STATE), and whether it holds the engineering level
+        self.access = Access.NONE
+        self.engineering = False
+        #: why control was lost ("" while it was not): another client took it over
+        self.control_lost = ""
+        if isinstance(token, str):
+            token = parse_token(token)
+        elif token is None and link is None:
+            token = default_token(url)
+        if token is not None and not 0 <= token < 1 << 48:
+            raise ValueError("token outside 48 bits")
         try:
             self._link = link if link is not None else open_link(url)  # type: ignore[arg-type]
         except (ValueError, LinkError, OSError) as exc:
@@ -269,6 +317,7 @@ class Positioner:
             "TELEMETRY": self._on_telemetry,
             "TELEMETRY_AUX": self._on_telemetry,
             "HEARTBEAT": self._on_heartbeat,
+            "SESSION_STATE": self._on_session,
         }
         self._peer = Peer(self._link, role=Role.HOST, node_id=node_id, handlers=self.handlers)
         try:
@@ -280,6 +329,51 @@ class Positioner:
         except (ProtocolError, OSError) as exc:
             self.close()
             raise ConnectionFailed(f"no firmware answered on {self.url!r}: {exc}") from exc
+        self._token = token or 0
+        try:
+            self._session(SessionRequest.TAKE_OVER if take_over else SessionRequest.OBSERVE)
+        except CommandRefused as exc:
+            self.close()
+            raise ConnectionFailed(f"{self.url}: session refused: {exc}") from exc
+        except PositionerError:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ session
+    def _session(self, request: SessionRequest) -> None:
+        t = self._token
+        self._command("SESSION", token_lo=t & 0xFFFFFFFF, token_hi=t >> 32, request=request)
+
+    def _on_session(self, msg: Message) -> HandlerResult:
+        v = msg.values
+        self.access = Access(v["access"])
+        self.engineering = bool(v["engineering"])
+        if v["reason"] == SessionReason.TAKEN_OVER:
+            self.control_lost = "control of the axis was taken over by another client"
+        elif self.access is Access.CONTROLLER:
+            self.control_lost = ""
+        return None
+
+    def take_control(self, *, take_over: bool = False) -> None:
+        """Take control of the axis (``take_over``: even from another client, who is told).
+        Raises :class:`CommandRefused` (CONTROL_HELD) when another client has it."""
+        self._session(SessionRequest.TAKE_OVER if take_over else SessionRequest.CONTROL)
+
+    def release(self) -> None:
+        """Give control back and observe; a running move goes on without this client
+        (closing without this stops the move this client commanded)."""
+        self._session(SessionRequest.RELEASE)
+
+    def unlock(self) -> None:
+        """Enter the engineering level (needs control; logged by the firmware): safety
+        parameters may then be written outside their safe ranges."""
+        if self.access is not Access.CONTROLLER:
+            self.take_control()
+        self._session(SessionRequest.ENGINEERING)
+
+    def lock(self) -> None:
+        """Leave the engineering level."""
+        self._session(SessionRequest.LOCK)
 
     # ------------------------------------------------------------------ plumbing
     def close(self) -> None:
@@ -301,6 +395,8 @@ class Positioner:
                 with contextlib.suppress(PositionerError):
                     reason = self.status().fault_reason
             why = f" (fault: {reason}; `clear` after fixing it)" if reason else ""
+            if exc.code in _REFUSAL_HINTS:
+                why = f" ({_REFUSAL_HINTS[exc.code]})"
             raise CommandRefused(f"{name} refused: {exc.code.name}{why}", exc.code, reason) from exc
         except (LinkTimeout, LinkError, OSError) as exc:
             raise ConnectionFailed(f"{name}: {exc}") from exc
@@ -310,7 +406,8 @@ class Positioner:
             return self._peer.request(name, timeout=min(0.25, self.timeout),
                                       retries=max(1, int(self.timeout / 0.25)), **values)
         except NackError as exc:
-            raise CommandRefused(f"{name} refused: {exc.code.name}", exc.code) from exc
+            why = f" ({_REFUSAL_HINTS[exc.code]})" if exc.code in _REFUSAL_HINTS else ""
+            raise CommandRefused(f"{name} refused: {exc.code.name}{why}", exc.code) from exc
         except (LinkTimeout, LinkError, OSError) as exc:
             raise ConnectionFailed(f"{name}: {exc}") from exc
 

@@ -1,7 +1,10 @@
-"""CAN mapping: one message = one classic CAN frame with an 11-bit identifier.
+"""CAN mapping: one message = one classic CAN frame.
 
-``arbitration_id = node_id << 5 | msg_id`` (6-bit node 0..63, 5-bit message id 0..31, as
-ODrive's CAN Simple). The node id is always the *device's* (the firmware axis on the host
+Messages 0..31 use 11-bit standard identifiers, ``arbitration_id = node_id << 5 | msg_id``
+(6-bit node 0..63, 5-bit message id, as ODrive's CAN Simple). Messages 32..255 (the
+session messages and later additions: the 5-bit space is full) use 29-bit extended
+identifiers, ``arbitration_id = node_id << 8 | msg_id``; a frame's IDE bit tells the two
+apart, so the ranges never collide and every standard identifier keeps its meaning. The node id is always the *device's* (the firmware axis on the host
 bus, the board on the board bus): a commander addresses device N with N's id and device N
 answers with its own, and because every message has a fixed direction each identifier
 has exactly one transmitter, as CAN arbitration requires.
@@ -9,8 +12,7 @@ has exactly one transmitter, as CAN arbitration requires.
 The data field is the message payload (:mod:`protocol.messages`, little endian) followed,
 for COMMAND messages only, by one sequence byte, so commands are deduplicated on CAN as on
 serial links (every COMMAND payload is at most 7 bytes for this reason). Other messages
-carry no sequence number on CAN (``seq`` decodes as 0). Frames use standard ids
-(``is_extended_id=False``), no FD, no remote frames.
+carry no sequence number on CAN (``seq`` decodes as 0). No FD, no remote frames.
 """
 
 from __future__ import annotations
@@ -19,25 +21,42 @@ from protocol.enums import ErrorCode
 from protocol.errors import DecodeError, EncodeError
 from protocol.messages import BY_ID, MAX_MSG_ID, Message, Reliability, spec
 
-__all__ = ["NODE_BITS", "MSG_BITS", "MAX_NODE", "can_id", "split_can_id", "can_dlc", "encode_can", "decode_can"]
+__all__ = [
+    "NODE_BITS", "MSG_BITS", "EXT_MSG_BITS", "MAX_NODE", "MAX_STANDARD_MSG_ID", "can_id", "is_extended",
+    "split_can_id", "can_dlc", "encode_can", "decode_can",
+]
 
 MSG_BITS = 5
+#: message-id bits of an extended (29-bit) identifier
+EXT_MSG_BITS = 8
 NODE_BITS = 6
 MAX_NODE = (1 << NODE_BITS) - 1
+#: the last message id with an 11-bit standard identifier
+MAX_STANDARD_MSG_ID = (1 << MSG_BITS) - 1
+
+
+def is_extended(msg_id: int) -> bool:
+    """Whether message ``msg_id`` travels with a 29-bit extended identifier (ids 32..255)."""
+    return msg_id > MAX_STANDARD_MSG_ID
 
 
 def can_id(node: int, msg_id: int) -> int:
-    """11-bit identifier of message ``msg_id`` (0..31) for node ``node`` (0..63)."""
+    """Identifier of message ``msg_id`` (0..255) for node ``node`` (0..63): 11-bit
+    ``node << 5 | msg_id`` for ids 0..31, 29-bit ``node << 8 | msg_id`` above."""
     if not 0 <= node <= MAX_NODE:
         raise EncodeError(f"CAN node id {node!r} outside [0, {MAX_NODE}]")
     if not 0 <= msg_id <= MAX_MSG_ID:
         raise EncodeError(f"message id {msg_id!r} outside [0, {MAX_MSG_ID}]")
+    if msg_id > MAX_STANDARD_MSG_ID:
+        return node << EXT_MSG_BITS | msg_id
     return node << MSG_BITS | msg_id
 
 
-def split_can_id(arbitration_id: int) -> tuple[int, int]:
-    """``(node, msg_id)`` of an 11-bit identifier."""
-    return arbitration_id >> MSG_BITS & MAX_NODE, arbitration_id & MAX_MSG_ID
+def split_can_id(arbitration_id: int, extended: bool = False) -> tuple[int, int]:
+    """``(node, msg_id)`` of an identifier (``extended``: a 29-bit one)."""
+    if extended:
+        return arbitration_id >> EXT_MSG_BITS & MAX_NODE, arbitration_id & MAX_MSG_ID
+    return arbitration_id >> MSG_BITS & MAX_NODE, arbitration_id & MAX_STANDARD_MSG_ID
 
 
 def can_dlc(msg_id: int) -> int:
@@ -57,13 +76,17 @@ def encode_can(msg: Message, node: int | None = None) -> tuple[int, bytes]:
     return can_id(msg.node if node is None else node, s.id), data
 
 
-def decode_can(arbitration_id: int, data: bytes | bytearray) -> Message:
-    """Decode a standard-id CAN frame. Raises :class:`DecodeError` (``code`` = NACK reason)."""
-    if not 0 <= arbitration_id <= 0x7FF:
+def decode_can(arbitration_id: int, data: bytes | bytearray, extended: bool = False) -> Message:
+    """Decode a CAN frame (``extended``: its IDE bit). Raises :class:`DecodeError` (``code`` =
+    NACK reason)."""
+    if extended:
+        if not 0 <= arbitration_id <= (MAX_NODE << EXT_MSG_BITS | MAX_MSG_ID):
+            raise DecodeError(f"CAN id 0x{arbitration_id:x} is not a stickslip extended id", ErrorCode.UNKNOWN_MESSAGE)
+    elif not 0 <= arbitration_id <= 0x7FF:
         raise DecodeError(f"CAN id 0x{arbitration_id:x} is not an 11-bit id", ErrorCode.UNKNOWN_MESSAGE)
-    node, msg_id = split_can_id(arbitration_id)
+    node, msg_id = split_can_id(arbitration_id, extended)
     s = BY_ID.get(msg_id)
-    if s is None:
+    if s is None or is_extended(msg_id) != extended:
         raise DecodeError(f"unknown message id {msg_id} (CAN id 0x{arbitration_id:03x})", ErrorCode.UNKNOWN_MESSAGE)
     seq = 0
     if s.reliability is Reliability.COMMAND:

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from protocol.can import can_dlc, can_id
+from protocol.can import can_dlc, can_id, is_extended
 from protocol.messages import MESSAGES, PROTOCOL_VERSION, SCHEMA_HASH, Direction, Field, Reliability
 
 __all__ = ["generate_dbc", "DBC_PATH", "SENDERS"]
@@ -90,7 +90,7 @@ def generate_dbc(nodes: Sequence[int] = (0,)) -> str:
     for node in nodes:
         prefix = f"N{node}_" if prefix_names else ""
         for m in MESSAGES:
-            frame_id = can_id(node, m.id)
+            frame_id = can_id(node, m.id) | (0x80000000 if is_extended(m.id) else 0)  # DBC: bit 31 = extended
             tx, rx = _ends(m.direction)
             receivers = ",".join(rx)
             out.append(f"BO_ {frame_id} {prefix}{m.name}: {can_dlc(m.id)} {tx[0]}")

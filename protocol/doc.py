@@ -12,7 +12,7 @@ from enum import Enum, IntEnum, IntFlag
 from pathlib import Path
 
 from protocol import enums
-from protocol.can import can_dlc, encode_can
+from protocol.can import can_dlc, encode_can, is_extended
 from protocol.dispatch import RECEIVES, required
 from protocol.framing import CRC_CHECK, CRC_VARIANT, MAX_FRAME, MIN_FRAME, encode_frame
 from protocol.messages import (
@@ -28,7 +28,7 @@ from protocol.messages import (
     make,
     schema_text,
 )
-from protocol.params import PARAMS
+from protocol.params import PARAMS, Param
 from protocol.reliable import ReliableReceiver, RetransmitPolicy
 
 __all__ = ["generate_protocol_md", "PROTOCOL_MD_PATH"]
@@ -138,6 +138,11 @@ def _examples() -> list[str]:
         ("board -> firmware: BOARD_SAMPLE, 81 counts, 12.345 V, 3 periods run, valid, generator RUNNING "
          "(reply seq 3)",
          make("BOARD_SAMPLE", seq=3, counts=81, voltage=12.345, periods=3, valid=True, generator=2, faults=0)),
+        ("host -> firmware: SESSION with token 0123456789ab, request CONTROL (command seq 3; an extended "
+         "CAN id)", make("SESSION", seq=3, token_lo=0x456789AB, token_hi=0x0123, request=enums.SessionRequest.CONTROL)),
+        ("firmware -> host: SESSION_STATE before the ACK: controller, not engineering, GRANTED, 2 clients",
+         make("SESSION_STATE", access=enums.Access.CONTROLLER, engineering=0, reason=enums.SessionReason.GRANTED,
+              clients=2)),
     ]
     out = [
         "Each example gives the message, then the serial frame (`7E LEN SEQ ID payload CRC_lo CRC_hi`),",
@@ -149,11 +154,12 @@ def _examples() -> list[str]:
         payload = s.encode(msg.values)
         frame = encode_frame(msg.seq, s.id, payload)
         arb, data = encode_can(msg, node=1)
+        can_text = f"{arb:08X}" if is_extended(s.id) else f"{arb:03X}"
         out += [
             f"* {title}: `{msg}`",
             f"  * payload: `{_hex(payload) or '(empty)'}`",
             f"  * serial: `{_hex(frame)}`",
-            f"  * CAN: `{arb:03X}#{data.hex().upper()}`",
+            f"  * CAN: `{can_text}#{data.hex().upper()}`",
         ]
     out.append("")
     return out
@@ -161,16 +167,24 @@ def _examples() -> list[str]:
 
 def _param_table() -> list[str]:
     rows = [
-        "| id | name | unit | kind | min | max | default | writable | meaning |",
-        "|---:|---|---|---|---|---|---|---|---|",
+        "| id | name | unit | kind | min | max | default | writable | safe range | meaning |",
+        "|---:|---|---|---|---|---|---|---|---|---|",
     ]
     for p in sorted(PARAMS.values(), key=lambda p: p.id):
         doc = p.doc + (f" (choices: {', '.join(f'{i}={c}' for i, c in enumerate(p.choices))})" if p.choices else "")
         rows.append(
             f"| {p.id} | `{p.name}` | {p.unit} | {p.kind} | {_g(p.minimum)} | {_g(p.maximum)} | "
-            f"{_g(p.default)} | {'yes' if p.writable else 'no'} | {doc} |"
+            f"{_g(p.default)} | {'yes' if p.writable else 'no'} | {_safe(p)} | {doc} |"
         )
     return rows
+
+
+def _safe(p: Param) -> str:
+    if not p.guarded:
+        return "all"
+    lo = _g(p.safe_minimum if p.safe_minimum is not None else p.minimum)
+    hi = _g(p.safe_maximum if p.safe_maximum is not None else p.maximum)
+    return f"[{lo}, {hi}]: {p.safe_reason}"
 
 
 def _free_ids() -> str:
@@ -235,7 +249,7 @@ def generate_protocol_md() -> str:
         "* `0x7E` starts a frame. It is **not** escaped: payload and CRC bytes may equal 0x7E.",
         f"* `LEN` is the payload length, 0..8; a frame is therefore {MIN_FRAME}..{MAX_FRAME} bytes"
         f" (maximum frame size {MAX_FRAME}).",
-        "* `SEQ` is the sequence number (section 4), `MSG_ID` the message id (0..31).",
+        f"* `SEQ` is the sequence number (section 4), `MSG_ID` the message id (0..{MAX_MSG_ID}).",
         f"* `CRC` is **CRC-16/MCRF4XX** (crcmod name `'{CRC_VARIANT}'`): polynomial 0x1021 reflected,",
         f"  initial value 0xFFFF, no final XOR, check value 0x{CRC_CHECK:04X} for the ASCII bytes",
         "  `123456789`. It covers `LEN`, `SEQ`, `MSG_ID` and the payload (not the 0x7E), and is sent",
@@ -251,15 +265,21 @@ def generate_protocol_md() -> str:
         "",
         "## 3. CAN mapping",
         "",
-        "* Classic CAN, standard 11-bit identifiers: `id = node_id << 5 | msg_id` (node 0..63).",
+        "* Classic CAN. Messages 0..31: standard 11-bit identifiers `id = node_id << 5 | msg_id`",
+        "  (node 0..63). Messages 32..255 (the 5-bit space is full: the session messages and",
+        "  later additions): 29-bit extended identifiers `id = node_id << 8 | msg_id`; the IDE",
+        "  bit tells the two kinds apart, so they never collide. A receiver takes both kinds for",
+        "  its node and decodes a message id of 32 or more only from an extended frame (and 0..31",
+        "  only from a standard one); anything else is an unknown message.",
         "  The node id is always the device's: the commander addresses device N with N's ids and",
         "  device N answers with its own. Every message has a fixed direction, so each identifier",
         "  has exactly one transmitter.",
         "* Data = the payload, then for **COMMAND** messages one sequence byte (data length =",
         "  payload + 1). Other messages carry no sequence number on CAN: their replies are",
         "  matched by message id, and the device's ACK/NACK echo the command's sequence byte.",
-        "* `protocol/stickslip.dbc` describes every message for node 0 (frame id = message id);",
-        "  OR in `node << 5` for other nodes.",
+        "* `protocol/stickslip.dbc` describes every message for node 0 (frame id = message id;",
+        "  extended frames with bit 31 set, the DBC convention); OR in `node << 5` (standard) or",
+        "  `node << 8` (extended) for other nodes.",
         "",
         "## 4. Reliability and sequence numbers",
         "",
@@ -338,6 +358,45 @@ def generate_protocol_md() -> str:
         "  refused as if unknown: a command or request gets `NACK UNKNOWN_MESSAGE`; a stream,",
         "  telemetry or reply message is dropped without an answer.",
         "",
+        "### Sessions and access",
+        "",
+        "After `IDENTIFY` a host opens a **session** with `SESSION` (token, request). Each host",
+        "connection has an access level (`Access`):",
+        "",
+        "* `NONE`: a connection to a firmware started with a token (every `stickslip up` makes a",
+        "  random 48-bit one and writes it, as 12 hex digits, into its state file of mode 0600)",
+        "  starts here. Only `IDENTIFY` and `SESSION` are answered; everything else is NACKed",
+        "  `TOKEN_REQUIRED`. A `SESSION` with a wrong token is NACKed `TOKEN_REQUIRED` and the",
+        "  connection is closed. A firmware without a token (lock-step; a bare",
+        "  `stickslip firmware`) starts every connection as an observer and ignores the token.",
+        "* `OBSERVER`: `GET_STATUS`, `GET_PARAM`, writes of `telemetry.*` parameters, telemetry and",
+        "  heartbeats, and `STOP` / `ESTOP` (stopping is always allowed).",
+        "* `CONTROLLER`: everything else (moves, `SET_MODE`, open loop, `SET_PARAM`,",
+        "  `CLEAR_FAULT`). At most one connection controls. An observer's first such command",
+        "  takes control if nobody holds it (`SESSION_STATE` reason `IMPLICIT`); while another",
+        "  connection holds it the command is NACKed `CONTROL_HELD`. `SESSION TAKE_OVER` takes",
+        "  control explicitly: the old controller gets `SESSION_STATE` reason `TAKEN_OVER` and",
+        "  becomes an observer.",
+        "",
+        "`SESSION` requests: `OBSERVE` (present the token; a controller giving it releases",
+        "control), `CONTROL`, `TAKE_OVER`, `RELEASE` (back to observer), `ENGINEERING` (a",
+        "controller enters the engineering level) and `LOCK` (leaves it). The firmware answers",
+        "every granted request with `SESSION_STATE` (access, engineering, reason, connected",
+        "clients) and then the ACK.",
+        "",
+        "**A lost controller stops its move.** If the connection that commanded the running move",
+        "(`MOVE_ABS`, `MOVE_REL`, `OPEN_LOOP_SAWTOOTH`) closes or breaks without `SESSION RELEASE`",
+        "first, the firmware stops the move and holds (the host watchdog of client moves, on by",
+        "default). `RELEASE` detaches a move on purpose (`stickslip move --no-wait`).",
+        "",
+        "**Safety parameters** (section 11, column *safe range*) are written outside their safe",
+        "range only at the engineering level; otherwise NACK `LOCKED` and nothing changes. The",
+        "firmware logs each unlock, and `StatusFlag.SAFETY_UNLOCKED` is set while any safety",
+        "parameter is outside its safe range. Leaving the engineering level keeps the values.",
+        "",
+        "On a CAN host bus or a pty every frame is the same connection (the bus or the pty is",
+        "the trust boundary, as on ODrive); sessions still decide who controls.",
+        "",
         "## 6. Timing rules",
         "",
         f"* Command retransmission: RTO {pol.rto_initial * 1e3:g} ms initially, adaptive within"
@@ -369,7 +428,8 @@ def generate_protocol_md() -> str:
         "  `time_tag == time_us mod 256`. Unreliable: a receiver keeps the latest and counts gaps.",
         "* Ticks: the firmware exchanges one DRIVE_* + ADVANCE/BOARD_SAMPLE with the board per",
         "  tick: 20 kHz in lock-step, 2 kHz on the wall clock by default (`info.tick_hz`).",
-        "* One host connection at a time on a TCP listener: a new connection replaces the old.",
+        "* Up to 8 host connections at once on a TCP listener (one more is closed at once); 8 host",
+        "  messages per tick in all, shared equally (at least 2 per connection).",
         "* Wrapping counters (`periods`, `clamp_count`, ...) are compared modulo their width.",
         "",
         "### The sawtooth generator on the wire (`BOARD_SAMPLE.generator`, `.periods`)",
@@ -416,7 +476,8 @@ def generate_protocol_md() -> str:
     lines += ["## 8. Worked examples", "", *_examples()]
     lines += ["## 9. Error codes (`ErrorCode`)", "", *_enum_table(enums.ErrorCode), ""]
     lines += ["## 10. Enumerations", ""]
-    for enum in (Role, enums.Mode, enums.StatusFlag, enums.BoardMode, enums.GeneratorState, enums.BoardFault):
+    for enum in (Role, enums.Mode, enums.StatusFlag, enums.BoardMode, enums.GeneratorState, enums.BoardFault,
+                 enums.SessionRequest, enums.Access, enums.SessionReason):
         lines += [f"### `{enum.__name__}`", "", (enum.__doc__ or "").strip().splitlines()[0], ""]
         lines += _enum_table(enum)
         lines.append("")
@@ -425,7 +486,8 @@ def generate_protocol_md() -> str:
         "",
         "Values travel as f32 in the unit shown. Writes are validated against this table:",
         "unknown id -> NACK `UNKNOWN_PARAM`, not writable -> `READ_ONLY`, outside [min, max] or",
-        "not an integer for int/bool/enum kinds -> `OUT_OF_RANGE`.",
+        "not an integer for int/bool/enum kinds -> `OUT_OF_RANGE`; a safety parameter outside its",
+        "safe range without the engineering level -> `LOCKED` (section 5, Sessions and access).",
         "",
         *_param_table(),
         "",

@@ -7,7 +7,10 @@ from __future__ import annotations
 
 from enum import IntEnum, IntFlag
 
-__all__ = ["Mode", "StatusFlag", "ErrorCode", "BoardMode", "BoardFault", "FineController", "CoarseLaw"]
+__all__ = [
+    "Mode", "StatusFlag", "ErrorCode", "BoardMode", "BoardFault", "FineController", "CoarseLaw",
+    "GeneratorState", "SessionRequest", "Access", "SessionReason",
+]
 
 
 class Mode(IntEnum):
@@ -37,6 +40,7 @@ class StatusFlag(IntFlag):
     COARSE_ACTIVE = 1 << 10  #: the sawtooth generator is running
     MOVE_FAILED = 1 << 11  #: the last move ended without its target (last_error says why); cleared by the next move
     BOARD_FAULT = 1 << 12  #: the board reported a latched fault (its watchdog or drive lease): fault, never resumed silently
+    SAFETY_UNLOCKED = 1 << 13  #: a safety parameter is outside its safe range (set under the engineering level)
 
 
 class ErrorCode(IntEnum):
@@ -60,6 +64,9 @@ class ErrorCode(IntEnum):
     BOARD_LOST = 15  #: fault: no valid board sample for watchdog.board_timeout (link lost, closed or garbled)
     BOARD_FAULT = 16  #: fault: the board latched WATCHDOG or LEASE (it stopped driving on its own)
     BAD_SEQUENCE = 17  #: command SEQ is behind the expected one and not a duplicate of that command
+    TOKEN_REQUIRED = 18  #: no session with the stack's token on this connection (a wrong token also closes it)
+    CONTROL_HELD = 19  #: another client has control of the axis (SESSION TAKE_OVER takes it explicitly)
+    LOCKED = 20  #: a safety parameter outside its safe range needs the engineering level (SESSION ENGINEERING)
 
 
 class BoardMode(IntEnum):
@@ -100,3 +107,31 @@ class CoarseLaw(IntEnum):
 
     UF = 0  #: amplitude and frequency both proportional to the error (U/f)
     BC = 1  #: Breguet-Clavel: frequency proportional, amplitude constant
+
+
+class SessionRequest(IntEnum):
+    """What a host asks for with SESSION (PROTOCOL.md "Sessions and access")."""
+
+    OBSERVE = 0  #: present the token: read status, parameters and telemetry; STOP and ESTOP
+    CONTROL = 1  #: take control if no other live client has it (else NACK CONTROL_HELD)
+    TAKE_OVER = 2  #: take control from another client, who is told (SESSION_STATE TAKEN_OVER)
+    RELEASE = 3  #: give control back (become an observer); a running move goes on (detached)
+    ENGINEERING = 4  #: the controller unlocks the safety parameters' full ranges (logged)
+    LOCK = 5  #: the controller leaves the engineering level
+
+
+class Access(IntEnum):
+    """What one host connection may do."""
+
+    NONE = 0  #: no token yet: only IDENTIFY and SESSION are answered
+    OBSERVER = 1  #: reads, telemetry, STOP, ESTOP
+    CONTROLLER = 2  #: everything; at most one connection at a time
+
+
+class SessionReason(IntEnum):
+    """Why SESSION_STATE was sent."""
+
+    GRANTED = 0  #: the answer to this connection's SESSION
+    IMPLICIT = 1  #: control granted by this connection's first command (no other controller)
+    TAKEN_OVER = 2  #: another client took control with TAKE_OVER: this one is an observer now
+    RELEASED = 3  #: this connection released control

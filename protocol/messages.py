@@ -33,7 +33,17 @@ from types import MappingProxyType
 from typing import Any
 
 from protocol.codegen import flag_mask, generate
-from protocol.enums import BoardFault, BoardMode, ErrorCode, GeneratorState, Mode, StatusFlag
+from protocol.enums import (
+    Access,
+    BoardFault,
+    BoardMode,
+    ErrorCode,
+    GeneratorState,
+    Mode,
+    SessionReason,
+    SessionRequest,
+    StatusFlag,
+)
 from protocol.errors import DecodeError, EncodeError
 from protocol.framing import (
     CRC_C,
@@ -77,8 +87,9 @@ __all__ = [
 PROTOCOL_VERSION = 1
 #: classic CAN payload: the hard upper bound of every message
 MAX_PAYLOAD = 8
-#: message ids are 5 bits so that a CAN id is ``node_id << 5 | msg_id``
-MAX_MSG_ID = 31
+#: message ids are one byte on serial links; on CAN ids 0..31 take 11-bit identifiers
+#: ``node_id << 5 | msg_id`` and ids 32..255 29-bit ones ``node_id << 8 | msg_id`` (protocol.can)
+MAX_MSG_ID = 255
 #: position fixed point: 0.1 nm per count, i32 -> +-214.7 mm
 POSITION_SCALE_M = 1e-10
 #: voltage fixed point of DC commands and samples
@@ -531,6 +542,22 @@ _TABLE: tuple[MessageSpec, ...] = (
     ), "Simulation only: the virtual board's ground truth, streamed to an observer (a host-side judge) "
        "on its own link after IDENTIFY, at a fixed period of board time. A real board need not implement "
        "it and the firmware never uses it: closed-loop figures are judged on it (SPEC section 6)."),
+    # ---- sessions and access (host <-> firmware; extended CAN ids) ----------------------
+    MessageSpec(32, "SESSION", H2F, CMD, (
+        Field("token_lo", "u32", doc="the stack's token, low 32 bits (0 where the firmware requires none)"),
+        Field("token_hi", "u16", doc="the stack's token, high 16 bits"),
+        Field("request", "u8", enum=SessionRequest, doc="what the connection asks for"),
+    ), "Open or change this connection's session: present the token and ask to observe, take control, "
+       "take over, release, or enter or leave the engineering level. A wrong token is NACKed "
+       "TOKEN_REQUIRED and the connection closed; CONTROL while another client controls is NACKed "
+       "CONTROL_HELD. Answered by SESSION_STATE then ACK, or by NACK."),
+    MessageSpec(33, "SESSION_STATE", F2H, TLM, (
+        Field("access", "u8", enum=Access, doc="what this connection may do now"),
+        Field("engineering", "u8", maximum=1, doc="1: this connection holds the engineering level"),
+        Field("reason", "u8", enum=SessionReason, doc="why this was sent"),
+        Field("clients", "u8", doc="host connections the firmware serves now"),
+    ), "This connection's access, sent after each change: the answer to SESSION, control granted by a "
+       "first command, or control taken over by another client (TAKEN_OVER)."),
 )
 
 for _m in _TABLE:

@@ -5,6 +5,12 @@ default and meaning. The firmware validates writes against this table (out of ra
 nack OUT_OF_RANGE, unknown id -> UNKNOWN_PARAM, read-only -> READ_ONLY), the host CLI
 resolves names with it, and PROTOCOL.md is generated from it. Values travel as float32.
 
+A few *safety* parameters (the rate limiter's switch, the board watchdog, the stop ramp,
+the host watchdog) also carry a safe range inside their range: a host writes outside it
+only at the engineering level (SESSION ENGINEERING, like PI's command levels), otherwise
+the write is refused LOCKED and nothing changes. The firmware sets the status flag
+SAFETY_UNLOCKED while any of them is outside its safe range.
+
 Ids are part of the wire contract: never renumber, only append.
 """
 
@@ -14,7 +20,7 @@ import math
 from dataclasses import dataclass
 from types import MappingProxyType
 
-__all__ = ["Param", "PARAMS", "PARAMS_BY_NAME", "param", "validate_value"]
+__all__ = ["Param", "PARAMS", "PARAMS_BY_NAME", "SAFETY_PARAMS", "param", "validate_value", "outside_safe_range"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +37,17 @@ class Param:
     doc: str
     writable: bool = True
     choices: tuple[str, ...] = ()  #: names of enum values 0..n-1 (kind == "enum")
+    #: the safe range of a safety parameter (None: the whole range is safe); a write
+    #: outside it needs the engineering level
+    safe_minimum: float | None = None
+    safe_maximum: float | None = None
+    #: why the safe range is what it is (shown in PROTOCOL.md)
+    safe_reason: str = ""
+
+    @property
+    def guarded(self) -> bool:
+        """Whether part of the range needs the engineering level."""
+        return self.safe_minimum is not None or self.safe_maximum is not None
 
 
 _ROWS: tuple[Param, ...] = (
@@ -39,7 +56,8 @@ _ROWS: tuple[Param, ...] = (
     Param(2, "fine.ki", "1/s", "float", 0.0, 1e6, 7_940.0, "PI integral gain Ki = 1/Ti"),
     Param(3, "fine.rate_limit", "V/s", "float", 1e3, 1.5e6, 1.0e6,
           "fine-mode |dU/dt| limit; must stay below the board's stick limit (1.7e6 V/s)"),
-    Param(4, "fine.rate_limit_enabled", "", "bool", 0, 1, 1, "0 sends bare jumps (they slip: for study only)"),
+    Param(4, "fine.rate_limit_enabled", "", "bool", 0, 1, 1, "0 sends bare jumps (they slip: for study only)",
+          safe_minimum=1, safe_reason="without the limiter a fine step slips"),
     Param(5, "fine.controller", "", "enum", 0, 1, 0, "fine controller", choices=("pi", "2dof")),
     Param(6, "fine.voltage_limit", "V", "float", 0.0, 150.0, 150.0, "fine output clamp |U|"),
     # 2-DOF fine controller: the plant model its feedforward inverts (SPEC §2.1 defaults)
@@ -92,10 +110,14 @@ _ROWS: tuple[Param, ...] = (
     Param(40, "limits.soft_min", "m", "float", -0.2, 0.2, -0.1, "lower soft travel limit"),
     Param(41, "limits.soft_max", "m", "float", -0.2, 0.2, 0.1, "upper soft travel limit"),
     Param(42, "safety.stop_ramp_rate", "V/s", "float", 1e3, 1.5e6, 1.0e6,
-          "ramp rate to 0 V on stop / emergency stop / board fault (below the stick limit)"),
-    Param(50, "watchdog.host_timeout", "s", "float", 0.0, 60.0, 0.0, "host link silence before hold (0 = off)"),
+          "ramp rate to 0 V on stop / emergency stop / board fault (below the stick limit)",
+          safe_minimum=1e4, safe_reason="150 V to 0 within 15 ms"),
+    Param(50, "watchdog.host_timeout", "s", "float", 0.0, 60.0, 0.0,
+          "host link silence before hold (0 = off; a lost controlling client stops its move regardless)",
+          safe_maximum=10.0, safe_reason="a silent host is noticed within 10 s"),
     Param(51, "watchdog.board_timeout", "s", "float", 1e-3, 10.0, 0.2,
-          "board link silence before fault (below the board's own 0.3 s watchdog)"),
+          "board link silence before fault (below the board's own 0.3 s watchdog)",
+          safe_maximum=0.25, safe_reason="the firmware notices a lost board before the board's 0.3 s watchdog"),
     # host link
     Param(80, "telemetry.rate_hz", "Hz", "float", 0.0, 20_000.0, 0.0,
           "TELEMETRY + TELEMETRY_AUX pairs per second to the host (0 = off; at most the tick rate)"),
@@ -106,6 +128,8 @@ _ROWS: tuple[Param, ...] = (
 )
 
 PARAMS: MappingProxyType[int, Param] = MappingProxyType({p.id: p for p in _ROWS})
+#: the parameters with a safe range (ids)
+SAFETY_PARAMS: tuple[int, ...] = tuple(p.id for p in _ROWS if p.guarded)
 PARAMS_BY_NAME: MappingProxyType[str, Param] = MappingProxyType({p.name: p for p in _ROWS})
 
 assert len(PARAMS) == len(_ROWS) and len(PARAMS_BY_NAME) == len(_ROWS), "duplicate parameter id or name"
@@ -133,3 +157,9 @@ def validate_value(p: Param, value: float) -> float:
     if not (p.minimum <= value <= p.maximum):
         raise ValueError(f"{p.name}: {value!r} {p.unit} outside [{p.minimum:g}, {p.maximum:g}]")
     return float(value)
+
+
+def outside_safe_range(p: Param, value: float) -> bool:
+    """Whether writing ``value`` (already validated) to ``p`` needs the engineering level."""
+    return (p.safe_minimum is not None and value < p.safe_minimum) or (
+        p.safe_maximum is not None and value > p.safe_maximum)

@@ -170,7 +170,7 @@ def test_two_axes_on_one_bus_move_independently() -> None:
         assert stack.firmware(0).status().counters.nacks == 0
         assert stack.firmware(1).status().counters.nacks == 0
         assert stack.errors() == []
-        per_node = Counter(f.arbitration_id >> 5 for f in _drain(observer))
+        per_node = Counter(f.arbitration_id >> (8 if f.is_extended_id else 5) for f in _drain(observer))
         pairs = {n: [link for link in (*stack.links(0), *stack.links(1), a._link, b._link) if link.node == n]
                  for n in (1, 2, 33, 34)}
     # both axes' traffic was on the one bus (the observer saw all four nodes busy) ...
@@ -190,7 +190,7 @@ def test_two_axes_on_one_bus_move_independently() -> None:
 
 
 # ---------------------------------------------------------------------- (c) the wire
-def test_observer_sees_standard_ids_and_cantools_decodes_like_our_codec() -> None:
+def test_observer_sees_our_ids_and_cantools_decodes_like_our_codec() -> None:
     ch = _channel()
     with CanStack(ch, axes=2, lockstep=True, seed=7) as stack:
         a, b = stack.positioner(0), stack.positioner(1)
@@ -210,10 +210,12 @@ def test_observer_sees_standard_ids_and_cantools_decodes_like_our_codec() -> Non
     assert len(frames) > 500
     seen: dict[str, int] = {}
     for f in frames:
-        assert not f.is_extended_id and not f.is_fd and not f.is_remote_frame and not f.is_error_frame
-        assert 0 <= f.arbitration_id <= 0x7FF and f.dlc <= 8 and f.dlc == len(f.data)
-        node, msg_id = split_can_id(f.arbitration_id)
-        assert f.arbitration_id == node << 5 | msg_id and node in nodes
+        assert not f.is_fd and not f.is_remote_frame and not f.is_error_frame
+        ext = bool(f.is_extended_id)
+        assert f.arbitration_id <= (0x3FFF if ext else 0x7FF) and f.dlc <= 8 and f.dlc == len(f.data)
+        node, msg_id = split_can_id(f.arbitration_id, ext)
+        # messages 0..31 in standard frames, 32.. (the session messages) in extended ones
+        assert f.arbitration_id == node << (8 if ext else 5) | msg_id and node in nodes and ext == (msg_id >= 32)
         spec = BY_ID[msg_id]
         assert f.dlc == can_dlc(msg_id)
         # host<->firmware messages on firmware nodes, firmware<->board ones on board nodes
@@ -221,15 +223,16 @@ def test_observer_sees_standard_ids_and_cantools_decodes_like_our_codec() -> Non
         board_side = bool(spec.direction & (Direction.FW_TO_BOARD | Direction.BOARD_TO_FW))
         host_side = bool(spec.direction & (Direction.HOST_TO_FW | Direction.FW_TO_HOST))
         assert board_side if on_board_node else host_side, (spec.name, node)
-        ours = decode_can(f.arbitration_id, bytes(f.data))
-        theirs = DB.get_message_by_frame_id(msg_id).decode(bytes(f.data), decode_choices=False, scaling=True)
+        ours = decode_can(f.arbitration_id, bytes(f.data), ext)
+        theirs = DB.get_message_by_frame_id(msg_id, force_extended_id=ext).decode(
+            bytes(f.data), decode_choices=False, scaling=True)
         expected = _plain(dict(ours.values))
         if spec.reliability is Reliability.COMMAND:
             expected["seq"] = ours.seq
         assert theirs == expected, (spec.name, f)
         seen[spec.name] = seen.get(spec.name, 0) + 1
     for name in ("BOARD_SAMPLE", "ADVANCE", "DRIVE_DC", "TELEMETRY", "TELEMETRY_AUX", "STATUS",
-                 "STATUS_TARGET", "STATUS_COUNTERS", "MOVE_ABS", "ACK", "SET_PARAM"):
+                 "STATUS_TARGET", "STATUS_COUNTERS", "MOVE_ABS", "ACK", "SET_PARAM", "SESSION_STATE"):
         assert seen.get(name, 0) >= 1, (name, seen)
     assert seen["BOARD_SAMPLE"] > 200 and seen["TELEMETRY"] >= 3
 

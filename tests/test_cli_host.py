@@ -30,9 +30,14 @@ REPO = Path(__file__).resolve().parent.parent
 DEAD = "socket://127.0.0.1:1"  # nothing listens on port 1
 
 
+#: the token of this module's stack, as a user's shell carries it after `export STICKSLIP_TOKEN=...`
+_STACK_ENV: dict[str, str] = {}
+
+
 def _env(tmp: Path, **extra: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != "STICKSLIP_PORT"}
+    env = {k: v for k, v in os.environ.items() if k not in ("STICKSLIP_PORT", "STICKSLIP_TOKEN")}
     env["STICKSLIP_STATE"] = str(tmp / "no-such-state.json")
+    env.update(_STACK_ENV)
     env.update(extra)
     return env
 
@@ -213,9 +218,11 @@ def test_lengths_keep_nm_resolution() -> None:
 def stack_url() -> Iterator[str]:
     stack = Stack()
     stack.start()
+    _STACK_ENV["STICKSLIP_TOKEN"] = stack.client_env()["STICKSLIP_TOKEN"]
     try:
         yield stack.host_url
     finally:
+        _STACK_ENV.clear()
         stack.stop()
     assert not stack.alive()
 
@@ -233,7 +240,7 @@ def test_firmware_refusals_and_timeouts_are_one_line(stack_url: str, tmp_path: P
     assert r.returncode == 1 and "not done within 0.3 s" in line and "stopped the axis" in line
     data = json.loads(r.stdout)
     assert data["result"] == "timeout" and "moving" not in data["flags"]
-    with Positioner(stack_url) as p:
+    with Positioner(stack_url, token=_STACK_ENV["STICKSLIP_TOKEN"]) as p:
         time.sleep(0.05)
         st = p.status()
         assert not st.moving and 0.0 < st.position_m < 2.5e-3, st.as_dict()
@@ -241,7 +248,7 @@ def test_firmware_refusals_and_timeouts_are_one_line(stack_url: str, tmp_path: P
 
 @pytest.mark.wallclock
 def test_a_move_during_a_fault_is_refused(stack_url: str, tmp_path: Path) -> None:
-    with Positioner(stack_url) as p:
+    with Positioner(stack_url, token=_STACK_ENV["STICKSLIP_TOKEN"]) as p:
         p.estop()
         assert p.status().state == "estop"
     # one after the other: the firmware serves one host at a time (the newest wins)

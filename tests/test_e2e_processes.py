@@ -103,8 +103,9 @@ class _Fixture:
 
     def env(self) -> dict[str, str]:
         """The CLI's environment: never a user's running `stickslip up`."""
-        env = {k: v for k, v in os.environ.items() if k != "STICKSLIP_PORT"}
+        env = {k: v for k, v in os.environ.items() if k not in ("STICKSLIP_PORT", "STICKSLIP_TOKEN")}
         env["STICKSLIP_STATE"] = str(self.tmp / "no-such-state.json")
+        env["STICKSLIP_TOKEN"] = self.stack.client_env()["STICKSLIP_TOKEN"]
         return env
 
     def cli(self, *argv: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
@@ -131,13 +132,18 @@ def _judged(truth: TruthClient, p: Positioner, target_m: float) -> TargetResult:
 
 
 def _truth_hold(truth: TruthClient, target_m: float, seconds: float = 0.1) -> tuple[float, list[float]]:
-    """Median |true position - target| over ``seconds`` of the truth stream (m), and all of them."""
+    """Median |true position - target| over at least ``seconds`` of the truth stream (m), and
+    all of them. The board streams a sample every 0.5 ms of *board* time; a board process
+    starved on a loaded machine streams fewer per wall second, so this collects until it
+    has half of them, waiting up to 20 x ``seconds`` + 2 s of wall time."""
     samples: list[TruthSample] = []
+    need = 0.5 * seconds / 0.5e-3
     end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    give_up = time.monotonic() + 20 * seconds + 2.0
+    while time.monotonic() < end or (len(samples) < need and time.monotonic() < give_up):
         samples += truth.poll(0.01)
     errors = sorted(abs(s.position_m - target_m) for s in samples)
-    assert len(errors) >= 0.5 * seconds / 0.5e-3, len(errors)  # a sample every 0.5 ms of board time
+    assert len(errors) >= need, len(errors)
     return errors[len(errors) // 2], errors
 
 
@@ -170,7 +176,7 @@ def test_stack_starts_as_two_processes(e2e: _Fixture) -> None:
 def test_client_moves_100nm_and_1mm(e2e: _Fixture) -> None:
     """Both moves reached on the ground truth within SPEC §6's window before its timeout,
     and held there; the firmware's own state words agree."""
-    with Positioner(e2e.url) as p, TruthClient(e2e.stack.truth_url) as truth:
+    with e2e.stack.positioner() as p, TruthClient(e2e.stack.truth_url) as truth:
         assert p.get_param("info.tick_hz") == pytest.approx(2000.0)
         start = p.position
         # 100 nm fine step: settles in ~10 ms (timeout 50.1 ms), overshoot ~15-40 nm at 2 kHz
@@ -198,7 +204,7 @@ def test_client_moves_100nm_and_1mm(e2e: _Fixture) -> None:
 
 
 def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
-    with Positioner(e2e.url) as p:
+    with e2e.stack.positioner() as p:
         here = p.position
         p.stop()
         st = p.status()
@@ -220,7 +226,7 @@ def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
     r = e2e.cli("status", "--port", e2e.url, "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["state"] == "estop"
 
-    with Positioner(e2e.url) as p, TruthClient(e2e.stack.truth_url) as truth:
+    with e2e.stack.positioner() as p, TruthClient(e2e.stack.truth_url) as truth:
         p.clear()
         st = p.status()
         assert st.state == "idle" and not st.fault and st.mode is Mode.IDLE
@@ -230,7 +236,7 @@ def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
 
 
 def test_cli_move_status_param_against_the_stack(e2e: _Fixture) -> None:
-    with Positioner(e2e.url) as p:
+    with e2e.stack.positioner() as p:
         base = p.status().target_m
     target = base + 200e-9
     r = e2e.cli("move", f"{target * 1e9:.3f}nm", "--port", e2e.url, "--json")
@@ -282,7 +288,7 @@ def test_cli_move_status_param_against_the_stack(e2e: _Fixture) -> None:
 
 def test_cli_record_writes_a_csv_of_a_step_response(e2e: _Fixture) -> None:
     out = e2e.tmp / "step.csv"
-    with Positioner(e2e.url) as p:
+    with e2e.stack.positioner() as p:
         base = p.status().target_m
     r = e2e.cli("record", "--seconds", "1s", "--rate", "500Hz", "--move", "100nm", "--rel", str(out),
                 "--port", e2e.url, "--json")
@@ -388,7 +394,7 @@ def test_cli_watch_streams_until_ctrl_c_and_restores_the_rate(e2e: _Fixture) -> 
         proc.communicate()
     assert proc.returncode == 0 and err == "", err  # Ctrl-C is how watch ends
     assert " V " in seen and " s " in seen
-    with Positioner(e2e.url) as p:
+    with e2e.stack.positioner() as p:
         assert p.get_param("telemetry.rate_hz") == 0.0  # the stream was switched off again
 
 
@@ -397,7 +403,7 @@ def test_cli_watch_streams_until_ctrl_c_and_restores_the_rate(e2e: _Fixture) -> 
 def test_ctrl_c_or_sigterm_during_a_cli_move_stops_the_axis(e2e: _Fixture, sig: signal.Signals, status: int,
                                                             word: str) -> None:
     """Ctrl-C, or SIGTERM (a supervisor or `kill`: `move` once ignored it, the axis kept going)."""
-    with Positioner(e2e.url) as p:
+    with e2e.stack.positioner() as p:
         start = p.status().target_m
     goal = start + 5e-3  # ~3 s of stepping: certainly still moving when Ctrl-C comes
     proc = subprocess.Popen([sys.executable, "-m", "host.cli", "move", f"{goal * 1e3:.6f}mm", "--port", e2e.url],
@@ -417,7 +423,7 @@ def test_ctrl_c_or_sigterm_during_a_cli_move_stops_the_axis(e2e: _Fixture, sig: 
     assert proc.returncode == status, err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and word in lines[0] and "STOP" in lines[0]
-    with Positioner(e2e.url) as p:
+    with e2e.stack.positioner() as p:
         time.sleep(0.05)  # a running sawtooth ends its period first
         a = p.status()
         time.sleep(0.2)

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from host.client import CommandRefused, Positioner
+from host.client import CommandRefused
 from host.stack.processes import Stack
 from protocol.enums import ErrorCode, Mode, StatusFlag
 
@@ -25,7 +25,7 @@ def test_board_killed_the_firmware_faults_board_lost_and_keeps_serving(tmp_path:
     stack.start()
     try:
         assert stack.board is not None and stack.firmware is not None
-        with Positioner(stack.host_url) as p:
+        with stack.positioner() as p:
             p.move_to("200nm").wait(10)
             os.kill(stack.board.proc.pid, signal.SIGKILL)
             stack.board.proc.wait(5)
@@ -45,7 +45,7 @@ def test_board_killed_the_firmware_faults_board_lost_and_keeps_serving(tmp_path:
                 assert exc.code is ErrorCode.FAULT_ACTIVE and "BOARD_LOST" in str(exc)
             else:
                 raise AssertionError("a move was accepted with the board gone")
-        env = {k: v for k, v in os.environ.items() if k != "STICKSLIP_PORT"}
+        env = stack.client_env()
         env["STICKSLIP_STATE"] = str(tmp_path / "no-such-state.json")
         run = subprocess.run([sys.executable, "-m", "host.cli", "move", "300nm", "--port", stack.host_url],
                              capture_output=True, text=True, timeout=30, env=env, cwd=REPO)
@@ -99,7 +99,7 @@ def test_a_client_that_floods_and_never_reads_cannot_starve_the_hold(tmp_path: P
     stack = Stack()
     stack.start()
     try:
-        with Positioner(stack.host_url) as p:
+        with stack.positioner() as p:
             p.move_to("150nm").wait(10)
             target = p.status().target_m
         hello = frame_message(identity_message(local_identity(Role.HOST), reply=False, seq=1))
@@ -136,7 +136,7 @@ def test_a_client_that_floods_and_never_reads_cannot_starve_the_hold(tmp_path: P
         assert errors[len(errors) // 2] <= 2.48e-9, errors[len(errors) // 2]
         assert quiet[len(quiet) // 2] <= 2.48e-9, quiet[len(quiet) // 2]
         assert stack.firmware is not None and stack.firmware.proc.poll() is None
-        with Positioner(stack.host_url) as p:  # and the next client is served, no fault
+        with stack.positioner() as p:  # and the next client is served, no fault
             st = p.status()
             assert not st.fault and st.flags & StatusFlag.ON_TARGET
             assert not st.flags & (StatusFlag.BOARD_FAULT | StatusFlag.BOARD_WATCHDOG)  # no watchdog trip

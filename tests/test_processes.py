@@ -77,7 +77,8 @@ def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> Non
         assert json.loads(state.read_text())["pid"] == proc.pid
         url = truth_url(data)  # the judge finds the board's observer port in the state file
         assert url is not None and url.startswith("socket://127.0.0.1:")
-        with Positioner(data["host"]) as axis, TruthClient(url) as truth:
+        assert len(data["token"]) == 12  # the token clients present (this file is 0600)
+        with Positioner(data["host"], token=data["token"]) as axis, TruthClient(url) as truth:
             result = judge_move(truth, lambda: axis.move_to("150nm"), 150e-9)
             assert result.reached, result
             assert abs(result.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
@@ -93,7 +94,7 @@ def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> Non
 def test_cross_process_lockstep_stack_moves() -> None:
     """Lock-step across processes, judged on truth in board time (the firmware's virtual
     clock): the chapter's gains at 20 kHz settle a 100 nm step in a few ms."""
-    with Stack(lockstep=True) as stack, Positioner(stack.host_url) as axis, \
+    with Stack(lockstep=True) as stack, stack.positioner() as axis, \
             TruthClient(stack.truth_url) as truth:
         assert stack.info()["tick_hz"] == "20000" and stack.info()["lockstep"] == "1"
         fine = judge_move(truth, lambda: axis.move_to("100nm"), 100e-9)

@@ -13,7 +13,7 @@ import pytest
 from host.cli import main
 from protocol.dbc import DBC_PATH, generate_dbc
 from protocol.doc import PROTOCOL_MD_PATH, generate_protocol_md
-from protocol.enums import ErrorCode
+from protocol.enums import ErrorCode, SessionReason
 from protocol.framing import encode_frame
 from protocol.links.inprocess import InProcessLink
 from protocol.messages import MESSAGES, SCHEMA_HASH, encode, make
@@ -82,7 +82,7 @@ def test_cli_decodes_serial_and_can(capsys: pytest.CaptureFixture[str]) -> None:
         (["--can", "0x800", "00"], "not an 11-bit"),
         (["--can", "0x1f"], "BOARD_TRUTH: payload is 0 bytes, expected 8 (BAD_LENGTH)"),
         # every 5-bit id is taken (31 = BOARD_TRUTH): an unknown id needs a serial frame
-        (["7e 00 00 20 31 18"], "unknown message id 32"),
+        (["7e 00 00 40 37 7b"], "unknown message id 64"),
     ],
 )
 def test_cli_decode_errors_exit_2_with_one_line(
@@ -149,6 +149,9 @@ def test_the_documented_nack_example_is_what_the_firmware_sends() -> None:
     with _firmware_and_host("doc") as (_, host_end):
         host_end.send(make("SET_PARAM", seq=2, param_id=60, value=5000.0))
         answer = host_end.recv(1.0)
+        if answer is not None and answer.name == "SESSION_STATE":  # control taken implicitly, first
+            assert answer["reason"] == SessionReason.IMPLICIT
+            answer = host_end.recv(1.0)
         assert answer is not None and answer.name == "NACK"
         assert dict(answer.values) == {"ref_seq": 2, "ref_id": 23, "error": ErrorCode.READ_ONLY, "field_index": 255}
 

@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from test_protocol_messages import values_strategy
 
-from protocol.can import MAX_NODE, can_dlc, can_id, decode_can, encode_can, split_can_id
+from protocol.can import MAX_NODE, can_dlc, can_id, decode_can, encode_can, is_extended, split_can_id
 from protocol.dbc import DBC_PATH, generate_dbc
 from protocol.errors import DecodeError, EncodeError
 from protocol.messages import BY_NAME, MESSAGES, Message, Reliability, make
@@ -32,7 +32,19 @@ def test_ids_carry_node_and_message() -> None:
     with pytest.raises(EncodeError):
         can_id(64, 1)
     with pytest.raises(EncodeError):
-        can_id(0, 32)
+        can_id(0, 256)
+    # ids 32..255 (the 5-bit space is full) take 29-bit extended ids: node << 8 | msg_id
+    assert is_extended(32) and not is_extended(31)
+    assert can_id(1, 32) == 0x120 and can_id(MAX_NODE, 255) == 0x3FFF
+    assert split_can_id(0x120, extended=True) == (1, 32)
+    arb, data = encode_can(make("SESSION", token_lo=1, token_hi=2, request=1, seq=4, node=1))
+    assert arb == 0x120 and data == bytes([1, 0, 0, 0, 2, 0, 1, 4])
+    assert decode_can(arb, data, extended=True)["token_hi"] == 2
+    # the IDE bit is part of the id: 0x120 as a standard id is node 9's IDENTIFY, and a
+    # message below 32 never comes in an extended frame
+    assert decode_can(0x120, bytes(7)).name == "IDENTIFY"
+    with pytest.raises(DecodeError, match="unknown message id 0"):
+        decode_can(1 << 8 | 0, b"", extended=True)  # IDENTIFY is never extended
 
 
 def test_dlc_and_seq_byte() -> None:
@@ -54,8 +66,8 @@ def test_dlc_and_seq_byte() -> None:
 def test_dbc_loads_and_lists_every_message() -> None:
     assert len(DB.messages) == len(MESSAGES)
     for s in MESSAGES:
-        m = DB.get_message_by_frame_id(s.id)
-        assert m.name == s.name and m.length == can_dlc(s.id) and not m.is_extended_frame
+        m = DB.get_message_by_frame_id(s.id, force_extended_id=is_extended(s.id))
+        assert m.name == s.name and m.length == can_dlc(s.id) and m.is_extended_frame == is_extended(s.id)
         names = [sig.name for sig in m.signals]
         expected = [f.name for f in s.fields] + (["seq"] if s.reliability is Reliability.COMMAND else [])
         assert names == expected
@@ -69,7 +81,8 @@ def test_dbc_expands_nodes_on_request() -> None:
 def _check_parity(msg: Message) -> None:
     s = msg.spec
     arb, data = encode_can(msg)
-    dbm = DB.get_message_by_frame_id(arb & 0x1F)
+    ext = is_extended(s.id)
+    dbm = DB.get_message_by_frame_id(arb & (0xFF if ext else 0x1F), force_extended_id=ext)
     # ours -> cantools
     decoded = dbm.decode(data, decode_choices=False, scaling=True)
     expected = _plain(dict(msg.values))
@@ -79,7 +92,7 @@ def _check_parity(msg: Message) -> None:
     # cantools -> ours
     encoded = dbm.encode(expected, scaling=True, strict=True)
     assert bytes(encoded) == data
-    back = decode_can(arb, bytes(encoded))
+    back = decode_can(arb, bytes(encoded), extended=ext)
     assert back.values == msg.values
 
 

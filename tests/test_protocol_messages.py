@@ -63,7 +63,9 @@ def test_table_covers_the_issue_and_fits_can() -> None:
     assert names >= REQUIRED
     assert len({m.id for m in MESSAGES}) == len(MESSAGES)
     for m in MESSAGES:
-        assert 0 <= m.id < 32, m.name
+        # 0..31 take 11-bit CAN ids; 32..255 29-bit extended ones (protocol.can)
+        assert 0 <= m.id <= 255, m.name
+        assert (m.id >= 32) == (m.name in ("SESSION", "SESSION_STATE")), m.name
         assert m.size <= 8, m.name
         if m.reliability is Reliability.COMMAND:
             assert m.size <= 7, f"{m.name}: commands leave a byte for the CAN seq"

@@ -465,7 +465,6 @@ def wallclock_part(repeats: int, seconds: float) -> dict[str, Any]:
     from firmware_py.clocks import WallClock
     from firmware_py.executive import Executive
     from host.cli.stack import WALL_TICK_HZ
-    from host.client import Positioner
     from host.stack.processes import Stack
 
     runs = _WallRuns()
@@ -474,7 +473,7 @@ def wallclock_part(repeats: int, seconds: float) -> dict[str, Any]:
         ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         w0 = time.perf_counter()
         stack = Stack()
-        with stack, Positioner(stack.host_url) as axis:
+        with stack, stack.positioner() as axis:
             t_end = time.monotonic() + seconds
             target = 1e-3
             while time.monotonic() < t_end:

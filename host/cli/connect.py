@@ -13,11 +13,13 @@ twice the nominal move time plus 2 s). Values take unit suffixes (``200nm``, ``1
 Exit status (errors are one line on stderr, never a traceback):
 
 * ``0``   success (``move``: the axis reached its target and is on target)
-* ``1``   the operation failed: a move ended in a fault, was stopped or timed out; the
-  firmware refused a command (the message names its ErrorCode, e.g. ``FAULT_ACTIVE``)
+* ``1``   the operation failed: a move ended in a fault, was stopped or timed out, or another
+  client took control during it; the firmware refused a command (the message names its
+  ErrorCode, e.g. ``FAULT_ACTIVE``, ``CONTROL_HELD``, ``LOCKED``)
 * ``2``   bad input: unreadable value or unit, unknown parameter, a value outside its
   range -- also when the firmware refuses it as such (``OUT_OF_RANGE``, ``SOFT_LIMIT``)
-* ``3``   connection failure: no stack to talk to, unreachable port, no answer, link lost
+* ``3``   connection failure: no stack to talk to, unreachable port, no answer, link lost,
+  the session refused (no or a wrong token: ``TOKEN_REQUIRED``)
 * ``130`` interrupted (Ctrl-C); ``143`` terminated (SIGTERM, during ``move``); ``move``
   stopped the axis first in both cases. ``watch`` ends with 0
   on Ctrl-C, its normal way to end.
@@ -64,6 +66,10 @@ _HINTS = {
     ErrorCode.NOT_CONNECTED: "the firmware has no board link",
     ErrorCode.BUSY: "another operation is in progress",
     ErrorCode.READ_ONLY: "the parameter is read-only",
+    ErrorCode.CONTROL_HELD: "another client controls the axis; --take-over takes control (that client is told)",
+    ErrorCode.LOCKED: "outside the parameter's safe range: `param set --unlock` enters the engineering level "
+                      "(logged, shown in `status`)",
+    ErrorCode.TOKEN_REQUIRED: "this stack needs its token: $STICKSLIP_TOKEN, --token, or the state file of `up`",
 }
 
 
@@ -148,8 +154,15 @@ def _connect(args: argparse.Namespace, timeout: float | None = None) -> Position
     url = _port(args)
     t = timeout if timeout is not None else _link_timeout(args)
     try:
-        return Positioner(url, timeout=t)
+        return Positioner(url, timeout=t, token=getattr(args, "token", None),
+                          take_over=bool(getattr(args, "take_over", False)))
+    except ValueError as exc:  # a malformed --token or $STICKSLIP_TOKEN
+        raise CliError(_one_line(exc), EXIT_BAD_INPUT) from None
     except ConnectionFailed as exc:
+        if isinstance(exc.__cause__, CommandRefused):  # reached, but the session was refused
+            refused = exc.__cause__
+            raise CliError(f"{url}: the firmware refused the session: {refused.code.name} "
+                           f"({_HINTS.get(refused.code, '')})", EXIT_CONNECTION) from None
         root: BaseException = exc
         while root.__cause__ is not None:
             root = root.__cause__
@@ -174,9 +187,15 @@ def _stop_quietly(p: Positioner) -> Status | None:
 
 # ---------------------------------------------------------------------- options
 def _link_opts(p: argparse.ArgumentParser, *, json_help: str | None = "print one JSON object",
-               timeout_help: str = "link timeout per command (default 2s)") -> None:
+               timeout_help: str = "link timeout per command (default 2s)", control: bool = False) -> None:
     p.add_argument("--port", default=None, metavar="URL",
                    help="firmware host URL (default: $STICKSLIP_PORT or the one `stickslip up` advertises)")
+    p.add_argument("--token", default=None, metavar="HEX",
+                   help="the stack's 12-hex-digit token (default: $STICKSLIP_TOKEN, else the state file of "
+                        "`up`; prefer the variable: other users see command lines in `ps`)")
+    if control:
+        p.add_argument("--take-over", action="store_true",
+                       help="take control of the axis from another client (it is told and observes)")
     p.add_argument("--timeout", default=None, metavar="S", help=timeout_help)
     if json_help:
         p.add_argument("--json", action="store_true", help=json_help)

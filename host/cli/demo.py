@@ -75,7 +75,7 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
     e.g. one that cannot step); ``timeout_s``: wall-clock bound on a silent truth stream.
     Raises :class:`~host.sim.truth.TruthError` if the board's ground truth goes silent.
     """
-    from host.client import CommandRefused, Positioner
+    from host.client import CommandRefused
     from host.sim.metrics import DEFAULT_DWELL_S, DEFAULT_WINDOW_M, TargetResult
     from host.sim.truth import TruthClient, judge_move
     from host.stack.processes import Stack
@@ -83,7 +83,7 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
     t_start = time.monotonic()
     rows: list[dict[str, Any]] = []
     trace: dict[str, list[float]] = {"t_s": [], "position_m": [], "target_m": [], "voltage_v": []}
-    with Stack(lockstep=lockstep, seed=seed, config=config) as stack, Positioner(stack.host_url) as axis, \
+    with Stack(lockstep=lockstep, seed=seed, config=config) as stack, stack.positioner() as axis, \
             TruthClient(stack.truth_url) as truth:
         info = stack.info()
         axis.set_param("telemetry.rate_hz", _TELEMETRY_HZ)

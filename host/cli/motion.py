@@ -132,6 +132,7 @@ def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: 
                wait_s: float | None) -> int:
     target = ms.target_m
     if args.no_wait:
+        p.release()  # detach: without this, closing the connection would stop the move
         st = p.status()
         if args.json:
             _print_json(st.as_dict() | {"result": "started", "requested_target_m": target})
@@ -226,7 +227,8 @@ def register(sub: Any) -> None:
     p.add_argument("--rel", action="store_true", help="TARGET is a distance from the present target")
     p.add_argument("--no-wait", action="store_true", help="start the move and return at once")
     _link_opts(p, json_help="print the final status as one JSON object",
-               timeout_help="longest wait for the move (default 2x the nominal time + 2s); then STOP, exit 1")
+               timeout_help="longest wait for the move (default 2x the nominal time + 2s); then STOP, exit 1",
+               control=True)
     p.set_defaults(func=_cmd_move)
 
     p = sub.add_parser("status", help="one state word, flags and counters of the axis")
@@ -237,5 +239,5 @@ def register(sub: Any) -> None:
                          ("estop", "emergency stop: ramp to 0 V and latch until `clear`"),
                          ("clear", "clear a latched fault or emergency stop (goes to idle)")):
         p = sub.add_parser(action, help=text)
-        _link_opts(p, json_help="print the status afterwards as one JSON object")
+        _link_opts(p, json_help="print the status afterwards as one JSON object", control=action == "clear")
         p.set_defaults(func=_cmd_action, action=action)

@@ -95,6 +95,8 @@ def _cmd_param_set(args: argparse.Namespace) -> int:
             raise CliError(_one_line(exc), EXIT_BAD_INPUT) from None
     with _errors(what), _connect(args) as pos:
         try:
+            if args.unlock:
+                pos.unlock()  # the engineering level, for this connection only (the firmware logs it)
             value = pos.set_param(p.name, args.value)
         except CommandRefused as exc:
             raise _refusal(what, exc, f"range {_fmt_range(p)}") from None
@@ -128,7 +130,10 @@ def register(sub: Any) -> None:
     q = psub.add_parser("set", help="write one parameter (unit suffixes accepted) and print the value read back")
     q.add_argument("name", metavar="NAME", help="parameter name, e.g. ontarget.window")
     q.add_argument("value", metavar="VALUE", help="new value, e.g. 5nm, 20ms, 1e8, or an enum name")
-    _link_opts(q)
+    q.add_argument("--unlock", action="store_true",
+                   help="enter the engineering level first: a safety parameter (limiter, watchdogs, stop ramp) "
+                        "may then leave its safe range (logged; `status` shows safety_unlocked)")
+    _link_opts(q, control=True)
     q.set_defaults(func=_cmd_param_set)
     q = psub.add_parser("list", help="all parameters with values, units and ranges")
     _link_opts(q, json_help="print {'params': [...]} as one JSON object")

@@ -247,6 +247,34 @@ def _connect_board(url: str, timeout_s: float) -> Any:
     raise CliError(f"--board: no board answered on {url!r} within {timeout_s:g} s ({last})", code=3)
 
 
+def _firmware_token(path: str | None) -> int | None:
+    """The firmware's access token: ``--token-file`` (12 hex digits; the file must not be
+    readable by others), else ``$STICKSLIP_TOKEN``, else None (no token required)."""
+    import os
+
+    from host.stack.state import TOKEN_ENV, parse_token
+
+    if path:
+        try:
+            st = os.stat(path)
+            text = open(path).read(64)  # noqa: SIM115 - a short read of a small file
+        except (OSError, UnicodeDecodeError) as exc:
+            raise CliError(f"--token-file: cannot read {path!r}: {exc}") from None
+        if st.st_mode & 0o077:
+            raise CliError(f"--token-file: {path!r} is readable by others (mode {st.st_mode & 0o777:o}); chmod 600 it")
+        try:
+            return parse_token(text, "--token-file")
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+    env = os.environ.get(TOKEN_ENV)
+    if env:
+        try:
+            return parse_token(env, f"${TOKEN_ENV}")
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+    return None
+
+
 def _cmd_firmware(args: argparse.Namespace) -> int:
     from firmware_py.clocks import VirtualClock, WallClock
     from firmware_py.firmware import Firmware
@@ -271,6 +299,7 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
     params.update(firmware_gains(tick))
     params.update(cfg.firmware_params)
     logging.basicConfig(level=logging.WARNING, format="firmware: %(message)s", stream=sys.stderr)
+    token = _firmware_token(args.token_file)
     # host side first, so a bad --listen fails before the board is touched
     if listen.startswith("socket://"):
         host, _, port_text = listen[len("socket://"):].rpartition(":")
@@ -301,7 +330,10 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
         listener.close()
         raise
     clock = VirtualClock(tick) if args.lockstep else WallClock(tick, spin_ns=100_000)
-    runtime = FirmwareRuntime(firmware, clock, listener, node_id=node_id)
+    runtime = FirmwareRuntime(firmware, clock, listener, node_id=node_id, token=token)
+    if token is None and listener.tcp is not None:
+        logging.getLogger("firmware").warning(
+            "no token ($STICKSLIP_TOKEN or --token-file): any local user may connect to %s", listener.url)
     stop = _Stop()
     kp, ki = firmware.params["fine.kp"], firmware.params["fine.ki"]
     _ready(f"FIRMWARE_READY host={listener.url} tick_hz={tick:g} lockstep={int(args.lockstep)} "
@@ -342,9 +374,11 @@ def _cmd_up(args: argparse.Namespace) -> int:
         raise CliError(str(exc), code=3) from None
     try:
         info = stack.info() | {"pid": os.getpid()}
-        write_state(info)
+        path = write_state(info)
         print(f"stickslip up: host {stack.host_url}  (board {stack.board_url}, tick {info.get('tick_hz')} Hz, "
               f"{'lock-step' if args.lockstep else 'wall clock'}); Ctrl-C stops", flush=True)
+        print(f"stickslip up: clients of this user find the port and token in {path} (mode 0600); "
+              f"elsewhere: --port {stack.host_url} with $STICKSLIP_TOKEN", flush=True)
         while not stop() and stack.alive():
             time.sleep(0.1)
         if not stack.alive():
@@ -404,6 +438,9 @@ def register(sub: Any) -> None:
     p.add_argument("--node-id", type=int, default=None, help="CAN node id of this axis (default 0)")
     p.add_argument("--board-timeout", type=float, default=10.0, help="seconds to wait for the board (default 10)")
     p.add_argument("--config", help="TOML config file")
+    p.add_argument("--token-file", metavar="PATH",
+                   help="file (mode 0600) with the 12-hex-digit token hosts must present (default: "
+                        "$STICKSLIP_TOKEN; neither: no token, any local user may connect)")
     p.set_defaults(func=_cmd_firmware)
 
     p = sub.add_parser("up", help="start board and firmware connected by a pty; Ctrl-C stops")

@@ -99,7 +99,7 @@ from firmware_py.clocks import TickSource, VirtualClock, WallClock
 from firmware_py.executive import ExecutiveStats
 from firmware_py.firmware import Firmware
 from firmware_py.runtime import FirmwareRuntime, HostListener
-from protocol.can import MAX_NODE, MSG_BITS
+from protocol.can import EXT_MSG_BITS, MAX_NODE, MSG_BITS
 from protocol.links import open_can, parse_can_url
 from protocol.links.can_link import CanLink
 from protocol.messages import Role
@@ -174,7 +174,8 @@ class DrainingCanLink(CanLink):
     def _recv_internal(self, timeout: float | None) -> list[Any]:
         frames = super()._recv_internal(timeout)
         for frame in frames:
-            self.rx_nodes[frame.arbitration_id >> MSG_BITS & MAX_NODE] += 1
+            shift = EXT_MSG_BITS if frame.is_extended_id else MSG_BITS
+            self.rx_nodes[frame.arbitration_id >> shift & MAX_NODE] += 1
         return frames
 
 

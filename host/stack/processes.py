@@ -22,7 +22,12 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any, Literal
+
+from host.stack.state import TOKEN_ENV, format_token, new_token
+
+if TYPE_CHECKING:
+    from host.client import Positioner
 
 __all__ = ["Stack", "StackError"]
 
@@ -57,6 +62,9 @@ class Stack:
     running); else both run on the wall clock. ``tick_hz``: firmware rate (default 2 kHz
     wall, 20 kHz lock-step). ``host_port``: TCP port on 127.0.0.1 (0: any free one).
     ``extra_board`` / ``extra_firmware``: more command-line arguments for the children.
+    ``token``: the firmware's access token (48 bits; default: a fresh random one, given to
+    the firmware in ``$STICKSLIP_TOKEN``; ``None`` for none). Hosts present it:
+    :meth:`positioner`, :meth:`client_env`.
     """
 
     def __init__(
@@ -69,7 +77,9 @@ class Stack:
         config: str | None = None,
         extra_board: tuple[str, ...] = (),
         extra_firmware: tuple[str, ...] = (),
+        token: int | None | Literal["new"] = "new",
     ) -> None:
+        self.token: int | None = new_token() if token == "new" else (token if isinstance(token, int) else None)
         self.lockstep = lockstep
         self.tick_hz = tick_hz
         self.seed = seed
@@ -92,6 +102,9 @@ class Stack:
         # the child's stdin is a pipe only we write to: when we die (even SIGKILL) the kernel
         # closes it, the child reads EOF and stops as on SIGTERM (firmware: ramp to 0 V)
         env = dict(os.environ, PYTHONUNBUFFERED="1", STICKSLIP_WATCH_STDIN="1")
+        env.pop(TOKEN_ENV, None)
+        if name == "firmware" and self.token is not None:
+            env[TOKEN_ENV] = format_token(self.token)  # the environment: never argv, which `ps` shows
         proc = subprocess.Popen(
             [sys.executable, "-m", "host.cli", *args],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr, env=env,
@@ -193,8 +206,25 @@ class Stack:
         self.firmware = self.board = None
 
     def info(self) -> dict[str, Any]:
+        """What ``up`` advertises in its state file (mode 0600: it holds the token)."""
         fw = self.firmware.ready if self.firmware else {}
-        return {"host": self.host_url, "board": self.board_url, "truth": self.truth_url, "pids": self.pids, **fw}
+        token = {"token": format_token(self.token)} if self.token is not None else {}
+        return {"host": self.host_url, "board": self.board_url, "truth": self.truth_url, "pids": self.pids,
+                **fw, **token}
+
+    def positioner(self, **kwargs: Any) -> Positioner:
+        """A client of this stack's firmware, with its token."""
+        from host.client import Positioner
+
+        return Positioner(self.host_url, token=self.token, **kwargs)
+
+    def client_env(self) -> dict[str, str]:
+        """``os.environ`` plus ``STICKSLIP_PORT`` and ``STICKSLIP_TOKEN`` of this stack (for CLI children)."""
+        env = dict(os.environ, STICKSLIP_PORT=self.host_url)
+        env.pop(TOKEN_ENV, None)
+        if self.token is not None:
+            env[TOKEN_ENV] = format_token(self.token)
+        return env
 
     def __enter__(self) -> Stack:
         return self.start()

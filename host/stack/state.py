@@ -3,7 +3,9 @@
 A small JSON file: ``$STICKSLIP_STATE`` if set, else ``$XDG_RUNTIME_DIR/stickslip/up.json``,
 else ``~/.cache/stickslip/up.json``. Written by ``up`` when the stack is ready, removed
 when it stops. ``--port`` on the command line always wins. Besides the host URL it carries
-``truth``, the board's simulation-only observer port (ground truth for a judge, SPEC §6).
+``token``, the stack's random 48-bit access token (12 hex digits; the firmware refuses a
+session without it, so only who can read this 0600 file may connect), and ``truth``, the
+board's simulation-only observer port (ground truth for a judge, SPEC §6).
 """
 
 from __future__ import annotations
@@ -16,7 +18,14 @@ from typing import Any
 
 from host.files import write_atomically
 
-__all__ = ["state_path", "write_state", "read_state", "clear_state", "running_stack", "default_port", "truth_url"]
+__all__ = [
+    "state_path", "write_state", "read_state", "clear_state", "running_stack", "default_port", "truth_url",
+    "new_token", "parse_token", "format_token", "default_token", "TOKEN_ENV",
+]
+
+#: the environment variable that carries a stack's token (12 hex digits)
+TOKEN_ENV = "STICKSLIP_TOKEN"
+_TOKEN_HEX = 12  # 48 bits
 
 
 def state_path() -> Path:
@@ -94,3 +103,40 @@ def truth_url(data: dict[str, Any] | None = None) -> str | None:
     data = read_state() if data is None else data
     url = data.get("truth") if data else None
     return url if isinstance(url, str) and url else None
+
+
+def new_token() -> int:
+    """A fresh random 48-bit stack token (``secrets``)."""
+    import secrets
+
+    return secrets.randbits(4 * _TOKEN_HEX)
+
+
+def format_token(token: int) -> str:
+    """The token as 12 lower-case hex digits."""
+    return f"{token:0{_TOKEN_HEX}x}"
+
+
+def parse_token(text: str, name: str = "token") -> int:
+    """A token from its 12 hex digits; ``ValueError`` with a one-line message otherwise."""
+    t = text.strip().lower()
+    if len(t) != _TOKEN_HEX or any(c not in "0123456789abcdef" for c in t):
+        raise ValueError(f"{name}: expected {_TOKEN_HEX} hex digits (the `token` of the state file `up` writes)")
+    return int(t, 16)
+
+
+def default_token(url: str | None) -> int | None:
+    """``$STICKSLIP_TOKEN``, else the token of the running ``stickslip up`` when ``url`` is
+    the host URL it advertises, else None. Raises ``ValueError`` for a malformed
+    ``$STICKSLIP_TOKEN``."""
+    env = os.environ.get(TOKEN_ENV)
+    if env:
+        return parse_token(env, f"${TOKEN_ENV}")
+    data = read_state()
+    if not data or (url is not None and data.get("host") != url):
+        return None
+    token = data.get("token")
+    try:
+        return parse_token(token) if isinstance(token, str) else None
+    except ValueError:
+        return None

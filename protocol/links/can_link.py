@@ -5,10 +5,10 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from protocol.can import MAX_NODE, MSG_BITS, decode_can, encode_can
+from protocol.can import EXT_MSG_BITS, MAX_NODE, MSG_BITS, decode_can, encode_can, is_extended
 from protocol.errors import DecodeError, LinkError
 from protocol.links.base import InvalidFrame, Link
-from protocol.messages import Message
+from protocol.messages import Message, spec
 
 __all__ = ["CanLink"]
 
@@ -16,9 +16,9 @@ __all__ = ["CanLink"]
 class CanLink(Link[Any]):
     """Messages to and from CAN node ``node`` on a python-can bus.
 
-    Only standard-id data frames of that node pass (a hardware filter where the interface
-    has one, else python-can's software filter); error, remote, extended and FD frames are
-    counted in ``stats.rx_ignored``. ``own_bus``: shut the bus down on :meth:`close`.
+    Only data frames of that node pass, standard ids (messages 0..31) and extended ids
+    (messages 32..255) (a hardware filter where the interface has one, else python-can's
+    software filter); error, remote and FD frames are counted in ``stats.rx_ignored``. ``own_bus``: shut the bus down on :meth:`close`.
     """
 
     carries_seq = False
@@ -32,18 +32,24 @@ class CanLink(Link[Any]):
         self._own_bus = own_bus
         #: frames of other nodes the bus delivered and this link dropped (software filter)
         self.foreign_frames = 0
-        bus.set_filters([{"can_id": node << MSG_BITS, "can_mask": MAX_NODE << MSG_BITS, "extended": False}])
+        bus.set_filters([
+            {"can_id": node << MSG_BITS, "can_mask": MAX_NODE << MSG_BITS, "extended": False},
+            {"can_id": node << EXT_MSG_BITS, "can_mask": 0x1FFFFFFF & ~0xFF, "extended": True},
+        ])
 
     def _encode(self, msg: Message) -> Any:
         import can  # lazily: python-can is needed only for CAN links
 
         arb, data = encode_can(msg, self.node)
-        return can.Message(arbitration_id=arb, data=data, is_extended_id=False, is_fd=False)
+        return can.Message(arbitration_id=arb, data=data, is_extended_id=is_extended(spec(msg.name).id), is_fd=False)
 
     def _decode(self, unit: Any) -> Message | InvalidFrame:
+        ext = bool(unit.is_extended_id)
         try:
-            return decode_can(unit.arbitration_id, bytes(unit.data))
+            return decode_can(unit.arbitration_id, bytes(unit.data), ext)
         except DecodeError as exc:
+            if ext:
+                return InvalidFrame(0, unit.arbitration_id & 0xFF, unit.arbitration_id >> EXT_MSG_BITS & MAX_NODE, exc)
             return InvalidFrame(0, unit.arbitration_id & 0x1F, unit.arbitration_id >> MSG_BITS, exc)
 
     def _send_internal(self, unit: Any) -> None:
@@ -76,7 +82,7 @@ class CanLink(Link[Any]):
             if not (filtered or bus._matches_filters(frame)):
                 self.foreign_frames += 1
                 continue
-            if frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id or frame.is_fd:
+            if frame.is_error_frame or frame.is_remote_frame or frame.is_fd:
                 self.stats.rx_ignored += 1
                 return []
             return [frame]
