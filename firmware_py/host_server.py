@@ -213,7 +213,9 @@ class FirmwareServer:
         share = max(2, HOST_MESSAGES_PER_TICK // len(self.sessions))
         for s in list(self.sessions):
             try:
-                s.peer.pump(max_messages=share)  # a budget: a flooder cannot starve control
+                for _ in range(share):  # a budget: a flooder cannot starve control
+                    if not s.peer.pump(max_messages=1) or s.doomed:
+                        break  # (one at a time: nothing after a wrong token is read)
             except (LinkClosed, LinkError) as exc:
                 self._close(s, f"link closed: {exc}")
                 continue
@@ -290,6 +292,8 @@ class FirmwareServer:
         return handler
 
     def _allow(self, s: HostSession, need: Access) -> ErrorCode:
+        if s.doomed:  # a wrong token: refused until the connection is closed
+            return ErrorCode.TOKEN_REQUIRED
         if s.access >= need:
             return _OK
         if s.access is Access.NONE:

@@ -104,6 +104,8 @@ class Peer:
         self.peer_identity: Identity | None = None
         self._refused: str | None = None  # set while the peer's schema is wrong
         self._answers: dict[int, Message] = {}  # seq -> ACK/NACK of our in-flight commands
+        #: NACKs of stream messages this end sent (e.g. a drive the board refused)
+        self.stream_nacks = 0
         self._replies: list[Message] = []  # collected for the request in progress
         # (seq, msg id, reply names) of the request in progress
         self._request: tuple[int, int, tuple[str, ...]] | None = None
@@ -326,6 +328,11 @@ class Peer:
 
     def _on_answer(self, msg: Message) -> None:
         target = BY_ID.get(msg["ref_id"])
+        if target is not None and target.reliability is Reliability.STREAM:
+            # a refused stream message (its SEQ is free-running, not a command's): counted,
+            # never matched against a command in flight that happens to share the number
+            self.stream_nacks += 1
+            return
         req = self._request
         if target is not None and target.reliability is Reliability.REQUEST:
             if req is not None and msg.name == "NACK" and target.id == req[1] and (

@@ -40,7 +40,7 @@ from virtual_board.contact import Contact
 from virtual_board.interferometer import Interferometer
 from virtual_board.plant import SERIES_ABS_A, SubStepPlant
 
-__all__ = ["VirtualBoard", "BoardSnapshot", "BoardStatus", "BoardReading"]
+__all__ = ["VirtualBoard", "BoardSnapshot", "BoardStatus", "BoardReading", "DriveRefused"]
 
 #: What :meth:`VirtualBoard.read` returns, the fields of BOARD_SAMPLE: (counts of 1.24 nm,
 #: valid, voltage V, sawtooth periods completed, GeneratorState value, BoardFault bits as
@@ -49,6 +49,12 @@ BoardReading = tuple[int, bool, float, int, int, int]
 
 _WATCHDOG = int(BoardFault.WATCHDOG)
 _LEASE = int(BoardFault.LEASE)
+
+
+class DriveRefused(RuntimeError):
+    """A drive command while the board's link watchdog is latched: like a real driver board
+    after a watchdog trip, it stays at 0 V until CLEAR_BOARD_FAULT (never resumed by the
+    next drive that happens to arrive, e.g. a stalled firmware's stale refresh)."""
 _NEVER = 1 << 62  # a period count no lease reaches
 _GEN_IDLE = int(GeneratorState.IDLE)
 _CLAMPED = int(BoardFault.CLAMPED)
@@ -238,8 +244,11 @@ class VirtualBoard:
         self._last_command_t = self._t
 
     def drive_dc(self, volts: float, ramp_s: float = 0.0) -> None:
-        """DC output: go to ``volts`` (clamped to +-150 V, counted) over ``ramp_s`` s."""
+        """DC output: go to ``volts`` (clamped to +-150 V, counted) over ``ramp_s`` s.
+        Raises :class:`DriveRefused` while WATCHDOG is latched."""
         self._last_command_t = self._t  # note_command, inlined: once per fine-mode tick
+        if self._faults & _WATCHDOG:
+            raise DriveRefused("DRIVE_DC: the board watchdog is latched (CLEAR_BOARD_FAULT first)")
         amp = self.amplifier
         n = self.config.drive_lease_periods  # _renew_lease, inlined
         self._lease_end = amp.periods_completed + n if n > 0 else _NEVER
@@ -249,8 +258,11 @@ class VirtualBoard:
             self._faults |= _CLAMPED
 
     def drive_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None = None) -> None:
-        """Run the sawtooth generator (signed amplitude V, frequency Hz, rise fraction 0..1)."""
+        """Run the sawtooth generator (signed amplitude V, frequency Hz, rise fraction 0..1).
+        Raises :class:`DriveRefused` while WATCHDOG is latched."""
         self._last_command_t = self._t  # note_command, inlined: once per coarse-mode tick
+        if self._faults & _WATCHDOG:
+            raise DriveRefused("DRIVE_SAWTOOTH: the board watchdog is latched (CLEAR_BOARD_FAULT first)")
         amp = self.amplifier
         n = self.config.drive_lease_periods  # _renew_lease, inlined
         self._lease_end = amp.periods_completed + n if n > 0 else _NEVER

@@ -26,7 +26,7 @@ from protocol.errors import NackError
 from protocol.links.base import Link
 from protocol.messages import BY_NAME, Message, Role, make
 from protocol.peer import Handler, HandlerResult, Peer
-from virtual_board.board import VirtualBoard
+from virtual_board.board import DriveRefused, VirtualBoard
 from virtual_board.observer import TruthStream
 
 __all__ = ["BoardServer", "HEARTBEAT_S"]
@@ -99,6 +99,8 @@ class BoardServer:
             self._arrived().drive_dc(v["volts"], v["ramp_time"])
         except ValueError as exc:
             raise _refused("DRIVE_DC", exc) from exc
+        except DriveRefused as exc:
+            raise NackError(str(exc), ErrorCode.FAULT_ACTIVE, 255) from exc
         return None
 
     def _drive_sawtooth(self, msg: Message) -> HandlerResult:
@@ -107,6 +109,8 @@ class BoardServer:
             self._arrived().drive_sawtooth(v["amplitude"], v["frequency"], v["rise_fraction"])
         except ValueError as exc:
             raise _refused("DRIVE_SAWTOOTH", exc) from exc
+        except DriveRefused as exc:
+            raise NackError(str(exc), ErrorCode.FAULT_ACTIVE, 255) from exc
         return None
 
     def _drive_stop(self, msg: Message) -> HandlerResult:
@@ -156,8 +160,12 @@ class BoardServer:
         return reply
 
     def housekeeping(self) -> None:
-        """Integrate to the present (wall-clock mode): lets the watchdog act on a quiet link."""
+        """Integrate to the present (wall-clock mode): lets the watchdog act on a quiet link,
+        and keeps the ground truth flowing to an observer while no ADVANCE comes (a dead or
+        stopped firmware: what the stage does alone is what a fault test judges)."""
         self._catch_up()
+        if self.truth is not None and self.clock is not None:
+            self.truth.offer(self.board)
         if self.board.t_s >= self._next_heartbeat:
             self._heartbeat()
 

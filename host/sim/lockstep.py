@@ -30,6 +30,7 @@ from protocol.links.inprocess import InProcessLink
 from protocol.messages import Role
 from protocol.peer import Peer
 from virtual_board import BoardConfig, VirtualBoard
+from virtual_board.board import DriveRefused
 from virtual_board.server import BoardServer
 from virtual_board.stage import stage_summary
 
@@ -48,11 +49,14 @@ class DirectBoardPort(BoardPort):
 
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         b = self.board
-        if isinstance(drive, DriveSawtooth):  # (the most frequent first: coarse ticks)
-            b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction)
-        elif isinstance(drive, DriveDC):
-            b.drive_dc(drive.volts, drive.ramp_s)
-        elif isinstance(drive, DriveStop):
+        try:
+            if isinstance(drive, DriveSawtooth):  # (the most frequent first: coarse ticks)
+                b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction)
+            elif isinstance(drive, DriveDC):
+                b.drive_dc(drive.volts, drive.ramp_s)
+        except DriveRefused:
+            pass  # the board's watchdog is latched: the sample's fault bits tell the firmware
+        if isinstance(drive, DriveStop):
             b.drive_stop(drive.ramp_rate_v_per_s)
         b.advance_to(t_s)
         return BoardSample(t_s, *b.read(), b.contact.slip_events)
