@@ -244,6 +244,66 @@ def test_take_over_tells_the_old_client_and_control_is_single(stack: Stack, tmp_
         assert a.access.name == "CONTROLLER" and _median_error(truth, 500e-9) <= WINDOW_M
 
 
+@pytest.mark.wallclock
+def test_a_client_moving_is_told_when_another_takes_over(stack: Stack, tmp_path: Path) -> None:
+    env = stack.client_env() | {"STICKSLIP_STATE": str(tmp_path / "none.json")}
+    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "move", "2mm", "--rel"], env=env, cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("moving to"), line + proc.communicate(timeout=10)[1]
+        with stack.positioner(take_over=True) as b:
+            b.stop()
+            _, err = proc.communicate(timeout=20)
+            assert proc.returncode == 1 and "taken over by another client" in err, err
+            assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+            assert not b.status().moving
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+@pytest.mark.wallclock
+def test_ten_megabytes_of_garbage_into_the_observer_port_leave_the_hold_alone(stack: Stack) -> None:
+    """The board's other port (its simulation-only observer port): 10 MB of random bytes
+    with valid frames among them, from a client that reads nothing. The board reads and
+    drops it without starving its own loop: no watchdog trip, the hold kept on truth."""
+    import random
+    import socket
+
+    from protocol.framing import encode_frame
+
+    with stack.positioner() as p, TruthClient(stack.truth_url) as truth:
+        p.move_to("150nm").wait(10)
+        goal = p.status().target_m
+        rng = random.Random(11)
+        garbage = bytearray(rng.randbytes(10 * 1024 * 1024))
+        for at in range(0, len(garbage) - 16, 4096):  # DRIVE_DC frames hidden in it: not for this port
+            frame = encode_frame(at & 0xFF, 5, bytes(8))
+            garbage[at:at + len(frame)] = frame
+        host, _, port = stack.truth_url[len("socket://"):].rpartition(":")
+        sent = 0
+        with socket.create_connection((host, int(port)), timeout=2.0) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            view = memoryview(garbage)
+            end = time.monotonic() + 30.0
+            while view and time.monotonic() < end:
+                try:
+                    n = sock.send(view[:65536])
+                except TimeoutError:
+                    continue
+                except OSError:
+                    break  # the board may drop a peer that sends junk: also fine
+                sent += n
+                view = view[n:]
+        assert sent == len(garbage), sent  # all of it was taken (read and dropped), not refused
+        st = p.status()
+        assert not st.fault and not st.flags & (StatusFlag.BOARD_FAULT | StatusFlag.BOARD_WATCHDOG), st
+        assert _median_error(truth, goal, 0.3) <= WINDOW_M  # the judge's own link still works too
+
+
 _AS_NOBODY = """
 import socket, sys, time
 host, port, frames = sys.argv[1], int(sys.argv[2]), bytes.fromhex(sys.argv[3])

@@ -4,8 +4,9 @@ Closed-loop figures are judged on the board's true body position x = w + x_sub, 
 interferometer the controller sees. In one process a judge reads the
 :class:`~virtual_board.board.VirtualBoard` directly; when board, firmware and host are
 separate OS processes it connects here instead. :class:`TruthStream` listens on a loopback
-TCP port (port 0: an ephemeral one, advertised by the board process), accepts one observer
-at a time (a newer connection replaces the older), answers its IDENTIFY
+TCP port (port 0: an ephemeral one, advertised by the board process), serves one observer
+at a time (a newer connection replaces the older once it has identified itself: junk or
+silence on a new connection never cuts the judge off), answers its IDENTIFY
 (:class:`~protocol.peer.Peer`) and from then on sends ``BOARD_TRUTH`` (board time us, true
 position at 0.1 nm) every ``period_s`` of board time. The firmware never connects here and a
 real board has no such port (PROTOCOL.md marks the message simulation only).
@@ -93,6 +94,8 @@ class TruthStream:
         self._server = TcpServer(host, port)
         self._link: _ObserverLink | None = None
         self._peer: Peer | None = None
+        #: the newest connection that has not identified itself yet
+        self._candidate: tuple[_ObserverLink, Peer] | None = None
         self._next_t = -1.0  # board time (s) of the next sample; the first offer sends
         self.sent = 0
         """BOARD_TRUTH frames sent to observers (including the ones a slow observer's
@@ -134,27 +137,42 @@ class TruthStream:
         self.sent += 1
 
     def service(self) -> None:
-        """Accept a new observer, answer what it sent (IDENTIFY), flush queued frames;
-        never waits."""
+        """Accept a new connection, answer what it sent (IDENTIFY), flush queued frames;
+        never waits. A new connection is a *candidate* until it identifies itself; only then
+        does it replace the observer (so a connection that sends junk, or nothing, never
+        cuts a judge off its truth)."""
         watch: list[socket.socket] = [self._server.sock]
-        link = self._link
+        link, cand = self._link, self._candidate
         if link is not None:
             watch.append(link.sock)
+        if cand is not None:
+            watch.append(cand[0].sock)
         try:
             readable, _, _ = select.select(watch, [], [], 0.0)
         except (OSError, ValueError):  # a socket closed under us
             self._drop()
+            self._drop_candidate()
             return
         if self._server.sock in readable:
             self._accept()
-            return  # the new observer speaks next time
+        if cand is not None and cand is self._candidate and cand[0].sock in readable:
+            try:
+                cand[1].pump(max_messages=4)  # bounded: a junk stream is read a chunk at a time
+            except (ProtocolError, OSError):
+                self._drop_candidate()
+            else:
+                if cand[1].peer_identity is not None:  # it identified: it is the observer now
+                    self._drop()
+                    self._link, self._peer = cand
+                    self._candidate = None
+                    return
         if link is None:
             return
         try:
             link.flush()
             if link.sock in readable:
                 assert self._peer is not None
-                self._peer.pump()
+                self._peer.pump(max_messages=4)
         except (ProtocolError, OSError):  # the observer went away (LinkError is both)
             self._drop()
 
@@ -163,14 +181,13 @@ class TruthStream:
             conn, _ = self._server.sock.accept()
         except OSError:
             return
-        self._drop()  # one observer at a time: the newest wins
+        self._drop_candidate()  # the newest candidate wins; the observer stays until it identifies
         try:
             link = _ObserverLink(conn)
         except OSError:  # it hung up before we could ask who it is
             conn.close()
             return
-        self._link = link
-        self._peer = Peer(link, role=Role.BOARD, node_id=self.node_id)
+        self._candidate = (link, Peer(link, role=Role.BOARD, node_id=self.node_id))
 
     def _drop(self) -> None:
         if self._peer is not None:
@@ -178,6 +195,12 @@ class TruthStream:
                 self._peer.close()
         self._peer = None
         self._link = None
+
+    def _drop_candidate(self) -> None:
+        if self._candidate is not None:
+            with contextlib.suppress(OSError):
+                self._candidate[1].close()
+        self._candidate = None
 
     @property
     def dropped_frames(self) -> int:
@@ -187,6 +210,7 @@ class TruthStream:
     def close(self) -> None:
         """Close the observer's link and the listening socket (idempotent)."""
         self._drop()
+        self._drop_candidate()
         self._server.close()
 
     def __enter__(self) -> TruthStream:
