@@ -128,3 +128,30 @@ def test_a_stray_wrong_schema_identify_on_the_board_link_is_recovered_from() -> 
         assert fw.move_abs(_truth(board) + 100e-9) == ErrorCode.OK
         ex.advance(400)
         assert abs(_truth(board) - fw.status().target_m) < 2.48e-9
+
+
+def test_a_latched_board_watchdog_refuses_drives_until_cleared() -> None:
+    """After its watchdog tripped the board stays at 0 V: a drive that arrives then (a stalled
+    firmware's stale refresh) is NACKed FAULT_ACTIVE, counted by the sender as a stream NACK
+    and never taken for the answer of a command; CLEAR_BOARD_FAULT re-arms it."""
+    from firmware_py.board_link import LinkBoardPort
+
+    with build_lockstep(seed=2) as stack:
+        port, board = stack.port, stack.board
+        assert isinstance(port, LinkBoardPort)
+        board.drive_sawtooth(100.0, 1000.0, 1.0)
+        board.advance_to(board.t_s + 1.0)  # nobody commanded it for 1 s: watchdog (and lease)
+        assert board.status().faults & BoardFault.WATCHDOG and board.amplifier.v == 0.0
+        x = _truth(board)
+        peer = port.peer
+        before = peer.stream_nacks
+        peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=5000.0, rise_fraction=1.0)
+        peer.send("DRIVE_DC", volts=80.0, ramp_time=0.0)
+        peer.pump()
+        assert peer.stream_nacks - before == 2
+        board.advance_to(board.t_s + 0.1)
+        assert board.amplifier.v == 0.0 and abs(_truth(board) - x) < 1e-12  # refused: nothing moved
+        peer.command("CLEAR_BOARD_FAULT", timeout=0.5)
+        peer.send("DRIVE_DC", volts=80.0, ramp_time=0.0)
+        board.advance_to(board.t_s + 0.01)
+        assert board.amplifier.v == pytest.approx(80.0) and peer.stream_nacks - before == 2

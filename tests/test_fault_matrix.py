@@ -123,6 +123,7 @@ def test_firmware_sigkill_the_board_stops_alone(fresh: Stack, when: str) -> None
         assert stack.firmware is not None
         os.kill(stack.firmware.proc.pid, signal.SIGKILL)
         x_kill = _latest(truth, 1.0)  # the lease (coarse) or the board's 0.3 s watchdog (hold)
+        print(f"FIGURE firmware SIGKILL mid-{when}: {abs(x_kill - here) * 1e9:.0f} nm after the kill")
         if when == "coarse":
             assert here - start > 20e-6  # it was stepping
             assert abs(x_kill - here) <= BLIND_M + 200e-6 * 0.15  # lease, plus the 150 ms read lag at v_max
@@ -145,6 +146,7 @@ def test_firmware_sigstop_then_sigcont_never_resumes_silently(stack: Stack, when
         finally:
             os.kill(pid, signal.SIGCONT)
         travel = abs(x_stopped - here)
+        print(f"FIGURE firmware SIGSTOP 1 s mid-{when}: {travel * 1e9:.0f} nm")
         assert travel <= (BLIND_M + 30e-6 if when == "coarse" else RELEASE_M), travel
         time.sleep(0.3)
         st = p.status()  # the firmware came back and says why it will not go on
@@ -177,6 +179,7 @@ def test_board_sigstop_the_firmware_faults_board_lost(stack: Stack, when: str) -
             os.kill(pid, signal.SIGCONT)
         x_back = _latest(truth, 0.5)  # the board catches up its time with the commands it missed
         travel = abs(x_back - here)
+        print(f"FIGURE board SIGSTOP 0.6 s mid-{when}: {travel * 1e9:.0f} nm")
         assert travel <= (BLIND_M + 30e-6 if when == "coarse" else RELEASE_M), travel
         assert _span(truth, 0.5) < RELEASE_M
         assert p.status().fault  # latched: never resumed by the board's return
@@ -205,6 +208,7 @@ def test_a_client_killed_mid_move_stops_the_stage_and_no_wait_detaches(stack: St
         finally:
             proc.communicate(timeout=10)
         x_kill = _latest(truth, 0.3)
+        print(f"FIGURE client SIGKILL mid-move: stopped at +{(x_kill - start) * 1e6:.1f} um of +5 mm")
         assert x_kill - start > 20e-6  # it was stepping
         assert x_kill - start < 2e-3  # and it stopped far short of +5 mm
         # stopped, holding: at most the hold's one re-centring step (<= 180 nm) and the fine
@@ -214,10 +218,11 @@ def test_a_client_killed_mid_move_stops_the_stage_and_no_wait_detaches(stack: St
             st = p.status()
             assert not st.moving and not st.fault
 
-        run = subprocess.run([sys.executable, "-m", "host.cli", "move", "300um", "--rel", "--no-wait"], env=env,
-                             cwd=REPO, capture_output=True, text=True, timeout=30)
-        assert run.returncode == 0 and run.stdout.startswith("moving to"), run.stderr
-        goal = x_kill + 300e-6
+        run = subprocess.run([sys.executable, "-m", "host.cli", "move", "300um", "--rel", "--no-wait", "--json"],
+                             env=env, cwd=REPO, capture_output=True, text=True, timeout=30)
+        assert run.returncode == 0 and json.loads(run.stdout)["result"] == "started", run.stderr
+        goal = json.loads(run.stdout)["requested_target_m"]  # 300 um from where the firmware held
+        assert abs(goal - (x_kill + 300e-6)) < 1e-6
         deadline = time.monotonic() + 10
         while abs(_latest(truth, 0.1) - goal) > 10e-9 and time.monotonic() < deadline:
             pass
@@ -340,7 +345,7 @@ def test_no_token_a_wrong_token_or_another_user_cannot_move_or_configure(stack: 
         owner.move_to("150nm").wait(10)
         kp = owner.get_param("fine.kp")
         owner.release()
-        here = _latest(truth)
+        here = owner.status().target_m
         assert stack.token is not None
         wrong = stack.token ^ 0x5A5A
 
