@@ -31,6 +31,7 @@ _COMMAND_MODULES = (
     "host.cli.params",
     "host.cli.demo",
     "host.cli.bench",
+    "host.cli.sweep",
 )
 
 
