@@ -18,6 +18,7 @@ import csv
 import json
 import os
 import shutil
+import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -115,15 +116,18 @@ def read_rows(path: str | Path) -> tuple[list[dict[str, Any]], dict[str, str]]:
 
 class ResultStore:
     """The results of one study at ``path``: :meth:`known` rows, :meth:`add` as they come,
-    :meth:`close` to write ``path`` in run order. ``flush_every``: rows per part."""
+    :meth:`close` to write ``path`` in run order. A part is written once ``flush_every``
+    rows are waiting or ``flush_s`` seconds (wall clock) have passed since the last one."""
 
     def __init__(self, path: str | Path, columns: Mapping[str, str], *, resume: bool,
-                 flush_every: int = 64) -> None:
+                 flush_every: int = 64, flush_s: float = 2.0) -> None:
         self.path = Path(path)
         self.fmt = _fmt(self.path)
         self.columns = dict(columns)
         self.parts = self.path.with_name(self.path.name + ".parts")
         self.flush_every = flush_every
+        self.flush_s = flush_s
+        self._last_flush = time.monotonic()
         self._known: dict[str, dict[str, Any]] = {}
         self._pending: list[dict[str, Any]] = []
         self._closed = False
@@ -148,7 +152,7 @@ class ResultStore:
     def add(self, row: dict[str, Any]) -> None:
         self._known[row["run_id"]] = row
         self._pending.append(row)
-        if len(self._pending) >= self.flush_every:
+        if len(self._pending) >= self.flush_every or time.monotonic() - self._last_flush >= self.flush_s:
             self.flush()
 
     def flush(self) -> None:
@@ -159,6 +163,7 @@ class ResultStore:
         _write(self.parts / f"part-{self._n_parts:06d}.{self.fmt}", self._pending, self.columns)
         self._n_parts += 1
         self._pending = []
+        self._last_flush = time.monotonic()
 
     def close(self, order: Mapping[str, int] | None = None) -> int:
         """Write every known row to ``path`` (by ``order``: run id -> index; else by the rows'
