@@ -38,6 +38,10 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
+#: the LocalClusters :func:`dask_client` started, by id of their client
+_CLUSTERS: dict[int, Any] = {}
+
+
 def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
@@ -58,13 +62,13 @@ def dask_client(scheduler: str | None, workers: int) -> Any:
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                            dashboard_address=None)
     client = Client(cluster)
-    client._stickslip_cluster = cluster  # closed by close_dask
+    _CLUSTERS[id(client)] = cluster  # closed by close_dask
     return client
 
 
 def close_dask(client: Any) -> None:
     """Close a client of :func:`dask_client` and the LocalCluster it started, if any."""
-    cluster = getattr(client, "_stickslip_cluster", None)
+    cluster = _CLUSTERS.pop(id(client), None)
     client.close()
     if cluster is not None:
         cluster.close()
@@ -152,11 +156,11 @@ def run_study(
             nonlocal ran
             for row in rows:
                 store.add(row)
+                ran += 1
+                if bar is not None:
+                    bar.update(1)
                 if on_row is not None:
                     on_row(row)
-            ran += len(rows)
-            if bar is not None:
-                bar.update(len(rows))
 
         try:
             if executor is None:

@@ -142,7 +142,7 @@ def check_value(key: str, value: Any) -> Any:
         if _BOARD_FIELDS[name] == "int":
             if number != int(number):
                 raise StudyError(f"{key}: {value!r} must be an integer")
-            number = int(number)  # type: ignore[assignment]
+            number = int(number)
         try:
             config_from_table({name: number})
         except ValueError as exc:
