@@ -44,20 +44,25 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _load(path: str) -> Any:
+def _load(path: str, seeds: int | None = None) -> Any:
+    """The study at ``path``; ``seeds`` replaces its seeds per point (a small version of a
+    study: its run ids are a subset of the full study's, so ``--resume`` grows it)."""
+    import dataclasses
+
     from host.analysis.sweep.study import StudyError, load_study
 
     try:
-        return load_study(path)
+        study = load_study(path)
     except StudyError as exc:
         raise CliError(str(exc)) from None
+    return study if seeds is None else dataclasses.replace(study, seeds=seeds)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from host.analysis.sweep.execute import close_dask, dask_client, default_workers, local_pool, run_study
     from host.analysis.sweep.results import ResultsError, default_out
 
-    study = _load(args.study)
+    study = _load(args.study, args.seeds)
     out = Path(args.out) if args.out else default_out(args.study)
     workers = args.workers or default_workers()
     client = None
@@ -112,7 +117,7 @@ def _cmd_rerun(args: argparse.Namespace) -> int:
 
     if not args.study_file:
         raise CliError("--rerun needs --study STUDY.toml (the study the run id belongs to)")
-    study = _load(args.study_file)
+    study = _load(args.study_file, args.seeds)
     try:
         spec = study.find(args.rerun)
     except StudyError as exc:
@@ -198,6 +203,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers: {args.workers} must be >= 1")
+    if args.seeds is not None and not 1 <= args.seeds <= 1_000_000:
+        raise CliError(f"--seeds: {args.seeds} outside [1, 1000000]")
     if args.batch is not None and args.batch < 1:
         raise CliError(f"--batch: {args.batch} must be >= 1")
     if args.dask and args.scheduler:
@@ -230,6 +237,8 @@ def register(sub: Any) -> None:
     p.add_argument("--scheduler", metavar="URL", help="run on a Dask cluster: tcp://HOST:PORT")
     p.add_argument("--dask", action="store_true", help="run on a local Dask cluster of --workers processes")
     p.add_argument("--resume", action="store_true", help="skip the runs already in --out")
+    p.add_argument("--seeds", type=int, metavar="N", help="seeds per point instead of the study's (a small "
+                   "version; its rows are the full study's, --resume grows it)")
     p.add_argument("--batch", type=int, metavar="N", help="runs per task (default: automatic)")
     p.add_argument("--rerun", metavar="RUN_ID", help="re-run one row alone (same numbers)")
     p.add_argument("--study", dest="study_file", metavar="STUDY.toml", help="with --rerun or report: the study")
