@@ -73,6 +73,21 @@ def summarize(rows: Sequence[dict[str, Any]], *, worst: int = 5) -> dict[str, An
             "settle_worst_ms": max(settle) if settle and len(settle) == len(group) else None,
             "efficiency_p50": quantile(eff, 0.5), "efficiency_min": min(eff) if eff else None,
         })
+    marginals: dict[str, list[dict[str, Any]]] = {}
+    for a in axes:  # each axis alone, the others pooled: where does success drop?
+        by_value: dict[Any, list[dict[str, Any]]] = {}
+        for r in rows:
+            by_value.setdefault(r[a], []).append(r)
+        marginals[a[2:]] = []
+        for value in sorted(by_value, key=_sort_key):
+            group = by_value[value]
+            ok = sum(1 for r in group if r.get("success"))
+            lo, hi = wilson(ok, len(group))
+            settle = _floats(group, "settle_max_ms")
+            marginals[a[2:]].append({"value": value, "runs": len(group), "successes": ok,
+                                     "success_rate": ok / len(group), "ci_low": lo, "ci_high": hi,
+                                     "settle_p50_ms": quantile(settle, 0.5), "settle_p90_ms": quantile(settle, 0.9),
+                                     "settle_max_ms": max(settle) if settle else None})
     total_ok = sum(1 for r in rows if r.get("success"))
     lo, hi = wilson(total_ok, len(rows))
     settle_all = _floats(rows, "settle_max_ms")
@@ -91,6 +106,7 @@ def summarize(rows: Sequence[dict[str, Any]], *, worst: int = 5) -> dict[str, An
         "settle_ms": {q: quantile(settle_all, v) for q, v in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99),
                                                               ("max", 1.0))},
         "efficiency": {q: quantile(eff_all, v) for q, v in (("min", 0.0), ("p10", 0.1), ("p50", 0.5))},
+        "marginals": marginals,
         "points": out_points,
         "best_point": ranked[0] if ranked else None,
         "worst": [{"run_id": r["run_id"], "seed": r["seed"], **{a[2:]: r[a] for a in axes},
@@ -113,17 +129,32 @@ def _g(v: Any, fmt: str = ".3g") -> str:
     return str(v)
 
 
-def format_summary(s: dict[str, Any], study_hint: str = "STUDY.toml") -> list[str]:
-    """``summarize``'s result as lines of text."""
+def format_summary(s: dict[str, Any], study_hint: str = "STUDY.toml", max_points: int = 40) -> list[str]:
+    """``summarize``'s result as lines of text: the totals, each axis alone (the others
+    pooled), the points (all of them up to ``max_points``, else the least successful
+    ``max_points``), the best point and the worst cases."""
     lines = [f"runs {s['runs']}, success {s['successes']}/{s['runs']} = {s['success_rate']:.1%} "
              f"(95 % CI {s['ci_low']:.1%}..{s['ci_high']:.1%})",
              "settle (slowest target) ms: " + ", ".join(f"{k} {_g(v)}" for k, v in s["settle_ms"].items()),
              "efficiency (longest move): " + ", ".join(f"{k} {_g(v)}" for k, v in s["efficiency"].items()),
              ""]
     axes = s["axes"]
+    for a, values in s.get("marginals", {}).items():
+        if len(values) < 2:
+            continue
+        lines.append(f"by {a} (other axes pooled):")
+        for m in values:
+            lines.append(f"  {_g(m['value'], '.4g'):>10}  {m['runs']:5d} runs  {m['success_rate']:7.1%} "
+                         f"({m['ci_low']:.1%}..{m['ci_high']:.1%})  settle p50 {_g(m['settle_p50_ms'])} "
+                         f"p90 {_g(m['settle_p90_ms'])} max {_g(m['settle_max_ms'])} ms")
+    lines.append("")
     head = [*axes, "runs", "success", "95% CI", "settle p50", "p90", "worst ms", "eff p50"]
     table = [head]
-    for p in s["points"]:
+    points = s["points"]
+    if len(points) > max_points:
+        points = sorted(points, key=lambda p: (p["success_rate"], -(p["settle_worst_ms"] or math.inf)))[:max_points]
+        lines.append(f"the {max_points} least successful of {len(s['points'])} points (--json for all):")
+    for p in points:
         table.append([*(_g(p[a], ".4g") for a in axes), str(p["runs"]), f"{p['success_rate']:.1%}",
                       f"{p['ci_low']:.0%}..{p['ci_high']:.0%}", _g(p["settle_p50_ms"]), _g(p["settle_p90_ms"]),
                       _g(p["settle_worst_ms"]), _g(p["efficiency_p50"])])
