@@ -2,7 +2,8 @@
 
     stickslip sweep STUDY.toml [--out PATH] [--workers N] [--scheduler tcp://HOST:PORT | --dask] [--resume]
     stickslip sweep --rerun RUN_ID --study STUDY.toml [--out RESULTS] [--plot PNG] [--json]
-    stickslip sweep report RESULTS [--study STUDY.toml] [--plot PREFIX] [--map X Y] [--worst N] [--json]
+    stickslip sweep report RESULTS [--study STUDY.toml] [--plot PREFIX] [--map X Y] [--worst N]
+                                   [--metric COLUMN] [--json]
 
 The study file's format is in :mod:`host.analysis.sweep.study`. A bad file or option is
 one line on stderr and exit 2; Ctrl-C (or SIGTERM) stops a study cleanly, keeps the
@@ -171,7 +172,9 @@ def _cmd_report(args: argparse.Namespace) -> int:
         raise CliError(f"{args.results}: no rows")
     if args.worst < 0:
         raise CliError(f"--worst: {args.worst} must be >= 0")
-    s = summarize(rows, worst=args.worst)
+    if args.metric not in rows[0] or not args.metric.endswith("_ms"):
+        raise CliError(f"--metric: {args.metric!r} is not a settle-time column (ms) of {args.results}")
+    s = summarize(rows, worst=args.worst, settle=args.metric)
     axes = s["axes"]
     chosen = list(args.map) if args.map else [a for p in [axes] for a in p
                                                if len({q[a] for q in s["points"]}) > 1][:2]
@@ -187,7 +190,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         if len(chosen) == 2:
             plot_success_map(s, chosen[0], chosen[1], f"{args.plot}-success.png")
             plots.append(f"{args.plot}-success.png")
-        plot_settle(rows, chosen[0] if chosen else None, f"{args.plot}-settle.png")
+        plot_settle(rows, chosen[0] if chosen else None, f"{args.plot}-settle.png", args.metric)
         plots.append(f"{args.plot}-settle.png")
     if args.json:
         json.dump(s | {"plots": plots}, sys.stdout, sort_keys=True, default=str)
@@ -245,5 +248,8 @@ def register(sub: Any) -> None:
     p.add_argument("--plot", metavar="PATH", help="report: PNG prefix; --rerun: a PNG of the run's trace")
     p.add_argument("--map", nargs=2, metavar=("X", "Y"), help="report: the two axes of the success-rate map")
     p.add_argument("--worst", type=int, default=5, metavar="N", help="report: worst cases listed (default 5)")
+    p.add_argument("--metric", default="settle_max_ms", metavar="COLUMN",
+                   help="report: the settle-time column ranked (default settle_max_ms, the slowest "
+                        "target; e.g. t1.settle_time_ms)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd)

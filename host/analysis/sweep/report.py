@@ -53,8 +53,11 @@ def _floats(rows: Sequence[dict[str, Any]], col: str) -> list[float]:
     return [float(r[col]) for r in rows if r.get(col) is not None]
 
 
-def summarize(rows: Sequence[dict[str, Any]], *, worst: int = 5) -> dict[str, Any]:
-    """The summary of a results file's rows (JSON-able)."""
+def summarize(rows: Sequence[dict[str, Any]], *, worst: int = 5, settle: str = "settle_max_ms") -> dict[str, Any]:
+    """The summary of a results file's rows (JSON-able). ``settle``: the settle-time column
+    (ms) the quantiles, worst cases and best point use: the slowest target's by default, or
+    one target's (``t1.settle_time_ms``)."""
+    column = settle
     axes = axis_columns(rows)
     points: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
@@ -63,14 +66,14 @@ def summarize(rows: Sequence[dict[str, Any]], *, worst: int = 5) -> dict[str, An
     for pid, group in points.items():
         ok = sum(1 for r in group if r.get("success"))
         lo, hi = wilson(ok, len(group))
-        settle = _floats(group, "settle_max_ms")
+        times = _floats(group, column)
         eff = _floats(group, "efficiency")
         out_points.append({
             "point_id": pid, **{a[2:]: group[0][a] for a in axes}, "runs": len(group), "successes": ok,
             "success_rate": ok / len(group), "ci_low": lo, "ci_high": hi,
-            "settle_p50_ms": quantile(settle, 0.5), "settle_p90_ms": quantile(settle, 0.9),
-            # a point whose runs did not all settle has no finite worst case
-            "settle_worst_ms": max(settle) if settle and len(settle) == len(group) else None,
+            "settle_p50_ms": quantile(times, 0.5), "settle_p90_ms": quantile(times, 0.9),
+            # a point whose runs did not all times has no finite worst case
+            "settle_worst_ms": max(times) if times and len(times) == len(group) else None,
             "efficiency_p50": quantile(eff, 0.5), "efficiency_min": min(eff) if eff else None,
         })
     marginals: dict[str, list[dict[str, Any]]] = {}
@@ -83,18 +86,18 @@ def summarize(rows: Sequence[dict[str, Any]], *, worst: int = 5) -> dict[str, An
             group = by_value[value]
             ok = sum(1 for r in group if r.get("success"))
             lo, hi = wilson(ok, len(group))
-            settle = _floats(group, "settle_max_ms")
+            times = _floats(group, column)
             marginals[a[2:]].append({"value": value, "runs": len(group), "successes": ok,
                                      "success_rate": ok / len(group), "ci_low": lo, "ci_high": hi,
-                                     "settle_p50_ms": quantile(settle, 0.5), "settle_p90_ms": quantile(settle, 0.9),
-                                     "settle_max_ms": max(settle) if settle else None})
+                                     "settle_p50_ms": quantile(times, 0.5), "settle_p90_ms": quantile(times, 0.9),
+                                     "settle_max_ms": max(times) if times else None})
     total_ok = sum(1 for r in rows if r.get("success"))
     lo, hi = wilson(total_ok, len(rows))
-    settle_all = _floats(rows, "settle_max_ms")
+    settle_all = _floats(rows, column)
     eff_all = _floats(rows, "efficiency")
 
     def badness(r: dict[str, Any]) -> tuple[int, float]:
-        s = r.get("settle_max_ms")
+        s = r.get(column)
         return (0 if not r.get("success") else 1, -(s if s is not None else math.inf))
 
     worst_rows = sorted(rows, key=badness)[:worst]
@@ -102,7 +105,7 @@ def summarize(rows: Sequence[dict[str, Any]], *, worst: int = 5) -> dict[str, An
                                                if p["settle_worst_ms"] is not None else math.inf))
     return {
         "runs": len(rows), "successes": total_ok, "success_rate": total_ok / len(rows) if rows else 0.0,
-        "ci_low": lo, "ci_high": hi, "axes": [a[2:] for a in axes],
+        "ci_low": lo, "ci_high": hi, "axes": [a[2:] for a in axes], "settle_column": column,
         "settle_ms": {q: quantile(settle_all, v) for q, v in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99),
                                                               ("max", 1.0))},
         "efficiency": {q: quantile(eff_all, v) for q, v in (("min", 0.0), ("p10", 0.1), ("p50", 0.5))},
@@ -110,7 +113,7 @@ def summarize(rows: Sequence[dict[str, Any]], *, worst: int = 5) -> dict[str, An
         "points": out_points,
         "best_point": ranked[0] if ranked else None,
         "worst": [{"run_id": r["run_id"], "seed": r["seed"], **{a[2:]: r[a] for a in axes},
-                   "success": r.get("success"), "settle_max_ms": r.get("settle_max_ms"),
+                   "success": r.get("success"), "settle_max_ms": r.get(column),
                    "n_reached": r.get("n_reached"), "fine_slip_events": r.get("fine_slip_events"),
                    "faults": r.get("faults"), "failed": _failed(r), "error": r.get("error", "")}
                   for r in worst_rows],
@@ -135,7 +138,7 @@ def format_summary(s: dict[str, Any], study_hint: str = "STUDY.toml", max_points
     ``max_points``), the best point and the worst cases."""
     lines = [f"runs {s['runs']}, success {s['successes']}/{s['runs']} = {s['success_rate']:.1%} "
              f"(95 % CI {s['ci_low']:.1%}..{s['ci_high']:.1%})",
-             "settle (slowest target) ms: " + ", ".join(f"{k} {_g(v)}" for k, v in s["settle_ms"].items()),
+             f"settle ({s.get('settle_column', 'settle_max_ms')}) ms: " + ", ".join(f"{k} {_g(v)}" for k, v in s["settle_ms"].items()),
              "efficiency (longest move): " + ", ".join(f"{k} {_g(v)}" for k, v in s["efficiency"].items()),
              ""]
     axes = s["axes"]
@@ -221,14 +224,15 @@ def plot_success_map(s: dict[str, Any], x: str, y: str, path: str) -> None:
         plt.close(fig)
 
 
-def plot_settle(rows: Sequence[dict[str, Any]], axis: str | None, path: str) -> None:
-    """Distributions of the slowest target's settle time (ms), one box per value of
-    ``axis`` (None: all runs in one), PNG."""
+def plot_settle(rows: Sequence[dict[str, Any]], axis: str | None, path: str,
+                column: str = "settle_max_ms") -> None:
+    """Distributions of a settle-time column (ms; default the slowest target's), one box per
+    value of ``axis`` (None: all runs in one), PNG."""
     plt = _pyplot()
     groups: dict[Any, list[float]] = {}
     for r in rows:
-        if r.get("settle_max_ms") is not None:
-            groups.setdefault(r[f"p.{axis}"] if axis else "all", []).append(float(r["settle_max_ms"]))
+        if r.get(column) is not None:
+            groups.setdefault(r[f"p.{axis}"] if axis else "all", []).append(float(r[column]))
     keys = sorted(groups, key=_sort_key)
     fig, ax = plt.subplots(figsize=(max(4.0, 0.7 * len(keys) + 2), 3.5))
     try:
@@ -236,7 +240,7 @@ def plot_settle(rows: Sequence[dict[str, Any]], axis: str | None, path: str) -> 
             ax.boxplot([groups[k] for k in keys], whis=(0, 100))
             ax.set_xticks(range(1, len(keys) + 1), [_g(k, ".3g") for k in keys], rotation=45)
         ax.set_xlabel(axis or "")
-        ax.set_ylabel("settle time, slowest target (ms)")
+        ax.set_ylabel(f"{column} (ms)")
         ax.set_title("settle-time distribution (reached runs; whiskers min..max)")
         fig.tight_layout()
         fig.savefig(path, dpi=120)
