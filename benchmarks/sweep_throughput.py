@@ -7,7 +7,8 @@ Without ``--study`` it runs a built-in study of 240 short runs (a 100 nm and a 1
 move on stages mismatched 0..40 %, 48 seeds per point, ~30 ms each). Prints runs per
 second for each executor, the speed-up over serial, and the overhead per run of the pool
 and of Dask: ``workers x wall / runs - bare``, with ``bare`` the serial wall time per run
-(s). The acceptance (issue 13) wants >= 1.7 x with the pool and >= 1.5 x with Dask on two
+(s), split into the runs' own slow-down (their in-run wall time, which grows when other
+processes take the cores) and the executor's share (``workers x wall / runs - in-run``). The acceptance (issue 13) wants >= 1.7 x with the pool and >= 1.5 x with Dask on two
 idle cores; a loaded machine shows less, so say what else ran (``uptime``).
 """
 
@@ -36,6 +37,13 @@ BUILTIN: dict[str, Any] = {
 }
 
 
+def _mean_wall(path: Path) -> float:
+    """Mean in-run wall time (s) of a results file's rows: the run itself, without the
+    executor; on a loaded machine it grows with the contention, not with the executor."""
+    walls = [r["wall_s"] for r in read_rows(path)[0]]
+    return sum(walls) / len(walls)
+
+
 def _strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
 
@@ -58,11 +66,13 @@ def main(argv: list[str] | None = None) -> int:
         run_study(study, Path(tmp, "serial.csv"), progress=False)
         serial = time.perf_counter() - t
         reference = _strip(read_rows(Path(tmp, "serial.csv"))[0])
+        inrun = {"serial": _mean_wall(Path(tmp, "serial.csv"))}
         with local_pool(args.workers) as pool:
             t = time.perf_counter()
             run_study(study, Path(tmp, "pool.csv"), executor=pool, workers=args.workers, progress=False)
             pooled = time.perf_counter() - t  # (the pool's start-up is inside: a study pays it once)
         assert _strip(read_rows(Path(tmp, "pool.csv"))[0]) == reference, "pool rows differ from serial"
+        inrun["pool"] = _mean_wall(Path(tmp, "pool.csv"))
         dask_s = None
         try:
             from dask.distributed import Client, LocalCluster
@@ -76,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                           progress=False)
                 dask_s = time.perf_counter() - t
             assert _strip(read_rows(Path(tmp, "dask.csv"))[0]) == reference, "dask rows differ from serial"
+            inrun["dask"] = _mean_wall(Path(tmp, "dask.csv"))
     bare = serial / n
     out.update({
         "serial_s": serial, "serial_runs_per_s": n / serial, "bare_run_s": bare,
@@ -84,6 +95,10 @@ def main(argv: list[str] | None = None) -> int:
         "dask_s": dask_s, "dask_runs_per_s": n / dask_s if dask_s else None,
         "dask_speedup": serial / dask_s if dask_s else None,
         "dask_overhead_per_run_s": args.workers * dask_s / n - bare if dask_s else None,
+        "in_run_s": inrun,
+        # what the executor adds to each run beyond the run's own (contended) time
+        "pool_executor_overhead_per_run_s": args.workers * pooled / n - inrun["pool"],
+        "dask_executor_overhead_per_run_s": args.workers * dask_s / n - inrun["dask"] if dask_s else None,
         "loadavg_after": os.getloadavg(), "rows_equal": True,
     })
     if args.json:
@@ -92,10 +107,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{study.name}: {n} runs, bare run {bare * 1e3:.1f} ms (load {out['loadavg_before'][0]:.1f})")
         print(f"  serial   {serial:7.2f} s  {n / serial:6.1f} runs/s")
         print(f"  pool {args.workers}   {pooled:7.2f} s  {n / pooled:6.1f} runs/s  x{serial / pooled:.2f}  "
-              f"overhead {out['pool_overhead_per_run_s'] * 1e3:+.1f} ms/run")
+              f"overhead {out['pool_overhead_per_run_s'] * 1e3:+.1f} ms/run (in-run {inrun['pool'] * 1e3:.1f} ms, "
+              f"executor {out['pool_executor_overhead_per_run_s'] * 1e3:+.1f} ms)")
         if dask_s:
             print(f"  dask {args.workers}   {dask_s:7.2f} s  {n / dask_s:6.1f} runs/s  x{serial / dask_s:.2f}  "
-                  f"overhead {out['dask_overhead_per_run_s'] * 1e3:+.1f} ms/run")
+                  f"overhead {out['dask_overhead_per_run_s'] * 1e3:+.1f} ms/run (in-run {inrun['dask'] * 1e3:.1f} ms, "
+                  f"executor {out['dask_executor_overhead_per_run_s'] * 1e3:+.1f} ms)")
         print("  rows equal to serial: yes")
     return 0
 
