@@ -313,3 +313,13 @@ def test_floats_survive_csv_bit_for_bit(tmp_path: Path) -> None:
     rows, _ = read_rows(tmp_path / "f.csv")
     assert [r["x"] for r in rows[:4]] == values and math.copysign(1.0, rows[3]["x"]) == -1.0
     assert rows[4] == {"run_id": "r9", "index": 9, "x": None, "ok": None, "why": "a, \"quoted\" reason"}
+
+
+def test_keep_chooses_the_metric_columns_and_always_keeps_the_judgement() -> None:
+    from host.analysis.sweep.run import columns_of
+
+    s = parse_study({**TINY, "study": {"keep": ["settle_max_ms"]}})
+    cols = columns_of(next(s.runs()))
+    assert {"run_id", "point_id", "seed", "p.mismatch", "settle_max_ms", "success", "error"} <= set(cols)
+    assert "t0.reached" not in cols and "wall_s" not in cols
+    assert "t1.settle_time_ms" in columns_of(next(parse_study({**TINY, "study": {"keep": ["targets"]}}).runs()))

@@ -37,7 +37,8 @@ TARGET_METRICS: dict[str, str] = {
     "reached": "bool", "settle_time_ms": "float", "overshoot_nm": "float", "final_error_nm": "float",
     "efficiency": "float", "handovers": "int", "fine_slip_events": "int", "failed": "str",
 }
-#: run-wide metric columns and their kinds (``study.keep`` chooses among these)
+#: run-wide metric columns and their kinds (``study.keep`` chooses among these; ``success``
+#: and ``error`` are always kept, ``targets`` stands for the per-target columns)
 METRICS: dict[str, str] = {
     "success": "bool", "n_reached": "int", "settle_max_ms": "float", "settle_total_ms": "float",
     "overshoot_max_nm": "float", "final_error_max_nm": "float", "efficiency": "float",
@@ -58,7 +59,7 @@ def columns_of(spec: RunSpec) -> dict[str, str]:
         cols[f"p.{key}"] = ("bool" if isinstance(value, bool) else "str" if isinstance(value, str)
                             else "int" if isinstance(value, int) else "float")
     cols.update({f"stage.{f}": "float" for f in _STAGE_FIELDS})
-    keep = spec.keep or tuple(METRICS)
+    keep = (*spec.keep, "success", "error") if spec.keep else tuple(METRICS)  # the judgement always
     cols.update({m: METRICS[m] for m in METRICS if m in keep and m != "targets"})
     if "targets" in keep:
         for i in range(len(spec.targets_m)):
