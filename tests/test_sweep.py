@@ -246,8 +246,17 @@ def test_a_dask_local_cluster_gives_the_serial_rows(tmp_path: Path, tiny: Any,
         assert len(client.scheduler_info()["workers"]) == 2
         summary = run_study(tiny, tmp_path / "d.csv", executor=client.get_executor(), workers=2, batch=2,
                             progress=False)
+        # the command line on the same cluster, through --scheduler
+        from host.cli import main
+
+        study = tmp_path / "tiny.toml"
+        study.write_text('[study]\nseeds = 3\n[scenario]\ntargets = ["100nm", "150nm"]\nnoise_m = "1nm"\n'
+                         '[axes]\nmismatch = [0.0, 0.3]\n')
+        assert main(["sweep", str(study), "--out", str(tmp_path / "cli.csv"), "--scheduler",
+                     cluster.scheduler_address, "--json"]) == 0
     assert summary.ran == 6
     assert _strip(read_rows(tmp_path / "d.csv")[0]) == _strip(serial_rows)
+    assert _strip(read_rows(tmp_path / "cli.csv")[0]) == _strip(serial_rows)
     deadline = time.monotonic() + 5.0
     while time.monotonic() < deadline:
         left = [t.name for t in threading.enumerate() if t not in threads and t.is_alive()]
