@@ -59,6 +59,13 @@ _ARROW_TYPES = {"bool": "bool_", "int": "int64", "float": "float64", "str": "str
 
 def _write(path: Path, rows: list[dict[str, Any]], columns: Mapping[str, str]) -> None:
     """Write ``rows`` whole to ``path`` (temporary name, then rename)."""
+    try:
+        _write_file(path, rows, columns)
+    except OSError as exc:  # (disk full, no permission: one line, not a traceback)
+        raise ResultsError(f"{path}: cannot be written ({exc.strerror or exc})") from None
+
+
+def _write_file(path: Path, rows: list[dict[str, Any]], columns: Mapping[str, str]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     if _fmt(path) == "parquet":
         import pyarrow as pa
@@ -125,6 +132,8 @@ class ResultStore:
         self.fmt = _fmt(self.path)
         self.columns = dict(columns)
         self.parts = self.path.with_name(self.path.name + ".parts")
+        if not self.path.parent.is_dir():
+            raise ResultsError(f"{self.path}: directory {str(self.path.parent)!r} does not exist")
         self.flush_every = flush_every
         self.flush_s = flush_s
         self._last_flush = time.monotonic()
@@ -159,7 +168,10 @@ class ResultStore:
         """Write the rows not yet on disk as one more part."""
         if not self._pending:
             return
-        self.parts.mkdir(parents=True, exist_ok=True)
+        try:
+            self.parts.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise ResultsError(f"{self.parts}: cannot be made ({exc.strerror or exc})") from None
         _write(self.parts / f"part-{self._n_parts:06d}.{self.fmt}", self._pending, self.columns)
         self._n_parts += 1
         self._pending = []
