@@ -223,6 +223,28 @@ def test_a_process_pool_gives_the_serial_rows(tmp_path: Path, tiny: Any,
     assert _strip(read_rows(tmp_path / "p.csv")[0]) == _strip(serial_rows)
 
 
+def test_ctrl_c_on_a_pool_keeps_the_finished_rows_and_resumes(tmp_path: Path, tiny: Any,
+                                                               serial_rows: list[dict[str, Any]]) -> None:
+    seen: list[str] = []
+
+    def ctrl_c_at_the_first_row(row: dict[str, Any]) -> None:
+        seen.append(row["run_id"])
+        if len(seen) == 1:
+            raise KeyboardInterrupt
+
+    out = tmp_path / "i.csv"
+    with local_pool(2) as pool:
+        first = run_study(tiny, out, executor=pool, workers=2, batch=1, progress=False,
+                          on_row=ctrl_c_at_the_first_row)
+    assert first.interrupted and 1 <= first.ran < 6  # the batches not started were cancelled
+    kept = read_rows(out)[0]
+    assert sorted(r["run_id"] for r in kept) == sorted(seen)  # what finished is on disk
+    with local_pool(2) as pool:
+        second = run_study(tiny, out, executor=pool, workers=2, resume=True, progress=False)
+    assert (second.skipped, second.ran) == (first.ran, 6 - first.ran)
+    assert _strip(read_rows(out)[0]) == _strip(serial_rows)
+
+
 def _children() -> list[str]:
     import psutil
 
