@@ -68,12 +68,13 @@ _STUDY_KEYS = {"name", "seeds", "first_seed", "seed", "keep"}
 _AXIS_FORMS = {"values", "range", "count", "scale", "distribution", "low", "high"}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class RunSpec:
     """One run: the scenario with one point of the axes applied, and its seed.
 
     ``settings`` maps every scenario/axis key to its value (SI units); ``point`` holds the
-    axis values only, in the axes' order. Pure data: picklable for any executor."""
+    axis values only, in the axes' order. Pure data: picklable for any executor. (Slots,
+    and the point's tuples shared by its seeds: a study of 10^6 runs stays a few hundred MB.)"""
 
     run_id: str
     point_id: str
