@@ -158,6 +158,14 @@ def test_cli_rerun_matches_the_stored_row(tmp_path: Path, capsys: pytest.Capture
     assert main(["sweep", "report", str(out), "--study", str(study)]) == 0
     text = capsys.readouterr().out
     assert "success 2/2 = 100.0%" in text and rows[0]["run_id"] in text
+    pytest.importorskip("matplotlib")
+    prefix = str(tmp_path / "rep")
+    assert main(["sweep", "report", str(out), "--study", str(study), "--plot", prefix, "--traces", "1"]) == 0
+    assert Path(f"{prefix}-settle.png").stat().st_size > 1000
+    traces = list(tmp_path.glob("rep-worst-*.png"))  # the worst case's trace, re-run
+    assert len(traces) == 1 and traces[0].stat().st_size > 1000
+    assert traces[0].name[len("rep-worst-"):-4] in {r["run_id"] for r in rows}
+    assert f"plot: {traces[0]}" in capsys.readouterr().out
 
 
 # --- execution, files, resume ----------------------------------------------------------

@@ -3,7 +3,7 @@
     stickslip sweep STUDY.toml [--out PATH] [--workers N] [--scheduler tcp://HOST:PORT | --dask] [--resume]
     stickslip sweep --rerun RUN_ID --study STUDY.toml [--out RESULTS] [--plot PNG] [--json]
     stickslip sweep report RESULTS [--study STUDY.toml] [--plot PREFIX] [--map X Y] [--worst N]
-                                   [--metric COLUMN] [--json]
+                                   [--traces N] [--metric COLUMN] [--json]
 
 The study file's format is in :mod:`host.analysis.sweep.study`. A bad file or option is
 one line on stderr and exit 2; Ctrl-C (or SIGTERM) stops a study cleanly, keeps the
@@ -112,9 +112,19 @@ def _differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
     return [k for k in a if k not in TIMING and not same(a.get(k), b.get(k))]
 
 
+def _plot_trace(spec: Any, path: str) -> None:
+    from host.analysis.plots import plot_trace
+    from host.analysis.sweep.run import trace_of
+
+    trace = trace_of(spec)
+    plot_trace(trace.t_s, trace.position_m, trace.target_m, trace.voltage_v, path,
+               title=f"sweep run {spec.run_id} (seed {spec.seed}): " +
+                     ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in spec.point))
+
+
 def _cmd_rerun(args: argparse.Namespace) -> int:
     from host.analysis.sweep.run import run_one
-    from host.analysis.sweep.study import StudyError, board_config_of
+    from host.analysis.sweep.study import StudyError
 
     if not args.study_file:
         raise CliError("--rerun needs --study STUDY.toml (the study the run id belongs to)")
@@ -138,18 +148,7 @@ def _cmd_rerun(args: argparse.Namespace) -> int:
         diff = _differences(row, stored)
         verdict = "identical to the stored row" if not diff else "DIFFERS in " + ", ".join(diff)
     if args.plot:
-        from host.analysis.plots import plot_trace
-        from host.sim.lockstep import run_moves
-
-        params = {k[7:]: float(v) for k, v in spec.settings if k.startswith("params.")}
-        _, trace = run_moves(list(spec.targets_m), controller=spec.get("controller"),
-                             fine_controller=spec.get("fine"), tick_hz=spec.get("tick_hz"),
-                             noise_m=spec.get("noise_m"), jitter=spec.get("jitter"),
-                             rate_limit=spec.get("rate_limit"), seed=spec.seed, dwell_s=spec.get("dwell_s"),
-                             params=params, board_config=board_config_of(spec), trace_every=1)
-        assert trace is not None
-        plot_trace(trace.t_s, trace.position_m, trace.target_m, trace.voltage_v, args.plot,
-                   title=f"sweep run {spec.run_id} (seed {spec.seed})")
+        _plot_trace(spec, args.plot)
     data = dict(row) | ({"check": verdict} if verdict else {})
     table = [(k, "-" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v)) for k, v in row.items()]
     if verdict:
@@ -172,6 +171,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
         raise CliError(f"{args.results}: no rows")
     if args.worst < 0:
         raise CliError(f"--worst: {args.worst} must be >= 0")
+    if args.traces < 0:
+        raise CliError(f"--traces: {args.traces} must be >= 0")
     if args.metric not in rows[0] or not args.metric.endswith("_ms"):
         raise CliError(f"--metric: {args.metric!r} is not a settle-time column (ms) of {args.results}")
     s = summarize(rows, worst=args.worst, settle=args.metric)
@@ -192,6 +193,17 @@ def _cmd_report(args: argparse.Namespace) -> int:
             plots.append(f"{args.plot}-success.png")
         plot_settle(rows, chosen[0] if chosen else None, f"{args.plot}-settle.png", args.metric)
         plots.append(f"{args.plot}-settle.png")
+        if args.study_file:  # the worst cases' traces, re-run from the study
+            from host.analysis.sweep.study import StudyError
+
+            study = _load(args.study_file)
+            for w in s["worst"][:args.traces]:
+                try:
+                    spec = study.find(w["run_id"])
+                except StudyError as exc:
+                    raise CliError(f"--study: {exc}") from None
+                _plot_trace(spec, f"{args.plot}-worst-{w['run_id']}.png")
+                plots.append(f"{args.plot}-worst-{w['run_id']}.png")
     if args.json:
         json.dump(s | {"plots": plots}, sys.stdout, sort_keys=True, default=str)
         sys.stdout.write("\n")
@@ -248,6 +260,8 @@ def register(sub: Any) -> None:
     p.add_argument("--plot", metavar="PATH", help="report: PNG prefix; --rerun: a PNG of the run's trace")
     p.add_argument("--map", nargs=2, metavar=("X", "Y"), help="report: the two axes of the success-rate map")
     p.add_argument("--worst", type=int, default=5, metavar="N", help="report: worst cases listed (default 5)")
+    p.add_argument("--traces", type=int, default=3, metavar="N",
+                   help="report with --plot and --study: draw the N worst cases' traces, re-run (default 3)")
     p.add_argument("--metric", default="settle_max_ms", metavar="COLUMN",
                    help="report: the settle-time column ranked (default settle_max_ms, the slowest "
                         "target; e.g. t1.settle_time_ms)")

@@ -30,7 +30,7 @@ from typing import Any
 
 from host.analysis.sweep.study import RunSpec, board_config_of
 
-__all__ = ["run_one", "run_batch", "METRICS", "TARGET_METRICS", "TIMING", "columns_of"]
+__all__ = ["run_one", "run_batch", "trace_of", "METRICS", "TARGET_METRICS", "TIMING", "columns_of"]
 
 #: per-target columns (``t<i>.<name>``) and their kinds
 TARGET_METRICS: dict[str, str] = {
@@ -72,26 +72,38 @@ def _max(values: list[float | None]) -> float | None:
     return max(present) if present else None
 
 
+def _moves(spec: RunSpec, trace_every: int | None = None) -> tuple[dict[str, Any], Any]:
+    """``spec``'s lock-step run: (the ``sim move`` report, the trace or None)."""
+    from host.sim.lockstep import run_moves
+
+    params = {k[7:]: float(v) for k, v in spec.settings if k.startswith("params.")}
+    return run_moves(
+        list(spec.targets_m), controller=spec.get("controller"), fine_controller=spec.get("fine"),
+        tick_hz=spec.get("tick_hz"), noise_m=spec.get("noise_m"), jitter=spec.get("jitter"),
+        rate_limit=spec.get("rate_limit"), seed=spec.seed, dwell_s=spec.get("dwell_s"),
+        params=params, board_config=board_config_of(spec), trace_every=trace_every,
+    )
+
+
+def trace_of(spec: RunSpec, every: int = 1) -> Any:
+    """The signals of ``spec``'s run, recorded every ``every`` ticks
+    (:class:`host.sim.lockstep.Trace`: time s, true position m, target m, piezo V): the
+    same run as :func:`run_one`'s, for the worst-case plots."""
+    return _moves(spec, trace_every=every)[1]
+
+
 def run_one(spec: RunSpec) -> dict[str, Any]:
     """Run ``spec`` and return its row (see the module docstring). Deterministic: the same
     spec gives the same row, apart from :data:`TIMING`."""
-    from host.sim.lockstep import run_moves
-
     row: dict[str, Any] = {"run_id": spec.run_id, "point_id": spec.point_id, "index": spec.index,
                            "seed": spec.seed}
     row.update({f"p.{k}": v for k, v in spec.point})
     cols = columns_of(spec)
-    params = {k[7:]: float(v) for k, v in spec.settings if k.startswith("params.")}
     wall0 = time.perf_counter()
     try:
         stage = board_config_of(spec)
         row.update({f"stage.{f}": float(getattr(stage, f)) for f in _STAGE_FIELDS})
-        report, _ = run_moves(
-            list(spec.targets_m), controller=spec.get("controller"), fine_controller=spec.get("fine"),
-            tick_hz=spec.get("tick_hz"), noise_m=spec.get("noise_m"), jitter=spec.get("jitter"),
-            rate_limit=spec.get("rate_limit"), seed=spec.seed, dwell_s=spec.get("dwell_s"),
-            params=params, board_config=stage,
-        )
+        report, _ = _moves(spec)
     except ValueError as exc:  # a combination the stack refuses: a failed row, not a dead study
         row["error"] = str(exc)
         row["success"] = False
