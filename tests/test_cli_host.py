@@ -259,3 +259,13 @@ def test_a_move_during_a_fault_is_refused(stack_url: str, tmp_path: Path) -> Non
         assert r.stdout == ""
     (r,) = _run_many(tmp_path, [["clear", "--port", stack_url, "--json"]])
     assert r.returncode == 0 and json.loads(r.stdout)["state"] == "idle"
+
+
+def test_version_and_python_m_host(tmp_path: Path) -> None:
+    """`stickslip --version` once failed; `python -m host` is the script where it is not on PATH."""
+    from importlib.metadata import version
+
+    for module in ("host", "host.cli"):
+        r = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True,
+                           env=_env(tmp_path), cwd=REPO, timeout=30)
+        assert r.returncode == 0 and r.stdout.strip() == f"stickslip {version('stickslip')}", (r.stdout, r.stderr)

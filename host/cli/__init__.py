@@ -17,7 +17,7 @@ from typing import Any
 from host.cli.common import CliError
 from host.units import UnitError
 
-__all__ = ["main", "CliError"]
+__all__ = ["main", "CliError", "version"]
 
 #: command modules, imported lazily so that a missing optional dependency only affects
 #: the command that needs it.
@@ -47,8 +47,21 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"stickslip: error: {message}\n")
 
 
+def version() -> str:
+    """The installed distribution's version (``pyproject.toml``), or ``unknown`` when run
+    from a checkout that was never installed."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("stickslip")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="stickslip", description="Software-in-the-loop stick-slip positioner stack")
+    parser.add_argument("--version", action="version", version=f"stickslip {version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name in _COMMAND_MODULES:
         importlib.import_module(name).register(sub)
