@@ -23,6 +23,8 @@ Errors form a small tree on builtins, chained with ``from``:
     the firmware's named failure: MOVE_HUNTING, MOVE_NO_STEPS)
   * :class:`MoveTimeout` (also ``TimeoutError``): ``wait`` ran out of time
   * :class:`ControlLost`: another client took control (``take_over``) during a move
+  * :class:`InvalidArgument` (also ``ValueError``): a value the client refuses before
+    sending anything (unit, range, unknown parameter or mode)
 
 Values are SI floats (m, V, Hz, s) or strings with unit suffixes (``"1.5um"``).
 A move in IDLE first switches the firmware to AUTO (coarse far away, fine near the
@@ -59,8 +61,12 @@ _SAMPLES_KEPT = 65_536
 
 __all__ = [
     "Positioner", "MoveStatus", "Status", "PositionerError", "ConnectionFailed", "CommandRefused",
-    "MoveFailed", "MoveTimeout", "ControlLost", "TelemetrySample",
+    "MoveFailed", "MoveTimeout", "ControlLost", "InvalidArgument", "TelemetrySample",
 ]
+
+#: positions are shown at the wire's resolution, 0.1 nm (a count is 1.24 nm): no float noise
+#: such as 0.0010001046000000001
+_POSITION_DIGITS = 10
 
 #: what a refusal means, for the message of :class:`CommandRefused`
 _REFUSAL_HINTS = {
@@ -98,6 +104,10 @@ class MoveFailed(PositionerError):
 
 class MoveTimeout(PositionerError, TimeoutError):
     """A move did not end within the time allowed."""
+
+
+class InvalidArgument(PositionerError, ValueError):
+    """A bad value refused by the client before anything was sent (nothing was applied)."""
 
 
 class ControlLost(PositionerError):
@@ -185,11 +195,15 @@ class Status:
         }
 
 
-def _length(value: float | str, name: str) -> float:
+def _quantity(value: float | str, dimension: str, name: str) -> float:
     try:
-        return parse_quantity(value, "length", name=name)
+        return parse_quantity(value, dimension, name=name)
     except UnitError as exc:
-        raise ValueError(str(exc)) from None
+        raise InvalidArgument(str(exc)) from None
+
+
+def _length(value: float | str, name: str) -> float:
+    return _quantity(value, "length", name)
 
 
 #: why the firmware failed a move, by the ErrorCode it reports in last_error
@@ -200,7 +214,15 @@ _MOVE_FAILURES = {
 
 
 class MoveStatus:
-    """A move in progress (ophyd's Status idea). ``wait`` returns the final :class:`Status`."""
+    """A move in progress (ophyd's Status idea). ``wait`` returns the final :class:`Status`.
+
+    ``done``, ``on_target``, ``position_m`` and ``error`` are current whenever they are read:
+    each read asks the firmware (at most every :data:`POLL_MIN_S`) until the move has ended,
+    so ``while not axis.move_to("1mm").done: ...`` ends like PI's ``ONT?`` loop does.
+    """
+
+    #: the shortest interval between two status reads on attribute access (s)
+    POLL_MIN_S = 2e-3
 
     def __init__(self, positioner: Positioner, target_m: float, distance_m: float, moves_done: int) -> None:
         self.positioner = positioner
@@ -208,6 +230,21 @@ class MoveStatus:
         self.distance_m = distance_m
         self._moves_done = moves_done
         self.final: Status | None = None
+        #: why the move failed (MoveFailed, ControlLost), once it has ended badly
+        self.error: PositionerError | None = None
+        self._last_poll = -math.inf
+
+    def _refresh(self) -> None:
+        if self.final is not None or self.error is not None:
+            return
+        now = time.monotonic()
+        if now - self._last_poll < self.POLL_MIN_S:
+            return
+        self._last_poll = now
+        try:
+            self.poll()
+        except (MoveFailed, ControlLost) as exc:
+            self.error = exc
 
     @property
     def expected_time_s(self) -> float:
@@ -248,11 +285,31 @@ class MoveStatus:
 
     @property
     def done(self) -> bool:
-        return self.final is not None
+        """The move has ended: reached (``final``), or failed (``error``). Reads the status."""
+        self._refresh()
+        return self.final is not None or self.error is not None
 
-    def wait(self, timeout: float | None = None, *, poll_s: float = 0.01,
+    @property
+    def on_target(self) -> bool:
+        """The firmware says on target (and the move has ended). Reads the status."""
+        self._refresh()
+        st = self.final or self.positioner.last_status
+        return bool(st is not None and st.on_target and not st.moving)
+
+    @property
+    def position_m(self) -> float:
+        """The measured position now (m)."""
+        return self.positioner.position
+
+    def wait(self, timeout: float | None = None, *, poll_s: float = 0.01, stop_on_timeout: bool = True,
              on_progress: Callable[[Status], None] | None = None) -> Status:
-        """Block until the move ends; ``timeout`` defaults to 2 x the nominal time + 2 s."""
+        """Block until the move ends; ``timeout`` defaults to 2 x the nominal time + 2 s.
+        On a timeout the axis is stopped (unless ``stop_on_timeout=False``) and
+        :class:`MoveTimeout` raised; a failed move raises :class:`MoveFailed`."""
+        if self.error is not None:
+            raise self.error
+        if self.final is not None:
+            return self.final
         limit = timeout if timeout is not None else 2.0 * self.expected_time_s + 2.0
         deadline = time.monotonic() + limit
         while True:
@@ -262,7 +319,12 @@ class MoveStatus:
             if on_progress is not None and self.positioner.last_status is not None:
                 on_progress(self.positioner.last_status)
             if time.monotonic() >= deadline:
-                raise MoveTimeout(f"move to {self.target_m * 1e9:.1f} nm not done within {limit:.3g} s")
+                stopped = ""
+                if stop_on_timeout:
+                    with contextlib.suppress(PositionerError):
+                        self.positioner.stop()
+                        stopped = "; the axis was stopped"
+                raise MoveTimeout(f"move to {self.target_m * 1e9:.1f} nm not done within {limit:.3g} s{stopped}")
             time.sleep(poll_s)
 
 
@@ -283,7 +345,7 @@ class Positioner:
         from host.stack.state import default_port, default_token, parse_token
 
         if url is not None and link is not None:
-            raise ValueError("give one of url or link, not both")
+            raise InvalidArgument("give one of url or link, not both")
         if url is None and link is None:
             url = default_port()
             if url is None:
@@ -298,11 +360,17 @@ class Positioner:
         #: why control was lost ("" while it was not): another client took it over
         self.control_lost = ""
         if isinstance(token, str):
-            token = parse_token(token)
+            try:
+                token = parse_token(token)
+            except ValueError as exc:
+                raise InvalidArgument(str(exc)) from None
         elif token is None and link is None:
-            token = default_token(url)
+            try:
+                token = default_token(url)
+            except ValueError as exc:  # a malformed $STICKSLIP_TOKEN
+                raise InvalidArgument(str(exc)) from None
         if token is not None and not 0 <= token < 1 << 48:
-            raise ValueError("token outside 48 bits")
+            raise InvalidArgument("token outside 48 bits")
         try:
             self._link = link if link is not None else open_link(url)  # type: ignore[arg-type]
         except (ValueError, LinkError, OSError) as exc:
@@ -416,7 +484,7 @@ class Positioner:
         """Read STATUS, STATUS_TARGET and STATUS_COUNTERS."""
         s, t, c = self._request("GET_STATUS")
         st = Status(
-            position_m=s["position"], target_m=t["target"], mode=Mode(s["mode"]), flags=StatusFlag(s["flags"]),
+            position_m=round(s["position"], _POSITION_DIGITS), target_m=round(t["target"], _POSITION_DIGITS), mode=Mode(s["mode"]), flags=StatusFlag(s["flags"]),
             last_error=ErrorCode(s["last_error"]), voltage_v=t["voltage"], frequency_hz=float(t["frequency"]),
             slip_events=c["slip_events"], faults=c["faults"], tick_overruns=c["tick_overruns"],
             moves_done=c["moves_done"],
@@ -441,7 +509,7 @@ class Positioner:
         """Start an absolute move; returns at once (call ``.wait()``)."""
         t = _length(target, "target")
         if not math.isfinite(t) or abs(t) > 0.2:
-            raise ValueError(f"target {target!r} outside +-200 mm")
+            raise InvalidArgument(f"target {target!r} outside +-200 mm")
         st = self._ensure_closed_loop()
         self._command("MOVE_ABS", position=t)
         return MoveStatus(self, t, t - st.position_m, st.moves_done)
@@ -450,7 +518,7 @@ class Positioner:
         """Start a move relative to the present target; returns at once."""
         d = _length(distance, "distance")
         if not math.isfinite(d) or abs(d) > 0.2:
-            raise ValueError(f"distance {distance!r} outside +-200 mm")
+            raise InvalidArgument(f"distance {distance!r} outside +-200 mm")
         st = self._ensure_closed_loop()
         base = st.target_m if st.mode != Mode.IDLE else st.position_m
         self._command("MOVE_REL", distance=d)
@@ -474,19 +542,19 @@ class Positioner:
             try:
                 mode = Mode[mode.upper().replace("-", "_")]
             except KeyError:
-                raise ValueError(f"unknown mode {mode!r}") from None
+                raise InvalidArgument(f"unknown mode {mode!r}") from None
         self._command("SET_MODE", mode=mode)
 
     def open_loop_dc(self, volts: float | str, ramp: float | str = 0.0) -> None:
         """Open-loop DC output (switches to OPEN_LOOP mode first)."""
-        v = parse_quantity(volts, "voltage", name="volts")
-        r = parse_quantity(ramp, "time", name="ramp")
+        v = _quantity(volts, "voltage", "volts")
+        r = _quantity(ramp, "time", "ramp")
         self._command("OPEN_LOOP_DC", volts=v, ramp_time=r)
 
     def open_loop_sawtooth(self, amplitude: float | str, frequency: float | str, rise_fraction: float = 1.0) -> None:
         """Open-loop sawtooth stepping (OPEN_LOOP mode)."""
-        a = parse_quantity(amplitude, "voltage", name="amplitude")
-        f = parse_quantity(frequency, "frequency", name="frequency")
+        a = _quantity(amplitude, "voltage", "amplitude")
+        f = _quantity(frequency, "frequency", "frequency")
         self._command("OPEN_LOOP_SAWTOOTH", amplitude=a, frequency=f, rise_fraction=rise_fraction)
 
     # ------------------------------------------------------------------ parameters
@@ -494,7 +562,7 @@ class Positioner:
     def param_info(name: str) -> Param:
         p = PARAMS_BY_NAME.get(name)
         if p is None:
-            raise ValueError(f"unknown parameter {name!r}")
+            raise InvalidArgument(f"unknown parameter {name!r}")
         return p
 
     def get_param(self, name: str) -> float:
@@ -511,15 +579,18 @@ class Positioner:
             if p.kind == "enum" and value in p.choices:
                 number = float(p.choices.index(value))
             elif p.unit in UNIT_DIMENSIONS:
-                number = parse_quantity(value, UNIT_DIMENSIONS[p.unit], name=name)
+                number = _quantity(value, UNIT_DIMENSIONS[p.unit], name)
             else:
                 try:
                     number = float(value)
                 except ValueError:
-                    raise ValueError(f"{name}: cannot read {value!r}") from None
+                    raise InvalidArgument(f"{name}: cannot read {value!r}") from None
         else:
             number = float(value)
-        validate_value(p, number)  # refuse locally with the same rule the firmware applies
+        try:
+            validate_value(p, number)  # refuse locally with the same rule the firmware applies
+        except ValueError as exc:
+            raise InvalidArgument(str(exc)) from None
         self._command("SET_PARAM", param_id=p.id, value=number)
         return self.get_param(name)
 

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import pytest
 
-from host.client import CommandRefused, Positioner, Status
+from host.client import CommandRefused, MoveTimeout, Positioner, Status
 from host.sim.metrics import DEFAULT_WINDOW_M, TargetResult, segment_timeout_s
 from host.sim.truth import TruthClient, TruthSample, judge_move
 from host.stack.processes import Stack
@@ -450,3 +450,43 @@ def test_killing_the_stack_leaves_nothing_behind(e2e: _Fixture) -> None:
     with socket.socket() as s, pytest.raises(ConnectionRefusedError):  # the observer port too
         s.settimeout(1.0)
         s.connect((truth_host, int(truth_port)))
+
+
+@pytest.mark.wallclock
+def test_move_status_updates_itself_and_a_wait_timeout_stops_the_axis(e2e: _Fixture) -> None:
+    """Issue 12: `while not mv.done` once spun forever (done changed only in poll()); a
+    `wait` timeout left the axis moving. Judged on truth."""
+    with e2e.stack.positioner() as p, TruthClient(e2e.stack.truth_url) as truth:
+        start = p.status().target_m
+        mv = p.move_to(start + 1e-3)
+        deadline = time.monotonic() + 15.0
+        while not mv.done:
+            assert time.monotonic() < deadline, "done never became true"
+        assert mv.error is None and mv.on_target and mv.final is not None
+        truth.poll()  # drop the samples of the move: judge the hold
+        err, _ = _truth_hold(truth, start + 1e-3, 0.05)
+        assert err <= DEFAULT_WINDOW_M
+        assert round(mv.final.position_m, 10) == mv.final.position_m  # no float noise: 0.1 nm digits
+
+        far = p.move_to(start)  # 1 mm back: ~0.6 s; 50 ms is not enough
+        with pytest.raises(MoveTimeout, match="the axis was stopped"):
+            far.wait(0.05)
+        time.sleep(0.3)
+        st = p.status()
+        assert not st.moving
+        truth.poll()
+        x1 = _truth_hold(truth, start, 0.05)[0]
+        time.sleep(0.3)
+        x2 = _truth_hold(truth, start, 0.05)[0]
+        assert 0.5e-3 < x1 < 1e-3 and abs(x2 - x1) < 400e-9  # stopped well short, and stays there
+
+
+def test_bad_client_input_is_in_the_exception_tree(e2e: _Fixture) -> None:
+    from host.client import InvalidArgument, PositionerError
+
+    with e2e.stack.positioner() as p:
+        for bad in (lambda: p.move_to("1 parsec"), lambda: p.move_by(1.0), lambda: p.set_param("fine.kp", -1),
+                    lambda: p.set_param("no.such", 1), lambda: p.set_mode("warp")):
+            with pytest.raises(InvalidArgument) as exc:
+                bad()
+            assert isinstance(exc.value, PositionerError) and isinstance(exc.value, ValueError)

@@ -38,6 +38,7 @@ from host.cli.common import CliError
 from host.client import (
     CommandRefused,
     ConnectionFailed,
+    InvalidArgument,
     MoveFailed,
     MoveTimeout,
     Positioner,
@@ -111,6 +112,8 @@ def _errors(what: str) -> Iterator[None]:
         raise _refusal(what, exc) from None
     except ConnectionFailed as exc:
         raise CliError(f"{what}: {_one_line(exc)}", EXIT_CONNECTION) from None
+    except InvalidArgument as exc:  # refused by the client before sending: bad input
+        raise CliError(f"{what}: {_one_line(exc)}", EXIT_BAD_INPUT) from None
     except (MoveFailed, MoveTimeout) as exc:
         raise CliError(f"{what}: {_one_line(exc)}", EXIT_FAILED) from None
     except PositionerError as exc:

@@ -146,7 +146,7 @@ def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: 
     t0 = time.monotonic()
     try:
         with sigterm_interrupts():
-            final = ms.wait(wait_s, on_progress=progress.update)
+            final = ms.wait(wait_s, on_progress=progress.update, stop_on_timeout=False)  # we stop it, below
     except (KeyboardInterrupt, Terminated) as exc:
         progress.finish()
         stopped = _stop_quietly(p)
