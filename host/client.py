@@ -237,8 +237,10 @@ class MoveStatus:
     def _refresh(self) -> None:
         if self.final is not None or self.error is not None:
             return
-        now = time.monotonic()
+        pos = self.positioner
+        now = pos.clock()
         if now - self._last_poll < self.POLL_MIN_S:
+            pos.sleep(0.0)  # let time pass (a simulated axis advances a tick; the wall clock yields)
             return
         self._last_poll = now
         try:
@@ -311,21 +313,22 @@ class MoveStatus:
         if self.final is not None:
             return self.final
         limit = timeout if timeout is not None else 2.0 * self.expected_time_s + 2.0
-        deadline = time.monotonic() + limit
+        pos = self.positioner
+        deadline = pos.clock() + limit
         while True:
             st = self.poll()
             if st is not None:
                 return st
             if on_progress is not None and self.positioner.last_status is not None:
                 on_progress(self.positioner.last_status)
-            if time.monotonic() >= deadline:
+            if pos.clock() >= deadline:
                 stopped = ""
                 if stop_on_timeout:
                     with contextlib.suppress(PositionerError):
                         self.positioner.stop()
                         stopped = "; the axis was stopped"
                 raise MoveTimeout(f"move to {self.target_m * 1e9:.1f} nm not done within {limit:.3g} s{stopped}")
-            time.sleep(poll_s)
+            pos.sleep(poll_s)
 
 
 class Positioner:
@@ -337,11 +340,14 @@ class Positioner:
     firmware's). ``timeout``: seconds per command before :class:`ConnectionFailed`.
     ``token``: the stack's token (int or 12 hex digits; default: ``$STICKSLIP_TOKEN``, else
     the advertised stack's when ``url`` is its port). ``take_over``: take control from
-    another client at once (it is told and becomes an observer).
+    another client at once (it is told and becomes an observer). ``clock`` / ``sleep``:
+    the time base of waits and timeouts (s; default the wall clock); a simulated axis
+    (:class:`host.sim.axis.SimulatedAxis`) passes its own, so waiting advances simulated time.
     """
 
     def __init__(self, url: str | None = None, *, link: Link[Any] | None = None, node_id: int = 0,
-                 timeout: float = 2.0, token: int | str | None = None, take_over: bool = False) -> None:
+                 timeout: float = 2.0, token: int | str | None = None, take_over: bool = False,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
         from host.stack.state import default_port, default_token, parse_token
 
         if url is not None and link is not None:
@@ -353,6 +359,9 @@ class Positioner:
                                        "or pass a URL")
         self.url = url or (link.name if link is not None else "")
         self.timeout = timeout
+        #: the time base of :meth:`MoveStatus.wait` and friends (s)
+        self.clock = clock
+        self.sleep = sleep
         self.last_status: Status | None = None
         #: this connection's access (SESSION_STATE), and whether it holds the engineering level
         self.access = Access.NONE
