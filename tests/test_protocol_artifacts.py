@@ -19,15 +19,15 @@ from protocol.links.inprocess import InProcessLink
 from protocol.messages import MESSAGES, SCHEMA_HASH, encode, make
 from protocol.params import PARAMS
 
-STALE = "is stale: run `stickslip protocol {}` and commit the result"
+STALE = "is stale: run `stickslip protocol {0} -o {1}` and commit the result"
 
 
 def test_committed_dbc_is_current() -> None:
-    assert DBC_PATH.read_text(encoding="utf-8") == generate_dbc(), STALE.format("dbc")
+    assert DBC_PATH.read_text(encoding="utf-8") == generate_dbc(), STALE.format("dbc", "protocol/stickslip.dbc")
 
 
 def test_committed_protocol_md_is_current() -> None:
-    assert PROTOCOL_MD_PATH.read_text(encoding="utf-8") == generate_protocol_md(), STALE.format("doc")
+    assert PROTOCOL_MD_PATH.read_text(encoding="utf-8") == generate_protocol_md(), STALE.format("doc", "PROTOCOL.md")
 
 
 def test_protocol_md_covers_what_a_second_client_needs() -> None:
@@ -56,6 +56,11 @@ def test_cli_regenerates_files(tmp_path: Path, capsys: pytest.CaptureFixture[str
     capsys.readouterr()
     assert main(["protocol", "dbc", "-o", "-"]) == 0
     assert capsys.readouterr().out == generate_dbc()
+    # without -o they print (they once overwrote the repository's files by default)
+    before = (PROTOCOL_MD_PATH.stat().st_mtime_ns, DBC_PATH.stat().st_mtime_ns)
+    assert main(["protocol", "doc"]) == 0 and capsys.readouterr().out == generate_protocol_md()
+    assert main(["protocol", "dbc"]) == 0 and capsys.readouterr().out == generate_dbc()
+    assert (PROTOCOL_MD_PATH.stat().st_mtime_ns, DBC_PATH.stat().st_mtime_ns) == before
 
 
 def test_cli_decodes_serial_and_can(capsys: pytest.CaptureFixture[str]) -> None:

@@ -18,14 +18,16 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("protocol", help="wire protocol: DBC, PROTOCOL.md, frame decoding")
     sub = p.add_subparsers(dest="protocol_command", required=True, parser_class=type(p))
 
-    dbc = sub.add_parser("dbc", help="write the CAN database generated from the message table")
-    dbc.add_argument("-o", "--output", help="file to write ('-' = stdout; default: protocol/stickslip.dbc)")
+    dbc = sub.add_parser("dbc", help="print the CAN database generated from the message table")
+    dbc.add_argument("-o", "--output", help="write it to this file instead of stdout (the repository's copy: "
+                                            "protocol/stickslip.dbc)")
     dbc.add_argument("--node", type=int, action="append", dest="nodes",
                      help="expand for this CAN node id (repeatable; default: node 0, ids = message ids)")
     dbc.set_defaults(func=_cmd_dbc)
 
-    doc = sub.add_parser("doc", help="write PROTOCOL.md generated from the message table")
-    doc.add_argument("-o", "--output", help="file to write ('-' = stdout; default: PROTOCOL.md)")
+    doc = sub.add_parser("doc", help="print PROTOCOL.md generated from the message table")
+    doc.add_argument("-o", "--output", help="write it to this file instead of stdout (the repository's copy: "
+                                            "PROTOCOL.md)")
     doc.set_defaults(func=_cmd_doc)
 
     dec = sub.add_parser("decode", help="decode a serial frame (hex) or, with --can ID, CAN data")
@@ -36,10 +38,12 @@ def register(subparsers: Any) -> None:
 
 
 def _write(text: str, output: str | None, default: Path) -> int:
-    if output == "-":
+    """Generators print to stdout unless given ``-o FILE`` (they once overwrote the
+    repository's copy by default); ``default`` is only named in the help."""
+    if output in (None, "-"):
         sys.stdout.write(text)
         return 0
-    path = Path(output) if output else default
+    path = Path(output)
     try:
         path.write_text(text, encoding="utf-8")
     except OSError as exc:
