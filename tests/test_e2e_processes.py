@@ -392,8 +392,12 @@ def test_cli_watch_streams_until_ctrl_c_and_restores_the_rate(e2e: _Fixture) -> 
         if proc.poll() is None:
             proc.kill()
         proc.communicate()
-    assert proc.returncode == 0 and err == "", err  # Ctrl-C is how watch ends
+    # Ctrl-C ends watch with 130, as the README says of every Ctrl-C (it was 0), quietly
+    assert proc.returncode == 130 and err == "", (proc.returncode, err)
     assert " V " in seen and " s " in seen
+    lines = seen.splitlines()  # a header names the stream and the columns
+    assert lines[0].startswith("# socket://") and "telemetry at 50 Hz" in lines[0]
+    assert lines[1].split() == ["time", "position", "error", "voltage", "mode"]
     with e2e.stack.positioner() as p:
         assert p.get_param("telemetry.rate_hz") == 0.0  # the stream was switched off again
 

@@ -20,9 +20,8 @@ Exit status (errors are one line on stderr, never a traceback):
   range -- also when the firmware refuses it as such (``OUT_OF_RANGE``, ``SOFT_LIMIT``)
 * ``3``   connection failure: no stack to talk to, unreachable port, no answer, link lost,
   the session refused (no or a wrong token: ``TOKEN_REQUIRED``)
-* ``130`` interrupted (Ctrl-C); ``143`` terminated (SIGTERM, during ``move``); ``move``
-  stopped the axis first in both cases. ``watch`` ends with 0
-  on Ctrl-C, its normal way to end.
+* ``130`` interrupted (Ctrl-C; also ``watch``, which otherwise ends 0 after ``--seconds``);
+  ``143`` terminated (SIGTERM, during ``move``); ``move`` stopped the axis first in both cases.
 """
 
 from __future__ import annotations

@@ -68,6 +68,10 @@ def _cmd_watch(args: argparse.Namespace) -> int:
             rate = _rate_arg(args.rate, p.get_param("info.tick_hz"))
             t0: int | None = None
             elapsed_us = 0
+            if not args.json:  # what the columns are, and the rate really asked for
+                print(f"# {p.url}: telemetry at {rate:g} Hz (firmware tick {p.get_param('info.tick_hz'):g} Hz); "
+                      f"Ctrl-C stops", flush=True)
+                print(f"{'time':>12}  {'position':>14}  {'error':>20}  {'voltage':>10}  mode", flush=True)
             try:
                 with contextlib.closing(p.telemetry(rate, seconds)) as samples:
                     for s in samples:
@@ -76,7 +80,9 @@ def _cmd_watch(args: argparse.Namespace) -> int:
                         t0 = s.time_us
                         _watch_line(args, elapsed_us * 1e-6, s)
             except KeyboardInterrupt:
-                pass  # Ctrl-C is how watch ends; telemetry.rate_hz was restored on the way out
+                # telemetry.rate_hz was restored on the way out; 130 as for every Ctrl-C
+                # (README): a script can tell "stopped by the user" from "--seconds ran out"
+                return EXIT_INTERRUPTED
     return 0
 
 
