@@ -112,3 +112,16 @@ def test_prefixes_are_case_sensitive_and_the_greek_mu_is_micro() -> None:
     assert parse_quantity("0.1\u03bcm", "length") == pytest.approx(1e-7)  # Greek mu, as typed
     assert parse_quantity("0.1\u00b5m", "length") == pytest.approx(1e-7)  # micro sign
     assert parse_quantity("80v", "voltage") == 80.0 and parse_quantity("5mV", "voltage") == 5e-3
+
+
+def test_param_list_shows_a_value_and_its_range_in_the_same_unit() -> None:
+    """`param list` once showed values in mm beside ranges in m."""
+    from host.cli.params import _fmt_param, _fmt_range
+    from protocol.params import PARAMS
+
+    lengths = [p for p in PARAMS.values() if p.unit == "m"]
+    assert len(lengths) >= 6
+    for p in lengths:
+        value, rng = _fmt_param(p, p.default), _fmt_range(p, p.default)
+        assert value.split()[-1] == rng.split()[-1] in ("mm", "um", "nm"), (p.name, value, rng)
+    assert _fmt_range(PARAMS[41], 0.1) == "[-200, 200] mm" and _fmt_param(PARAMS[41], 0.1) == "100 mm"

@@ -27,21 +27,31 @@ __all__ = ["register"]
 
 
 # ---------------------------------------------------------------------- formatting
+def _length_unit(value: float) -> tuple[float, str]:
+    a = abs(value)
+    return (1e3, "mm") if a >= 1e-3 else (1e6, "um") if a >= 1e-6 else (1e9, "nm")
+
+
 def _fmt_param(p: Param, value: float) -> str:
     if p.kind == "enum" and p.choices and 0 <= int(value) < len(p.choices) and value == int(value):
         return f"{p.choices[int(value)]} ({int(value)})"
     if p.kind in ("bool", "int"):
         return str(int(value))
     if p.unit == "m":  # float32 on the wire: 6 significant digits, in a readable unit
-        a = abs(value)
-        scale, unit = (1e3, "mm") if a >= 1e-3 else (1e6, "um") if a >= 1e-6 else (1e9, "nm")
+        scale, unit = _length_unit(value)
         return f"{value * scale:.6g} {unit}"
     return f"{value:.6g} {p.unit}".rstrip()
 
 
-def _fmt_range(p: Param) -> str:
+def _fmt_range(p: Param, value: float | None = None) -> str:
+    """The range in the unit the value is shown in (lengths: the value's mm, um or nm, so
+    that ``param list`` never shows a value in mm beside a range in m)."""
     if p.kind == "enum" and p.choices:
         return "|".join(p.choices)
+    if p.unit == "m":
+        scale, unit = _length_unit(value if value is not None and value != 0.0 else max(abs(p.minimum),
+                                                                                         abs(p.maximum)))
+        return f"[{p.minimum * scale:g}, {p.maximum * scale:g}] {unit}"
     unit = f" {p.unit}" if p.unit else ""
     return f"[{p.minimum:g}, {p.maximum:g}]{unit}"
 
@@ -110,7 +120,7 @@ def _cmd_param_list(args: argparse.Namespace) -> int:
     if args.json:
         _print_json({"params": [_param_data(p, values[p.name]) for p in items]})
         return 0
-    rows = [(p.name, _fmt_param(p, values[p.name]), _fmt_range(p) + ("" if p.writable else "  read-only"))
+    rows = [(p.name, _fmt_param(p, values[p.name]), _fmt_range(p, values[p.name]) + ("" if p.writable else "  read-only"))
             for p in items]
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
