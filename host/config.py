@@ -156,6 +156,11 @@ def parse_config(data: dict[str, Any]) -> StackConfig:
     if node is not None and (isinstance(node, bool) or not isinstance(node, int) or not 0 <= node <= 63):
         raise ConfigError(f"firmware.node_id: expected an integer in [0, 63], got {node!r}")
     tick = fw.get("tick_hz")
+    if isinstance(tick, str):  # "2kHz": unit strings are accepted wherever a quantity is expected
+        try:
+            tick = parse_quantity(tick, "frequency", name="firmware.tick_hz")
+        except UnitError as exc:
+            raise ConfigError(str(exc)) from None
     return StackConfig(
         host_port=_string(host["port"], "host.port") if "port" in host else None,
         firmware_tick_hz=_number(tick, "firmware.tick_hz", 100.0, 100_000.0) if tick is not None else None,

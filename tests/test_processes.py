@@ -44,11 +44,12 @@ def _gone(pid: int) -> bool:
 
 
 @contextlib.contextmanager
-def _up(state: Path) -> Iterator[tuple[subprocess.Popen[str], dict[str, Any], dict[str, str]]]:
+def _up(state: Path, *args: str) -> Iterator[tuple[subprocess.Popen[str], dict[str, Any], dict[str, str]]]:
     """`stickslip up` with its own state file, running: (process, advertised state, env).
-    Killed and its pipes closed on the way out, whatever happened."""
+    Killed and its pipes closed on the way out, whatever happened. ``args``: instead of
+    ``--host-port 0``."""
     env = dict(os.environ, STICKSLIP_STATE=str(state), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "up", "--host-port", "0"], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "up", *(args or ("--host-port", "0"))], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
@@ -169,3 +170,16 @@ def test_killing_up_with_sigkill_leaves_no_orphans(tmp_path: Path, monkeypatch: 
             s.connect((host, int(port)))
         monkeypatch.setenv("STICKSLIP_STATE", str(state))
         assert running_stack() is None and not state.exists()  # stale, noticed, removed
+
+
+def test_up_takes_the_config_s_host_port_and_a_tick_rate_with_a_unit(tmp_path: Path) -> None:
+    """`[host] port` was ignored by `up`, and `tick_hz = "1kHz"` refused, though documented."""
+    import socket
+
+    with socket.socket() as s:  # a free port (the race with another process is harmless here)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = tmp_path / "stack.toml"
+    cfg.write_text(f'[host]\nport = "socket://127.0.0.1:{port}"\n[firmware]\ntick_hz = "1kHz"\n')
+    with _up(tmp_path / "up.json", "--config", str(cfg)) as (_, data, _env):
+        assert data["host"] == f"socket://127.0.0.1:{port}" and data["tick_hz"] == "1000"

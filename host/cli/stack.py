@@ -349,6 +349,19 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------- up
+#: the TCP port `up` serves hosts on unless told otherwise
+DEFAULT_HOST_PORT = 7700
+
+
+def _config_port(url: str) -> int:
+    """The port of a config's ``[host] port = "socket://127.0.0.1:PORT"`` (``up`` serves TCP
+    on loopback only)."""
+    host, _, port = url.removeprefix("socket://").rpartition(":")
+    if not url.startswith("socket://") or host not in ("127.0.0.1", "localhost") or not port.isdigit():
+        raise CliError(f"config host.port: {url!r}: `up` serves hosts on socket://127.0.0.1:PORT only")
+    return int(port)
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     import os
 
@@ -356,9 +369,11 @@ def _cmd_up(args: argparse.Namespace) -> int:
     from host.stack.state import clear_state, running_stack, write_state
 
     tick = parse_quantity(args.tick_hz, "frequency", name="--tick-hz") if args.tick_hz else None
+    cfg = _load_config(args)  # a bad --config is bad input (exit 2), before any process starts
+    if args.host_port is None:  # --host-port, else the config's [host] port, else 7700
+        args.host_port = _config_port(cfg.host_port) if cfg.host_port else DEFAULT_HOST_PORT
     if not 0 <= args.host_port <= 65535:
         raise CliError(f"--host-port: {args.host_port} outside [0, 65535]")
-    _load_config(args)  # a bad --config is bad input (exit 2), before any process starts
     running = running_stack()
     if running is not None:  # taking over would leave the first stack running unadvertised
         raise CliError(f"a stack is already up (pid {running.get('pid')}, host {running.get('host')}); stop it, "
@@ -447,7 +462,8 @@ def register(sub: Any) -> None:
     p.add_argument("--tick-hz", default=None, help="firmware tick rate")
     p.add_argument("--lockstep", action="store_true", help="cross-process lock-step")
     p.add_argument("--seed", type=seed_type, default=0)
-    p.add_argument("--host-port", type=int, default=7700, help="TCP port on 127.0.0.1 for hosts (default 7700)")
+    p.add_argument("--host-port", type=int, default=None,
+                   help="TCP port on 127.0.0.1 for hosts (default: the config's [host] port, else 7700)")
     p.add_argument("--can", metavar="INTERFACE:CHANNEL",
                    help="run the stack on a python-can bus instead (e.g. virtual:bus0, socketcan:vcan0)")
     p.add_argument("--axes", type=int, default=1, help="with --can: number of axes on the bus (default 1)")
