@@ -269,3 +269,30 @@ def test_version_and_python_m_host(tmp_path: Path) -> None:
         r = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True,
                            env=_env(tmp_path), cwd=REPO, timeout=30)
         assert r.returncode == 0 and r.stdout.strip() == f"stickslip {version('stickslip')}", (r.stdout, r.stderr)
+
+
+def test_demo_refuses_a_bad_config_and_a_plot_without_matplotlib_before_starting(tmp_path: Path) -> None:
+    """A bad --config once waited 30 s for a board and exited 3; --plot without matplotlib ran
+    the whole demo and then ended in a traceback."""
+    import time
+
+    t0 = time.monotonic()
+    (r,) = _run_many(tmp_path, [["demo", "--config", str(tmp_path / "missing.toml")]])
+    assert r.returncode == 2 and "missing.toml" in _one_error_line(r)
+    code = ("import sys; sys.modules['matplotlib'] = None\n"
+            "from host.cli import main\n"
+            f"sys.exit(main(['demo', '--plot', {str(tmp_path / 'x.png')!r}]))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(tmp_path), cwd=REPO,
+                       timeout=60)
+    assert r.returncode == 2 and "matplotlib" in _one_error_line(r)
+    assert time.monotonic() - t0 < 20.0  # refused up front: no stack was started
+
+
+def test_up_can_on_a_virtual_channel_suggests_no_command_that_cannot_reach_it() -> None:
+    from host.stack.can_stack import run_up_can
+
+    lines: list[str] = []
+    assert run_up_can(f"virtual:hint-{os.getpid()}", axes=1, lockstep=True, stop=lambda: True,
+                      out=lines.append) == 0
+    text = "\n".join(lines)
+    assert "reachable only from this process" in text and "stickslip status --port" not in text

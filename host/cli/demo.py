@@ -136,8 +136,16 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from host.cli.stack import _load_config
     from host.sim.truth import TruthError
     from host.stack.processes import StackError
+
+    _load_config(args)  # a bad --config: one line, exit 2, before any process starts
+    if args.plot:  # --plot without matplotlib: say so now, not after the whole demo
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise CliError("--plot needs matplotlib: pip install 'stickslip[plot]'") from None
 
     try:
         report = run_demo(lockstep=args.lockstep, seed=args.seed, config=args.config)

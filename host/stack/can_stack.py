@@ -553,9 +553,12 @@ def run_up_can(
     with CanStack(interface_channel, axes=axes, lockstep=lockstep, tick_hz=tick_hz, seed=seed) as stack:
         for i, n in enumerate(stack.nodes):
             out(f"CAN_READY axis={i} host={stack.host_url(i)} firmware_node={n.firmware} board_node={n.board}")
+        # a virtual channel exists only in this process: no command of another one can reach
+        # it, so suggest one only for a real bus (it once suggested one that could not work)
+        hint = ("" if interface == "virtual" else
+                f"; e.g. stickslip status --port {shlex.quote(stack.host_url(0))}")
         out(f"stickslip up: {stack.axes} axis/axes on {interface_channel}, tick {stack.tick_hz:g} Hz "
-            f"({'lock-step' if lockstep else 'wall clock'}); e.g. stickslip status --port "
-            f"{shlex.quote(stack.host_url(0))}; Ctrl-C stops")
+            f"({'lock-step' if lockstep else 'wall clock'}){hint}; Ctrl-C stops")
         if on_ready is not None:
             on_ready(stack.info() | {"host": stack.host_url(0)})
         while not stop():
