@@ -566,6 +566,35 @@ class Positioner:
         f = _quantity(frequency, "frequency", "frequency")
         self._command("OPEN_LOOP_SAWTOOTH", amplitude=a, frequency=f, rise_fraction=rise_fraction)
 
+    # ------------------------------------------------------------------ speed
+    def _full_step_m(self) -> float:
+        """The firmware's model of one full sawtooth step: alpha (150 V - U0) (m)."""
+        return self.get_param("coarse.alpha") * (150.0 - self.get_param("coarse.u0"))
+
+    def set_velocity(self, velocity: float | str) -> float:
+        """Limit the coarse (stepping) speed: PI's ``VEL``, SmarAct's velocity (m/s, or
+        ``"0.5mm/s"``). Mapped onto the U/f law's frequency cap: ``coarse.f_max`` = velocity
+        / full step, the full step being alpha (150 V - U0) of the firmware's model (180 nm on
+        the chapter's stage), so the stage makes at most that many full steps a second (the
+        floor ``coarse.f_min`` is lowered with it when needed). Fine moves are not affected
+        (their limit is ``fine.rate_limit``). Returns the speed now in force (m/s)."""
+        v = _quantity(velocity, "velocity", "velocity")
+        step = self._full_step_m()
+        cap = PARAMS_BY_NAME["coarse.f_max"]
+        lo, hi = cap.minimum * step, cap.maximum * step
+        if not lo <= v <= hi:
+            raise InvalidArgument(f"velocity {v * 1e3:g} mm/s outside [{lo * 1e3:.3g}, {hi * 1e3:.3g}] mm/s "
+                                  f"(coarse.f_max [{cap.minimum:g}, {cap.maximum:g}] Hz x {step * 1e9:.0f} nm steps)")
+        f = v / step
+        if f < self.get_param("coarse.f_min"):
+            self.set_param("coarse.f_min", f)
+        return self.set_param("coarse.f_max", f) * step
+
+    @property
+    def velocity(self) -> float:
+        """The coarse speed limit now in force (m/s): ``coarse.f_max`` x the full step."""
+        return self.get_param("coarse.f_max") * self._full_step_m()
+
     # ------------------------------------------------------------------ parameters
     @staticmethod
     def param_info(name: str) -> Param:

@@ -1,7 +1,8 @@
 """Parse and format physical quantities with unit suffixes.
 
 Users type values such as ``100nm``, ``1.5um``, ``2mm``, ``80V``, ``1kHz``, ``20ms`` or
-``1e6V/s``. :func:`parse_quantity` turns one into a float in SI units (m, V, Hz, s, V/s)
+``1e6V/s`` or ``0.5mm/s``. :func:`parse_quantity` turns one into a float in SI units (m, V,
+Hz, s, V/s, m/s)
 and refuses a value whose unit has the wrong dimension, with a one-line message naming
 the value. A bare number is read in the caller's default unit.
 """
@@ -23,6 +24,7 @@ _VOLTAGE = {"mV": 1e-3, "V": 1.0, "kV": 1e3}
 _FREQUENCY = {"mHz": 1e-3, "Hz": 1.0, "kHz": 1e3, "MHz": 1e6}
 _TIME = {"ns": 1e-9, "us": 1e-6, "µs": 1e-6, "ms": 1e-3, "s": 1.0, "min": 60.0}
 _RATE = {"V/s": 1.0, "V/ms": 1e3, "V/us": 1e6, "V/µs": 1e6, "kV/s": 1e3, "mV/s": 1e-3}
+_VELOCITY = {"nm/s": 1e-9, "um/s": 1e-6, "µm/s": 1e-6, "mm/s": 1e-3, "m/s": 1.0}
 
 #: dimension name -> (suffix table, SI unit name). A suffix is matched as written (``mHz``
 #: is milli, ``MHz`` mega); another capitalisation is accepted only where it names one
@@ -33,6 +35,7 @@ DIMENSIONS: dict[str, tuple[dict[str, float], str]] = {
     "frequency": (_FREQUENCY, "Hz"),
     "time": (_TIME, "s"),
     "rate": (_RATE, "V/s"),
+    "velocity": (_VELOCITY, "m/s"),
 }
 
 #: the Greek small letter mu (U+03BC), which keyboards type for micro, and the micro sign
@@ -83,7 +86,8 @@ def parse_quantity(text: str | float | int, dimension: str, *, name: str = "valu
 
 
 def _example(dimension: str) -> str:
-    return {"length": "nm", "voltage": "V", "frequency": "Hz", "time": "ms", "rate": "V/s"}[dimension]
+    return {"length": "nm", "voltage": "V", "frequency": "Hz", "time": "ms", "rate": "V/s",
+            "velocity": "mm/s"}[dimension]
 
 
 def format_length(meters: float, signed: bool = False) -> str:

@@ -49,3 +49,12 @@ def test_the_client_example_runs_against_a_running_stack(tmp_path: Path, monkeyp
         final = float(r.stdout.split("FINAL")[1])
         assert abs(final - 1.0001e-3) < 1e-12  # the target it moved to (judged on truth in the e2e tests)
         assert json.loads(state.read_text())["token"] == f"{stack.token:012x}"
+
+
+def test_the_controller_example_moves_two_can_axes(tmp_path: Path) -> None:
+    script = tmp_path / "xy.py"
+    script.write_text(_example("controller").replace('"virtual:xy"', f'"virtual:xy-{__import__("os").getpid()}"'))
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    x, y = json.loads(r.stdout.strip().splitlines()[-1])
+    assert abs(x - 20_000) <= 5 and abs(y + 5_000) <= 5

@@ -47,6 +47,7 @@ class SimulatedAxis:
         self.stack.executive.add_task("host", self.server.tick, period_ticks=1, priority=10)
         self._clients: list[Positioner] = []
         self._axis: Positioner | None = None
+        self.advance(1e-3)  # powered up: the firmware has its first samples before a client speaks
 
     # ------------------------------------------------------------------ time
     def time_s(self) -> float:

@@ -1,0 +1,53 @@
+"""What a lab engineer's vendor API has (issue 12, item 2): a speed limit, several axes as
+one controller. Judged on the board's true position; the speed in simulated time."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from host.client import InvalidArgument
+from host.sim.axis import SimulatedAxis
+
+WINDOW_M = 2.48e-9
+
+
+def test_set_velocity_caps_the_stepping_speed() -> None:
+    with SimulatedAxis(seed=5) as sim:
+        axis = sim.axis
+        full = axis.velocity
+        assert full == pytest.approx(10_000 * 1.565e-9 * (150 - 35), rel=1e-6)  # f_max x the full step: 1.8 mm/s
+        assert axis.set_velocity("0.5mm/s") == pytest.approx(0.5e-3, rel=1e-6)
+        t0 = sim.time_s()
+        axis.move_by("200um").wait(5)
+        slow = sim.time_s() - t0
+        assert abs(sim.true_position_m - 200e-6) <= WINDOW_M
+        assert 200e-6 / slow == pytest.approx(0.5e-3, rel=0.15)  # the mean speed: the limit (less settling)
+        axis.set_velocity(full)
+        t0 = sim.time_s()
+        axis.move_by("200um").wait(5)
+        fast = sim.time_s() - t0
+        assert abs(sim.true_position_m - 400e-6) <= WINDOW_M and fast < slow / 2.5
+        for bad in ("5m/s", "-1mm/s", "1mm"):
+            with pytest.raises(InvalidArgument):
+                axis.set_velocity(bad)
+
+
+def test_a_controller_moves_two_axes_on_one_can_bus_at_once() -> None:
+    from host.controller import Controller
+    from host.stack.can_stack import CanStack
+
+    with CanStack(f"virtual:ctl-{os.getpid()}", axes=2, lockstep=True, seed=3) as stack, \
+            Controller([stack.positioner(0), stack.positioner(1)]) as xy:
+        moves = xy.move_to({0: "20um", 1: "-5um"})
+        assert set(moves) == {0, 1}
+        final = xy.wait_all(timeout=60)
+        assert abs(final[0].position_m - 20e-6) < 5e-9 and abs(final[1].position_m + 5e-6) < 5e-9
+        truths = [stack.board(i).contact.w + stack.board(i).plant.x_sub() for i in (0, 1)]
+        assert abs(truths[0] - 20e-6) <= WINDOW_M and abs(truths[1] + 5e-6) <= WINDOW_M
+        with pytest.raises(InvalidArgument):
+            xy.move_to({2: "1um"})
+        with pytest.raises(InvalidArgument):
+            xy.move_to(["1um", "1 furlong"])  # nothing moves when one target is bad
+        assert not any(p.status().moving for p in xy)
