@@ -254,7 +254,7 @@ class FirmwareServer:
             position = _pos(tel.position_m)
             out.append(("TELEMETRY", {"time_us": t_us, "position": position}))
             out.append(("TELEMETRY_AUX", {"time_tag": t_us & 0xFF, "target": _pos(tel.target_m, position),
-                                          "voltage": _volts(tel.board_voltage_v), "mode": tel.mode}))
+                                          "voltage": _volts(tel.voltage_v), "mode": tel.mode}))
         hb = fw.params["telemetry.heartbeat_hz"]
         if hb > 0.0 and t_s >= self._next_heartbeat:
             self._next_heartbeat = t_s + 1.0 / hb

@@ -526,7 +526,8 @@ _TABLE: tuple[MessageSpec, ...] = (
     MessageSpec(29, "TELEMETRY_AUX", F2H, TLM, (
         Field("time_tag", "u8", doc="time_us mod 256 of the TELEMETRY it completes"),
         _position("target", "target"),
-        Field("voltage", "i16", "V", VOLT_SCALE_V, -160.0, 160.0, "commanded output"),
+        Field("voltage", "i16", "V", VOLT_SCALE_V, -160.0, 160.0,
+              "commanded output (DC level, or the sawtooth's amplitude: never a sample of the sawtooth)"),
         Field("mode", "u8", enum=Mode, doc="control mode"),
     ), "Telemetry sample, part 2; pair it with the TELEMETRY whose time_us mod 256 equals time_tag."),
     MessageSpec(30, "BOARD_COUNTERS", B2F, REPLY, (

@@ -155,9 +155,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.plot:
         from host.analysis.plots import plot_trace
 
+        st = report["stack"]
+        clock = "cross-process lock-step" if args.lockstep else "wall clock"
         plot_trace(trace["t_s"], trace["position_m"], trace["target_m"], trace["voltage_v"], args.plot,
-                   title="stickslip demo (board and firmware processes, 2 kHz wall clock)",
-                   position_label="position (interferometer, via telemetry)")
+                   zoom_targets=True, title=f"stickslip demo (board and firmware processes, {clock}, "
+                                            f"firmware tick {st['tick_hz']} Hz)",
+                   position_label="position (interferometer, via telemetry)",
+                   drive_label="drive as commanded (DC level; sawtooth: its amplitude)")
     rows = [("target", "reached  settle time   final error   overshoot   slips  firmware")]
     for r in report["targets"]:
         settle = f"{r['settle_time_ms']:8.1f} ms" if r["settle_time_ms"] is not None else "         --"

@@ -239,7 +239,9 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         raise CliError(f"plot: {_one_line(exc)}", EXIT_BAD_INPUT) from None
     title = args.title or f"{src.name}: {meta.get('rate_hz', '?')} Hz from {meta.get('url', '?')}"
     try:
-        plot_trace(cols["time_s"], cols["position_m"], cols["target_m"], cols["voltage_v"], out, title=title)
+        plot_trace(cols["time_s"], cols["position_m"], cols["target_m"], cols["voltage_v"], out, title=title,
+                   position_label="position (interferometer, via telemetry)",
+                   drive_label="drive as commanded (DC level; sawtooth: its amplitude)")
     except PlotUnavailable as exc:
         raise CliError(str(exc), EXIT_FAILED) from None
     except OSError as exc:
