@@ -304,24 +304,38 @@ class MoveStatus:
         return self.positioner.position
 
     def wait(self, timeout: float | None = None, *, poll_s: float = 0.01, stop_on_timeout: bool = True,
-             on_progress: Callable[[Status], None] | None = None) -> Status:
+             on_progress: Callable[[Status], None] | None = None, clock: Callable[[], float] | None = None,
+             stall_s: float = 10.0) -> Status:
         """Block until the move ends; ``timeout`` defaults to 2 x the nominal time + 2 s.
         On a timeout the axis is stopped (unless ``stop_on_timeout=False``) and
-        :class:`MoveTimeout` raised; a failed move raises :class:`MoveFailed`."""
+        :class:`MoveTimeout` raised; a failed move raises :class:`MoveFailed`.
+
+        ``clock``: what the timeout is measured in (default the positioner's clock, the
+        wall clock); :meth:`Positioner.firmware_clock` measures it in the firmware's time,
+        as the CLI does, and then a clock that stops moving for ``stall_s`` s of the
+        positioner's clock also ends the wait (a stopped firmware)."""
         if self.error is not None:
             raise self.error
         if self.final is not None:
             return self.final
         limit = timeout if timeout is not None else 2.0 * self.expected_time_s + 2.0
         pos = self.positioner
-        deadline = pos.clock() + limit
+        now = clock or pos.clock
+        deadline = now() + limit
+        last_t, last_change = now(), pos.clock()
         while True:
             st = self.poll()
             if st is not None:
                 return st
             if on_progress is not None and self.positioner.last_status is not None:
                 on_progress(self.positioner.last_status)
-            if pos.clock() >= deadline:
+            t = now()
+            if clock is not None:
+                if t != last_t:
+                    last_t, last_change = t, pos.clock()
+                elif pos.clock() - last_change > stall_s:
+                    t = deadline  # the firmware's time stood still: as good as a timeout
+            if t >= deadline:
                 stopped = ""
                 if stop_on_timeout:
                     with contextlib.suppress(PositionerError):
@@ -643,6 +657,40 @@ class Positioner:
         v = msg.values
         self.last_heartbeat = (v["uptime"], v["mode"], v["flags"])
         return None
+
+    def firmware_time(self) -> float | None:
+        """The firmware's own time (s, its HEARTBEAT uptime; 0.1 s resolution at the default
+        10 Hz), read from what has arrived: wall time on a wall-clock stack, simulated time
+        in lock-step. None before the first HEARTBEAT."""
+        with contextlib.suppress(ProtocolError, OSError):
+            self._peer.pump()
+        hb = self.last_heartbeat
+        return None if hb is None else float(hb[0])
+
+    def firmware_clock(self) -> Callable[[], float]:
+        """A clock for :meth:`MoveStatus.wait` in the firmware's time (s since this call,
+        from :meth:`firmware_time`), so that a timeout means the same on a lock-step stack
+        as on the wall clock. Without a HEARTBEAT within 5 s of the positioner's clock
+        (heartbeats switched off: ``telemetry.heartbeat_hz`` 0) it is that clock. (A
+        lock-step firmware's 10 Hz heartbeat can come a wall second apart while it steps.)"""
+        wall0 = self.clock()
+        first: list[float] = []  # the first heartbeat uptime seen
+        use_wall: list[bool] = []
+
+        def clock() -> float:
+            if use_wall:
+                return self.clock() - wall0
+            t = self.firmware_time()
+            if t is None:
+                if self.clock() - wall0 > 5.0:
+                    use_wall.append(True)
+                    return self.clock() - wall0
+                return 0.0
+            if not first:
+                first.append(t)
+            return (t - first[0]) % 4294967.296  # HEARTBEAT uptime wraps at 2^32 ms
+
+        return clock
 
     def _take_samples(self) -> list[TelemetrySample]:
         out = list(self._samples)

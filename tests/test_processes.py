@@ -183,3 +183,21 @@ def test_up_takes_the_config_s_host_port_and_a_tick_rate_with_a_unit(tmp_path: P
     cfg.write_text(f'[host]\nport = "socket://127.0.0.1:{port}"\n[firmware]\ntick_hz = "1kHz"\n')
     with _up(tmp_path / "up.json", "--config", str(cfg)) as (_, data, _env):
         assert data["host"] == f"socket://127.0.0.1:{port}" and data["tick_hz"] == "1000"
+
+
+def test_a_cli_move_on_a_lockstep_stack_times_out_in_the_firmware_s_time(tmp_path: Path) -> None:
+    """`up --lockstep` then `move 1mm` once timed out: the default timeout (2 x nominal + 2 s)
+    counted wall time, and cross-process lock-step runs slower than real time."""
+    with Stack(lockstep=True) as stack:
+        env = stack.client_env() | {"STICKSLIP_STATE": str(tmp_path / "none.json")}
+        # 1.5 s: nearly 3 x the 0.57 s this move takes in the firmware's time, and about half the
+        # wall time cross-process lock-step needs for it here (it runs at ~0.2 x real time)
+        r = subprocess.run([sys.executable, "-m", "host.cli", "move", "1mm", "--json", "--timeout", "1.5s"],
+                           env=env, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        data = json.loads(r.stdout)
+        assert data["result"] == "on-target" and abs(data["error_m"]) < 5e-9
+        # and a timeout still works: 50 ms of firmware time is not enough for 1 mm back
+        r = subprocess.run([sys.executable, "-m", "host.cli", "move", "0mm", "--timeout", "50ms"], env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 1 and "not done within 0.05 s" in r.stderr, r.stderr

@@ -6,7 +6,8 @@ exceptions into one-line :class:`CliError`.
 Every command that talks to the firmware takes ``--port URL`` (default: ``$STICKSLIP_PORT``,
 else the host URL a running ``stickslip up`` advertises) and ``--timeout S`` (the link's
 per-command timeout, default 2 s; for ``move`` the longest wait for the move, default
-twice the nominal move time plus 2 s). Values take unit suffixes (``200nm``, ``1.5um``,
+twice the nominal move time plus 2 s, in the firmware's time: wall time on a wall-clock
+stack, simulated time on a lock-step one). Values take unit suffixes (``200nm``, ``1.5um``,
 ``2mm``, ``1kHz``, ``20ms``, ``80V``); ``--json`` prints data as one JSON object
 (``watch --json``: one object per line).
 

@@ -146,7 +146,8 @@ def _wait_move(args: argparse.Namespace, p: Positioner, ms: MoveStatus, before: 
     t0 = time.monotonic()
     try:
         with sigterm_interrupts():
-            final = ms.wait(wait_s, on_progress=progress.update, stop_on_timeout=False)  # we stop it, below
+            # in the firmware's time: the same on a lock-step stack as on the wall clock (we stop it below)
+            final = ms.wait(wait_s, on_progress=progress.update, stop_on_timeout=False, clock=p.firmware_clock())
     except (KeyboardInterrupt, Terminated) as exc:
         progress.finish()
         stopped = _stop_quietly(p)
