@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import cmath
 import random
+from typing import Any
 
 import numpy as np
 import pytest
@@ -113,6 +114,17 @@ def _fingerprint(board: VirtualBoard) -> tuple[object, ...]:
             board.status().faults)
 
 
+def _refused(drive: Any, *args: Any) -> bool:
+    """Call a drive; whether the board refused it (its watchdog latched: DriveRefused)."""
+    from virtual_board.board import DriveRefused
+
+    try:
+        drive(*args)
+    except DriveRefused:
+        return True
+    return False
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_fused_loop_is_bit_identical_to_the_model_classes(seed: int) -> None:
     # random command sequences on and off the 20 kHz grid: DC ramps (slow and at the
@@ -127,13 +139,11 @@ def test_fused_loop_is_bit_identical_to_the_model_classes(seed: int) -> None:
         op = rng.random()
         if op < 0.2:
             volts, ramp = rng.uniform(-160.0, 160.0), rng.choice([0.0, 5e-5, rng.uniform(0.0, 1e-3)])
-            for b in (fused, ref):
-                b.drive_dc(volts, ramp)
+            assert _refused(fused.drive_dc, volts, ramp) == _refused(ref.drive_dc, volts, ramp)
         elif op < 0.3:
             args = (rng.uniform(-160.0, 160.0), rng.choice([1e3, 5e3, 1e4, rng.uniform(0.0, 3e4)]),
                     rng.choice([None, rng.random()]))
-            for b in (fused, ref):
-                b.drive_sawtooth(*args)
+            assert _refused(fused.drive_sawtooth, *args) == _refused(ref.drive_sawtooth, *args)
         elif op < 0.33:
             for b in (fused, ref):
                 b.drive_stop()
