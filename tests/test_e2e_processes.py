@@ -437,25 +437,6 @@ def test_ctrl_c_or_sigterm_during_a_cli_move_stops_the_axis(e2e: _Fixture, sig: 
     assert abs(b.position_m - a.position_m) < 100e-9  # and it holds
 
 
-def test_killing_the_stack_leaves_nothing_behind(e2e: _Fixture) -> None:
-    """Last: stop the stack; its processes, our pipes/ptys/sockets and the port are gone."""
-    host, _, port = e2e.url[len("socket://"):].rpartition(":")
-    assert e2e.stack.alive()
-    e2e.stack.stop()
-    e2e.stack.stop()  # idempotent
-    assert not any(_pid_alive(pid) for pid in e2e.pids), e2e.pids
-    assert not (_children(os.getpid()) - e2e.children_before), "child processes left behind"
-    leaked = _own_fds() - e2e.fds_before
-    assert not leaked, _fd_targets(leaked)
-    with socket.socket() as s, pytest.raises(ConnectionRefusedError):
-        s.settimeout(1.0)
-        s.connect((host, int(port)))
-    truth_host, _, truth_port = e2e.truth_url[len("socket://"):].rpartition(":")
-    with socket.socket() as s, pytest.raises(ConnectionRefusedError):  # the observer port too
-        s.settimeout(1.0)
-        s.connect((truth_host, int(truth_port)))
-
-
 @pytest.mark.wallclock
 def test_move_status_updates_itself_and_a_wait_timeout_stops_the_axis(e2e: _Fixture) -> None:
     """Issue 12: `while not mv.done` once spun forever (done changed only in poll()); a
@@ -494,3 +475,23 @@ def test_bad_client_input_is_in_the_exception_tree(e2e: _Fixture) -> None:
             with pytest.raises(InvalidArgument) as exc:
                 bad()
             assert isinstance(exc.value, PositionerError) and isinstance(exc.value, ValueError)
+
+
+def test_killing_the_stack_leaves_nothing_behind(e2e: _Fixture) -> None:
+    """Last: stop the stack; its processes, our pipes/ptys/sockets and the port are gone."""
+    host, _, port = e2e.url[len("socket://"):].rpartition(":")
+    assert e2e.stack.alive()
+    e2e.stack.stop()
+    e2e.stack.stop()  # idempotent
+    assert not any(_pid_alive(pid) for pid in e2e.pids), e2e.pids
+    assert not (_children(os.getpid()) - e2e.children_before), "child processes left behind"
+    leaked = _own_fds() - e2e.fds_before
+    assert not leaked, _fd_targets(leaked)
+    with socket.socket() as s, pytest.raises(ConnectionRefusedError):
+        s.settimeout(1.0)
+        s.connect((host, int(port)))
+    truth_host, _, truth_port = e2e.truth_url[len("socket://"):].rpartition(":")
+    with socket.socket() as s, pytest.raises(ConnectionRefusedError):  # the observer port too
+        s.settimeout(1.0)
+        s.connect((truth_host, int(truth_port)))
+
