@@ -110,7 +110,9 @@ class LinkBoardPort(BoardPort):
             if self._clear_pending:
                 peer.command("CLEAR_BOARD_FAULT", timeout=max(self.timeout_s * (self.retries + 1), 0.05))
                 self._clear_pending = False
-            ns = max(0, round(t_s * 1e9))
+            ns = round(t_s * 1e9)
+            if ns < 0:  # max(0, ns), written out
+                ns = 0
             (reply,) = peer.request_encoded(_ADVANCE, {"time_ns": ns}, _pack_advance(ns),
                                             timeout=self.timeout_s, retries=self.retries)
         except NackError as exc:

@@ -60,10 +60,20 @@ class CoarseConfig:
 
 def uf_law(error_m: float, cfg: CoarseConfig) -> SawtoothCommand:
     """U/f: amplitude and frequency both proportional to the error, saturated."""
-    u = max(-cfg.u_max_v, min(cfg.u_max_v, cfg.ku_v_per_m * error_m))
+    # max(lo, min(hi, x)) written out (the same result for every x, NaN included: min and
+    # max keep their first argument unless the second compares smaller / larger); the
+    # builtins parse keyword arguments on every call, and this runs every coarse tick
+    hi = cfg.u_max_v
+    u = cfg.ku_v_per_m * error_m
+    u = u if u < hi else hi
+    u = u if u > -hi else -hi
     if u == 0.0:
         return SawtoothCommand(u, 0.0)
-    return SawtoothCommand(u, min(cfg.f_max_hz, max(cfg.f_min_hz, cfg.kf_hz_per_m * abs(error_m))))
+    f = cfg.kf_hz_per_m * abs(error_m)
+    f_min = cfg.f_min_hz
+    f = f if f > f_min else f_min
+    f_max = cfg.f_max_hz
+    return SawtoothCommand(u, f if f < f_max else f_max)
 
 
 def bc_law(error_m: float, cfg: CoarseConfig) -> SawtoothCommand:

@@ -911,7 +911,8 @@ class Firmware:
         running = self._saw_running
         if running is not None:
             amp_running = running.amplitude_v
-            committed = math.copysign(alpha * max(abs(amp_running) - u0, 0.0), amp_running)
+            over = abs(amp_running) - u0  # max(over, 0.0), written out (as uf_law: no builtin call)
+            committed = math.copysign(alpha * (0.0 if over < 0.0 else over), amp_running)
         e_pred = target - rest - committed
         abs_e = abs(e_pred)
         if self._stall.check(t_s, rest):
@@ -925,7 +926,8 @@ class Firmware:
         if (amp > 0.0 and x >= self._soft_max) or (amp < 0.0 and x <= self._soft_min):
             self._stop_at_limit(amp)
             return stop
-        nxt = math.copysign(alpha * max(abs(amp) - u0, 0.0), amp)
+        over = abs(amp) - u0
+        nxt = math.copysign(alpha * (0.0 if over < 0.0 else over), amp)
         if nxt != 0.0 and cmd.frequency_hz > 0.0:
             # The board runs f / f_tick periods before the next tick can change anything:
             # at a slow tick (wall clock, 1-2 kHz) a 10 kHz sawtooth would run 5-10 steps
@@ -958,7 +960,8 @@ class Firmware:
         self._c["coarse_periods"] += n
         if completed is not None:
             cfg = self._coarse_cfg
-            self._stall.ran(n, cfg.alpha_m_per_v * max(abs(completed.amplitude_v) - cfg.u0_v, 0.0))
+            over = abs(completed.amplitude_v) - cfg.u0_v
+            self._stall.ran(n, cfg.alpha_m_per_v * (0.0 if over < 0.0 else over))
 
     def _handover(self, counter: str) -> bool:
         """Count a coarse <-> fine hand-over; past ``handover.max_per_move`` in one move,

@@ -127,7 +127,8 @@ class Peer:
             rel = spec(name).reliability
             raise ProtocolError(f"{name} is a {rel.value}: use command() or request()")
         self._stream_seq = seq = (self._stream_seq + 1) & 0xFF
-        self.link.send(Message(name, values, seq, self._node, _BY_NAME[name].encode(values)))
+        s = _BY_NAME[name]
+        self.link.send_encoded(s, values, seq, self._node, s.encode(values))
 
     def command_nowait(self, name: str, /, **values: Any) -> int:
         """Send a COMMAND without waiting; returns its sequence number (see :meth:`result`)."""
@@ -209,7 +210,7 @@ class Peer:
             replies: list[Message] = []
             self._replies = replies
             try:
-                self.link.send(Message(name, values, seq, node, payload))
+                self.link.send_encoded(s, values, seq, node, payload)
                 if len(replies) >= wanted:  # answered synchronously (in-process)
                     return replies
                 deadline = self.clock() + timeout
@@ -302,10 +303,26 @@ class Peer:
                 self._reply(answer)
             return None
         if rel is _REQUEST:
-            if name == "IDENTIFY":
-                self._on_identify(msg)
-            else:
+            # the request's handler called here (one call fewer per lock-step ADVANCE);
+            # IDENTIFY, a refused schema and a missing handler take _on_request
+            fn = self.handlers.get(name, self.handler)
+            if fn is None or self._refused is not None or name == "IDENTIFY":
                 self._on_request(msg)
+                return None
+            try:
+                result = fn(msg)
+            except NackError as exc:
+                self._reply(self._nack(msg.seq, BY_NAME[name].id, exc.code, exc.field_index))
+                return None
+            except Exception:
+                self._internal_error(msg)
+                raise
+            if type(result) is Message:  # the common case: one reply, sent with the request's seq and our node
+                reply = result.name
+                self.link.send_encoded(_BY_NAME.get(reply) or spec(reply), result.values, msg.seq, self._node,
+                                       result.payload)
+            else:
+                self._send_replies(msg, result)
             return None
         # telemetry goes only to a handler of its own; the catch-all takes streams
         fn = self.handlers.get(name, self.handler if rel is _STREAM else None)
@@ -352,24 +369,17 @@ class Peer:
         self.receiver.reset()  # a new session: accept the requester's next command seq
 
     def _on_request(self, msg: Message) -> None:
-        fn = self.handlers.get(msg.name, self.handler)
-        if self._refused is not None or fn is None:
-            code = ErrorCode.SCHEMA_MISMATCH if self._refused is not None else ErrorCode.UNKNOWN_MESSAGE
-            self._reply(self._nack(msg.seq, BY_NAME[msg.name].id, code))
+        """A REQUEST that :meth:`_dispatch` does not answer itself: IDENTIFY, and the
+        refusals (schema mismatch, no handler)."""
+        if msg.name == "IDENTIFY":
+            self._on_identify(msg)
             return
-        try:
-            result = fn(msg)
-        except NackError as exc:
-            self._reply(self._nack(msg.seq, BY_NAME[msg.name].id, exc.code, exc.field_index))
-            return
-        except Exception:
-            self._internal_error(msg)
-            raise
-        if type(result) is Message:  # the common case: one reply, echoing the request's seq
-            if result.seq != msg.seq or result.node != self._node:
-                result = Message(result.name, result.values, msg.seq, self._node, result.payload)
-            self.link.send(result)
-            return
+        code = ErrorCode.SCHEMA_MISMATCH if self._refused is not None else ErrorCode.UNKNOWN_MESSAGE
+        self._reply(self._nack(msg.seq, BY_NAME[msg.name].id, code))
+
+    def _send_replies(self, msg: Message, result: HandlerResult) -> None:
+        """Answer request ``msg`` with a handler's ``result`` other than one Message: an
+        ErrorCode (NACK; OK is a handler bug: INTERNAL) or a sequence of reply messages."""
         if isinstance(result, ErrorCode):
             self._reply(self._nack(msg.seq, BY_NAME[msg.name].id,
                                    ErrorCode.INTERNAL if result is ErrorCode.OK else result))

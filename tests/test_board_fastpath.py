@@ -194,6 +194,37 @@ def test_read_is_sample_as_a_plain_tuple() -> None:
     assert any(not r[1] for r in got) and any(r[4] for r in got)
 
 
+def test_advance_read_is_note_command_advance_to_and_read() -> None:
+    # the lock-step ADVANCE in one call: the same readings, watchdog and lease as the three calls
+    def run(one_call: bool) -> list[tuple[object, ...]]:
+        board = VirtualBoard(BoardConfig(watchdog_timeout_s=2e-3, drive_lease_periods=3, dropout_probability=0.05,
+                                         latency_s=1e-4), seed=5)
+        board.drive_sawtooth(120.0, 8_000.0)
+        out: list[tuple[object, ...]] = []
+        for k in range(1, 200):
+            t = k * 5e-5
+            if k == 60:
+                board.drive_dc(40.0, 1e-4)
+            if k < 120 or k % 50 == 0:  # then mostly silent: the watchdog fires in both runs
+                if one_call:
+                    out.append(board.advance_read(t))
+                else:
+                    board.note_command()
+                    board.advance_to(t)
+                    out.append(board.read())
+            else:
+                board.advance_to(t)
+                out.append(board.read())
+        with pytest.raises(ValueError):
+            board.advance_read(t - 1e-6) if one_call else board.advance_to(t - 1e-6)
+        out.append((board.contact.w, board.plant.x_sub(), board.contact.slip_events, board.status()))
+        return out
+
+    got, want = run(True), run(False)
+    assert got == want
+    assert any(r[5] for r in got[:-1])  # a fault bit came up (lease or watchdog)
+
+
 def test_a_sawtooth_so_slow_that_no_period_fits_is_refused_and_nothing_applied() -> None:
     # f = 5e-324 Hz: 1/f overflows and the edge times would be NaN (found by the 150 V
     # hypothesis test, with rise fractions 0 and 1). Below the wire's 1 mHz the generator

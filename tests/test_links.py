@@ -21,7 +21,7 @@ from protocol.links import InProcessLink, Link, open_link, parse_can_url
 from protocol.links.pty import PtyPair, open_pty
 from protocol.links.stream import SerialLink, StreamLink
 from protocol.links.tcp import TcpServer
-from protocol.messages import MESSAGES, SCHEMA_HASH, Message, Role, make
+from protocol.messages import MESSAGES, SCHEMA_HASH, Message, Role, decode, make, spec
 from protocol.peer import Peer
 from protocol.reliable import RetransmitPolicy
 from protocol.samples import example_message
@@ -339,6 +339,41 @@ def test_in_process_synchronous_delivery() -> None:
             a.send(make("STOP"))
         with pytest.raises(LinkClosed):
             a.recv(0.1)
+
+
+def test_send_encoded_is_send_of_the_message(links: tuple[Link[Any], Link[Any]]) -> None:
+    # the per-tick entry (a message by its parts, payload encoded or None) on every transport:
+    # what arrives is what send() of the same Message delivers
+    a, b = links
+    s = spec("DRIVE_DC")
+    values = {"volts": 12.5, "ramp_time": 1e-4}
+    a.send_encoded(s, values, 7, 5, s.pack(12.5, 1e-4))
+    a.send_encoded(s, values, 8, 5, None)
+    first, second = _recv(b), _recv(b)
+    assert (first.name, second.name) == ("DRIVE_DC", "DRIVE_DC")
+    assert first.values == second.values == decode(s.id, s.encode(values)).values
+    if a.carries_seq:
+        assert (first.seq, second.seq) == (7, 8)
+    with pytest.raises(EncodeError):
+        a.send_encoded(s, {"volts": 1e6, "ramp_time": 0.0}, 9, 5, None)  # nothing sent
+    assert b.recv(0.05) is None
+
+
+def test_in_process_send_encoded_delivers_synchronously_without_a_message_on_the_sending_side() -> None:
+    a, b = InProcessLink.pair()
+    with a, b:
+        got: list[Message] = []
+        b.set_handler(lambda m: got.append(m) or None)
+        s = spec("ADVANCE")
+        a.send_encoded(s, {"time_ns": 50_000}, 257, 0, s.pack(50_000))
+        assert got == [Message("ADVANCE", {"time_ns": 50_000}, 1, 0)]  # seq on the wire: 8 bits
+        assert got[0].payload == s.pack(50_000)
+        assert (a.stats.tx_messages, b.stats.rx_messages) == (1, 1)
+        a.send_encoded(s, {"time_ns": 0}, 2, 0, b"\x01")  # a payload of the wrong length
+        assert len(got) == 1 and b.stats.rx_invalid == 1
+        b.close()
+        with pytest.raises(LinkClosed):
+            a.send_encoded(s, {"time_ns": 0}, 3, 0, None)
 
 
 def test_can_link_uses_standard_ids_and_filters_other_nodes() -> None:

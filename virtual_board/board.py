@@ -210,6 +210,20 @@ class VirtualBoard:
         amp = self.amplifier
         return counts, valid, amp.v, amp.periods_completed, amp.generator, self._faults
 
+    def advance_read(self, t_s: float) -> BoardReading:
+        """A lock-step ADVANCE in one call: :meth:`note_command` (a valid frame arrived, at the
+        present time), :meth:`advance_to` ``t_s`` and :meth:`read` there (one noise draw).
+        The same operations in the same order as those three calls, fewer calls per tick."""
+        self._last_command_t = self._t  # note_command
+        self.advance_to(t_s)
+        t = self._t
+        plant = self.plant
+        cv0, cv1, cv2 = plant._cv  # plant.x_sub(), inlined (the same expression)
+        x_sub = cv0 * plant._z0 + cv1 * plant._z1 + 2.0 * (cv2 * plant._z2).real
+        counts, valid = self.sensor.read(t, self.contact.w + x_sub)
+        amp = self.amplifier
+        return counts, valid, amp.v, amp.periods_completed, amp.generator, self._faults
+
     def sample(self) -> BoardSnapshot:
         """Snapshot at the present board time: the reading (one noise draw, the same one
         :meth:`read` would take) and the ground truth."""

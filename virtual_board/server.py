@@ -121,15 +121,19 @@ class BoardServer:
         return None
 
     def _advance(self, msg: Message) -> HandlerResult:
-        board = self._arrived()
         if self.clock is None:  # lock-step: the firmware's clock says where board time is
-            try:
-                board.advance_to(msg.values["time_ns"] * 1e-9)  # refuses going back in time
+            self.messages += 1
+            t_s = msg.values["time_ns"] * 1e-9
+            try:  # note_command, advance_to, read: one call (refuses going back in time)
+                counts, valid, volts, periods, generator, faults = self.board.advance_read(t_s)
             except ValueError as exc:
                 raise NackError(f"ADVANCE into the past: {exc}", ErrorCode.OUT_OF_RANGE, 0) from exc
-        if board.t_s >= self._next_heartbeat:
+        else:
+            board = self._arrived()
+            t_s = board.t_s
+            counts, valid, volts, periods, generator, faults = board.read()
+        if t_s >= self._next_heartbeat:  # (the board is at t_s; a heartbeat reads, never draws)
             self._heartbeat()
-        counts, valid, volts, periods, generator, faults = board.read()
         if not -160.0 <= volts <= 160.0:  # the field's range (the amplifier never leaves +-150 V)
             volts = max(-160.0, min(160.0, volts))
         periods &= 0xFF

@@ -19,13 +19,13 @@ import logging
 import time
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Generic, TypeVar
 
 from protocol.errors import DecodeError, LinkClosed, LinkError
-from protocol.messages import Message
+from protocol.messages import Message, MessageSpec
 
 __all__ = ["Link", "LinkStats", "InvalidFrame", "InvalidHandler"]
 
@@ -92,6 +92,14 @@ class Link(ABC, Generic[U]):
         self.stats.tx_messages += 1
         if log.isEnabledFor(logging.DEBUG):
             log.debug("%s tx seq=%d %s", self.name, msg.seq, msg)
+
+    def send_encoded(self, s: MessageSpec, values: Mapping[str, Any], seq: int, node: int,
+                     payload: bytes | None) -> None:
+        """:meth:`send` of the message ``s`` given by its parts (``payload``: its encoded
+        ``values``, or None to encode them here): what a per-tick request or reply calls.
+        A backend that hands payloads over as they are (the in-process link) delivers them
+        without building the :class:`Message`; the others send one."""
+        self.send(Message(s.name, values, seq, node, payload))
 
     def recv(self, timeout: float | None = None) -> Message | None:
         """The next message, or None if none arrived within ``timeout`` seconds

@@ -17,11 +17,12 @@ as on a wire); the unit is ``(seq, msg_id, payload)``. Two delivery modes per en
 from __future__ import annotations
 
 import queue
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 from protocol.errors import DecodeError, LinkClosed
 from protocol.links.base import InvalidFrame, Link
-from protocol.messages import _BY_NAME, Message, decode, spec
+from protocol.messages import _BY_NAME, Message, MessageSpec, decode, spec
 
 __all__ = ["InProcessLink"]
 
@@ -60,15 +61,24 @@ class InProcessLink(Link[_Unit]):
     def send(self, msg: Message) -> None:
         """As :meth:`Link.send`; with a synchronous peer (lock-step) in one step: encode
         (or take the message's payload), decode it as the peer would a frame, hand it over."""
-        sync = self._sync
         s = _BY_NAME.get(msg.name)
-        if sync is None or s is None:
+        if self._sync is None or s is None:
             super().send(msg)  # queued delivery, and every error path
             return
-        payload = msg.payload
+        self.send_encoded(s, msg.values, msg.seq, msg.node, msg.payload)
+
+    def send_encoded(self, s: MessageSpec, values: Mapping[str, Any], seq: int, node: int,
+                     payload: bytes | None) -> None:
+        """As :meth:`Link.send_encoded`. With a synchronous peer no :class:`Message` is built
+        on this side: the payload (encoded here if None) is decoded as the peer would a
+        frame, and the peer's handler gets that message before this returns."""
+        sync = self._sync
+        if sync is None:
+            super().send_encoded(s, values, seq, node, payload)  # queued delivery, and every error path
+            return
         if payload is None:
-            payload = s.encode(msg.values)
-        seq = msg.seq & 0xFF
+            payload = s.encode(values)
+        seq &= 0xFF
         stats = self.stats
         stats.tx_messages += 1
         stats.tx_bytes += len(payload)
