@@ -718,8 +718,18 @@ class Firmware:
             if self._drive is None:
                 self._drive = self._stop_drive
             return  # hold the last output
-        self._drive = self._supervise(t_s, position)
-        self._saw_sent = self._last_saw if self._phase is _Phase.COARSE else None
+        if self._phase is _Phase.COARSE and not self._move_pending:
+            # the usual coarse tick: _supervise's COARSE branch, taken from here (a call fewer)
+            self._drive = self._coarse_tick(t_s, position, position - self._estimator.x_sub_m, self._stop_drive)
+        else:
+            self._drive = self._supervise(t_s, position)
+        if self._phase is _Phase.COARSE:
+            self._saw_sent = self._last_saw
+            if self._ontarget.is_reset:  # what _update_on_target does in COARSE then, without the call
+                self._flags &= ~_Flag.ON_TARGET
+                return
+        else:
+            self._saw_sent = None
         self._update_on_target(t_s)
 
     # ================================================================ internals

@@ -182,7 +182,7 @@ class Contact:
             self._swing = 0.0
             self._max_slope = 0.0
             self._applied = 0.0
-            self._factor = self.friction_factor(self.w)
+            self._factor = 1.0 + self._map(self.w)  # friction_factor(w)
             self._elapsed = self._quiet = self._bridge = 0.0
             self._bridged = False
             self.slip_events += 1

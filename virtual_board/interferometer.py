@@ -43,7 +43,10 @@ class Interferometer:
         """Reading at ``t_s`` (s) of true position ``x_m`` (m): (counts of 1.24 nm, valid)."""
         if not self._faulty:
             if self._rms > 0.0:
-                x_m = x_m + self._rms * self._normal()
+                noise = self._noise  # self._normal(), written out: this runs every tick
+                if not noise:
+                    noise = self._noise = self._rng.standard_normal(_BLOCK).tolist()
+                x_m = x_m + self._rms * noise.pop()
             counts = round(x_m / self._count)
             self._last_counts = counts
             return counts, True

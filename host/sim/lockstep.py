@@ -163,7 +163,9 @@ class _Monitor:
 
     def __call__(self, t_s: float) -> None:
         contact = self._contact
-        rate = self._amplifier.take_max_rate()
+        amp = self._amplifier  # amp.take_max_rate(), written out (a call fewer per tick)
+        rate = amp.max_abs_rate
+        amp.max_abs_rate = 0.0
         slips = contact.slip_events
         if self._fine_prev:  # what happened since the last tick was driven by the fine loop
             if rate > self.max_fine_slew:  # max(self.max_fine_slew, rate)
