@@ -376,6 +376,47 @@ def test_in_process_send_encoded_delivers_synchronously_without_a_message_on_the
             a.send_encoded(s, {"time_ns": 0}, 3, 0, None)
 
 
+def test_every_request_answer_on_a_synchronous_in_process_pair() -> None:
+    # Peer._dispatch answers requests itself (the lock-step path): each form of a handler's
+    # result, and the refusals, as on a queued link
+    a, b = InProcessLink.pair("req")
+    with a, b:
+        result: dict[str, Any] = {}
+
+        def on_get_param(m: Message) -> Any:
+            r = result["r"]
+            if isinstance(r, BaseException):
+                raise r
+            return r
+
+        host = Peer(a, role=Role.HOST, node_id=3)
+        device = Peer(b, role=Role.FIRMWARE, node_id=3, handlers={"GET_PARAM": on_get_param})
+        b.set_handler(device.handle)
+        a.set_handler(host.handle)
+        assert host.handshake(expected_role=Role.FIRMWARE).node_id == 3
+        value = make("PARAM_VALUE", param_id=1, value=2.5, seq=200, node=9)  # seq and node replaced
+        result["r"] = value
+        (reply,) = host.request("GET_PARAM", param_id=1)
+        assert (reply.values, reply.seq, reply.node) == (value.values, host._request_seq, 0)
+        result["r"] = [make("PARAM_VALUE", param_id=1, value=3.0)]
+        assert [m["value"] for m in host.request("GET_PARAM", param_id=1)] == [3.0]
+        result["r"] = Message("PARAM_VALUE", {"param_id": 1, "value": 4.0})  # no payload: encoded on the way
+        assert [m["value"] for m in host.request("GET_PARAM", param_id=1)] == [4.0]
+        for r, code in ((ErrorCode.UNKNOWN_PARAM, ErrorCode.UNKNOWN_PARAM), (ErrorCode.OK, ErrorCode.INTERNAL),
+                        (NackError("no", ErrorCode.OUT_OF_RANGE, 0), ErrorCode.OUT_OF_RANGE)):
+            result["r"] = r
+            with pytest.raises(NackError) as exc:
+                host.request("GET_PARAM", param_id=1, timeout=0.05, retries=0)
+            assert exc.value.code is code
+        result["r"] = RuntimeError("a bug")  # NACKed INTERNAL (synchronous: the requester raises first)
+        with pytest.raises(NackError) as exc:
+            host.request("GET_PARAM", param_id=1, timeout=0.05, retries=0)
+        assert exc.value.code is ErrorCode.INTERNAL
+        with pytest.raises(NackError) as exc:
+            host.request("GET_BOARD_STATUS", timeout=0.05, retries=0)
+        assert exc.value.code is ErrorCode.UNKNOWN_MESSAGE
+
+
 def test_can_link_uses_standard_ids_and_filters_other_nodes() -> None:
     import can
 
