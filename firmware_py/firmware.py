@@ -925,7 +925,9 @@ class Firmware:
             committed = math.copysign(alpha * (0.0 if over < 0.0 else over), amp_running)
         e_pred = target - rest - committed
         abs_e = abs(e_pred)
-        if self._stall.check(t_s, rest):
+        stall = self._stall
+        # stall.check(t_s, rest): its guard tested here, so most coarse ticks make no call
+        if (stall.due or t_s - stall.t_s > stall.max_idle_s) and stall.check(t_s, rest):
             self._fail_move(ErrorCode.MOVE_NO_STEPS)
             return stop
         cmd = self._coarse_law(e_pred, cfg)

@@ -108,7 +108,11 @@ class FrictionMap:
         self._nodes: dict[int, float] = {}
 
     def _node(self, k: int) -> float:
-        h = _splitmix64(self._key ^ (k & _MASK64))
+        # _splitmix64(key ^ k), written out: a new node is hashed about every other tick
+        x = ((self._key ^ (k & _MASK64)) + 0x9E3779B97F4A7C15) & _MASK64
+        x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+        x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK64
+        h = x ^ (x >> 31)
         return self._variation * ((h >> 11) * (2.0 / (1 << 53)) - 1.0)
 
     def _cached(self, k: int) -> float:
@@ -126,7 +130,14 @@ class FrictionMap:
         u = x_m / self._cell
         k = math.floor(u)
         frac = u - k
-        return (1.0 - frac) * self._cached(k) + frac * self._cached(k + 1)
+        nodes = self._nodes  # self._cached(k) and (k + 1), their hits written out
+        v0 = nodes.get(k)
+        if v0 is None:
+            v0 = self._cached(k)
+        v1 = nodes.get(k + 1)
+        if v1 is None:
+            v1 = self._cached(k + 1)
+        return (1.0 - frac) * v0 + frac * v1
 
 
 def break_away_fraction(slope: float, stick: float, gross: float) -> float:
