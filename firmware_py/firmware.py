@@ -718,8 +718,18 @@ class Firmware:
             if self._drive is None:
                 self._drive = self._stop_drive
             return  # hold the last output
-        self._drive = self._supervise(t_s, position)
-        self._saw_sent = self._last_saw if self._phase is _Phase.COARSE else None
+        if self._phase is _Phase.COARSE and not self._move_pending:
+            # the usual coarse tick: _supervise's COARSE branch, taken from here (a call fewer)
+            self._drive = self._coarse_tick(t_s, position, position - self._estimator.x_sub_m, self._stop_drive)
+        else:
+            self._drive = self._supervise(t_s, position)
+        if self._phase is _Phase.COARSE:
+            self._saw_sent = self._last_saw
+            if self._ontarget.is_reset:  # what _update_on_target does in COARSE then, without the call
+                self._flags &= ~_Flag.ON_TARGET
+                return
+        else:
+            self._saw_sent = None
         self._update_on_target(t_s)
 
     # ================================================================ internals
@@ -911,10 +921,13 @@ class Firmware:
         running = self._saw_running
         if running is not None:
             amp_running = running.amplitude_v
-            committed = math.copysign(alpha * max(abs(amp_running) - u0, 0.0), amp_running)
+            over = abs(amp_running) - u0  # max(over, 0.0), written out (as uf_law: no builtin call)
+            committed = math.copysign(alpha * (0.0 if over < 0.0 else over), amp_running)
         e_pred = target - rest - committed
         abs_e = abs(e_pred)
-        if self._stall.check(t_s, rest):
+        stall = self._stall
+        # stall.check(t_s, rest): its guard tested here, so most coarse ticks make no call
+        if (stall.due or t_s - stall.t_s > stall.max_idle_s) and stall.check(t_s, rest):
             self._fail_move(ErrorCode.MOVE_NO_STEPS)
             return stop
         cmd = self._coarse_law(e_pred, cfg)
@@ -925,7 +938,8 @@ class Firmware:
         if (amp > 0.0 and x >= self._soft_max) or (amp < 0.0 and x <= self._soft_min):
             self._stop_at_limit(amp)
             return stop
-        nxt = math.copysign(alpha * max(abs(amp) - u0, 0.0), amp)
+        over = abs(amp) - u0
+        nxt = math.copysign(alpha * (0.0 if over < 0.0 else over), amp)
         if nxt != 0.0 and cmd.frequency_hz > 0.0:
             # The board runs f / f_tick periods before the next tick can change anything:
             # at a slow tick (wall clock, 1-2 kHz) a 10 kHz sawtooth would run 5-10 steps
@@ -958,7 +972,8 @@ class Firmware:
         self._c["coarse_periods"] += n
         if completed is not None:
             cfg = self._coarse_cfg
-            self._stall.ran(n, cfg.alpha_m_per_v * max(abs(completed.amplitude_v) - cfg.u0_v, 0.0))
+            over = abs(completed.amplitude_v) - cfg.u0_v
+            self._stall.ran(n, cfg.alpha_m_per_v * (0.0 if over < 0.0 else over))
 
     def _handover(self, counter: str) -> bool:
         """Count a coarse <-> fine hand-over; past ``handover.max_per_move`` in one move,
