@@ -217,6 +217,9 @@ class Firmware:
         self._open_dc: tuple[float, float] = (0.0, 0.0)
         self._open_dc_t0: float | None = None
         self._open_saw = DriveSawtooth(0.0, 0.0, 1.0)
+        #: OPEN_LOOP_STEPS: periods still to run (None: a free-running open-loop sawtooth)
+        self._steps_left: int | None = None
+        self._steps_started = False  # the counted sawtooth has been seen running
         self._slips_prev: int | None = None
         self._saw_sent: SawtoothCommand | None = None  # sawtooth sent on the previous tick
         self._saw_running: SawtoothCommand | None = None  # the period in progress (estimated)
@@ -491,9 +494,26 @@ class Firmware:
         if self._position is not None and self._outward_of_limit(self._position, amplitude_v):
             return self._nack(ErrorCode.SOFT_LIMIT)
         self._open_saw = DriveSawtooth(amplitude_v, frequency_hz, rise_fraction)
+        self._steps_left = None  # runs until told otherwise (open_loop_steps sets a count)
         self._go(_Phase.OPEN_SAWTOOTH, "open_loop")
         self._flags &= ~_MODE_FLAGS_CLEARED_ON_MOVE
         return ErrorCode.OK
+
+    def open_loop_steps(self, amplitude_v: float, frequency_hz: float, count: int,
+                        rise_fraction: float = 1.0) -> ErrorCode:
+        """OPEN_LOOP: exactly ``count`` (1..65535) sawtooth periods, then stop at 0 V
+        (attocube's stepu/stepd). The last period is ended with a stop sent while it runs,
+        so the count is exact while ``frequency_hz`` is at most half the tick rate."""
+        count = int(count)
+        if not 1 <= count <= 65_535:
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        if float(frequency_hz) <= 0.0:
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        code = self.open_loop_sawtooth(amplitude_v, frequency_hz, rise_fraction)
+        if code is ErrorCode.OK:
+            self._steps_left = count
+            self._steps_started = False
+        return code
 
     def get_param(self, pid: int) -> tuple[ErrorCode, float]:
         """(OK, value) or (UNKNOWN_PARAM, nan)."""
@@ -830,6 +850,15 @@ class Firmware:
         if ph is _Phase.OPEN_SAWTOOTH:
             if self._limit_stop(x, self._open_saw.amplitude_v):
                 return stop
+            left = self._steps_left
+            if left is not None:
+                if left <= 0:
+                    return stop
+                if self._generator != GEN_IDLE:
+                    self._steps_started = True
+                if left == 1 and self._steps_started and self._generator == GEN_RUNNING:
+                    self._steps_left = 0  # the last period runs: the stop lets it finish, then 0 V
+                    return stop
             return self._open_saw
         return stop
 
@@ -967,6 +996,9 @@ class Firmware:
         """The board completed ``n`` sawtooth periods since the last sample, running
         ``completed`` (None: not commanded by the coarse loop). Feeds the stall guard."""
         ph = self._phase
+        if ph is _Phase.OPEN_SAWTOOTH and self._steps_left is not None and self._steps_left > 0:
+            self._steps_left = max(0, self._steps_left - n)
+            return
         if ph is not _Phase.COARSE and ph is not _Phase.COARSE_STOPPING:
             return
         self._c["coarse_periods"] += n

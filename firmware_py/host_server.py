@@ -84,12 +84,13 @@ _NEEDS: dict[str, Access] = {
     "SET_MODE": Access.CONTROLLER,
     "OPEN_LOOP_DC": Access.CONTROLLER,
     "OPEN_LOOP_SAWTOOTH": Access.CONTROLLER,
+    "OPEN_LOOP_STEPS": Access.CONTROLLER,
     "SET_PARAM": Access.CONTROLLER,
 }
 #: parameters an observer may write: its own view of the axis (telemetry.*), never motion
 _OBSERVER_PARAMS = frozenset(p.id for p in PARAMS.values() if p.name.startswith("telemetry."))
 #: commands that start motion the commanding client owns (stopped if it is lost)
-_OWNED_MOTION = frozenset({"MOVE_ABS", "MOVE_REL", "OPEN_LOOP_SAWTOOTH"})
+_OWNED_MOTION = frozenset({"MOVE_ABS", "MOVE_REL", "OPEN_LOOP_SAWTOOTH", "OPEN_LOOP_STEPS"})
 _MOVING_PHASES = (Phase.COARSE, Phase.OPEN_SAWTOOTH)
 
 SessionHandler = Callable[["HostSession", Message], HandlerResult]
@@ -166,6 +167,8 @@ class FirmwareServer:
             "OPEN_LOOP_DC": lambda s, m: fw.open_loop_dc(m.values["volts"], m.values["ramp_time"]),
             "OPEN_LOOP_SAWTOOTH": lambda s, m: fw.open_loop_sawtooth(
                 m.values["amplitude"], m.values["frequency"], m.values["rise_fraction"]),
+            "OPEN_LOOP_STEPS": lambda s, m: fw.open_loop_steps(
+                m.values["amplitude"], m.values["frequency"], m.values["count"], m.values["rise_fraction"]),
             "SET_PARAM": self._set_param,
             "GET_PARAM": self._get_param,
             "GET_STATUS": self._get_status,

@@ -580,6 +580,24 @@ class Positioner:
         f = _quantity(frequency, "frequency", "frequency")
         self._command("OPEN_LOOP_SAWTOOTH", amplitude=a, frequency=f, rise_fraction=rise_fraction)
 
+    def step(self, count: int, amplitude: float | str = "150V", frequency: float | str = "1kHz",
+             rise_fraction: float = 1.0) -> None:
+        """Open-loop stepping by a count (attocube's ``stepu``/``stepd``, SmarAct's step):
+        exactly ``count`` (1..65535) sawtooth periods of ``amplitude`` (signed: the sign is
+        the direction; V) at ``frequency`` (Hz, at most half the tick rate for an exact
+        count), then 0 V. Switches to OPEN_LOOP first; returns at once (``status()`` shows
+        ``open-loop`` while it runs, ``frequency_hz`` 0 when done)."""
+        if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 65_535:
+            raise InvalidArgument(f"count {count!r}: expected an integer in [1, 65535]")
+        a = _quantity(amplitude, "voltage", "amplitude")
+        f = _quantity(frequency, "frequency", "frequency")
+        if not (abs(a) <= 150.0 and 1.0 <= f <= 20_000.0 and 0.5 <= rise_fraction <= 1.0):
+            raise InvalidArgument(f"step: amplitude {a:g} V (|U| <= 150 V), frequency {f:g} Hz ([1, 20000]) or "
+                                  f"rise fraction {rise_fraction:g} ([0.5, 1]) out of range")
+        if self.status().mode != Mode.OPEN_LOOP:
+            self.set_mode(Mode.OPEN_LOOP)
+        self._command("OPEN_LOOP_STEPS", amplitude=a, frequency=round(f), count=count, rise_fraction=rise_fraction)
+
     # ------------------------------------------------------------------ speed
     def _full_step_m(self) -> float:
         """The firmware's model of one full sawtooth step: alpha (150 V - U0) (m)."""

@@ -559,6 +559,16 @@ _TABLE: tuple[MessageSpec, ...] = (
         Field("clients", "u8", doc="host connections the firmware serves now"),
     ), "This connection's access, sent after each change: the answer to SESSION, control granted by a "
        "first command, or control taken over by another client (TAKEN_OVER)."),
+    # ---- open-loop stepping by a count (attocube stepu/stepd, SmarAct step) -------------------
+    MessageSpec(34, "OPEN_LOOP_STEPS", H2F, CMD, (
+        Field("amplitude", "i16", "V", 0.01, -150.0, 150.0,
+              "signed amplitude (sign = direction of the slow rise, as OPEN_LOOP_SAWTOOTH)"),
+        Field("frequency", "u16", "Hz", 1.0, 1.0, 20_000.0, "step (sawtooth) frequency"),
+        Field("count", "u16", "", 1.0, 1.0, 65_535.0, "sawtooth periods (steps) to run, then stop at 0 V"),
+        Field("rise_fraction", "u8", "", 0.005, 0.5, 1.0, "share of each period spent rising"),
+    ), "Open-loop stepping by a count (mode OPEN_LOOP): run exactly `count` sawtooth periods, then "
+       "stop at 0 V. Counted on the board's completed periods (BOARD_SAMPLE.periods); exact while "
+       "the frequency is at most half the tick rate."),
 )
 
 for _m in _TABLE:

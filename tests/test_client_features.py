@@ -51,3 +51,22 @@ def test_a_controller_moves_two_axes_on_one_can_bus_at_once() -> None:
         with pytest.raises(InvalidArgument):
             xy.move_to(["1um", "1 furlong"])  # nothing moves when one target is bad
         assert not any(p.status().moving for p in xy)
+
+
+@pytest.mark.parametrize(("count", "frequency"), [(1, "1kHz"), (7, "2kHz"), (40, "10kHz")])
+def test_step_runs_exactly_count_periods_then_0v(count: int, frequency: str) -> None:
+    """attocube's stepu/stepd: N steps, counted on the board (its completed periods and its
+    true position), then 0 V with the sawtooth idle."""
+    with SimulatedAxis(seed=2) as sim:
+        axis, board = sim.axis, sim.stack.board
+        periods0, x0 = board.amplifier.periods_completed, sim.true_position_m
+        axis.step(count, "-150V", frequency)
+        sim.advance(count / float(frequency.replace("kHz", "e3")) + 20e-3)
+        assert board.amplifier.periods_completed - periods0 == count
+        assert board.amplifier.v == 0.0 and axis.status().frequency_hz == 0.0
+        step = 1.565e-9 * (150 - 35)  # alpha (U - U0): 180 nm per full step, backwards here
+        assert (x0 - sim.true_position_m) / step == pytest.approx(count, rel=0.12)
+        with pytest.raises(InvalidArgument):
+            axis.step(0)
+        with pytest.raises(InvalidArgument):
+            axis.step(5, "200V")

@@ -59,13 +59,14 @@ def values_strategy(s: MessageSpec) -> st.SearchStrategy[dict[str, object]]:
 
 # --- table rules --------------------------------------------------------------------------
 def test_table_covers_the_issue_and_fits_can() -> None:
+    # the 5-bit (11-bit CAN id) space is used up before any extended id is handed out
+    assert sorted(m.id for m in MESSAGES)[:32] == list(range(32))
     names = {m.name for m in MESSAGES}
     assert names >= REQUIRED
     assert len({m.id for m in MESSAGES}) == len(MESSAGES)
     for m in MESSAGES:
         # 0..31 take 11-bit CAN ids; 32..255 29-bit extended ones (protocol.can)
         assert 0 <= m.id <= 255, m.name
-        assert (m.id >= 32) == (m.name in ("SESSION", "SESSION_STATE")), m.name
         assert m.size <= 8, m.name
         if m.reliability is Reliability.COMMAND:
             assert m.size <= 7, f"{m.name}: commands leave a byte for the CAN seq"
