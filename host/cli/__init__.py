@@ -32,6 +32,7 @@ _COMMAND_MODULES = (
     "host.cli.demo",
     "host.cli.bench",
     "host.cli.sweep",
+    "host.cli.monitor",
 )
 
 

@@ -32,6 +32,7 @@ def register(subparsers: Any) -> None:
     dec.add_argument("hex", nargs="*", help="bytes in hex, spaces/colons allowed (e.g. '7e 04 00 0d e8 03 00 00 ..')")
     dec.add_argument("--can", metavar="ID", help="decode as CAN data with this identifier (hex, e.g. 0x2d or 2d)")
     dec.add_argument("--json", action="store_true", help="print JSON")
+    dec.add_argument("--file", metavar="LOG", help="replay a monitor log as a table: CAN .asc/.blf/.log, tap .csv")
     dec.set_defaults(func=_cmd_decode)
 
 
@@ -87,6 +88,12 @@ def _cmd_decode(args: argparse.Namespace) -> int:
     from protocol.framing import Frame, parse_frame
     from protocol.messages import Message, decode
 
+    if args.file is not None:
+        if args.hex or args.can is not None or args.json:
+            raise CliError("--file replays a log: give no hex bytes, --can or --json with it")
+        from host.cli.monitor import replay_command
+
+        return replay_command(args.file)
     data = _parse_hex(args.hex)
     info: dict[str, Any] = {}
     try:

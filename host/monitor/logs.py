@@ -3,12 +3,13 @@
 **Tap CSV** (``stickslip monitor --tap ... --log FILE.csv``), UTF-8, one row per table
 row, written as the monitor decodes::
 
-    # stickslip tap log v1: time,direction,frame,message,seq,fields,problem
-    time,direction,frame,message,seq,fields,problem
-    1766030000.123456,host>fw,7e05000d40420f0000a1b2,MOVE_ABS,3,position=0.0001 m,
-    1766030000.124001,fw>host,7e0203020d....,ACK,3,"ref_seq=3, ref_id=13",
+    # stickslip tap log v1: time,connection,direction,frame,message,seq,fields,problem
+    time,connection,direction,frame,message,seq,fields,problem
+    1766030000.123456,1,host>fw,7e04020de8030000....,MOVE_ABS,2,position=1e-07 m,
+    1766030000.124001,1,fw>host,7e020202020d....,ACK,2,"ref_seq=2, ref_id=13",
 
 * ``time``: Unix time in s, 6 decimals, when the tap forwarded the bytes;
+* ``connection``: the tap's client connection, 1, 2, ... (``tcp#N`` in the table);
 * ``direction``: ``host>fw`` (client to firmware) or ``fw>host``;
 * ``frame``: the frame's bytes in hex, SOF to CRC (for a problem row: the bytes dropped);
 * ``message``, ``seq``, ``fields``: decoded (``?``, empty, empty when nothing decodes);
@@ -32,7 +33,7 @@ from host.monitor.rows import FROM_DEVICE, TO_DEVICE, CanDecoder, Row, SeqTracke
 
 __all__ = ["TapCsvWriter", "read_tap_csv", "replay", "COLUMNS", "MAGIC"]
 
-COLUMNS = ("time", "direction", "frame", "message", "seq", "fields", "problem")
+COLUMNS = ("time", "connection", "direction", "frame", "message", "seq", "fields", "problem")
 MAGIC = "# stickslip tap log v1: " + ",".join(COLUMNS)
 _CAN_SUFFIXES = (".asc", ".blf", ".log")
 
@@ -51,9 +52,9 @@ class TapCsvWriter:
         self._every = flush_every
 
     def __call__(self, row: Row) -> None:
-        if row.link == "tap":  # the monitor's own note (an overrun): nothing was on the wire
+        if not row.link.startswith("tcp#"):  # the monitor's own note (an overrun): nothing was on the wire
             return
-        self._csv.writerow((f"{row.time:.6f}", row.direction, row.data.hex(), row.name,
+        self._csv.writerow((f"{row.time:.6f}", row.link[4:], row.direction, row.data.hex(), row.name,
                             "" if row.seq is None else row.seq, row.fields, row.problem))
         self._n += 1
         if self._n % self._every == 0:
@@ -80,16 +81,22 @@ def read_tap_csv(path: str | Path) -> Iterator[Row]:
         header = next(reader, None)
         if header is None or tuple(header) != COLUMNS:
             raise ValueError(f"{path}: line 2 must be the header {','.join(COLUMNS)}")
-        tracker = SeqTracker()
-        decoders = {TO_DEVICE: StreamDecoder(TO_DEVICE, tracker), FROM_DEVICE: StreamDecoder(FROM_DEVICE)}
+        decoders: dict[tuple[int, str], StreamDecoder] = {}
+        trackers: dict[int, SeqTracker] = {}
         for line_no, rec in enumerate(reader, start=3):
             try:
-                t_text, direction, frame, _name, _seq, _fields, problem = rec
+                t_text, conn_text, direction, frame, _name, _seq, _fields, problem = rec
                 t = float(t_text)
+                conn = int(conn_text)
                 data = bytes.fromhex(frame)
-                dec = decoders[direction]
-            except (ValueError, KeyError) as exc:
+                if direction not in (TO_DEVICE, FROM_DEVICE):
+                    raise ValueError(f"direction {direction!r}")
+            except ValueError as exc:
                 raise ValueError(f"{path}:{line_no}: malformed record ({exc})") from None
+            dec = decoders.get((conn, direction))
+            if dec is None:
+                tracker = trackers.setdefault(conn, SeqTracker()) if direction == TO_DEVICE else None
+                dec = decoders[(conn, direction)] = StreamDecoder(direction, tracker, f"tcp#{conn}")
             yield dec.decode_whole(data, t, problem)
 
 

@@ -37,8 +37,8 @@ FROM_DEVICE = "fw>host"
 class Row:
     """One line of the table.
 
-    ``time``: s (Unix time live; the log's timestamps on replay). ``link``: ``host>fw`` /
-    ``fw>host`` on a serial tap, ``NODE:ID`` on CAN (node, identifier in hex: 3 digits
+    ``time``: s (Unix time live; the log's timestamps on replay). ``link``: ``tcp#N`` (the
+    tap's N-th client connection), ``NODE:ID`` on CAN (node, identifier in hex: 3 digits
     standard, 8 extended). ``direction``: which way the message travels (the tap's
     direction; on CAN the message table's). ``name``: message name, ``?`` if none.
     ``seq``: the frame's SEQ (CAN: COMMAND frames only). ``fields``: decoded values with
@@ -76,7 +76,8 @@ def format_fields(msg: Message) -> str:
     parts = []
     for k, v in msg.values.items():
         unit = units.get(k, "")
-        parts.append(f"{k}={_show(v)} {unit}" if unit and not isinstance(v, Enum) else f"{k}={_show(v)}")
+        shown = unit and unit != "count" and not isinstance(v, Enum)
+        parts.append(f"{k}={_show(v)} {unit}" if shown else f"{k}={_show(v)}")
     return ", ".join(parts)
 
 
@@ -121,8 +122,9 @@ def _problem_of(msg: Message) -> str:
 class StreamDecoder:
     """Rows of one direction of a byte stream (a serial tap). Feed it the bytes in order."""
 
-    def __init__(self, direction: str, tracker: SeqTracker | None = None) -> None:
+    def __init__(self, direction: str, tracker: SeqTracker | None = None, link: str = "") -> None:
         self.direction = direction
+        self.link = link or direction
         self.tracker = tracker
         self._found: list[tuple[bytes, object]] = []
         self.deframer: Deframer[Any] = Deframer(self._parse)
@@ -145,16 +147,16 @@ class StreamDecoder:
 
     def row(self, raw: bytes, r: object, t: float) -> Row:
         """The row of ``raw``: what :func:`decode_frame` said of it (``r``)."""
-        d = self.direction
+        d, link = self.direction, self.link
         if isinstance(r, Skip):
             problem = f"{len(raw)} junk bytes" if r.reason == "no start of frame" else r.reason
-            return Row(t, d, d, "?", None, "", problem, raw)
+            return Row(t, link, d, "?", None, "", problem, raw)
         if isinstance(r, Frame):
             try:
                 msg = decode(r.msg_id, r.payload, r.seq)
             except DecodeError as exc:
                 s = BY_ID.get(r.msg_id)
-                return Row(t, d, d, s.name if s else f"id {r.msg_id}", r.seq, r.payload.hex(" "),
+                return Row(t, link, d, s.name if s else f"id {r.msg_id}", r.seq, r.payload.hex(" "),
                            f"{exc.code.name}: {exc}", raw)
         else:
             assert isinstance(r, Message)
@@ -165,7 +167,7 @@ class StreamDecoder:
                 self.tracker.reset()
             elif msg.spec.reliability is Reliability.COMMAND:
                 problem = self.tracker.check(msg.seq) or problem
-        return Row(t, d, d, msg.name, msg.seq, format_fields(msg), problem, raw)
+        return Row(t, link, d, msg.name, msg.seq, format_fields(msg), problem, raw)
 
     def decode_whole(self, raw: bytes, t: float, recorded_problem: str = "") -> Row:
         """The row of one recorded chunk (a log line): a whole frame decodes afresh, dropped
@@ -174,7 +176,7 @@ class StreamDecoder:
         if isinstance(r, (Message, Frame)) and 6 + raw[1] == len(raw):
             return self.row(raw, r, t)
         problem = recorded_problem or (r.reason if isinstance(r, Skip) else "incomplete frame")
-        return Row(t, self.direction, self.direction, "?", None, "", problem, raw)
+        return Row(t, self.link, self.direction, "?", None, "", problem, raw)
 
 
 def _direction_text(msg_id: int) -> str:

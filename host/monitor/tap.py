@@ -191,7 +191,7 @@ class Tap:
             dec = decoders.get((conn, direction))
             if dec is None:
                 tracker = trackers.setdefault(conn, SeqTracker()) if direction == TO_DEVICE else None
-                dec = decoders[(conn, direction)] = StreamDecoder(direction, tracker)
+                dec = decoders[(conn, direction)] = StreamDecoder(direction, tracker, f"tcp#{conn}")
             rows += dec.feed(data, t)
             try:
                 for row in rows:
