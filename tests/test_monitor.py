@@ -21,7 +21,7 @@ import pytest
 
 from host.cli import main
 from host.client import Positioner
-from host.monitor import CanMonitor, Row, SeqTracker, Tap, TablePrinter, TapCsvWriter, replay
+from host.monitor import CanMonitor, Row, SeqTracker, TablePrinter, Tap, TapCsvWriter, replay
 from host.monitor.logs import read_tap_csv
 from host.stack.can_stack import CanStack
 from host.stack.processes import Stack
@@ -209,18 +209,18 @@ def test_tap_relays_bit_for_bit_and_shows_every_problem(tmp_path: Path) -> None:
         "NACK", 2, ref_seq=2, ref_id=15, error=ErrorCode.BAD_MODE, field_index=0)
     rows: list[Row] = []
     csv_path = tmp_path / "tap.csv"
-    with _recording_server(reply) as (port, got), TapCsvWriter(csv_path) as log:
-        with Tap(f"socket://127.0.0.1:{port}", sinks=[rows.append, log]) as tap:
-            with socket.create_connection(("127.0.0.1", tap.port)) as client:
-                for i in range(0, len(sent), 7):  # in pieces: frames cross chunk boundaries
-                    client.sendall(sent[i:i + 7])
-                back = b""
-                while len(back) < len(reply):
-                    back += client.recv(4096)
-                client.shutdown(socket.SHUT_WR)
-                assert client.recv(10) == b""  # the tap closes our end when the server's ends
-            assert tap.drain()
-            assert tap.stats.bytes_to_device == len(sent) and tap.stats.bytes_from_device == len(reply)
+    with _recording_server(reply) as (port, got), TapCsvWriter(csv_path) as log, \
+            Tap(f"socket://127.0.0.1:{port}", sinks=[rows.append, log]) as tap:
+        with socket.create_connection(("127.0.0.1", tap.port)) as client:
+            for i in range(0, len(sent), 7):  # in pieces: frames cross chunk boundaries
+                client.sendall(sent[i:i + 7])
+            back = b""
+            while len(back) < len(reply):
+                back += client.recv(4096)
+            client.shutdown(socket.SHUT_WR)
+            assert client.recv(10) == b""  # the tap closes our end when the server's ends
+        assert tap.drain()
+        assert tap.stats.bytes_to_device == len(sent) and tap.stats.bytes_from_device == len(reply)
     assert bytes(got) == sent and back == reply  # unchanged, both ways
     to_dev = [r for r in rows if r.direction == "host>fw"]
     assert b"".join(r.data for r in to_dev) == sent  # every byte is in exactly one row
@@ -243,18 +243,18 @@ def test_tap_between_a_positioner_and_the_firmware_processes() -> None:
     ways, the token's SESSION passes, and a frame with a bad CRC shows up on its own."""
     a_rows: list[Row] = []
     b_rows: list[Row] = []
-    with Stack(lockstep=True, seed=2) as stack:
-        with Tap(stack.host_url, sinks=[b_rows.append]) as tap_b, Tap(tap_b.url, sinks=[a_rows.append]) as tap_a:
-            with Positioner(tap_a.url, token=stack.token) as p:
-                st = p.move_to("300nm").wait(20)
-                assert abs(st.position_m - 300e-9) <= 5e-9
-            with socket.create_connection(("127.0.0.1", tap_a.port)) as raw:
-                frame = bytearray(_frame("GET_STATUS", 9))
-                frame[-2] ^= 0xFF
-                raw.sendall(bytes(frame))
-                _until(lambda: any(r.link == "tcp#2" for r in a_rows) and tap_b.stats.bytes_to_device
-                       == tap_a.stats.bytes_to_device)
-            assert tap_a.drain() and tap_b.drain()
+    with Stack(lockstep=True, seed=2) as stack, Tap(stack.host_url, sinks=[b_rows.append]) as tap_b, \
+            Tap(tap_b.url, sinks=[a_rows.append]) as tap_a:
+        with Positioner(tap_a.url, token=stack.token) as p:
+            st = p.move_to("300nm").wait(20)
+            assert abs(st.position_m - 300e-9) <= 5e-9
+        with socket.create_connection(("127.0.0.1", tap_a.port)) as raw:
+            frame = bytearray(_frame("GET_STATUS", 9))
+            frame[-2] ^= 0xFF
+            raw.sendall(bytes(frame))
+            _until(lambda: any(r.link == "tcp#2" for r in a_rows) and tap_b.stats.bytes_to_device
+                   == tap_a.stats.bytes_to_device)
+        assert tap_a.drain() and tap_b.drain()
     for direction in ("host>fw", "fw>host"):
         a = b"".join(r.data for r in a_rows if r.direction == direction)
         b = b"".join(r.data for r in b_rows if r.direction == direction)

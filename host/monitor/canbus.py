@@ -66,16 +66,18 @@ class CanMonitor:
 
     ``bus``: an open python-can bus (``own_bus``: shut down on :meth:`close`). ``log``: a
     CAN log path (:data:`CAN_LOG_SUFFIXES`) or None. ``max_frames``: stop after this many
-    (None: until :meth:`close`). :attr:`done` is set when it has stopped by itself.
+    (None: until :meth:`close`). ``poll_s``: receive every this many seconds (a frame is
+    shown at most that late). :attr:`done` is set when it has stopped by itself.
     """
 
     def __init__(self, bus: Any, *, sinks: Sequence[Callable[[Row], None]] = (), log: str | Path | None = None,
-                 own_bus: bool = True, max_frames: int | None = None) -> None:
+                 own_bus: bool = True, max_frames: int | None = None, poll_s: float = 0.01) -> None:
         self.bus = bus
         self.sinks = list(sinks)
         self.decoder = CanDecoder()
         self.frames = 0
         self.max_frames = max_frames
+        self.poll_s = poll_s
         self._own_bus = own_bus
         self._writer = open_can_log(log) if log is not None else None
         self._stop = threading.Event()
@@ -90,8 +92,10 @@ class CanMonitor:
 
         bus, writer, row_of, sinks = self.bus, self._writer, self.decoder.message_row, self.sinks
         try:
-            while not self._stop.is_set():
-                m = bus.recv(timeout=0.05)
+            while not self._stop.wait(self.poll_s):
+                # poll, then drain: one wake-up per poll_s rather than per frame (a waiting
+                # receiver is woken by every frame, which on an in-process bus costs the stack)
+                m = bus.recv(0)
                 while m is not None:
                     if writer is not None:
                         writer.on_message_received(m)

@@ -70,14 +70,17 @@ def _show(v: Any) -> str:
     return str(v)
 
 
+#: per message name: field name -> the unit shown after its value ("" for none)
+_UNITS = {s.name: {f.name: "" if f.unit == "count" else f.unit for f in s.fields} for s in BY_ID.values()}
+
+
 def format_fields(msg: Message) -> str:
     """``position=1e-06 m, mode=AUTO``: the values in engineering units."""
-    units = {f.name: f.unit for f in msg.spec.fields}
+    units = _UNITS[msg.name]
     parts = []
     for k, v in msg.values.items():
         unit = units.get(k, "")
-        shown = unit and unit != "count" and not isinstance(v, Enum)
-        parts.append(f"{k}={_show(v)} {unit}" if shown else f"{k}={_show(v)}")
+        parts.append(f"{k}={_show(v)} {unit}" if unit and not isinstance(v, Enum) else f"{k}={_show(v)}")
     return ", ".join(parts)
 
 
@@ -179,11 +182,13 @@ class StreamDecoder:
         return Row(t, self.link, self.direction, "?", None, "", problem, raw)
 
 
+#: message id -> its direction(s) as the table shows them (``fw>host|board>fw``)
+_DIRECTIONS = {i: s.direction.describe().replace("->", ">").replace(", ", "|").replace("board>observer", "board>obs")
+               for i, s in BY_ID.items()}
+
+
 def _direction_text(msg_id: int) -> str:
-    s = BY_ID.get(msg_id)
-    if s is None:
-        return "?"
-    return s.direction.describe().replace("->", ">").replace(", ", "|").replace("board>observer", "board>obs")
+    return _DIRECTIONS.get(msg_id, "?")
 
 
 class CanDecoder:

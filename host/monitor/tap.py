@@ -186,8 +186,8 @@ class Tap:
                 dropped = self.stats.dropped_chunks
                 rows.append(Row(t, "tap", "", "?", None, "", f"monitor overrun: {missed} chunks relayed, "
                                 "not decoded", b""))
-                for dec in decoders.values():
-                    dec.deframer.reset()
+                for each in decoders.values():
+                    each.deframer.reset()
             dec = decoders.get((conn, direction))
             if dec is None:
                 tracker = trackers.setdefault(conn, SeqTracker()) if direction == TO_DEVICE else None
