@@ -1,6 +1,6 @@
 """Does the monitor keep up, and does it slow the stack? The figures in ``docs/monitor.md``.
 
-``python -m host.monitor.perf tap [SECONDS] [RATE_HZ]``: a wall-clock process
+``python -m host.monitor.perf tap [SECONDS] [RATE_HZ] [NICE]``: a wall-clock process
 :class:`~host.stack.processes.Stack` (firmware tick 2 kHz); a client streams telemetry at
 RATE_HZ (TELEMETRY + TELEMETRY_AUX: 2 x RATE_HZ frames/s) for SECONDS, first directly,
 then through ``stickslip monitor --tap`` run as its own process (table to a file, CSV
@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -39,16 +40,18 @@ def _stream(url: str, token: int | None, seconds: float, rate_hz: float) -> dict
     return {"samples_per_s": round(n / wall, 1), "tick_overruns": after - before, "seconds": round(wall, 2)}
 
 
-def measure_tap(seconds: float = 5.0, rate_hz: float = 1000.0) -> dict[str, Any]:
-    """Telemetry at ``rate_hz`` for ``seconds``, direct and through a monitor process."""
+def measure_tap(seconds: float = 5.0, rate_hz: float = 1000.0, nice: int = 0) -> dict[str, Any]:
+    """Telemetry at ``rate_hz`` for ``seconds``, direct and through a monitor process
+    (run at niceness ``nice``)."""
     from host.stack.processes import Stack
 
-    out: dict[str, Any] = {"rate_hz": rate_hz}
+    out: dict[str, Any] = {"rate_hz": rate_hz, "nice": nice}
     with Stack(lockstep=False) as stack, tempfile.TemporaryDirectory() as tmp:
         out["direct"] = _stream(stack.host_url, stack.token, seconds, rate_hz)
+        cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the stack's children have not exited
         table = open(os.path.join(tmp, "table.txt"), "w")  # noqa: SIM115 - closed below
         mon = subprocess.Popen(
-            [sys.executable, "-m", "host.cli", "monitor", "--tap", "0", "--to", stack.host_url, "--duration",
+            [*(["nice", "-n", str(nice)] if nice else []), sys.executable, "-m", "host.cli", "monitor", "--tap", "0", "--to", stack.host_url, "--duration",
              f"{seconds + 4:g}", "--log", os.path.join(tmp, "tap.csv"), "--colour", "never"],
             stdout=table, stderr=subprocess.PIPE, text=True)
         try:
@@ -59,6 +62,7 @@ def measure_tap(seconds: float = 5.0, rate_hz: float = 1000.0) -> dict[str, Any]
                 raise RuntimeError(f"monitor did not start: {ready.strip()}")
             out["tapped"] = _stream(m.group(1), stack.token, seconds, rate_hz)
             err = mon.communicate(timeout=seconds + 20)[1]
+            cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         finally:
             if mon.poll() is None:
                 mon.kill()
@@ -74,6 +78,7 @@ def measure_tap(seconds: float = 5.0, rate_hz: float = 1000.0) -> dict[str, Any]
             "problems": int(summary.group(3)) if summary else None,
             "telemetry_rows_per_s": round((len(times) - 1) / span, 1) if span > 0 else 0.0,
             "frames_per_s_while_streaming": round(2 * (len(times) - 1) / span, 1) if span > 0 else 0.0,
+            "cpu_s": round(cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime, 2),
             "stderr": err.strip().splitlines()[-1] if err.strip() else "",
         }
     return out
@@ -113,7 +118,8 @@ if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "tap"
     secs = float(sys.argv[2]) if len(sys.argv) > 2 else 5.0
     if what == "tap":
-        print(json.dumps(measure_tap(secs, float(sys.argv[3]) if len(sys.argv) > 3 else 1000.0), indent=1))
+        rate = float(sys.argv[3]) if len(sys.argv) > 3 else 1000.0
+        print(json.dumps(measure_tap(secs, rate, int(sys.argv[4]) if len(sys.argv) > 4 else 0), indent=1))
     elif what == "can":
         print(json.dumps(measure_can(secs), indent=1))
     else:

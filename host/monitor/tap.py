@@ -60,12 +60,14 @@ class Tap:
 
     ``sinks``: called with every :class:`Row`, in order, from the decoder thread.
     ``listen_port``: 0 = any free port (:attr:`url` says which). Each accepted client gets
-    its own upstream connection; closing either end closes both. Starts at once;
+    its own upstream connection; closing either end closes both. ``queue_size``: chunks
+    waiting for the decoder at most; ``poll_s``: the decoder looks for them this often
+    (a row appears at most that late). Starts at once;
     :meth:`close` (or leaving ``with``) stops it and is safe to call twice.
     """
 
     def __init__(self, upstream: str, listen_port: int = 0, *, sinks: Sequence[Callable[[Row], None]] = (),
-                 queue_size: int = 4096, connect_timeout_s: float = 2.0) -> None:
+                 queue_size: int = 4096, connect_timeout_s: float = 2.0, poll_s: float = 0.005) -> None:
         self.upstream = upstream
         self._up_addr = parse_socket_url(upstream)
         if not 0 <= listen_port <= 65535:
@@ -73,6 +75,7 @@ class Tap:
         self.sinks = list(sinks)
         self.stats = TapStats()
         self._connect_timeout = connect_timeout_s
+        self.poll_s = poll_s
         self._queue: queue.Queue[_Item] = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -170,12 +173,16 @@ class Tap:
         decoders: dict[tuple[int, str], StreamDecoder] = {}
         trackers: dict[int, SeqTracker] = {}
         dropped = 0
+        get = self._queue.get_nowait
         while True:
             try:
-                item = self._queue.get(timeout=0.1)
+                item = get()
             except queue.Empty:
+                # poll rather than wait: a waiting decoder would be woken (and take the GIL
+                # from the relay) for every chunk; this way it wakes every poll_s and drains
                 if self._stop.is_set():
                     return
+                time.sleep(self.poll_s)
                 continue
             if item is None:
                 return
