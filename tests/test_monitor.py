@@ -296,3 +296,24 @@ def test_replay_refuses_unknown_formats_and_damaged_csv(tmp_path: Path, capsys: 
     for name, message in (("x.pcap", "unknown log format"), ("bad.csv", "not a stickslip tap log")):
         assert main(["protocol", "decode", "--file", str(tmp_path / name)]) == 2
         assert message in capsys.readouterr().err
+
+
+def test_readme_example_tap_in_front_of_a_stack() -> None:
+    """The README's monitor example, as written there (the table to a string here)."""
+    import io
+
+    out = io.StringIO()
+    # --- README
+    from host.client import Positioner
+    from host.monitor import TablePrinter, Tap
+    from host.stack.processes import Stack
+
+    with Stack(lockstep=True) as stack, Tap(stack.host_url, sinks=[TablePrinter(out)]) as tap:
+        with Positioner(tap.url, token=stack.token) as axis:  # the client talks to the tap
+            axis.move_to("200nm").wait(10)
+        tap.drain()
+    # ---
+    lines = out.getvalue().splitlines()
+    assert lines[0].split()[:3] == ["time/s", "link", "direction"]
+    assert any("MOVE_ABS" in line and "position=2e-07 m" in line for line in lines)
+    assert not [line for line in lines if "!!" in line]
