@@ -23,7 +23,7 @@ import threading
 import time
 from typing import Any
 
-from host.cli.common import CliError, sigterm_interrupts
+from host.cli.common import EXIT_TERMINATED, CliError, Terminated, sigterm_interrupts
 
 __all__ = ["register", "replay_command"]
 
@@ -101,6 +101,17 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
     return _run_tap(args, upstream)
 
 
+def _until_done(args: argparse.Namespace, counter: _Counter, done: threading.Event | None = None) -> int:
+    """Wait for --duration, --count or ``done``: 0; SIGTERM: 143 (Ctrl-C raises, exit 130)."""
+    try:
+        with sigterm_interrupts():
+            _wait(args, counter, done)
+    except Terminated:
+        print("stickslip: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
+    return 0
+
+
 def _wait(args: argparse.Namespace, counter: _Counter, done: threading.Event | None = None) -> None:
     deadline = None if args.duration is None else time.monotonic() + args.duration
     while not counter.enough.is_set() and not (done is not None and done.is_set()):
@@ -145,15 +156,14 @@ def _run_can(args: argparse.Namespace, source: str) -> int:
     t0 = time.monotonic()
     mon = CanMonitor(bus, sinks=_sinks(args, counter), log=args.log, max_frames=args.count)
     try:
-        with sigterm_interrupts():
-            _wait(args, counter, mon.done)
+        status = _until_done(args, counter, mon.done)
     finally:
         mon.close()
         sys.stdout.flush()
         _summary(source, counter, time.monotonic() - t0)
     if mon.errors:
         raise CliError(f"{source}: receive failed: {mon.errors[0]}", 3)
-    return 0
+    return status
 
 
 def _run_tap(args: argparse.Namespace, upstream: str) -> int:
@@ -182,8 +192,7 @@ def _run_tap(args: argparse.Namespace, upstream: str) -> int:
         print(f"monitor: tap {tap.url} -> {upstream}", file=sys.stderr, flush=True)
         t0 = time.monotonic()
         try:
-            with sigterm_interrupts():
-                _wait(args, counter)
+            status = _until_done(args, counter)
         finally:
             tap.close()
             sys.stdout.flush()
@@ -194,7 +203,7 @@ def _run_tap(args: argparse.Namespace, upstream: str) -> int:
     finally:
         if writer is not None:
             writer.close()
-    return 0
+    return status
 
 
 def replay_command(path: str, *, colour: str = "auto") -> int:
