@@ -323,3 +323,35 @@ def test_readme_example_tap_in_front_of_a_stack() -> None:
     assert lines[0].split()[:3] == ["time/s", "link", "direction"]
     assert any("MOVE_ABS" in line and "position=2e-07 m" in line for line in lines)
     assert not [line for line in lines if "!!" in line and "seq" not in line]  # resends aside
+
+
+def test_cli_tap_relays_prints_and_logs_csv(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as s:  # a free port for the tap (the CLI prints it, but on stderr)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    sent = _frame("SET_MODE", 4, mode=Mode.AUTO) + _frame("MOVE_ABS", 5, position=-3e-6) + _frame("STOP", 7)
+    log = tmp_path / "cli.csv"
+    result: list[int] = []
+    with _recording_server(b"") as (up_port, got):
+        cli = threading.Thread(target=lambda: result.append(main(
+            ["monitor", "--tap", str(port), "--to", f"socket://127.0.0.1:{up_port}", "--count", "3",
+             "--duration", "20", "--log", str(log), "--colour", "never"])), name="cli-monitor")
+        cli.start()
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                client = socket.create_connection(("127.0.0.1", port))
+                break
+            except ConnectionRefusedError:
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+        with client:
+            client.sendall(sent)
+            cli.join(20)
+    assert result == [0] and bytes(got) == sent
+    out = capsys.readouterr()
+    rows = out.out.splitlines()[1:]
+    assert [line.split()[4] for line in rows] == ["SET_MODE", "MOVE_ABS", "STOP"]
+    assert "position=-3e-06 m" in rows[1] and "!! gap: expected seq 6, 1 missing" in rows[2]
+    assert f"tap socket://127.0.0.1:{port}" in out.err and "3 rows" in out.err
+    assert [r.name for r in replay(log)] == ["SET_MODE", "MOVE_ABS", "STOP"]
