@@ -58,3 +58,14 @@ def test_the_controller_example_moves_two_can_axes(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     x, y = json.loads(r.stdout.strip().splitlines()[-1])
     assert abs(x - 20_000) <= 5 and abs(y + 5_000) <= 5
+
+
+def test_the_monitor_example_prints_the_traffic_of_a_move(tmp_path: Path) -> None:
+    script = tmp_path / "tap.py"
+    script.write_text(_example("monitor"))
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].split()[:3] == ["time/s", "link", "direction"]
+    assert any("MOVE_ABS" in line and "position=2e-07 m" in line for line in lines), lines[:20]
+    assert any("SESSION" in line for line in lines) and any(" ACK" in line for line in lines)
