@@ -11,7 +11,9 @@ import contextlib
 import os
 import select
 import socket
+import struct
 import termios
+import time
 import tty
 from abc import abstractmethod
 from typing import Any
@@ -127,6 +129,10 @@ class SerialLink(StreamLink):
 OUT_SOFT_BYTES = 16 * 1024
 #: bytes queued for a peer that does not read at all: the link fails (the server disconnects)
 OUT_HARD_BYTES = 256 * 1024
+#: seconds queued bytes may wait without the kernel taking any: the link fails too (a peer
+#: that neither reads nor sends can leave a small queue stuck for ever: TCP keeps its zero
+#: window and the queue never reaches OUT_HARD_BYTES)
+OUT_STALL_S = 2.0
 
 
 class SocketLink(StreamLink):
@@ -135,7 +141,8 @@ class SocketLink(StreamLink):
     Writes never block (the firmware serves hosts from its control loop): what the kernel
     does not take is queued here and sent on the next write or read. Past
     :data:`OUT_SOFT_BYTES` queued, telemetry is dropped (``stats.tx_dropped``); past
-    :data:`OUT_HARD_BYTES` the peer is not reading and the link fails with ``LinkError``.
+    :data:`OUT_HARD_BYTES`, or when nothing queued has been taken for :data:`OUT_STALL_S`,
+    the peer is not reading and the link fails with ``LinkError``.
     """
 
     def __init__(self, sock: socket.socket, name: str | None = None) -> None:
@@ -147,6 +154,10 @@ class SocketLink(StreamLink):
         sock.setblocking(False)
         self.sock = sock
         self._out = bytearray()  # bytes the kernel has not taken yet
+        self._stalled_since: float | None = None  # monotonic time the queue stopped moving
+        #: the peer does not read: close with a reset (a FIN would wait behind the unsent
+        #: queue for ever, and the peer would never learn it was dropped)
+        self._abort = False
 
     def send(self, msg: Message) -> None:
         if len(self._out) > OUT_SOFT_BYTES and BY_NAME[msg.name].reliability is Reliability.TELEMETRY:
@@ -159,9 +170,17 @@ class SocketLink(StreamLink):
             try:
                 n = self.sock.send(self._out)
             except BlockingIOError:
+                now = time.monotonic()
+                if self._stalled_since is None:
+                    self._stalled_since = now
+                elif now - self._stalled_since > OUT_STALL_S:
+                    self._abort = True
+                    raise LinkError(f"{self.name}: the peer does not read ({len(self._out)} bytes unsent for "
+                                    f"{now - self._stalled_since:.1f} s)") from None
                 return
             except OSError as exc:
                 raise LinkClosed(f"{self.name}: {exc}") from exc
+            self._stalled_since = None
             del self._out[:n]
 
     def _write(self, data: bytes) -> None:
@@ -176,6 +195,7 @@ class SocketLink(StreamLink):
             data = data[n:]
         if data:
             if len(self._out) + len(data) > OUT_HARD_BYTES:
+                self._abort = True
                 raise LinkError(f"{self.name}: the peer does not read ({len(self._out)} bytes queued)")
             self._out += data
 
@@ -196,6 +216,11 @@ class SocketLink(StreamLink):
         return data
 
     def _close_internal(self) -> None:
+        if self._abort:  # RST now, dropping the queue: the peer's next call fails
+            with contextlib.suppress(OSError):
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            self.sock.close()
+            return
         with contextlib.suppress(OSError):  # already disconnected
             self.sock.shutdown(socket.SHUT_RDWR)
         self.sock.close()
