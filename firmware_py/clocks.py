@@ -56,14 +56,22 @@ class VirtualClock(TickSource):
 
     ``jitter``: lateness of each tick as a fraction of the period, uniform in
     ``[0, jitter)``, drawn from ``random.Random(seed)``; ``0 <= jitter < 1``.
+    ``missed_rate``: the probability (0 <= p <= 0.5) that a tick comes one whole period
+    late, so the executive skips the slot after it (a missed tick, as a loaded machine
+    makes them), drawn from a stream of its own (the jitter draws do not change).
     """
 
-    def __init__(self, tick_hz: float = 20_000.0, jitter: float = 0.0, seed: int = 0) -> None:
+    def __init__(self, tick_hz: float = 20_000.0, jitter: float = 0.0, seed: int = 0,
+                 missed_rate: float = 0.0) -> None:
         super().__init__(tick_hz)
         if not (0.0 <= jitter < 1.0):
             raise ValueError(f"jitter {jitter!r} outside [0, 1) of a period")
+        if not (0.0 <= missed_rate <= 0.5):
+            raise ValueError(f"missed tick rate {missed_rate!r} outside [0, 0.5]")
         self.jitter = float(jitter)
+        self.missed_rate = float(missed_rate)
         self._rng = random.Random(seed)
+        self._miss_rng = random.Random(seed ^ 0x4D1557ED)
         self._now_ns = 0
 
     def now_ns(self) -> int:
@@ -72,6 +80,8 @@ class VirtualClock(TickSource):
     def wait_until(self, deadline_ns: int) -> int:
         if self.jitter > 0.0:
             deadline_ns += int(self._rng.random() * self.jitter * self.period_ns)
+        if self.missed_rate > 0.0 and self._miss_rng.random() < self.missed_rate:
+            deadline_ns += self.period_ns  # a whole period late: the next slot is missed
         if deadline_ns > self._now_ns:  # (never earlier than now: a task may have consumed time)
             self._now_ns = deadline_ns
         return self._now_ns

@@ -50,7 +50,7 @@ def serial_rows(tiny: Any) -> list[dict[str, Any]]:
     ({"scenario": {"targets": ["1nm"], "board": {"alpha": 1e-9}}}, "board.alpha"),
     ({"scenario": {"targets": ["1nm"]}, "axes": {"mismatch": {"values": [0.1], "step": 2}}}, "step"),
     ({"scenario": {"targets": ["1nm"]}, "axes": {"friction": [0.1]}}, "friction"),
-    ({"scenario": {"targets": ["1nm"]}, "axes": {"missed_tick_rate": [0.01]}}, "missed_tick_rate"),
+    ({"scenario": {"targets": ["1nm"]}, "axes": {"missed_tick_rate": [0.6]}}, "missed_tick_rate"),
     ({"scenario": {"targets": ["1nm"]}, "axes": {"mismatch": [0.95]}}, "mismatch"),
     ({"scenario": {"targets": ["1nm"]}, "axes": {"params.fine.kp": [-1.0]}}, "fine.kp"),
     ({"scenario": {"targets": ["1nm"]}, "axes": {"noise_m": {"range": ["0nm", "5um"], "count": 2}}}, "noise_m"),
@@ -66,9 +66,19 @@ def test_a_bad_study_is_refused_naming_the_key(doc: dict[str, Any], named: str) 
     assert "\n" not in str(info.value)
 
 
-def test_missed_ticks_are_refused_with_the_reason() -> None:
-    with pytest.raises(StudyError, match="not supported yet.*VirtualClock"):
-        parse_study({"scenario": {"targets": ["1nm"]}, "axes": {"missed_tick_rate": [0.0]}})
+def test_missed_ticks_are_an_axis_and_seeded() -> None:
+    """A share of ticks a whole period late (the executive skips the slot after): the run
+    counts them, the same seed misses the same ticks, and the fine step still arrives."""
+    study = parse_study({"study": {"seeds": 1}, "scenario": {"targets": ["100nm"]},
+                         "axes": {"missed_tick_rate": [0.0, 0.2]}})
+    runs = list(study.runs())
+    rows = [run_one(r) for r in runs]
+    again = run_one(runs[1])
+    assert rows[0]["missed_ticks"] == 0
+    # 20 % of the ticks late: about 1/6 of the slots missed (a late tick and the one it skips)
+    assert 0.12 < rows[1]["missed_ticks"] / (rows[1]["ticks"] + rows[1]["missed_ticks"]) < 0.22
+    assert again["missed_ticks"] == rows[1]["missed_ticks"] and again["t0.settle_time_ms"] == rows[1]["t0.settle_time_ms"]
+    assert rows[0]["success"] and rows[1]["success"]
 
 
 def test_cli_bad_study_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

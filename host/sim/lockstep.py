@@ -110,6 +110,7 @@ def build_lockstep(
     board_config: BoardConfig | None = None,
     via_protocol: bool = True,
     drive_refresh_s: float = 1e-3,
+    missed_tick_rate: float = 0.0,
 ) -> LockstepStack:
     """A lock-step stack. ``via_protocol=False`` bypasses the link (benchmark baseline);
     ``drive_refresh_s``: how often the board port re-sends an unchanged drive (s, 0 = every tick)."""
@@ -125,7 +126,7 @@ def build_lockstep(
     else:
         port = DirectBoardPort(board)
     firmware = Firmware(port, tick_hz=tick_hz, params=params)
-    clock = VirtualClock(tick_hz, jitter=jitter, seed=seed ^ 0x5EED)
+    clock = VirtualClock(tick_hz, jitter=jitter, seed=seed ^ 0x5EED, missed_rate=missed_tick_rate)
     executive = Executive(clock)
     firmware.use_executive(executive)
     executive.add_task("control", firmware.tick, period_ticks=1, priority=0)
@@ -207,6 +208,7 @@ def run_moves(
     trace_every: int | None = None,
     via_protocol: bool = True,
     board_config: BoardConfig | None = None,
+    missed_tick_rate: float = 0.0,
 ) -> tuple[dict[str, Any], Trace | None]:
     """Run absolute targets in sequence in AUTO mode; return (report, trace).
 
@@ -231,7 +233,8 @@ def run_moves(
     merged.update(params or {})
     trace = Trace(every=trace_every) if trace_every else None
     with build_lockstep(tick_hz=tick_hz, seed=seed, noise_m=noise_m, jitter=jitter, params=merged,
-                        board_config=board_config, via_protocol=via_protocol) as stack:
+                        board_config=board_config, via_protocol=via_protocol,
+                        missed_tick_rate=missed_tick_rate) as stack:
         fw, board = stack.firmware, stack.board
         monitor = _Monitor(stack, trace)
         stack.executive.add_task("host-monitor", monitor, period_ticks=1, priority=100)
@@ -291,10 +294,12 @@ def run_moves(
             "board_clamp_count": bstatus.clamp_count,
             "sim_time_s": board.t_s,
             "ticks": status.counters.ticks,
+            "missed_ticks": status.counters.missed_ticks,
             "config": {
                 "controller": controller, "fine_controller": fine_controller, "tick_hz": tick_hz,
                 "noise_nm": noise_m * 1e9, "jitter": jitter, "rate_limit": rate_limit, "seed": seed,
-                "dwell_ms": dwell_s * 1e3, "stage": stage_summary(board.config),
+                "dwell_ms": dwell_s * 1e3, "missed_tick_rate": missed_tick_rate,
+                "stage": stage_summary(board.config),
             },
         }
     return report, trace

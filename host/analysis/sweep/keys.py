@@ -28,8 +28,6 @@ class StudyError(ValueError):
 
 #: axes a sweep cannot vary yet, with the reason (refused by name)
 UNSUPPORTED: dict[str, str] = {
-    "missed_tick_rate": "not supported yet: the lock-step VirtualClock (firmware_py/clocks.py) "
-                        "cannot drop ticks; it needs a missed-tick injection there",
     "board.noise_rms_m": "use noise_m (the run's interferometer noise replaces the stage's)",
 }
 
@@ -39,6 +37,7 @@ _SCALARS: dict[str, tuple[str, float, float]] = {
     "tick_hz": ("frequency", 1e3, 2e5),
     "noise_m": ("length", 0.0, 1e-6),
     "jitter": ("float", 0.0, math.nextafter(1.0, 0.0)),
+    "missed_tick_rate": ("float", 0.0, 0.5),
     "dwell_s": ("time", 1e-6, 1.0),
     "mismatch": ("float", 0.0, MAX_MISMATCH),
     "rate_limit": ("bool", 0, 1),
@@ -48,7 +47,8 @@ _SCALARS: dict[str, tuple[str, float, float]] = {
 _CHOICES = {"controller": ("uf", "bc"), "fine": ("pi", "2dof")}
 #: the scenario's defaults, those of ``stickslip sim move``
 DEFAULTS: dict[str, Any] = {"controller": "uf", "fine": "pi", "rate_limit": True, "tick_hz": 20_000.0,
-                            "noise_m": 1e-9, "jitter": 0.0, "dwell_s": 5e-3, "mismatch": 0.0}
+                            "noise_m": 1e-9, "jitter": 0.0, "dwell_s": 5e-3, "mismatch": 0.0,
+                            "missed_tick_rate": 0.0}
 #: a board field's unit by its name's suffix, for values given with a unit
 _BOARD_DIMENSION = {"_m": "length", "_v": "voltage", "_s": "time", "_hz": "frequency", "_v_per_s": "rate"}
 

@@ -44,7 +44,7 @@ METRICS: dict[str, str] = {
     "overshoot_max_nm": "float", "final_error_max_nm": "float", "efficiency": "float",
     "handovers": "int", "arrival_resteps": "int", "slip_events": "int", "fine_slip_events": "int",
     "faults": "int", "fault_reason": "str", "max_abs_voltage_v": "float", "max_fine_slew_v_per_s": "float",
-    "board_clamp_count": "int", "sim_time_s": "float", "ticks": "int", "error": "str",
+    "board_clamp_count": "int", "sim_time_s": "float", "ticks": "int", "missed_ticks": "int", "error": "str",
     "wall_s": "float", "rtf": "float", "targets": "per-target",
 }
 #: columns that are wall-clock measurements (differ between two runs of one spec)
@@ -82,6 +82,7 @@ def _moves(spec: RunSpec, trace_every: int | None = None) -> tuple[dict[str, Any
         tick_hz=spec.get("tick_hz"), noise_m=spec.get("noise_m"), jitter=spec.get("jitter"),
         rate_limit=spec.get("rate_limit"), seed=spec.seed, dwell_s=spec.get("dwell_s"),
         params=params, board_config=board_config_of(spec), trace_every=trace_every,
+        missed_tick_rate=spec.get("missed_tick_rate"),
     )
 
 
@@ -138,6 +139,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         "board_clamp_count": report["board_clamp_count"],
         "sim_time_s": report["sim_time_s"],
         "ticks": report["ticks"],
+        "missed_ticks": report["missed_ticks"],
         "error": "",
         "wall_s": wall,
         "rtf": report["sim_time_s"] / wall if wall > 0 else None,

@@ -35,8 +35,8 @@ suffix, ``"5nm"``):
 * ``board.<field>``: any :class:`~virtual_board.config.BoardConfig` field but
   ``noise_rms_m`` (that is ``noise_m``); ``params.<name>``: any writable firmware parameter.
 
-Not supported yet, refused with the reason: ``missed_tick_rate`` (the lock-step
-``VirtualClock`` cannot drop ticks; firmware_py/clocks.py would need it).
+``missed_tick_rate`` (0..0.5): the probability that a tick comes a whole period late, so
+the firmware misses the next one (seeded: ``VirtualClock(missed_rate=...)``).
 
 A random axis draws its ``count`` values once, from numpy's Generator seeded by
 ``[study.seed, crc32(axis name)]``: the same file always gives the same values.
