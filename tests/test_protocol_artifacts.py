@@ -84,7 +84,8 @@ def test_cli_decodes_serial_and_can(capsys: pytest.CaptureFixture[str]) -> None:
         (["7e", "04"], "incomplete frame"),
         (["7e 00 00 0f 00 00"], "CRC mismatch"),
         (["01 02"], "does not start with 0x7E"),
-        (["--can", "0x800", "00"], "not an 11-bit"),
+        (["--can", "0x20000000", "00"], "not a CAN identifier"),
+        (["--can", "0x800", "00"], "unknown message id 0"),  # above 0x7FF: extended, and id 0 never is
         (["--can", "0x1f"], "BOARD_TRUTH: payload is 0 bytes, expected 8 (BAD_LENGTH)"),
         # every 5-bit id is taken (31 = BOARD_TRUTH): an unknown id needs a serial frame
         (["7e 00 00 40 37 7b"], "unknown message id 64"),
@@ -179,3 +180,11 @@ def test_wrong_direction_messages_are_handled_as_the_document_says() -> None:
             answers.append(None if a is None else (a.name, a["ref_id"], a["error"]))
         assert answers == [None, ("NACK", 7, ErrorCode.UNKNOWN_MESSAGE), ("NACK", 8, ErrorCode.UNKNOWN_MESSAGE), None]
         assert stack.firmware.status().mode == Mode.IDLE  # nothing was applied
+
+
+def test_cli_decodes_an_extended_can_id(capsys: pytest.CaptureFixture[str]) -> None:
+    """Messages 32..255 travel in 29-bit frames (node << 8 | id); --extended says so."""
+    assert main(["protocol", "decode", "--can", "0x120", "--extended", "--json", "01 00 00 00 02 00 01 04"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert (info["name"], info["node"], info["extended"], info["seq"]) == ("SESSION", 1, True, 4)
+    assert info["fields"]["token_hi"] == 2 and info["fields"]["request"] == {"name": "CONTROL", "value": 1}

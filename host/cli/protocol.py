@@ -33,6 +33,9 @@ def register(subparsers: Any) -> None:
     dec = sub.add_parser("decode", help="decode a serial frame (hex) or, with --can ID, CAN data")
     dec.add_argument("hex", nargs="*", help="bytes in hex, spaces/colons allowed (e.g. '7e 04 00 0d e8 03 00 00 ..')")
     dec.add_argument("--can", metavar="ID", help="decode as CAN data with this identifier (hex, e.g. 0x2d or 2d)")
+    dec.add_argument("--extended", action="store_true",
+                     help="with --can: a 29-bit extended identifier (messages 32..255: node << 8 | id; "
+                          "implied by an id above 0x7FF)")
     dec.add_argument("--json", action="store_true", help="print JSON")
     dec.add_argument("--file", metavar="LOG", help="replay a monitor log as a table: CAN .asc/.blf/.log, tap .csv")
     dec.set_defaults(func=_cmd_decode)
@@ -106,11 +109,12 @@ def _cmd_decode(args: argparse.Namespace) -> int:
                 arb = int(args.can, 16)
             except ValueError:
                 raise CliError(f"--can: not a hex identifier: {args.can!r}") from None
-            if not 0 <= arb <= 0x7FF:
-                raise CliError(f"--can: 0x{arb:x} is not an 11-bit identifier")
-            node, msg_id = split_can_id(arb)
-            info.update(transport="can", can_id=arb, node=node, msg_id=msg_id)
-            msg: Message = decode_can(arb, data)
+            ext = bool(args.extended) or arb > 0x7FF  # a 29-bit id is extended whatever the flag says
+            if not 0 <= arb <= (0x1FFFFFFF if ext else 0x7FF):
+                raise CliError(f"--can: 0x{arb:x} is not a CAN identifier")
+            node, msg_id = split_can_id(arb, ext)
+            info.update(transport="can", can_id=arb, extended=ext, node=node, msg_id=msg_id)
+            msg: Message = decode_can(arb, data, ext)
         else:
             if not data:
                 raise CliError("no bytes given (a serial frame is at least 6 bytes)")
