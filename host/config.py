@@ -40,7 +40,7 @@ from protocol.params import PARAMS_BY_NAME, validate_value
 from virtual_board.config import BoardConfig
 from virtual_board.stage import config_from_table, read_toml
 
-__all__ = ["ConfigError", "StackConfig", "load_config", "parse_config", "UNIT_DIMENSIONS"]
+__all__ = ["ConfigError", "StackConfig", "load_config", "parse_config", "param_value", "UNIT_DIMENSIONS"]
 
 #: parameter unit -> dimension understood by :func:`host.units.parse_quantity`
 UNIT_DIMENSIONS = {"m": "length", "V": "voltage", "Hz": "frequency", "s": "time", "V/s": "rate"}
@@ -97,6 +97,30 @@ def _number(value: Any, key: str, lo: float, hi: float) -> float:
     return float(value)
 
 
+def param_value(name: str, value: Any, prefix: str = "") -> float:
+    """A firmware parameter's value from a file (config, study): a number, a string with a
+    unit (``"5nm"``) or an enum name, checked against :data:`protocol.params.PARAMS`.
+    Raises :class:`ConfigError` naming ``prefix + name`` (unknown, read-only, out of range)."""
+    key = prefix + name
+    p = PARAMS_BY_NAME.get(name)
+    if p is None:
+        raise ConfigError(f"unknown key {key!r} (not a firmware parameter)")
+    if not p.writable:
+        raise ConfigError(f"{key}: read-only parameter")
+    if isinstance(value, str) and p.kind == "enum" and value in p.choices:
+        value = p.choices.index(value)
+    elif isinstance(value, str) and p.unit in UNIT_DIMENSIONS:
+        try:
+            value = parse_quantity(value, UNIT_DIMENSIONS[p.unit], name=key)
+        except UnitError as exc:
+            raise ConfigError(str(exc)) from None
+    number = _number(value, key, -math.inf, math.inf)
+    try:
+        return validate_value(p, number)
+    except ValueError as exc:
+        raise ConfigError(f"{prefix}{exc}") from None
+
+
 def parse_config(data: dict[str, Any]) -> StackConfig:
     """Validate a parsed TOML document."""
     _refuse_unknown(data, set(_SECTIONS), "")
@@ -114,23 +138,7 @@ def parse_config(data: dict[str, Any]) -> StackConfig:
     if not isinstance(raw_params, dict):
         raise ConfigError("[firmware.params] must be a table")
     for name, value in raw_params.items():
-        p = PARAMS_BY_NAME.get(name)
-        if p is None:
-            raise ConfigError(f"unknown key firmware.params.{name!r} (not a firmware parameter)")
-        if not p.writable:
-            raise ConfigError(f"firmware.params.{name}: read-only parameter")
-        if isinstance(value, str) and p.kind == "enum" and value in p.choices:
-            value = p.choices.index(value)
-        elif isinstance(value, str) and p.unit in UNIT_DIMENSIONS:
-            try:
-                value = parse_quantity(value, UNIT_DIMENSIONS[p.unit], name=f"firmware.params.{name}")
-            except UnitError as exc:
-                raise ConfigError(str(exc)) from None
-        number = _number(value, f"firmware.params.{name}", -math.inf, math.inf)
-        try:
-            params[name] = validate_value(p, number)
-        except ValueError as exc:
-            raise ConfigError(f"firmware.params.{exc}") from None
+        params[name] = param_value(name, value, "firmware.params.")
 
     raw_physics = board.get("physics", {})
     if not isinstance(raw_physics, dict):

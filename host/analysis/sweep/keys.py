@@ -13,9 +13,8 @@ import math
 from dataclasses import fields
 from typing import Any
 
-from host.config import UNIT_DIMENSIONS
+from host.config import ConfigError, param_value
 from host.units import UnitError, parse_quantity
-from protocol.params import PARAMS_BY_NAME, validate_value
 from virtual_board.config import BoardConfig
 from virtual_board.stage import MAX_MISMATCH, config_from_table
 
@@ -103,18 +102,9 @@ def check_value(key: str, value: Any) -> Any:
             raise StudyError(f"{key}: {exc}") from None
         return number
     if key.startswith("params."):
-        name = key[len("params."):]
-        p = PARAMS_BY_NAME.get(name)
-        if p is None:
-            raise StudyError(f"unknown key {key!r} (not a firmware parameter)")
-        if not p.writable:
-            raise StudyError(f"{key}: read-only parameter")
-        if isinstance(value, str) and p.kind == "enum" and value in p.choices:
-            value = p.choices.index(value)
-        number = quantity(value, key, UNIT_DIMENSIONS.get(p.unit))
-        try:
-            return validate_value(p, number)
-        except ValueError as exc:
-            raise StudyError(f"params.{exc}") from None
+        try:  # the config file's rule for a parameter value (host.config)
+            return param_value(key[len("params."):], value, "params.")
+        except ConfigError as exc:
+            raise StudyError(str(exc)) from None
     allowed = ", ".join(sorted(_SCALARS)) + ", board.<field>, params.<name>"
     raise StudyError(f"unknown key {key!r} (allowed: {allowed})")
