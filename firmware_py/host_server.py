@@ -279,11 +279,10 @@ class FirmwareServer:
     def _guard(self, s: HostSession, name: str, fn: SessionHandler) -> Handler:
         need = _NEEDS[name]
         owned = name in _OWNED_MOTION
+        by_param = name == "SET_PARAM"  # telemetry.* writes need only an observer
 
         def handler(msg: Message) -> HandlerResult:
-            want = need
-            if name == "SET_PARAM" and msg.values["param_id"] in _OBSERVER_PARAMS:
-                want = Access.OBSERVER
+            want = Access.OBSERVER if by_param and msg.values["param_id"] in _OBSERVER_PARAMS else need
             code = self._allow(s, want)
             if code is not _OK:
                 return code

@@ -692,21 +692,20 @@ class Positioner:
         (heartbeats switched off: ``telemetry.heartbeat_hz`` 0) it is that clock. (A
         lock-step firmware's 10 Hz heartbeat can come a wall second apart while it steps.)"""
         wall0 = self.clock()
-        first: list[float] = []  # the first heartbeat uptime seen
-        use_wall: list[bool] = []
+        first: float | None = None  # the first heartbeat uptime seen
+        use_wall = False
 
         def clock() -> float:
-            if use_wall:
-                return self.clock() - wall0
-            t = self.firmware_time()
-            if t is None:
-                if self.clock() - wall0 > 5.0:
-                    use_wall.append(True)
-                    return self.clock() - wall0
-                return 0.0
-            if not first:
-                first.append(t)
-            return (t - first[0]) % 4294967.296  # HEARTBEAT uptime wraps at 2^32 ms
+            nonlocal first, use_wall
+            if not use_wall:
+                t = self.firmware_time()
+                if t is not None:
+                    first = t if first is None else first
+                    return (t - first) % 4294967.296  # HEARTBEAT uptime wraps at 2^32 ms
+                use_wall = self.clock() - wall0 > 5.0
+                if not use_wall:
+                    return 0.0
+            return self.clock() - wall0
 
         return clock
 

@@ -335,7 +335,14 @@ def test_sigterm_during_record_keeps_a_valid_file_marked_interrupted(e2e: _Fixtu
                              str(out), "--port", e2e.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=e2e.env(), cwd=REPO)
     try:
-        time.sleep(2.5)  # connected and recording (startup takes ~1.5 s)
+        # recording: it has switched the stream on (its SIGTERM handler is in place by then);
+        # a fixed sleep once sent the signal before that on a loaded machine
+        with e2e.stack.positioner() as p:
+            deadline = time.monotonic() + 30.0
+            while p.get_param("telemetry.rate_hz") != 200.0 and proc.poll() is None:
+                assert time.monotonic() < deadline, "record never started streaming"
+                time.sleep(0.05)
+        time.sleep(0.5)  # ~100 samples at 200 Hz
         proc.send_signal(signal.SIGTERM)
         stdout, err = proc.communicate(timeout=15.0)
     finally:

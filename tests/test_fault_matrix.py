@@ -31,6 +31,14 @@ REPO = Path(__file__).resolve().parent.parent
 BLIND_M = 20e-6
 #: what a hold may move when its DC level is ramped to 0 V (the sub-step deflection, no step)
 RELEASE_M = 200e-9
+#: an allowance for the steps between the reading of ``here`` and the fault taking hold
+#: (30 um: ~17 ms at the stage's 1.8 mm/s; the old inline constant was 200 um/s x 150 ms)
+LAG_M = 200e-6 * 0.15
+
+
+def _allowed(when: str) -> float:
+    """The travel a fault may leave: the lease's blind travel mid-coarse, the release mid-hold."""
+    return BLIND_M + LAG_M if when == "coarse" else RELEASE_M
 
 
 def _latest(truth: TruthClient, wait_s: float = 0.3) -> float:
@@ -104,6 +112,14 @@ def stack(_shared: Stack) -> Stack:
     return _shared
 
 
+def _clear_and_move_again(p: Positioner, truth: TruthClient) -> None:
+    """The way back from a latched fault: clear, then a 300 nm move is reached on truth."""
+    p.clear()
+    goal = _latest(truth, 0.05) + 300e-9
+    p.move_to(goal).wait(10)
+    assert _median_error(truth, goal) <= WINDOW_M
+
+
 def _start_coarse(p: Positioner, truth: TruthClient) -> float:
     """Start a 5 mm move and return the true position 150 ms into it (stepping)."""
     p.move_by("5mm")
@@ -126,9 +142,7 @@ def test_firmware_sigkill_the_board_stops_alone(fresh: Stack, when: str) -> None
         print(f"FIGURE firmware SIGKILL mid-{when}: {abs(x_kill - here) * 1e9:.0f} nm after the kill")
         if when == "coarse":
             assert here - start > 20e-6  # it was stepping
-            assert abs(x_kill - here) <= BLIND_M + 200e-6 * 0.15  # lease, plus the 150 ms read lag at v_max
-        else:
-            assert abs(x_kill - here) <= RELEASE_M
+        assert abs(x_kill - here) <= _allowed(when)
         assert _span(truth, 0.5) < RELEASE_M  # and then nothing moves: no stepping, no slip
 
 
@@ -147,7 +161,7 @@ def test_firmware_sigstop_then_sigcont_never_resumes_silently(stack: Stack, when
             os.kill(pid, signal.SIGCONT)
         travel = abs(x_stopped - here)
         print(f"FIGURE firmware SIGSTOP 1 s mid-{when}: {travel * 1e9:.0f} nm")
-        assert travel <= (BLIND_M + 30e-6 if when == "coarse" else RELEASE_M), travel
+        assert travel <= _allowed(when), travel
         time.sleep(0.3)
         st = p.status()  # the firmware came back and says why it will not go on
         assert st.fault and st.flags & StatusFlag.BOARD_FAULT and st.last_error is ErrorCode.BOARD_FAULT, st
@@ -155,11 +169,7 @@ def test_firmware_sigstop_then_sigcont_never_resumes_silently(stack: Stack, when
         with pytest.raises(CommandRefused) as refused:
             p.move_by("1um")
         assert refused.value.code is ErrorCode.FAULT_ACTIVE and "BOARD_FAULT" in str(refused.value)
-        # the way back: clear, then a move is reached on truth
-        p.clear()
-        goal = _latest(truth, 0.05) + 300e-9
-        p.move_to(goal).wait(10)
-        assert _median_error(truth, goal) <= WINDOW_M
+        _clear_and_move_again(p, truth)
 
 
 @pytest.mark.wallclock
@@ -180,13 +190,10 @@ def test_board_sigstop_the_firmware_faults_board_lost(stack: Stack, when: str) -
         x_back = _latest(truth, 0.5)  # the board catches up its time with the commands it missed
         travel = abs(x_back - here)
         print(f"FIGURE board SIGSTOP 0.6 s mid-{when}: {travel * 1e9:.0f} nm")
-        assert travel <= (BLIND_M + 30e-6 if when == "coarse" else RELEASE_M), travel
+        assert travel <= _allowed(when), travel
         assert _span(truth, 0.5) < RELEASE_M
         assert p.status().fault  # latched: never resumed by the board's return
-        p.clear()  # the way back
-        goal = _latest(truth, 0.05) + 300e-9
-        p.move_to(goal).wait(10)
-        assert _median_error(truth, goal) <= WINDOW_M
+        _clear_and_move_again(p, truth)
 
 
 @pytest.mark.wallclock
