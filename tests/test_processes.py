@@ -197,6 +197,9 @@ def test_a_cli_move_on_a_lockstep_stack_times_out_in_the_firmware_s_time(tmp_pat
         assert r.returncode == 0, r.stderr
         data = json.loads(r.stdout)
         assert data["result"] == "on-target" and abs(data["error_m"]) < 5e-9
+        with TruthClient(stack.truth_url) as truth:  # and the stage is there on truth (SPEC §6)
+            samples = truth.poll(2.0)
+            assert samples and abs(samples[-1].position_m - 1e-3) <= DEFAULT_WINDOW_M
         # and a timeout still works: 50 ms of firmware time is not enough for 1 mm back
         r = subprocess.run([sys.executable, "-m", "host.cli", "move", "0mm", "--timeout", "50ms"], env=env,
                            capture_output=True, text=True, timeout=120)
