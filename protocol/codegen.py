@@ -190,12 +190,15 @@ def field_decoder(msg: str, f: Field, index: int) -> Callable[[Any], Any]:
         table = enum_table(f)
         name = f.enum.__name__
         why = f"is not a {name} value" if kind == "enum" else f"has bits outside {name}"
+        flags = kind == "flags"
 
         def dec_enum(raw: int) -> Any:
-            try:
-                return table[raw]
-            except KeyError:
-                raise refuse(raw, why) from None
+            member = table.get(raw)
+            if member is None and flags:
+                member = flag_member(f, raw)
+            if member is None:
+                raise refuse(raw, why)
+            return member
 
         return dec_enum
 
@@ -208,14 +211,32 @@ def field_decoder(msg: str, f: Field, index: int) -> Callable[[Any], Any]:
 
 
 def enum_table(f: Field) -> dict[int, Any]:
-    """Raw value -> enum member for every valid raw value (every valid flag combination is
-    built once: constructing an IntFlag costs about 1 us)."""
+    """Raw value -> enum member. An enum's table holds every member. A flag enum's table is
+    shared by every field of that enum and filled on first use by :func:`flag_member`
+    (building every combination up front cost ~0.5 s per process start for 14-bit
+    StatusFlag; constructing an IntFlag costs about 1 us, so each value is built once)."""
     assert f.enum is not None
     enum = f.enum
     if f.kind == "enum":
         return {int(m): m for m in enum}
-    mask = flag_mask(enum)
-    return {v: enum(v) for v in range(mask + 1) if not v & ~mask}
+    table = _FLAG_TABLES.get(enum)
+    if table is None:
+        table = _FLAG_TABLES[enum] = {}
+    return table
+
+
+#: flag enum -> its shared, lazily filled raw value -> member table
+_FLAG_TABLES: dict[type[Any], dict[int, Any]] = {}
+
+
+def flag_member(f: Field, raw: int) -> Any:
+    """The member of flag field ``f`` for ``raw``, entered into the shared table, or
+    ``None`` when ``raw`` has bits outside the enum (or is not an int)."""
+    assert f.enum is not None
+    if type(raw) is not int or raw < 0 or raw & ~flag_mask(f.enum):
+        return None
+    member = enum_table(f)[raw] = f.enum(raw)
+    return member
 
 
 # --------------------------------------------------------------------------------------
@@ -305,8 +326,8 @@ def _decode_expr(i: int, f: Field, raw: str, ns: dict[str, Any], checks: list[st
     if kind == "bool":
         return f"{raw} == 1"
     if kind in ("enum", "flags"):
-        ns[f"T{i}"] = enum_table(f)
-        checks += [f"x{i} = T{i}.get({raw})", f"if x{i} is None:", f"    {slow}({raw})"]
+        ns[f"T{i}"] = enum_table(f)  # a flag value's first decode goes the slow way and enters it
+        checks += [f"x{i} = T{i}.get({raw})", f"if x{i} is None:", f"    x{i} = {slow}({raw})"]
         return f"x{i}"
     rlo, rhi = f.raw_range()
     if kind == "scaled":
