@@ -229,10 +229,10 @@ def stack_url() -> Iterator[str]:
 
 @pytest.mark.wallclock
 def test_firmware_refusals_and_timeouts_are_one_line(stack_url: str, tmp_path: Path) -> None:
-    # soft limit: the firmware refuses (SOFT_LIMIT); bad input, exit 2, the limits named
+    # soft limit: the firmware refuses (SOFT_LIMIT): exit 4 as every refusal, the limits named
     (r,) = _run_many(tmp_path, [["move", "150mm", "--port", stack_url]])
     line = _one_error_line(r)
-    assert r.returncode == 2 and "SOFT_LIMIT" in line and "100 mm" in line
+    assert r.returncode == 4 and "SOFT_LIMIT" in line and "100 mm" in line
 
     # a move that cannot finish in time: exit 1, and the axis was stopped
     (r,) = _run_many(tmp_path, [["move", "3mm", "--port", stack_url, "--timeout", "300ms", "--json"]])
@@ -255,7 +255,7 @@ def test_a_move_during_a_fault_is_refused(stack_url: str, tmp_path: Path) -> Non
     for argv in (["move", "200nm", "--port", stack_url], ["move", "1um", "--rel", "--port", stack_url, "--json"]):
         (r,) = _run_many(tmp_path, [argv])
         line = _one_error_line(r)
-        assert r.returncode == 1 and "FAULT_ACTIVE" in line and "stickslip clear" in line
+        assert r.returncode == 4 and "FAULT_ACTIVE" in line and "stickslip clear" in line  # as SOFT_LIMIT
         assert r.stdout == ""
     (r,) = _run_many(tmp_path, [["clear", "--port", stack_url, "--json"]])
     assert r.returncode == 0 and json.loads(r.stdout)["state"] == "idle"

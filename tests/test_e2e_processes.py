@@ -217,10 +217,10 @@ def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
         with pytest.raises(CommandRefused) as refused:
             p.move_to(here + 1e-6)
         assert refused.value.code is ErrorCode.FAULT_ACTIVE
-    # the CLI says the same in one line, exit 1 (the firmware serves one host at a time:
+    # the CLI says the same in one line, exit 4 (refused; the firmware serves one host at a time:
     # the newest connection wins, so the client above has closed first)
     r = e2e.cli("move", "1um", "--rel", "--port", e2e.url)
-    assert r.returncode == 1, r
+    assert r.returncode == 4, r
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "FAULT_ACTIVE" in lines[0] and "Traceback" not in r.stderr
     r = e2e.cli("status", "--port", e2e.url, "--json")

@@ -243,7 +243,7 @@ def test_take_over_tells_the_old_client_and_control_is_single(stack: Stack, tmp_
         a.move_to("150nm").wait(10)  # a controls
         refused = subprocess.run([sys.executable, "-m", "host.cli", "move", "1um"], env=env, cwd=REPO,
                                  capture_output=True, text=True, timeout=30)
-        assert refused.returncode == 1 and "CONTROL_HELD" in refused.stderr and "--take-over" in refused.stderr
+        assert refused.returncode == 4 and "CONTROL_HELD" in refused.stderr and "--take-over" in refused.stderr
         assert len(refused.stderr.strip().splitlines()) == 1
         taken = subprocess.run([sys.executable, "-m", "host.cli", "move", "1um", "--take-over"], env=env,
                                cwd=REPO, capture_output=True, text=True, timeout=30)

@@ -49,7 +49,7 @@ def test_board_killed_the_firmware_faults_board_lost_and_keeps_serving(tmp_path:
         env["STICKSLIP_STATE"] = str(tmp_path / "no-such-state.json")
         run = subprocess.run([sys.executable, "-m", "host.cli", "move", "300nm", "--port", stack.host_url],
                              capture_output=True, text=True, timeout=30, env=env, cwd=REPO)
-        assert run.returncode == 1 and "BOARD_LOST" in run.stderr, run.stderr
+        assert run.returncode == 4 and "BOARD_LOST" in run.stderr, run.stderr
         assert stack.firmware.proc.poll() is None
     finally:
         stack.stop()

@@ -14,13 +14,15 @@ stack, simulated time on a lock-step one). Values take unit suffixes (``200nm``,
 Exit status (errors are one line on stderr, never a traceback):
 
 * ``0``   success (``move``: the axis reached its target and is on target)
-* ``1``   the operation failed: a move ended in a fault, was stopped or timed out, or another
-  client took control during it; the firmware refused a command (the message names its
-  ErrorCode, e.g. ``FAULT_ACTIVE``, ``CONTROL_HELD``, ``LOCKED``)
-* ``2``   bad input: unreadable value or unit, unknown parameter, a value outside its
-  range -- also when the firmware refuses it as such (``OUT_OF_RANGE``, ``SOFT_LIMIT``)
+* ``1``   the operation failed after it was accepted: a move ended in a fault, was stopped or
+  timed out, or another client took control during it
+* ``2``   bad input, refused before anything was sent: unreadable value or unit, unknown
+  parameter, a value outside the range of the parameter table or the protocol field
 * ``3``   connection failure: no stack to talk to, unreachable port, no answer, link lost,
   the session refused (no or a wrong token: ``TOKEN_REQUIRED``)
+* ``4``   the firmware refused the command (one code whatever the reason, so that a script
+  tells "not accepted" from "accepted but failed"); the message names its ErrorCode, e.g.
+  ``SOFT_LIMIT`` (with the limits), ``FAULT_ACTIVE``, ``CONTROL_HELD``, ``LOCKED``, ``BAD_MODE``
 * ``130`` interrupted (Ctrl-C; also ``watch``, which otherwise ends 0 after ``--seconds``);
   ``143`` terminated (SIGTERM, during ``move``); ``move`` stopped the axis first in both cases.
 """
@@ -49,17 +51,16 @@ from host.units import UnitError, parse_quantity
 from protocol.enums import ErrorCode
 from protocol.errors import LinkError, ProtocolError
 
-__all__ = ["EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_CONNECTION", "EXIT_INTERRUPTED"]
+__all__ = ["EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_CONNECTION", "EXIT_REFUSED", "EXIT_INTERRUPTED"]
 
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_CONNECTION = 3
+EXIT_REFUSED = 4
 EXIT_INTERRUPTED = 130
 
 #: link timeout per command (s) unless --timeout says otherwise
 _LINK_TIMEOUT_S = 2.0
-#: refusals that mean "your value is out of range" (exit 2), not "cannot do it now" (exit 1)
-_RANGE_CODES = (ErrorCode.OUT_OF_RANGE, ErrorCode.SOFT_LIMIT)
 #: what to tell the user next for a refusal
 _HINTS = {
     ErrorCode.FAULT_ACTIVE: "a fault or emergency stop is latched; `stickslip clear` releases it",
@@ -97,8 +98,8 @@ def _refusal(what: str, exc: CommandRefused, detail: str = "") -> CliError:
     if exc.reason:
         detail = "; ".join(x for x in (f"the fault: {exc.reason}", detail) if x)
     tail = "; ".join(x for x in (detail, hint) if x)
-    code = EXIT_BAD_INPUT if exc.code in _RANGE_CODES else EXIT_FAILED
-    return CliError(f"{what} refused by the firmware: {exc.code.name}" + (f" ({tail})" if tail else ""), code)
+    return CliError(f"{what} refused by the firmware: {exc.code.name}" + (f" ({tail})" if tail else ""),
+                    EXIT_REFUSED)
 
 
 @contextlib.contextmanager
