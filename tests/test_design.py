@@ -19,7 +19,9 @@ import scipy.signal as sg
 
 from firmware_py.fine import RATE_MARGIN, FineConfig, PIController
 from host.analysis import design as d
+from host.analysis.gain_table import DESIGNED, TABLE_RATES_HZ, designed_fine_gains
 from host.cli import main
+from host.cli.stack import firmware_gains
 from virtual_board import BoardConfig
 from virtual_board.plant import SubStepPlant, state_space
 
@@ -165,7 +167,21 @@ def test_chapter_gains_slow_ticks() -> None:
 
 @pytest.fixture(scope="module")
 def proposals() -> dict[float, tuple[float, float, d.Margins]]:
-    return {f: d.propose_fine_gains(f) for f in (1e3, 2e3)}
+    return {f: d.propose_fine_gains(f) for f in TABLE_RATES_HZ}
+
+
+def test_the_precomputed_gain_table_is_the_present_design(
+    proposals: dict[float, tuple[float, float, d.Margins]],
+) -> None:
+    """A wall-clock firmware takes its gains from host.analysis.gain_table (designing them cost
+    every start 1-4 s); the table must be what the design gives now, to the last bit
+    (`python -m host.analysis.gain_table` rewrites it)."""
+    assert set(DESIGNED) == set(TABLE_RATES_HZ) == {1e3, 2e3, 5e3}
+    for f, (kp, ki) in DESIGNED.items():
+        assert (kp, ki) == (float(proposals[f][0]), float(proposals[f][1])), f
+        assert designed_fine_gains(f) == (kp, ki)
+    assert firmware_gains(2e3) == {"fine.kp": DESIGNED[2e3][0], "fine.ki": DESIGNED[2e3][1]}
+    assert firmware_gains(20e3) == {}  # the chapter's gains at fast ticks
 
 
 @pytest.mark.parametrize(

@@ -94,9 +94,9 @@ def firmware_gains(tick_hz: float) -> dict[str, float]:
     loop's delays)."""
     if tick_hz >= _CHAPTER_GAINS_MIN_HZ:
         return {}
-    from host.analysis.design import propose_fine_gains
+    from host.analysis.gain_table import designed_fine_gains  # the usual rates precomputed
 
-    kp, ki, _ = propose_fine_gains(tick_hz)
+    kp, ki = designed_fine_gains(tick_hz)
     return {"fine.kp": kp, "fine.ki": ki}
 
 
