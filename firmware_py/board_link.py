@@ -66,6 +66,7 @@ class LinkBoardPort(BoardPort):
         self._t_anchor = -1.0
         self._resync = False
         self._clear_pending = False
+        self._index: tuple[int, int] | None = None  # BOARD_INDEX at the last anchor
         #: the board's last HEARTBEAT: (uptime s, BoardMode value, BoardFault bits), None before
         self.board_heartbeat: tuple[float, int, int] | None = None
         #: one handler per board->firmware message the Peer does not consume itself
@@ -138,7 +139,7 @@ class LinkBoardPort(BoardPort):
             self._period_raw = raw
         # generator and faults stay the decoded enums (ints): no conversion per tick
         return BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._periods, v["generator"], v["faults"],
-                           self._slips)
+                           self._slips, v["index"])
 
     def _reidentify(self) -> None:
         """Handshake again (counted in ``reidentified``); a failure is the next exchange's."""
@@ -150,6 +151,10 @@ class LinkBoardPort(BoardPort):
         """Anchor on BOARD_COUNTERS at the next exchange (fresh slip count)."""
         self._resync = True
 
+    def index_state(self) -> tuple[int, int] | None:
+        """BOARD_INDEX as read at the last anchor (:meth:`resync` asks for a fresh one)."""
+        return self._index
+
     def clear_faults(self) -> None:
         """Send CLEAR_BOARD_FAULT before the next exchange's ADVANCE."""
         self._clear_pending = True
@@ -157,7 +162,7 @@ class LinkBoardPort(BoardPort):
     def _anchor(self, t_s: float, raw: int) -> None:
         """Take the running counts from BOARD_COUNTERS (u32: no wrap ambiguity)."""
         try:
-            _, counters = self.peer.request("GET_BOARD_STATUS", timeout=self.timeout_s, retries=self.retries)
+            _, counters, index = self.peer.request("GET_BOARD_STATUS", timeout=self.timeout_s, retries=self.retries)
         except (LinkTimeout, NackError):
             # no counters now: unwrap as usual and try again on the next exchange
             if self._period_raw is not None:
@@ -173,6 +178,7 @@ class LinkBoardPort(BoardPort):
         self._periods = count
         self._period_raw = raw
         self._slips = int(counters["slip_count"])
+        self._index = (int(index["crossings"]), int(index["latched"]))
         self._t_anchor = t_s
         self._resync = False
 

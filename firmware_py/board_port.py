@@ -65,7 +65,8 @@ class BoardSample:
     :class:`~protocol.enums.GeneratorState` value (IDLE, PRE_RAMP, RUNNING, FINISHING);
     ``faults``: :class:`~protocol.enums.BoardFault` bits; ``slip_events``: the board's
     running slip count as last read from its counters (a real board may report 0; the
-    firmware only counts it, it never steers by it).
+    firmware only counts it, it never steers by it); ``index``: the low bit of the board's
+    reference mark crossing counter (BOARD_SAMPLE.index: it toggles at each crossing).
     """
 
     t_s: float
@@ -76,6 +77,7 @@ class BoardSample:
     generator: int
     faults: int = 0
     slip_events: int = 0
+    index: int = 0
 
     @property
     def sawtooth_active(self) -> bool:
@@ -103,6 +105,12 @@ class BoardPort(ABC):
     def resync(self) -> None:  # noqa: B027 - optional hook
         """Read the board's running counters (slips) again on the next exchange: the
         firmware asks at phase changes so that what it counts is attributed to a phase."""
+
+    def index_state(self) -> tuple[int, int] | None:
+        """The board's index channel as last read (BOARD_INDEX, refreshed by the exchange after
+        :meth:`resync`): (mark crossings since power-up, modulo 2^32; the interferometer count
+        latched at the last crossing). None if this board has not reported one."""
+        return None
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release the link (safe to call twice)."""

@@ -79,6 +79,7 @@ from firmware_py.feedforward import SubStepModel
 from firmware_py.fine import FineConfig, FineLoop
 from firmware_py.monitors import OnTargetDetector, RestPositionEstimator
 from firmware_py.param_store import ParamStore
+from firmware_py.referencing import ReferenceSearch, plan_legs, search_frequency
 from firmware_py.status import Counters, FirmwareStatus, Telemetry
 from firmware_py.supervisor import (
     HandoverBudget,
@@ -119,6 +120,7 @@ class _Flag:
     COARSE_ACTIVE = int(StatusFlag.COARSE_ACTIVE)
     MOVE_FAILED = int(StatusFlag.MOVE_FAILED)
     BOARD_FAULT = int(StatusFlag.BOARD_FAULT)
+    REFERENCED = int(StatusFlag.REFERENCED)
 
 
 _MODE_FLAGS_CLEARED_ON_MOVE = _Flag.LIMIT_MIN | _Flag.LIMIT_MAX
@@ -154,6 +156,7 @@ class _Phase:
     COARSE_STOPPING = Phase.COARSE_STOPPING
     OPEN_DC = Phase.OPEN_DC
     OPEN_SAWTOOTH = Phase.OPEN_SAWTOOTH
+    REFERENCE = Phase.REFERENCE
 
 
 class _Mode:
@@ -227,6 +230,11 @@ class Firmware:
         self._budget = HandoverBudget(int(self._pv["handover.max_per_move"]))  # the hunting guard
         self._stall = StallGuard(int(self._pv["coarse.stall_periods"]), 0.0)  # limits set by _cache_params
         self._lease_tripped = False  # the board's LEASE bit is up (counted once, clear requested)
+        # referencing (firmware_py/referencing.py): positions are counts x 1.24 nm minus this
+        # (m): 0 (the power-up frame) until REFERENCE finds the mark, then the mark's count
+        self._ref_offset = 0.0
+        self._search: ReferenceSearch | None = None  # the REFERENCE phase's search
+        self._index_bit = 0  # BOARD_SAMPLE.index of the last sample
         self._c: dict[str, int] = {name: 0 for name in Counters.__dataclass_fields__}
         self._cache_params()
 
@@ -335,6 +343,8 @@ class Firmware:
             return ErrorCode.OUT_OF_RANGE
         if self._mode not in (_Mode.FINE, _Mode.COARSE, _Mode.AUTO):
             return ErrorCode.BAD_MODE
+        if self._phase is _Phase.REFERENCE:
+            return ErrorCode.BUSY  # a search runs: STOP it first (its frame would change under the target)
         if not (self._pv["limits.soft_min"] <= target_m <= self._pv["limits.soft_max"]):
             return ErrorCode.SOFT_LIMIT
         if self._mode is _Mode.FINE:
@@ -402,6 +412,8 @@ class Firmware:
                 self._go(_Phase.COARSE_STOPPING, "halt")
         elif self._phase in (_Phase.OPEN_DC, _Phase.OPEN_SAWTOOTH):
             self._go(_Phase.OFF, "halt")
+        elif self._phase is _Phase.REFERENCE and self._search is not None:
+            self._search.abort()  # the period ends at 0 V, then the axis holds (_reference_tick)
 
     def estop(self) -> ErrorCode:
         """Emergency stop: FAULT + ESTOP, output to 0 V at safety.stop_ramp_rate (no slip),
@@ -514,6 +526,92 @@ class Firmware:
             self._steps_left = count
             self._steps_started = False
         return code
+
+    # ================================================================ referencing
+    def reference(self, direction: int, range_m: float = 0.0) -> ErrorCode:
+        """Find the reference mark and zero the position on it (firmware_py/referencing.py;
+        PI's FRF). ``direction``: +1 forward, -1 backward, 0 both ways (forward first);
+        ``range_m``: search distance per direction (m, (0, 0.2]; 0 = ``reference.range``).
+        Modes COARSE and AUTO. Refused: FAULT_ACTIVE, BAD_MODE, OUT_OF_RANGE, NOT_CONNECTED
+        (no sample yet, or a board without an index channel). While it runs MOVING is set
+        and moves are refused BUSY; STOP ends it (the zero stays as it was)."""
+        self.host_heartbeat()
+        if self._mode is _Mode.FAULT:
+            return self._nack(ErrorCode.FAULT_ACTIVE)
+        if isinstance(direction, bool) or direction not in (-1, 0, 1):
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        range_m = float(range_m)
+        if not (math.isfinite(range_m) and 0.0 <= range_m <= 0.2):
+            return self._nack(ErrorCode.OUT_OF_RANGE)
+        if self._mode is not _Mode.COARSE and self._mode is not _Mode.AUTO:
+            return self._nack(ErrorCode.BAD_MODE)
+        if self._position is None or self.board.index_state() is None:
+            return self._nack(ErrorCode.NOT_CONNECTED)
+        pv = self._pv
+        cfg = self._coarse_cfg
+        amplitude = cfg.u_max_v  # full steps (fine.voltage_limit, 150 V): the speed follows the frequency
+        step = cfg.alpha_m_per_v * max(0.0, amplitude - cfg.u0_v)
+        if step <= 0.0:
+            return self._nack(ErrorCode.OUT_OF_RANGE)  # no amplitude above the dead zone: it could not step
+        f_max = cfg.f_max_hz
+        frequency = search_frequency(pv["reference.speed"], step, min(1.0, f_max), f_max)
+        self._search = ReferenceSearch(
+            plan_legs(int(direction), range_m or pv["reference.range"]), amplitude_v=amplitude,
+            frequency_hz=frequency, rise_fraction=cfg.rise_fraction, step_m=step,
+            stall_periods=int(pv["coarse.stall_periods"]), max_idle_s=self._stall.max_idle_s,
+            port=self.board, stop=self._stop_drive)
+        self._target = None
+        self._move_pending = False
+        self._flags = (self._flags | _Flag.MOVING) & ~(_Flag.ON_TARGET | _Flag.MOVE_FAILED | _Flag.SATURATED
+                                                        | _MODE_FLAGS_CLEARED_ON_MOVE)
+        self._ontarget.reset()
+        self.board.resync()  # slips and the index from here on are the search's
+        self._go(_Phase.REFERENCE, "reference")
+        return ErrorCode.OK
+
+    @property
+    def referenced(self) -> bool:
+        """The position is relative to the reference mark (REFERENCE found it)."""
+        return bool(self._flags & _Flag.REFERENCED)
+
+    @property
+    def reference_offset_m(self) -> float:
+        """The mark's position in the power-up frame (m; 0 before referencing): position =
+        counts x 1.24 nm - this."""
+        return self._ref_offset
+
+    def _reference_tick(self, t_s: float, x: float, rest: float) -> Drive:
+        search = self._search
+        if search is None:  # (cannot happen: REFERENCE is entered with a search)
+            self._go(_Phase.OFF, "hold")
+            return self._stop_drive
+        drive = search.tick(t_s, x, rest, self._index_bit, self._generator, self._board_v)
+        if drive is not None:
+            return drive
+        kind, value = search.outcome or ("stopped", None)
+        self._search = None
+        reason = "hold"
+        if kind == "found":
+            assert isinstance(value, int)
+            offset = value * COUNT_M
+            x += self._ref_offset - offset  # the same sample in the new frame
+            self._position = x
+            self._ref_offset = offset
+            self._flags |= _Flag.REFERENCED
+            self._complete_move()
+            reason = "referenced"
+        elif kind == "failed":
+            assert isinstance(value, ErrorCode)
+            self._last_error = value
+            self._c["moves_failed"] += 1
+            self._flags |= _Flag.MOVE_FAILED
+        self._flags &= ~_Flag.MOVING
+        self._target = None
+        if self._mode is _Mode.AUTO:
+            self._start_fine(t_s, x, reason)  # holds where the search stopped
+            return self._fine_tick(t_s, x)
+        self._go(_Phase.OFF, reason)
+        return self._stop_drive
 
     def get_param(self, pid: int) -> tuple[ErrorCode, float]:
         """(OK, value) or (UNKNOWN_PARAM, nan)."""
@@ -685,9 +783,10 @@ class Firmware:
             else:
                 self._flags &= ~_Flag.COARSE_ACTIVE
             valid = sample.valid
+            self._index_bit = sample.index
             if valid:
                 self._last_valid_t = t_s
-                self._position = sample.counts * COUNT_M
+                self._position = sample.counts * COUNT_M - self._ref_offset  # 0 until referenced
                 self._flags &= ~_Flag.SENSOR_INVALID
                 # slips: the board's running count; those while the fine loop drives
                 # the output are the fine loop's (the rate limiter should prevent them)
@@ -847,6 +946,8 @@ class Firmware:
             if self._open_dc_t0 is None:
                 self._open_dc_t0 = t_s
             return DriveDC(volts, max(0.0, self._open_dc_t0 + ramp - t_s))
+        if ph is _Phase.REFERENCE:
+            return self._reference_tick(t_s, x, rest)
         if ph is _Phase.OPEN_SAWTOOTH:
             if self._limit_stop(x, self._open_saw.amplitude_v):
                 return stop
@@ -998,6 +1099,9 @@ class Firmware:
         ph = self._phase
         if ph is _Phase.OPEN_SAWTOOTH and self._steps_left is not None and self._steps_left > 0:
             self._steps_left = max(0, self._steps_left - n)
+            return
+        if ph is _Phase.REFERENCE and self._search is not None:
+            self._search.on_periods(n)
             return
         if ph is not _Phase.COARSE and ph is not _Phase.COARSE_STOPPING:
             return

@@ -24,7 +24,7 @@ connection with a session, both unreliable (latest wins).
   (SESSION_STATE TAKEN_OVER) and becomes an observer.
 
 **A lost controller stops its move.** When the connection that commanded the running move
-(MOVE_ABS, MOVE_REL, OPEN_LOOP_SAWTOOTH) closes or breaks without first releasing control
+(MOVE_ABS, MOVE_REL, OPEN_LOOP_SAWTOOTH, OPEN_LOOP_STEPS, REFERENCE) closes or breaks without first releasing control
 (SESSION RELEASE: ``move --no-wait`` detaches this way), the move is stopped and the axis
 holds -- the default host watchdog for client moves; a killed client never leaves the
 stage moving. ``watchdog.host_timeout`` adds a silence watchdog on top.
@@ -85,13 +85,14 @@ _NEEDS: dict[str, Access] = {
     "OPEN_LOOP_DC": Access.CONTROLLER,
     "OPEN_LOOP_SAWTOOTH": Access.CONTROLLER,
     "OPEN_LOOP_STEPS": Access.CONTROLLER,
+    "REFERENCE": Access.CONTROLLER,
     "SET_PARAM": Access.CONTROLLER,
 }
 #: parameters an observer may write: its own view of the axis (telemetry.*), never motion
 _OBSERVER_PARAMS = frozenset(p.id for p in PARAMS.values() if p.name.startswith("telemetry."))
 #: commands that start motion the commanding client owns (stopped if it is lost)
-_OWNED_MOTION = frozenset({"MOVE_ABS", "MOVE_REL", "OPEN_LOOP_SAWTOOTH", "OPEN_LOOP_STEPS"})
-_MOVING_PHASES = (Phase.COARSE, Phase.OPEN_SAWTOOTH)
+_OWNED_MOTION = frozenset({"MOVE_ABS", "MOVE_REL", "OPEN_LOOP_SAWTOOTH", "OPEN_LOOP_STEPS", "REFERENCE"})
+_MOVING_PHASES = (Phase.COARSE, Phase.OPEN_SAWTOOTH, Phase.REFERENCE)
 
 SessionHandler = Callable[["HostSession", Message], HandlerResult]
 
@@ -169,6 +170,7 @@ class FirmwareServer:
                 m.values["amplitude"], m.values["frequency"], m.values["rise_fraction"]),
             "OPEN_LOOP_STEPS": lambda s, m: fw.open_loop_steps(
                 m.values["amplitude"], m.values["frequency"], m.values["count"], m.values["rise_fraction"]),
+            "REFERENCE": lambda s, m: fw.reference(m.values["direction"], m.values["range"]),
             "SET_PARAM": self._set_param,
             "GET_PARAM": self._get_param,
             "GET_STATUS": self._get_status,

@@ -23,6 +23,9 @@ passes COARSE_STOPPING, because the generator must end its period at 0 V first::
                                   └── coarse done (mode COARSE / IDLE) ──► OFF
 
     OPEN_DC, OPEN_SAWTOOTH: OPEN_LOOP only; halt or set_mode returns to OFF.
+    REFERENCE: COARSE or AUTO, from any of their phases (REFERENCE command); the search of
+    firmware_py/referencing.py; it ends holding: FINE (AUTO) or OFF (COARSE), "referenced"
+    when the mark was found, "hold" when it failed or was stopped.
     FAULT (from any phase): OFF, safe ramp, latched until clear_fault.
 
 Guards (the reasons, and where they are decided):
@@ -68,10 +71,11 @@ class Phase(Enum):
     COARSE_STOPPING = "coarse_stopping"
     OPEN_DC = "open_dc"
     OPEN_SAWTOOTH = "open_sawtooth"
+    REFERENCE = "reference"
 
 
 _ANY = tuple(Phase)
-_OFF, _FW, _FINE, _CO, _CS, _ODC, _OSAW = _ANY
+_OFF, _FW, _FINE, _CO, _CS, _ODC, _OSAW, _REF = _ANY
 
 #: every allowed phase change and the reasons it may have; anything else is a bug
 #: (counted in :attr:`Supervisor.unexpected`, which the tests hold at 0)
@@ -97,6 +101,9 @@ TRANSITIONS: dict[tuple[Phase, Phase], frozenset[str]] = {
     (_OSAW, _OFF): frozenset({"fault", "halt", "set_mode"}),
     **{(p, _ODC): frozenset({"open_loop"}) for p in (_OFF, _ODC, _OSAW)},
     **{(p, _OSAW): frozenset({"open_loop"}) for p in (_OFF, _ODC, _OSAW)},
+    **{(p, _REF): frozenset({"reference"}) for p in (_OFF, _FW, _FINE, _CO, _CS, _REF)},
+    (_REF, _FINE): frozenset({"referenced", "hold"}),
+    (_REF, _OFF): frozenset({"fault", "referenced", "hold", "set_mode"}),
 }
 
 

@@ -41,6 +41,7 @@ class StatusFlag(IntFlag):
     MOVE_FAILED = 1 << 11  #: the last move ended without its target (last_error says why); cleared by the next move
     BOARD_FAULT = 1 << 12  #: the board reported a latched fault (its watchdog or drive lease): fault, never resumed silently
     SAFETY_UNLOCKED = 1 << 13  #: a safety parameter is outside its safe range (set under the engineering level)
+    REFERENCED = 1 << 14  #: positions are relative to the reference mark (REFERENCE found it); else to the power-up position
 
 
 class ErrorCode(IntEnum):
@@ -67,6 +68,7 @@ class ErrorCode(IntEnum):
     TOKEN_REQUIRED = 18  #: no session with the stack's token on this connection (a wrong token also closes it)
     CONTROL_HELD = 19  #: another client has control of the axis (SESSION TAKE_OVER takes it explicitly)
     LOCKED = 20  #: a safety parameter outside its safe range needs the engineering level (SESSION ENGINEERING)
+    REFERENCE_NOT_FOUND = 21  #: REFERENCE failed: no index within the search range (the previous zero, if any, stays)
 
 
 class BoardMode(IntEnum):

@@ -462,11 +462,14 @@ _TABLE: tuple[MessageSpec, ...] = (
         Field("valid", "b1", doc="false on an interferometer dropout"),
         Field("generator", "u2", enum=GeneratorState,
               doc="sawtooth generator: IDLE, PRE_RAMP (DC level to 0 V first), RUNNING, FINISHING (last period)"),
-        Field("faults", "u5", enum=BoardFault, doc="BoardFault bits (3 defined, 2 reserved)"),
-    ), "Interferometer sample at the time of the ADVANCE it answers, with the generator's state. The "
-       "slip count is not here: a real board cannot sense slips (BOARD_COUNTERS carries the emulator's)."),
-    MessageSpec(10, "GET_BOARD_STATUS", F2B, REQ, (), "Ask for BOARD_STATUS and BOARD_COUNTERS.",
-                replies=("BOARD_STATUS", "BOARD_COUNTERS")),
+        Field("faults", "u4", enum=BoardFault, doc="BoardFault bits"),
+        Field("index", "b1", doc="low bit of the reference mark's crossing counter: it toggles at each "
+                                 "crossing (BOARD_INDEX has the counter and the latched count)"),
+    ), "Interferometer sample at the time of the ADVANCE it answers, with the generator's state and the "
+       "index bit. The slip count is not here: a real board cannot sense slips (BOARD_COUNTERS carries "
+       "the emulator's)."),
+    MessageSpec(10, "GET_BOARD_STATUS", F2B, REQ, (), "Ask for BOARD_STATUS, BOARD_COUNTERS and BOARD_INDEX.",
+                replies=("BOARD_STATUS", "BOARD_COUNTERS", "BOARD_INDEX")),
     MessageSpec(11, "BOARD_STATUS", B2F, REPLY, (
         Field("mode", "u8", enum=BoardMode, doc="what the amplifier is doing"),
         Field("faults", "u8", enum=BoardFault, doc="BoardFault bits (CLAMPED is cleared by this read)"),
@@ -569,6 +572,21 @@ _TABLE: tuple[MessageSpec, ...] = (
     ), "Open-loop stepping by a count (mode OPEN_LOOP): run exactly `count` sawtooth periods, then "
        "stop at 0 V. Counted on the board's completed periods (BOARD_SAMPLE.periods); exact while "
        "the frequency is at most half the tick rate."),
+    # ---- referencing (PI FRF, SmarAct find-reference; PROTOCOL.md "Referencing") ---------
+    MessageSpec(35, "REFERENCE", H2F, CMD, (
+        Field("direction", "i8", minimum=-1, maximum=1,
+              doc="+1 search forward, -1 backward, 0 both ways (forward first, then back past the start)"),
+        _position("range", "search distance from the start, per direction; 0 = parameter reference.range"),
+    ), "Find the reference mark (modes COARSE, AUTO): step at reference.speed until the board's index "
+       "fires, zero the position on the count latched at the mark, set REFERENCED and hold there. MOVING "
+       "while it runs; moves_done counts it when found. No index within the range: MOVE_FAILED with "
+       "last_error REFERENCE_NOT_FOUND (the previous zero stays). Soft limits do not stop the search."),
+    MessageSpec(38, "BOARD_INDEX", B2F, REPLY, (
+        Field("crossings", "u32", doc="reference mark crossings since power-up, modulo 2^32 "
+                                      "(BOARD_SAMPLE.index is its low bit)"),
+        Field("latched", "i32", "count", doc="interferometer count latched at the last crossing: the mark's "
+                                             "position in counts of 1.24 nm (0 before any)"),
+    ), "Board status, part 3: the reference mark's index channel."),
 )
 
 for _m in _TABLE:

@@ -118,6 +118,11 @@ _ROWS: tuple[Param, ...] = (
     Param(51, "watchdog.board_timeout", "s", "float", 1e-3, 10.0, 0.2,
           "board link silence before fault (below the board's own 0.3 s watchdog)",
           safe_maximum=0.25, safe_reason="the firmware notices a lost board before the board's 0.3 s watchdog"),
+    # referencing (REFERENCE, PROTOCOL.md "Referencing")
+    Param(100, "reference.speed", "m/s", "float", 1e-6, 1.5e-3, 0.5e-3,
+          "stepping speed of the search for the reference mark (150 V steps at speed / full step Hz)"),
+    Param(101, "reference.range", "m", "float", 1e-6, 0.2, 2e-3,
+          "search distance per direction when REFERENCE gives none (range 0)"),
     # host link
     Param(80, "telemetry.rate_hz", "Hz", "float", 0.0, 20_000.0, 0.0,
           "TELEMETRY + TELEMETRY_AUX pairs per second to the host (0 = off; at most the tick rate)"),

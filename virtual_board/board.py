@@ -37,6 +37,7 @@ from protocol.enums import BoardFault, BoardMode, GeneratorState
 from virtual_board.amplifier import Amplifier
 from virtual_board.config import BoardConfig
 from virtual_board.contact import Contact
+from virtual_board.index import TRUTH_FRAMES, IndexChannel
 from virtual_board.interferometer import Interferometer
 from virtual_board.plant import SERIES_ABS_A, SubStepPlant
 
@@ -119,6 +120,8 @@ class VirtualBoard:
         self.plant = SubStepPlant(self.config.plant_gain_scale, self.config.plant_pole_scale)
         self.contact = Contact(self.config, self.seed)
         self.sensor = Interferometer(self.config, self.seed)
+        #: the reference mark's index channel and the power-up position (virtual_board/index.py)
+        self.index = IndexChannel(self.config, self.seed)
         self._t = 0.0
         self._faults = 0  # BoardFault bits as a plain int (IntFlag arithmetic is slow)
         self._last_command_t: float | None = None
@@ -212,7 +215,11 @@ class VirtualBoard:
         """The interferometer reading at the present board time and what the wire reports
         with it (:data:`BoardReading`: counts, valid, voltage_v, periods, generator,
         faults); one noise draw. The cheap per-tick form of :meth:`sample` (no ground truth)."""
-        counts, valid = self.sensor.read(self._t, self.contact.w + self.plant.x_sub())
+        x = self.contact.w + self.plant.x_sub()
+        index = self.index
+        if (x >= index.mark_m) is not index.beyond:  # crossed the reference mark since the last reading
+            index.cross(x)
+        counts, valid = self.sensor.read(self._t, x)
         amp = self.amplifier
         return counts, valid, amp.v, amp.periods_completed, amp.generator, self._faults
 
@@ -226,7 +233,11 @@ class VirtualBoard:
         plant = self.plant
         cv0, cv1, cv2 = plant._cv  # plant.x_sub(), inlined (the same expression)
         x_sub = cv0 * plant._z0 + cv1 * plant._z1 + 2.0 * (cv2 * plant._z2).real
-        counts, valid = self.sensor.read(t, self.contact.w + x_sub)
+        x = self.contact.w + x_sub
+        index = self.index
+        if (x >= index.mark_m) is not index.beyond:  # crossed the reference mark (read()'s test)
+            index.cross(x)
+        counts, valid = self.sensor.read(t, x)
         amp = self.amplifier
         return counts, valid, amp.v, amp.periods_completed, amp.generator, self._faults
 
@@ -236,6 +247,9 @@ class VirtualBoard:
         x_sub = self.plant.x_sub()
         w = self.contact.w
         position = w + x_sub
+        index = self.index
+        if (position >= index.mark_m) is not index.beyond:  # read()'s index test
+            index.cross(position)
         counts, valid = self.sensor.read(self._t, position)
         return BoardSnapshot(
             t_s=self._t,
@@ -251,6 +265,27 @@ class VirtualBoard:
             x_sub_m=x_sub,
             w_m=w,
         )
+
+    # ----------------------------------------------------------------- frames and index
+    def true_position(self, frame: str = "powerup") -> float:
+        """The true body position (m) in a named frame (virtual_board/index.py): ``powerup``
+        (relative to the power-up position: the raw interferometer's frame, w + x_sub),
+        ``stage`` or ``mark`` (relative to the reference mark: a referenced firmware's).
+        Ground truth for judges and tests; takes no noise draw."""
+        origins = self.index.origins()
+        if frame not in origins:
+            raise ValueError(f"unknown truth frame {frame!r} (one of {', '.join(TRUTH_FRAMES)})")
+        return self.contact.w + self.plant.x_sub() - origins[frame]
+
+    def frame_origins(self) -> dict[str, float]:
+        """Origin of each named frame in the power-up frame (m): position in F = position in
+        ``powerup`` - origins[F]."""
+        return self.index.origins()
+
+    def index_state(self) -> tuple[int, int]:
+        """The index channel as BOARD_INDEX reports it: (mark crossings since power-up,
+        count latched at the last crossing, counts of 1.24 nm)."""
+        return self.index.crossings, self.index.latched
 
     # ----------------------------------------------------------------- commands
     def note_command(self) -> None:

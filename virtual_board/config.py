@@ -110,6 +110,18 @@ class BoardConfig:
     not time, because the travel is. A DC level is the watchdog's (it does not step).
     0 disables (open-loop studies)."""
 
+    # --- reference mark and power-up position (virtual_board/index.py) ---------------------
+    reference_mark_m: float = 0.0
+    """Position of the reference mark on the stage (m, stage frame, [-0.1, 0.1]): where the
+    index channel fires (virtual_board/index.py)."""
+    powerup_m: float = 0.0
+    """Centre of the power-up position (m, stage frame, [-0.1, 0.1]). The interferometer counts
+    from where the stage was at power-up, so its zero is this plus a seeded draw."""
+    powerup_span_m: float = 1e-3
+    """Width of the seeded power-up draw (m, [0, 0.1]): the power-up position is uniform in
+    powerup_m +- powerup_span_m / 2, one draw per board seed (ours: +-0.5 mm, a stage left
+    anywhere near mid-travel). 0 = exactly powerup_m."""
+
     def __post_init__(self) -> None:
         checks: list[tuple[str, float, float, float]] = [
             ("alpha_m_per_v", self.alpha_m_per_v, 0.0, 1e-6),
@@ -134,6 +146,9 @@ class BoardConfig:
             ("glitch_m", self.glitch_m, 0.0, 1e-3),
             ("watchdog_timeout_s", self.watchdog_timeout_s, 0.0, 60.0),
             ("drive_lease_periods", self.drive_lease_periods, 0, 1_000_000),
+            ("reference_mark_m", self.reference_mark_m, -0.1, 0.1),
+            ("powerup_m", self.powerup_m, -0.1, 0.1),
+            ("powerup_span_m", self.powerup_span_m, 0.0, 0.1),
         ]
         for name, value, lo, hi in checks:
             if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):

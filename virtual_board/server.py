@@ -2,7 +2,7 @@
 
 :class:`BoardServer` answers the firmware's messages with a :class:`VirtualBoard`:
 DRIVE_DC / DRIVE_SAWTOOTH (stream), DRIVE_STOP and CLEAR_BOARD_FAULT (commands),
-ADVANCE -> BOARD_SAMPLE and GET_BOARD_STATUS -> BOARD_STATUS + BOARD_COUNTERS (requests). Every valid
+ADVANCE -> BOARD_SAMPLE and GET_BOARD_STATUS -> BOARD_STATUS + BOARD_COUNTERS + BOARD_INDEX (requests). Every valid
 message feeds the board's link watchdog. It sends a HEARTBEAT every 100 ms of board time.
 
 Two time bases, chosen at construction, never inside the physics:
@@ -141,10 +141,12 @@ class BoardServer:
         if not -160.0 <= volts <= 160.0:  # the field's range (the amplifier never leaves +-150 V)
             volts = max(-160.0, min(160.0, volts))
         periods &= 0xFF
+        index = self.board.index.crossings & 1  # the index bit: toggles at each crossing of the mark
         # the reply already echoes the request's seq and carries our node: sent as it is
         return Message("BOARD_SAMPLE", {"counts": counts, "voltage": volts, "periods": periods, "valid": valid,
-                                        "generator": generator, "faults": faults}, msg.seq, self.node_id,
-                       self._pack_sample(counts, volts, periods, valid, generator, faults))
+                                        "generator": generator, "faults": faults, "index": index},
+                       msg.seq, self.node_id,
+                       self._pack_sample(counts, volts, periods, valid, generator, faults, index))
 
     def _status(self, msg: Message) -> HandlerResult:
         board = self._arrived()
@@ -153,7 +155,14 @@ class BoardServer:
         return [make("BOARD_STATUS", mode=st.mode, faults=st.faults, clamp_count=st.clamp_count & 0xFFFF,
                      generator=st.generator),
                 make("BOARD_COUNTERS", slip_count=st.slip_events & 0xFFFFFFFF,
-                     period_count=st.periods & 0xFFFFFFFF)]
+                     period_count=st.periods & 0xFFFFFFFF),
+                self._index_reply(board)]
+
+    @staticmethod
+    def _index_reply(board: VirtualBoard) -> Message:
+        """BOARD_INDEX: the mark's crossing counter and the count latched at the last crossing."""
+        crossings, latched = board.index_state()
+        return make("BOARD_INDEX", crossings=crossings & 0xFFFFFFFF, latched=latched)
 
     def _advance_observed(self, msg: Message) -> HandlerResult:
         """ADVANCE with an observer port: the sample, then the ground truth offered at the

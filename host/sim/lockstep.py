@@ -59,10 +59,13 @@ class DirectBoardPort(BoardPort):
         if isinstance(drive, DriveStop):
             b.drive_stop(drive.ramp_rate_v_per_s)
         b.advance_to(t_s)
-        return BoardSample(t_s, *b.read(), b.contact.slip_events)
+        return BoardSample(t_s, *b.read(), b.contact.slip_events, b.index.crossings & 1)
 
     def clear_faults(self) -> None:
         self.board.clear_faults()
+
+    def index_state(self) -> tuple[int, int] | None:
+        return self.board.index_state()
 
 
 @dataclass
