@@ -131,12 +131,12 @@ class ReferenceSearch:
         ``board_v``: the board's output (V)."""
         state = self.state
         idle = generator == GEN_IDLE
-        if state == "stepping" or state == "turning":
-            if index_bit != self._bit:  # the mark was crossed: stop, and fetch the latched count
-                self.state = state = "latching"
-                self._port.resync()
-                self._latch_ticks = 0
-                return self._stop
+        if (state == "stepping" or state == "turning") and index_bit != self._bit:
+            # the mark was crossed: stop, and fetch the latched count
+            self.state = "latching"
+            self._port.resync()
+            self._latch_ticks = 0
+            return self._stop
         if state == "stepping":
             direction, distance = self.legs[self.leg]
             if (x_m - self._start_x) * direction >= distance:

@@ -61,7 +61,8 @@ _SAMPLES_KEPT = 65_536
 
 __all__ = [
     "Positioner", "MoveStatus", "Status", "PositionerError", "ConnectionFailed", "CommandRefused",
-    "MoveFailed", "MoveTimeout", "ControlLost", "InvalidArgument", "TelemetrySample",
+    "MoveFailed", "MoveTimeout", "ControlLost", "InvalidArgument", "TelemetrySample", "ReferenceStatus",
+    "REFERENCE_DIRECTIONS",
 ]
 
 #: positions are shown at the wire's resolution, 0.1 nm (a count is 1.24 nm): no float noise
@@ -143,6 +144,12 @@ class Status:
         return bool(self.flags & StatusFlag.FAULT)
 
     @property
+    def referenced(self) -> bool:
+        """Positions are relative to the reference mark (REFERENCE found it); False: relative to
+        wherever the stage was at power-up (moves are allowed, in that frame)."""
+        return bool(self.flags & StatusFlag.REFERENCED)
+
+    @property
     def state(self) -> str:
         """One word, like AMC100's combined status: fault, estop, moving, on-target,
         holding, saturated, open-loop or idle."""
@@ -189,7 +196,7 @@ class Status:
         return {
             "state": self.state, "position_m": self.position_m, "target_m": self.target_m,
             "mode": self.mode.name.lower(), "flags": self.flag_names, "last_error": self.last_error.name,
-            "fault_reason": self.fault_reason,
+            "fault_reason": self.fault_reason, "referenced": self.referenced,
             "voltage_v": self.voltage_v, "frequency_hz": self.frequency_hz, "slip_events": self.slip_events,
             "faults": self.faults, "tick_overruns": self.tick_overruns, "moves_done": self.moves_done,
         }
@@ -210,7 +217,12 @@ def _length(value: float | str, name: str) -> float:
 _MOVE_FAILURES = {
     ErrorCode.MOVE_HUNTING: "more coarse/fine hand-overs than handover.max_per_move",
     ErrorCode.MOVE_NO_STEPS: "coarse periods ran but the stage did not step",
+    ErrorCode.REFERENCE_NOT_FOUND: "no reference mark within the search range; the previous zero stays",
+    ErrorCode.NOT_CONNECTED: "the board did not report its index channel",
 }
+
+#: REFERENCE's direction by name: +1 forward, -1 backward, 0 both ways (forward first)
+REFERENCE_DIRECTIONS: dict[str, int] = {"forward": 1, "+": 1, "backward": -1, "-": -1, "both": 0}
 
 
 class MoveStatus:
@@ -343,6 +355,46 @@ class MoveStatus:
                         stopped = "; the axis was stopped"
                 raise MoveTimeout(f"move to {self.target_m * 1e9:.1f} nm not done within {limit:.3g} s{stopped}")
             pos.sleep(poll_s)
+
+
+class ReferenceStatus(MoveStatus):
+    """A reference search in progress (:meth:`Positioner.reference` with ``wait=False``):
+    ``wait``, ``done`` and ``error`` as for a move. It ends well when the firmware has found
+    the mark (REFERENCED, counted in moves_done): the position is then relative to the mark.
+    ``target_m`` is 0, the mark; ``distance_m`` the longest travel the search may make."""
+
+    def __init__(self, positioner: Positioner, search_m: float, speed_m_per_s: float, moves_done: int) -> None:
+        super().__init__(positioner, 0.0, search_m, moves_done)
+        self.speed_m_per_s = speed_m_per_s
+
+    @property
+    def expected_time_s(self) -> float:
+        """The longest search at the search speed, plus stopping and settling (s)."""
+        return self.distance_m / self.speed_m_per_s + 0.1
+
+    def poll(self) -> Status | None:
+        """One status read: the final status once the mark was found, else None. Raises
+        :class:`MoveFailed` if the search failed (REFERENCE_NOT_FOUND, MOVE_NO_STEPS), was
+        stopped or faulted, :class:`ControlLost` if another client took control."""
+        st = self.positioner.status()
+        lost = getattr(self.positioner, "control_lost", "")
+        if lost:
+            raise ControlLost(f"reference search: {lost}")
+        if st.fault:
+            self.final = st
+            raise MoveFailed(f"reference search failed: {st.state} ({st.fault_reason}, last error "
+                             f"{st.last_error.name})", st)
+        if st.moving:
+            return None
+        self.final = st
+        if st.flags & StatusFlag.MOVE_FAILED:
+            raise MoveFailed(f"reference search failed: {st.last_error.name} "
+                             f"({_MOVE_FAILURES.get(st.last_error, 'see last_error')}), holding at "
+                             f"{st.position_m * 1e9:.1f} nm", st)
+        if st.referenced and (st.moves_done - self._moves_done) & 0xFFFF >= 1:
+            return st
+        raise MoveFailed(f"reference search was stopped at {st.position_m * 1e9:.1f} nm "
+                         f"({'still referenced as before' if st.referenced else 'not referenced'})", st)
 
 
 class Positioner:
@@ -546,6 +598,63 @@ class Positioner:
         base = st.target_m if st.mode != Mode.IDLE else st.position_m
         self._command("MOVE_REL", distance=d)
         return MoveStatus(self, base + d, d, st.moves_done)
+
+    # ------------------------------------------------------------------ referencing
+    def reference(self, direction: int | str = "both", search_range: float | str | None = None, *,
+                  wait: bool = True, timeout: float | None = None) -> Status | ReferenceStatus:
+        """Find the reference mark and zero the position on it (PI's ``FRF``, SmarAct's
+        find-reference; PROTOCOL.md "Referencing"). The interferometer counts from where the
+        stage was at power-up; afterwards positions, targets and soft limits are relative to
+        the mark, and :attr:`referenced` is True.
+
+        ``direction``: ``"forward"`` (``+1``, ``"+"``), ``"backward"`` (``-1``, ``"-"``) or
+        ``"both"`` (``0``: forward first, then back past the start). ``search_range``: the search
+        distance per direction (m or ``"2mm"``, at most 0.2 m; default the firmware's
+        ``reference.range``). Steps at ``reference.speed``. In IDLE the firmware is switched
+        to AUTO first (as for a move). ``wait``: block until found and return the final
+        :class:`Status` (``timeout`` s, default twice the longest search + 2 s; on a timeout
+        the axis is stopped and :class:`MoveTimeout` raised); else return a
+        :class:`ReferenceStatus` at once. Raises :class:`MoveFailed` when the mark is not
+        found (``status.last_error`` REFERENCE_NOT_FOUND; the previous zero stays),
+        :class:`CommandRefused` (e.g. BUSY, BAD_MODE in FINE or OPEN_LOOP),
+        :class:`InvalidArgument` for a bad direction or range (nothing sent)."""
+        if isinstance(direction, str):
+            if direction.lower() not in REFERENCE_DIRECTIONS:
+                raise InvalidArgument(f"direction {direction!r}: expected forward, backward, both, +1, -1 or 0")
+            d = REFERENCE_DIRECTIONS[direction.lower()]
+        elif isinstance(direction, bool) or not isinstance(direction, int) or direction not in (-1, 0, 1):
+            raise InvalidArgument(f"direction {direction!r}: expected forward, backward, both, +1, -1 or 0")
+        else:
+            d = direction
+        r = 0.0
+        if search_range is not None:
+            r = _length(search_range, "search_range")
+            if not (math.isfinite(r) and 0.0 < r <= 0.2):
+                raise InvalidArgument(f"search_range {search_range!r}: expected a distance in (0, 200 mm]")
+        if timeout is not None and not (isinstance(timeout, int | float) and timeout > 0):
+            raise InvalidArgument(f"timeout {timeout!r}: expected seconds > 0")
+        st = self._ensure_closed_loop()
+        search = r or self.get_param("reference.range")
+        speed = self.get_param("reference.speed")
+        self._command("REFERENCE", direction=d, range=r)
+        rs = ReferenceStatus(self, search * (3.0 if d == 0 else 1.0), speed, st.moves_done)
+        return rs.wait(timeout) if wait else rs
+
+    def find_reference(self, direction: int | str = "both", search_range: float | str | None = None, *,
+                       wait: bool = True, timeout: float | None = None) -> Status | ReferenceStatus:
+        """:meth:`reference` (SmarAct's name)."""
+        return self.reference(direction, search_range, wait=wait, timeout=timeout)
+
+    @property
+    def referenced(self) -> bool:
+        """Positions are relative to the reference mark (reads the status); False before
+        :meth:`reference`: relative to the power-up position."""
+        return self.status().referenced
+
+    @property
+    def is_referenced(self) -> bool:
+        """:attr:`referenced` (PI's ``FRF?``)."""
+        return self.referenced
 
     def stop(self) -> None:
         """Stop the move and hold position (a running sawtooth ends its period at 0 V)."""

@@ -7,8 +7,10 @@ has stickslip installed gets these fixtures without a ``conftest.py``:
   in this process (:class:`host.sim.axis.SimulatedAxis`): deterministic, no processes,
   waits run simulated time. Seed it with ``@pytest.mark.stickslip(seed=3)``.
 * ``stickslip_sim`` -- that :class:`~host.sim.axis.SimulatedAxis` itself: ``.axis``,
-  ``.true_position_m`` (ground truth), ``.advance(seconds)``, ``.positioner()`` for more
-  clients.
+  ``.true_position_m`` (ground truth relative to the power-up position),
+  ``.true_position("mark")`` (relative to the reference mark: what a referenced axis'
+  positions mean), ``.advance(seconds)``, ``.positioner()`` for more clients. The power-up
+  position is random per seed (``board_config=BoardConfig(powerup_span_m=0)`` fixes it).
 * ``stickslip_stack`` -- real board and firmware processes on the wall clock
   (:class:`host.stack.processes.Stack`, as ``stickslip up`` runs them): ``.positioner()``,
   ``.truth_url``, ``.client_env()``; stopped afterwards.
@@ -34,13 +36,14 @@ __all__ = ["stickslip_sim", "stickslip_axis", "stickslip_stack", "pytest_configu
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", "stickslip(seed=0, tick_hz=20000, params=None): the simulated axis' options")
+    config.addinivalue_line("markers", "stickslip(seed=0, tick_hz=20000, params=None, noise_m=1e-9, "
+                                       "board_config=None): the simulated axis' options")
 
 
 def _options(request: pytest.FixtureRequest) -> dict[str, Any]:
     marker = request.node.get_closest_marker("stickslip")
     options = dict(marker.kwargs) if marker is not None else {}
-    unknown = sorted(set(options) - {"seed", "tick_hz", "params", "noise_m"})
+    unknown = sorted(set(options) - {"seed", "tick_hz", "params", "noise_m", "board_config"})
     if unknown:
         raise pytest.UsageError(f"@pytest.mark.stickslip: unknown option(s) {', '.join(unknown)}")
     return options

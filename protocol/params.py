@@ -119,10 +119,12 @@ _ROWS: tuple[Param, ...] = (
           "board link silence before fault (below the board's own 0.3 s watchdog)",
           safe_maximum=0.25, safe_reason="the firmware notices a lost board before the board's 0.3 s watchdog"),
     # referencing (REFERENCE, PROTOCOL.md "Referencing")
-    Param(100, "reference.speed", "m/s", "float", 1e-6, 1.5e-3, 0.5e-3,
-          "stepping speed of the search for the reference mark (150 V steps at speed / full step Hz)"),
-    Param(101, "reference.range", "m", "float", 1e-6, 0.2, 2e-3,
-          "search distance per direction when REFERENCE gives none (range 0)"),
+    Param(100, "reference.speed", "m/s", "float", 1e-6, 1.5e-3, 1e-3,
+          "stepping speed of the search for the reference mark: full steps (fine.voltage_limit) at "
+          "speed / step Hz, at most coarse.f_max"),
+    Param(101, "reference.range", "m", "float", 1e-6, 0.2, 1e-3,
+          "search distance per direction when REFERENCE gives none (range 0); the default board's "
+          "mark is within 0.5 mm of its power-up position"),
     # host link
     Param(80, "telemetry.rate_hz", "Hz", "float", 0.0, 20_000.0, 0.0,
           "TELEMETRY + TELEMETRY_AUX pairs per second to the host (0 = off; at most the tick rate)"),

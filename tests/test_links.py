@@ -324,7 +324,7 @@ def test_in_process_synchronous_delivery() -> None:
         def board(m: Message) -> None:  # answers in the sender's thread, before send() returns
             got.append(m)
             b.send(make("BOARD_SAMPLE", counts=1, voltage=0.0, periods=0, valid=True,
-                        generator=0, faults=0, seq=m.seq))
+                        generator=0, faults=0, index=False, seq=m.seq))
 
         b.set_handler(board)
         a.send(make("ADVANCE", time_ns=50_000, seq=1))

@@ -172,7 +172,8 @@ def test_wrong_direction_messages_are_handled_as_the_document_says() -> None:
         assert stack.firmware.status().mode == Mode.IDLE
         sent = [make("DRIVE_DC", seq=5, volts=1.0, ramp_time=0.0), make("DRIVE_STOP", seq=0, ramp_rate=1000),
                 make("ADVANCE", seq=9, time_ns=5),
-                make("BOARD_SAMPLE", seq=1, counts=0, voltage=0.0, periods=0, valid=True, generator=0, faults=0)]
+                make("BOARD_SAMPLE", seq=1, counts=0, voltage=0.0, periods=0, valid=True, generator=0, faults=0,
+                     index=False)]
         answers = []
         for m in sent:
             host_end.send(m)

@@ -164,9 +164,9 @@ def test_integer_fields_refuse_fractions_and_enums_refuse_unknown_values() -> No
     with pytest.raises(EncodeError, match="SET_MODE.mode: 99 is not a Mode"):
         make("SET_MODE", mode=99)
     with pytest.raises(EncodeError, match="BOARD_SAMPLE.faults.*bits outside BoardFault"):
-        make("BOARD_SAMPLE", counts=0, voltage=0, periods=0, valid=True, generator=0, faults=16)
+        make("BOARD_SAMPLE", counts=0, voltage=0, periods=0, valid=True, generator=0, faults=16, index=False)
     with pytest.raises(EncodeError, match="valid: 2 is not a bool"):
-        make("BOARD_SAMPLE", counts=0, voltage=0, periods=0, valid=2, generator=0, faults=0)
+        make("BOARD_SAMPLE", counts=0, voltage=0, periods=0, valid=2, generator=0, faults=0, index=False)
 
 
 def test_missing_and_unknown_fields_are_refused() -> None:

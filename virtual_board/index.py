@@ -94,7 +94,7 @@ class IndexChannel:
         self.powerup_m = config.powerup_m + config.powerup_span_m * (u - 0.5)
         self.reference_m = config.reference_mark_m
         self.mark_m = config.reference_mark_m - self.powerup_m
-        self.beyond = 0.0 >= self.mark_m  # at power-up the body is at 0 in its own frame
+        self.beyond = self.mark_m <= 0.0  # at power-up the body is at 0 in its own frame
         self.crossings = 0
         self.latched = 0
         self._noise_m = config.noise_rms_m

@@ -141,7 +141,7 @@ class BoardServer:
         if not -160.0 <= volts <= 160.0:  # the field's range (the amplifier never leaves +-150 V)
             volts = max(-160.0, min(160.0, volts))
         periods &= 0xFF
-        index = self.board.index.crossings & 1  # the index bit: toggles at each crossing of the mark
+        index = self.board.index.crossings & 1 == 1  # the index bit: toggles at each crossing of the mark
         # the reply already echoes the request's seq and carries our node: sent as it is
         return Message("BOARD_SAMPLE", {"counts": counts, "voltage": volts, "periods": periods, "valid": valid,
                                         "generator": generator, "faults": faults, "index": index},

@@ -27,6 +27,7 @@ _COMMAND_MODULES = (
     "host.cli.design",
     "host.cli.stack",
     "host.cli.motion",
+    "host.cli.reference",
     "host.cli.telemetry",
     "host.cli.params",
     "host.cli.demo",

@@ -172,8 +172,10 @@ def _cmd_board(args: argparse.Namespace) -> int:
         except (ValueError, OSError) as exc:
             _close_links(fixed, tcp)
             raise CliError(f"--truth: cannot listen on {args.truth!r}: {exc}") from None
+    # the power-up position and the mark (stage frame, m): a judge's named frames (virtual_board/index.py)
     _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)}"
-           + (f" truth={truth.url}" if truth is not None else ""))
+           + (f" truth={truth.url}" if truth is not None else "")
+           + f" powerup_m={board.index.powerup_m!r} mark_m={board.index.reference_m!r}")
     try:
         while not stop():
             if fixed is not None:

@@ -77,9 +77,16 @@ class SimulatedAxis:
 
     @property
     def true_position_m(self) -> float:
-        """The stage's true body position (m): what SPEC §6 judges on."""
+        """The stage's true body position (m): what SPEC §6 judges on, relative to the
+        power-up position (the frame of a firmware that has not referenced)."""
         board = self.stack.board
         return board.contact.w + board.plant.x_sub()
+
+    def true_position(self, frame: str = "powerup") -> float:
+        """The true body position (m) in a named frame: ``powerup`` (as
+        :attr:`true_position_m`), ``stage``, or ``mark`` (relative to the reference mark: the
+        frame of a firmware that has referenced, ``Positioner.reference``)."""
+        return self.stack.board.true_position(frame)
 
     def close(self) -> None:
         for p in self._clients:

@@ -8,6 +8,13 @@ to the board's simulation-only observer port (:mod:`virtual_board.observer`), wh
 ``BOARD_TRUTH`` (board time, true position at 0.1 nm) every 0.5 ms of board time.
 :func:`judge_move` then feeds that stream to the one judge, :class:`~host.sim.metrics.SegmentTracker`.
 
+Frames: BOARD_TRUTH is the true position relative to the power-up position (the frame of the
+raw interferometer and of a firmware that has not referenced). The board advertises its
+power-up position and reference mark (``BOARD_READY ... powerup_m= mark_m=``, stage frame),
+from which :func:`virtual_board.index.frame_origins` gives the other named frames; pass them
+as ``origins`` and judge in ``frame="mark"`` a firmware that has referenced (its zero is the
+mark). The default frame stays ``powerup``.
+
 Time base: samples carry board time (the firmware's virtual clock in lock-step, the board's
 monotonic clock on the wall clock), and so does every figure. A segment starts at the board
 time of the newest sample drained just before the setpoint command is sent, so a settle time
@@ -18,7 +25,7 @@ loopback): the judge errs against the controller, never for it.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 from host.sim.metrics import DEFAULT_DWELL_S, DEFAULT_WINDOW_M, SegmentTracker, TargetResult
@@ -26,6 +33,7 @@ from protocol.errors import LinkError, ProtocolError
 from protocol.links import Link, open_link
 from protocol.messages import Message, Role
 from protocol.peer import Peer
+from virtual_board.index import TRUTH_FRAMES
 
 __all__ = ["TruthSample", "TruthClient", "TruthError", "judge_move"]
 
@@ -49,13 +57,21 @@ class TruthClient:
 
     Connects and identifies itself (IDENTIFY, role host; the board must answer as a board);
     raises :class:`TruthError` if it cannot. Use it as a context manager, or close it.
+    ``origins``: each named frame's origin in the power-up frame (m,
+    :func:`virtual_board.index.frame_origins`; :attr:`host.stack.processes.Stack.truth_origins`);
+    without it only ``powerup`` is known.
     """
 
     def __init__(self, url: str | None = None, *, link: Link[Any] | None = None, timeout_s: float = 0.5,
-                 retries: int = 5) -> None:
+                 retries: int = 5, origins: Mapping[str, float] | None = None) -> None:
         if (url is None) == (link is None):
             raise ValueError("give exactly one of url or link")
         self.url = url or (link.name if link is not None else "")
+        #: origin of each known frame in the power-up frame (m)
+        self.origins: dict[str, float] = {"powerup": 0.0, **(origins or {})}
+        unknown = sorted(set(self.origins) - set(TRUTH_FRAMES))
+        if unknown:
+            raise ValueError(f"unknown truth frame(s) {', '.join(unknown)} (known: {', '.join(TRUTH_FRAMES)})")
         self._pending: list[TruthSample] = []
         self.latest: TruthSample | None = None
         """The newest sample received (None before the first)."""
@@ -100,6 +116,14 @@ class TruthClient:
         out, self._pending = self._pending, []
         return out
 
+    def origin(self, frame: str) -> float:
+        """The origin of ``frame`` in the power-up frame (m): a position in ``frame`` is the
+        sample's minus this. Raises ValueError for a frame this client was not given."""
+        if frame not in self.origins:
+            raise ValueError(f"truth frame {frame!r} not known here (known: {', '.join(sorted(self.origins))}; "
+                             f"pass origins=)")
+        return self.origins[frame]
+
     def close(self) -> None:
         """Close the link (idempotent)."""
         self.peer.close()
@@ -121,6 +145,7 @@ def judge_move(
     poll_s: float = 0.002,
     stall_s: float = 2.0,
     on_poll: Callable[[], None] | None = None,
+    frame: str = "powerup",
 ) -> TargetResult:
     """Judge one setpoint change on the ground truth, SPEC §6.
 
@@ -131,8 +156,11 @@ def judge_move(
     2 d / v_max + 50 ms of board time. ``on_poll()`` runs between polls (every ``poll_s``
     s of wall time: telemetry, the firmware's status). Raises :class:`TruthError` if no
     sample arrives for ``stall_s`` s of wall time (a stopped board or firmware: board time
-    stands still, so the segment would never time out).
+    stands still, so the segment would never time out). ``frame``: the frame ``target_m`` is
+    in (``powerup``, the default: an unreferenced firmware's; ``mark``: a referenced one's;
+    :meth:`TruthClient.origin`).
     """
+    offset = truth.origin(frame)
     truth.poll()
     start = truth.latest
     if start is None:
@@ -140,7 +168,7 @@ def judge_move(
         if not first:
             raise TruthError(f"no ground truth from {truth.url!r} within {stall_s:g} s")
         start = first[-1]
-    tracker = SegmentTracker(start.t_s, start.position_m, target_m, window_m=window_m, dwell_s=dwell_s)
+    tracker = SegmentTracker(start.t_s, start.position_m - offset, target_m, window_m=window_m, dwell_s=dwell_s)
     command()
     heard = time.monotonic()
     while True:
@@ -149,7 +177,7 @@ def judge_move(
         if samples:
             heard = now
             for s in samples:
-                if tracker.update(s.t_s, s.position_m):
+                if tracker.update(s.t_s, s.position_m - offset):
                     return tracker.result()
         elif now - heard > stall_s:
             raise TruthError(f"ground truth from {truth.url!r} silent for {stall_s:g} s "

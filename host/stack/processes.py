@@ -93,6 +93,10 @@ class Stack:
         self.board_url = ""
         self.truth_url = ""
         """The board's observer port (``socket://127.0.0.1:PORT``): BOARD_TRUTH for a judge."""
+        self.truth_origins: dict[str, float] = {"powerup": 0.0}
+        """The board's named truth frames: each origin in the power-up frame (m), from its
+        power-up position and reference mark (virtual_board/index.py); give them to
+        :class:`host.sim.truth.TruthClient` (``origins=``) to judge in the ``mark`` frame."""
         self.logs: dict[str, str] = {}
         """stderr of each child, captured when it stops (its last lines are its statistics)."""
 
@@ -159,6 +163,10 @@ class Stack:
             board_ready = self._wait_ready(self.board, "BOARD_READY", timeout)
             self.board_url = board_ready["url"]
             self.truth_url = board_ready.get("truth", "")
+            if "powerup_m" in board_ready and "mark_m" in board_ready:
+                from virtual_board.index import frame_origins
+
+                self.truth_origins = frame_origins(float(board_ready["powerup_m"]), float(board_ready["mark_m"]))
             fw_args = ["firmware", "--board", self.board_url, "--listen", f"socket://127.0.0.1:{self.host_port}",
                        *self.extra_firmware]
             if self.lockstep:
