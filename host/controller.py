@@ -76,6 +76,24 @@ class Controller:
         self._moves.update(moves)
         return moves
 
+    def reference(self, axes: Sequence[int] | None = None, direction: int | str = "both",
+                  search_range: float | str | None = None) -> dict[int, MoveStatus]:
+        """Start the reference search on several axes at once (default all; PI's ``FRF "1 2"``);
+        returns at once: :meth:`wait_all` waits for them (a search that does not find its mark
+        raises its :class:`~host.client.MoveFailed` there). Each is
+        :meth:`Positioner.reference <host.client.Positioner.reference>` with ``wait=False``."""
+        chosen = list(range(len(self.axes))) if axes is None else list(axes)
+        bad = [i for i in chosen if not (isinstance(i, int) and 0 <= i < len(self.axes))]
+        if bad:
+            raise InvalidArgument(f"no axis {bad[0]!r} (axes 0..{len(self.axes) - 1})")
+        searches: dict[int, MoveStatus] = {}
+        for i in chosen:
+            rs = self.axes[i].reference(direction, search_range, wait=False)
+            assert isinstance(rs, MoveStatus)
+            searches[i] = rs
+        self._moves.update(searches)
+        return searches
+
     def wait_all(self, timeout: float | None = None, *, poll_s: float = 0.01,
                  stop_on_failure: bool = True) -> dict[int, Status]:
         """Wait until every started move has ended; their final statuses by axis.

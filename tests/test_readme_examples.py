@@ -28,6 +28,14 @@ def test_the_pytest_fixture_example_runs_under_pytest_with_the_plugin(tmp_path: 
     assert r.returncode == 0 and "1 passed" in r.stdout, r.stdout + r.stderr
 
 
+def test_the_reference_example_runs_under_pytest_with_the_plugin(tmp_path: Path) -> None:
+    (tmp_path / "test_reference_example.py").write_text(_example("reference"))
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist",
+                        str(tmp_path / "test_reference_example.py")], capture_output=True, text=True, cwd=tmp_path,
+                       timeout=120)
+    assert r.returncode == 0 and "1 passed" in r.stdout, r.stdout + r.stderr
+
+
 @pytest.mark.wallclock
 def test_the_client_example_runs_against_a_running_stack(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """As a user runs it: `stickslip up` advertises the stack, `Positioner()` finds it."""
