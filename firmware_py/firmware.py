@@ -20,6 +20,8 @@ Phases (``Phase``, drawn in :mod:`firmware_py.supervisor`):
 * ``coarse``: the coarse law (:mod:`firmware_py.coarse`) on the predicted rest error.
 * ``coarse_stopping``: ``DriveStop`` sent, waiting for the generator to be IDLE.
 * ``open_dc`` / ``open_sawtooth``: open-loop commands (OPEN_LOOP).
+* ``reference``: REFERENCE's search for the mark (COARSE, AUTO; :mod:`firmware_py.referencing`);
+  found, positions become relative to the mark (``_ref_offset``, StatusFlag.REFERENCED).
 * FAULT: ramp to 0 V at ``safety.stop_ramp_rate`` (a DC ramp from the present output,
   also if a sawtooth was running: a ``DriveStop`` would finish the period with its fast,
   slipping edge), latched until :meth:`Firmware.clear_fault`.

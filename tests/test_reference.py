@@ -230,6 +230,23 @@ def test_stop_ends_a_search_and_the_frame_stays() -> None:
         assert abs(st.position_m - board.true_position("powerup")) < 4 * COUNT_M  # still the power-up frame
 
 
+def test_a_client_lost_during_its_search_stops_it() -> None:
+    """REFERENCE is motion the commanding client owns (PROTOCOL.md, sessions): lost, it stops."""
+    with SimulatedAxis(seed=2, board_config=_fixed(-500e-6)) as sim:
+        board, fw = sim.stack.board, sim.stack.firmware
+        p = sim.positioner()
+        p.reference("forward", wait=False)
+        sim.advance(0.05)
+        assert fw.status().flags & StatusFlag.MOVING
+        p.close()
+        sim.advance(0.01)
+        where = board.true_position("powerup")
+        sim.advance(0.1)
+        assert sim.server.orphan_stops == 1 and not fw.status().flags & StatusFlag.MOVING
+        assert not fw.referenced and abs(board.true_position("powerup") - where) < 50e-9  # it holds
+        assert 45e-6 < where < 65e-6  # stopped 50-60 um out, within a tick and a period of the loss
+
+
 def test_bad_arguments_are_refused_before_anything_moves() -> None:
     with SimulatedAxis(seed=1, board_config=_fixed(-50e-6)) as sim:
         axis, fw = sim.axis, sim.stack.firmware

@@ -25,6 +25,11 @@ piece (:meth:`Amplifier.step`), the plant's modal update of
 stored back at the end), and so is the stick branch of :meth:`Contact.on_piece`; a fast
 edge still goes through ``on_piece``. The classes remain the model; the fused loop is
 held bit-identical to them by ``tests/test_board_fastpath.py``.
+
+Reference mark (virtual_board/index.py): every reading also tests which side of the mark
+the true position is on (one comparison); a change is a crossing, counted, with the mark's
+count latched (BOARD_SAMPLE.index, BOARD_INDEX). Its draws come from its own generator, so
+no seeded reading changes with the mark.
 """
 
 from __future__ import annotations
@@ -70,7 +75,9 @@ class BoardSnapshot:
     ``periods`` (sawtooth periods completed), ``generator`` (GeneratorState value),
     ``faults`` (BoardFault bits); the emulator's counters ``slip_events`` (BOARD_COUNTERS)
     and ``sawtooth_active`` (generator not IDLE).
-    Ground truth (for metrics, tools and tests only, SPEC §6): ``position_m`` = w + x_sub,
+    Ground truth (for metrics, tools and tests only, SPEC §6): ``position_m`` = w + x_sub
+    (relative to the power-up position; :meth:`VirtualBoard.true_position` gives the stage and
+    mark frames, virtual_board/index.py),
     ``x_sub_m``, ``w_m`` (m); ``t_s`` is board time (s).
 
     Not to be confused with :class:`firmware_py.board_port.BoardSample`, what the firmware
