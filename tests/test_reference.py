@@ -128,7 +128,7 @@ def test_reference_finds_the_mark_from_either_side_and_zeroes_on_it(powerup_m: f
         assert not before.referenced and before.as_dict()["referenced"] is False
         assert abs(before.position_m) < 3 * COUNT_M  # counts start where the stage powered up
         t0 = sim.time_s()
-        final = axis.reference(direction, timeout=10)
+        final = axis.reference(direction, "300um" if direction == "both" else None, timeout=10)
         took = sim.time_s() - t0
         fw, board = sim.stack.firmware, sim.stack.board
         assert final.referenced and axis.referenced and axis.is_referenced and not final.moving
@@ -137,8 +137,8 @@ def test_reference_finds_the_mark_from_either_side_and_zeroes_on_it(powerup_m: f
         assert abs(fw.reference_offset_m - board.index.mark_m) <= ZERO_TOL_M
         assert abs(final.position_m - board.true_position("mark")) <= READING_TOL_M
         assert abs(board.true_position("mark")) < 1e-6  # it stopped within a step or so of the mark
-        # the search speed: 1 mm/s (reference.speed) over the distance (both ways: 1 mm out and back first)
-        travelled = abs(powerup_m) + (2e-3 if direction == "both" else 0.0)
+        # the search speed: 1 mm/s (reference.speed) over the distance (both ways: 300 um out and back first)
+        travelled = abs(powerup_m) + (2 * 300e-6 if direction == "both" else 0.0)
         assert travelled / took == pytest.approx(1e-3, rel=0.15)
         axis.move_to("20um").wait(timeout=2)
         assert abs(board.true_position("mark") - 20e-6) <= LANDING_TOL_M
