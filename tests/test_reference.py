@@ -119,6 +119,38 @@ def test_the_index_comes_from_the_position_alone() -> None:
     assert abs(board.index_state()[1] * COUNT_M - 50e-9) < 4 * COUNT_M  # the mark, with 1 nm noise
 
 
+def test_the_judge_picks_its_frame_explicitly() -> None:
+    """judge_move judges in the frame it is told (default: power-up), with origins the board
+    advertises; a frame it was not given is refused by name."""
+    from host.sim.truth import TruthClient, TruthSample, judge_move
+    from protocol.links.inprocess import InProcessLink
+
+    origins = frame_origins(-300e-6, 0.0)  # powered up 300 um before the mark
+
+    class Stream:  # the part of a TruthClient judge_move uses: a stage resting at mark + 20 um
+        url = "fake"
+        latest: TruthSample | None = None
+        t = 0.0
+
+        def origin(self, frame: str) -> float:
+            return {"powerup": 0.0, **origins}[frame]
+
+        def poll(self, timeout_s: float = 0.0) -> list[TruthSample]:
+            self.t += 1e-3
+            self.latest = TruthSample(self.t, origins["mark"] + 20e-6)
+            return [self.latest]
+
+    in_mark = judge_move(Stream(), lambda: None, 20e-6, frame="mark", poll_s=0.0)  # type: ignore[arg-type]
+    assert in_mark.reached and abs(in_mark.final_error_nm) < 1e-6
+    in_powerup = judge_move(Stream(), lambda: None, 20e-6, poll_s=0.0)  # type: ignore[arg-type]
+    assert not in_powerup.reached and in_powerup.final_error_nm == pytest.approx(-300e3, rel=1e-9)
+    a, b = InProcessLink.pair("truth")
+    with pytest.raises(ValueError, match="unknown truth frame"):
+        TruthClient(link=a, origins={"lab": 0.0})
+    a.close()
+    b.close()
+
+
 # ---------------------------------------------------------------------- firmware and client (lock-step)
 @pytest.mark.parametrize(("powerup_m", "direction"), [(-300e-6, "forward"), (250e-6, "backward"), (120e-6, "both")])
 def test_reference_finds_the_mark_from_either_side_and_zeroes_on_it(powerup_m: float, direction: str) -> None:
