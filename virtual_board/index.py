@@ -64,11 +64,14 @@ def _rng(seed: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), _SEED_TAG])))
 
 
+def _draw_powerup(config: BoardConfig, rng: np.random.Generator) -> float:
+    return config.powerup_m + config.powerup_span_m * (float(rng.random()) - 0.5)
+
+
 def powerup_position(config: BoardConfig, seed: int) -> float:
     """The power-up position in the stage frame (m): ``powerup_m`` plus a uniform draw in
     +-``powerup_span_m`` / 2 for board seed ``seed`` (the first draw of the index generator)."""
-    u = float(_rng(seed).random())
-    return config.powerup_m + config.powerup_span_m * (u - 0.5)
+    return _draw_powerup(config, _rng(seed))
 
 
 def frame_origins(powerup_m: float, mark_m: float) -> dict[str, float]:
@@ -90,8 +93,7 @@ class IndexChannel:
 
     def __init__(self, config: BoardConfig, seed: int) -> None:
         self._rng = _rng(seed)
-        u = float(self._rng.random())  # the power-up draw (powerup_position: the same first draw)
-        self.powerup_m = config.powerup_m + config.powerup_span_m * (u - 0.5)
+        self.powerup_m = _draw_powerup(config, self._rng)  # the first draw, as powerup_position
         self.reference_m = config.reference_mark_m
         self.mark_m = config.reference_mark_m - self.powerup_m
         self.beyond = self.mark_m <= 0.0  # at power-up the body is at 0 in its own frame
