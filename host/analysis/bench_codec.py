@@ -37,7 +37,7 @@ __all__ = ["TICK", "CODEC_OVER_FLOOR_TARGET", "framed_roundtrip", "deframed_roun
 TICK = [
     make("DRIVE_DC", volts=12.345, ramp_time=50e-6),
     make("ADVANCE", time_ns=123_456_789),
-    make("BOARD_SAMPLE", counts=81, voltage=12.345, periods=3, valid=True, generator=2, faults=0),
+    make("BOARD_SAMPLE", counts=81, voltage=12.345, periods=3, valid=True, generator=2, faults=0, index=False),
 ]
 _TICK_VALUES: list[tuple[str, dict[str, Any]]] = [(m.name, dict(m.values)) for m in TICK]
 _TICK_SPECS: list[tuple[MessageSpec, dict[str, Any]]] = [(spec(name), values) for name, values in _TICK_VALUES]
