@@ -576,7 +576,8 @@ _TABLE: tuple[MessageSpec, ...] = (
     MessageSpec(35, "REFERENCE", H2F, CMD, (
         Field("direction", "i8", minimum=-1, maximum=1,
               doc="+1 search forward, -1 backward, 0 both ways (forward first, then back past the start)"),
-        _position("range", "search distance from the start, per direction; 0 = parameter reference.range"),
+        _position("range", "search distance from the start, per direction, >= 0 (a negative one is NACKed "
+                           "OUT_OF_RANGE); 0 = parameter reference.range"),
     ), "Find the reference mark (modes COARSE, AUTO): step at reference.speed until the board's index "
        "fires, zero the position on the count latched at the mark, set REFERENCED and hold there. MOVING "
        "while it runs; moves_done counts it when found. No index within the range: MOVE_FAILED with "
