@@ -244,6 +244,18 @@ def test_a_search_that_runs_out_of_range_fails_with_its_code_and_keeps_the_zero(
         assert abs(board.true_position("mark")) <= LANDING_TOL_M
 
 
+def test_a_stage_that_does_not_step_fails_the_search_with_move_no_steps() -> None:
+    """The stall guard (coarse.stall_periods, 40) watches the search as it watches a move."""
+    with SimulatedAxis(seed=2, board_config=_fixed(-300e-6, alpha_m_per_v=1e-13)) as sim:
+        t0 = sim.time_s()
+        with pytest.raises(MoveFailed, match="MOVE_NO_STEPS") as failed:
+            sim.axis.reference("forward", timeout=5)
+        assert failed.value.status.last_error is ErrorCode.MOVE_NO_STEPS and not failed.value.status.referenced
+        # 40 periods at 1 mm/s / 180 nm = 5.6 kHz: about 7 ms (checked every 8 periods), then one period
+        assert sim.time_s() - t0 < 0.05
+        assert abs(sim.true_position_m) < 1e-6
+
+
 def test_stop_ends_a_search_and_the_frame_stays() -> None:
     with SimulatedAxis(seed=2, board_config=_fixed(-500e-6)) as sim:
         axis, board = sim.axis, sim.stack.board
