@@ -373,6 +373,7 @@ def test_stickslip_reference_on_a_process_stack(tmp_path: Path) -> None:
 
         st = json.loads(cli("status", "--json").stdout)
         assert st["referenced"] is False
+        assert "not referenced (positions relative to the power-up position" in cli("status").stdout
         r = cli("reference", "--direction", "backward", "--range", "20um", "--json")
         assert r.returncode == 1 and "REFERENCE_NOT_FOUND" in r.stderr and len(r.stderr.splitlines()) == 1
         assert json.loads(r.stdout)["last_error"] == "REFERENCE_NOT_FOUND"
@@ -383,7 +384,7 @@ def test_stickslip_reference_on_a_process_stack(tmp_path: Path) -> None:
         done = json.loads(r.stdout)
         assert done["result"] == "referenced" and done["referenced"] is True
         rows = cli("status").stdout
-        assert "yes (positions relative to the reference mark)" in rows, rows
+        assert "reference      referenced (positions relative to the reference mark)" in rows, rows
         with TruthClient(stack.truth_url, origins=stack.truth_origins) as truth, \
                 Positioner(stack.host_url, token=stack.token) as axis:
             truth.poll(1.0)

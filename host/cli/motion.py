@@ -188,8 +188,8 @@ def _status_rows(st: Status) -> list[tuple[str, str]]:
         ("target", format_length(st.target_m)),
         ("error", format_length(st.position_m - st.target_m, signed=True)),
         ("mode", st.mode.name.lower()),
-        ("referenced", "yes (positions relative to the reference mark)" if st.referenced
-         else "no (positions relative to the power-up position; `stickslip reference`)"),
+        ("reference", "referenced (positions relative to the reference mark)" if st.referenced
+         else "not referenced (positions relative to the power-up position; `stickslip reference`)"),
         ("flags", ", ".join(st.flag_names) or "-"),
         ("last error", st.last_error.name),
         ("voltage", f"{st.voltage_v:.3f} V"),
