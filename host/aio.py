@@ -183,6 +183,18 @@ class AsyncPositioner:
         """Start a relative move of ``distance`` from the present target."""
         return AsyncMove(self, await self._call(lambda: self.sync.move_by(distance)))
 
+    async def reference(self, direction: int | str = "both", search_range: float | str | None = None) -> AsyncMove:
+        """Start the reference search (:meth:`host.client.Positioner.reference`: direction
+        ``"forward"``, ``"backward"`` or ``"both"``, up to ``search_range``); ``await
+        move.wait(timeout)`` ends when the mark is found and the position zeroed on it."""
+        status = await self._call(lambda: self.sync.reference(direction, search_range, wait=False))
+        assert isinstance(status, MoveStatus)
+        return AsyncMove(self, status)
+
+    async def referenced(self) -> bool:
+        """Positions are relative to the reference mark (reads the status)."""
+        return (await self.status()).referenced
+
     async def stop(self) -> None:
         """Stop the move and hold the present position."""
         await self._call(lambda: self.sync.stop())
@@ -231,7 +243,9 @@ class AsyncPositioner:
     async def telemetry(self, rate_hz: float, duration_s: float | None = None, *,
                         poll_s: float = 0.02) -> AsyncIterator[TelemetrySample]:
         """Stream telemetry at ``rate_hz`` for ``duration_s`` (or until the caller stops
-        iterating), collected every ``poll_s``; the firmware's rate is restored afterwards."""
+        iterating), collected every ``poll_s``; the firmware's rate is restored when the
+        stream ends. To stop early, iterate inside ``contextlib.aclosing(...)`` so that
+        happens at once rather than when the generator is collected."""
         sync = self.sync
         previous = await self.get_param("telemetry.rate_hz")
         await self.set_param("telemetry.rate_hz", rate_hz)

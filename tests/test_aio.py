@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import os
 import time
@@ -119,11 +120,42 @@ def test_telemetry_streams_and_restores_the_rate(stack: CanStack) -> None:
     async def main() -> tuple[list[int], float, float]:
         async with AsyncPositioner(_url(stack, 0)) as x:
             before = await x.get_param("telemetry.rate_hz")
-            times = [s.time_us async for s in x.telemetry(1000.0, 0.3)]
+            times: list[int] = []
+            # until 30 samples (lock-step time runs slower than the wall's here), closed at once
+            async with contextlib.aclosing(x.telemetry(1000.0)) as stream:
+                async for sample in stream:
+                    times.append(sample.time_us)
+                    if len(times) >= 30:
+                        break
             return times, before, await x.get_param("telemetry.rate_hz")
 
     times, before, after = asyncio.run(main())
-    assert after == before
-    assert len(times) >= 10
+    assert after == before and len(times) == 30
     steps = sorted(b - a for a, b in itertools.pairwise(times))
     assert steps[len(steps) // 2] == pytest.approx(1000, abs=60)  # 1 kHz in the firmware's time (us)
+
+
+
+def test_reference_then_a_move_lands_relative_to_the_mark() -> None:
+    """On a stack of its own (the module's axes stay in the power-up frame): seed 11's stage
+    powered up 52 um past its mark, so the backward search is short."""
+    ch = f"virtual:stickslip-aio-ref-{os.getpid()}"
+    with CanStack(ch, axes=1, lockstep=True, seed=11) as stack:
+        mark = stack.board(0).frame_origins()["mark"]
+        assert mark == pytest.approx(-52.09e-6, abs=0.01e-6)
+
+        async def main() -> tuple[bool, bool, float, float]:
+            async with AsyncPositioner(_url(stack, 0)) as x:
+                before = await x.referenced()
+                search = await x.reference("backward")
+                zeroed = (await search.wait(60)).position_m
+                after = await x.referenced()
+                final = await (await x.move_to("30um")).wait(60)
+                return before, after, zeroed, final.position_m
+
+        before, after, zeroed, pos = asyncio.run(main())
+        assert not before and after
+        assert abs(pos - 30e-6) <= 5 * NM
+        assert abs(zeroed) < 1e-6  # the search holds where it stopped, just past the mark
+        assert abs(stack.board(0).true_position("mark") - 30e-6) <= 10 * NM  # on truth: 30 um past the mark
+        assert stack.errors() == []
