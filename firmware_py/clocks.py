@@ -8,8 +8,10 @@ started; the difference is the tick's lateness (SPEC §6).
   to the deadline, optionally plus a seeded, uniform lateness in ``[0, jitter * period)``
   (``--jitter``), so tick instants are perturbed but never early and never reordered.
   Work done by tasks takes zero virtual time unless a task calls :meth:`VirtualClock.consume`
-  (used to emulate a slow task when testing the missed-tick policy). Bit-for-bit
-  deterministic for a given seed.
+  (used to emulate a slow task when testing the missed-tick policy). Missed ticks (a
+  seeded rate) and stalls (given instants and lengths: the whole firmware process
+  descheduled, as a loaded machine or a debugger does) make the next tick come later.
+  Bit-for-bit deterministic for a given seed.
 * :class:`WallClock` -- real time on ``time.perf_counter_ns``: sleeps until shortly before
   the deadline, then spins, so lateness is the machine's true scheduling jitter. Hold
   1-2 kHz on a laptop; 20 kHz is a lock-step rate.
@@ -17,9 +19,11 @@ started; the difference is the tick's lateness (SPEC §6).
 
 from __future__ import annotations
 
+import math
 import random
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterable
 
 __all__ = ["TickSource", "VirtualClock", "WallClock"]
 
@@ -59,10 +63,16 @@ class VirtualClock(TickSource):
     ``missed_rate``: the probability (0 <= p <= 0.5) that a tick comes one whole period
     late, so the executive skips the slot after it (a missed tick, as a loaded machine
     makes them), drawn from a stream of its own (the jitter draws do not change).
+    ``stalls``: ``(t_s, duration_s)`` pairs, s: the firmware gets no CPU from ``t_s`` for
+    ``duration_s``, so the first tick due at or after ``t_s`` starts no earlier than
+    ``t_s + duration_s`` (the executive counts the slots in between as missed; in
+    lock-step the board then integrates the whole gap with the last drive, which is what a
+    stalled firmware's board does). 0 <= t_s, 0 < duration_s <= 60 s; at most 1000 of them.
+    Each stall acts once and changes no random draw.
     """
 
     def __init__(self, tick_hz: float = 20_000.0, jitter: float = 0.0, seed: int = 0,
-                 missed_rate: float = 0.0) -> None:
+                 missed_rate: float = 0.0, stalls: Iterable[tuple[float, float]] = ()) -> None:
         super().__init__(tick_hz)
         if not (0.0 <= jitter < 1.0):
             raise ValueError(f"jitter {jitter!r} outside [0, 1) of a period")
@@ -70,6 +80,10 @@ class VirtualClock(TickSource):
             raise ValueError(f"missed tick rate {missed_rate!r} outside [0, 0.5]")
         self.jitter = float(jitter)
         self.missed_rate = float(missed_rate)
+        #: the stalls still to come, as (start ns, end ns), in time order
+        self._stalls = _stall_windows(stalls)
+        #: the stalls that have acted so far
+        self.stalls_taken = 0
         self._rng = random.Random(seed)
         self._miss_rng = random.Random(seed ^ 0x4D1557ED)
         self._now_ns = 0
@@ -82,6 +96,12 @@ class VirtualClock(TickSource):
             deadline_ns += int(self._rng.random() * self.jitter * self.period_ns)
         if self.missed_rate > 0.0 and self._miss_rng.random() < self.missed_rate:
             deadline_ns += self.period_ns  # a whole period late: the next slot is missed
+        stalls = self._stalls
+        while stalls and deadline_ns >= stalls[0][0]:
+            _, end_ns = stalls.pop(0)
+            self.stalls_taken += 1
+            if end_ns > deadline_ns:
+                deadline_ns = end_ns  # the firmware had no CPU until the stall's end
         if deadline_ns > self._now_ns:  # (never earlier than now: a task may have consumed time)
             self._now_ns = deadline_ns
         return self._now_ns
@@ -91,6 +111,25 @@ class VirtualClock(TickSource):
         if ns < 0:
             raise ValueError("cannot consume negative time")
         self._now_ns += int(ns)
+
+
+def _stall_windows(stalls: Iterable[tuple[float, float]]) -> list[tuple[int, int]]:
+    """Validated stalls as (start ns, end ns), in time order (see :class:`VirtualClock`)."""
+    windows: list[tuple[int, int]] = []
+    for item in stalls:
+        try:
+            start_s, duration_s = (float(v) for v in item)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"stall {item!r} is not a (t_s, duration_s) pair") from exc
+        if not (math.isfinite(start_s) and start_s >= 0.0):
+            raise ValueError(f"stall start {start_s!r} s must be finite and >= 0")
+        if not (math.isfinite(duration_s) and 0.0 < duration_s <= 60.0):
+            raise ValueError(f"stall duration {duration_s!r} s outside (0, 60]")
+        start_ns = round(start_s * 1e9)
+        windows.append((start_ns, start_ns + round(duration_s * 1e9)))
+        if len(windows) > 1000:
+            raise ValueError("more than 1000 stalls")
+    return sorted(windows)
 
 
 class WallClock(TickSource):

@@ -35,6 +35,17 @@ the board's period count moved. A PRE_RAMP sample (the board ramping a DC level 
 books no step. Coarse also starts the generator from 0 V itself when a DC level would take
 more than a quarter tick to ramp down (``DriveStop`` below the stick limit first).
 
+Lease. Every coarse DRIVE_SAWTOOTH states how many periods the board may start on it:
+N = min(f H, |e_pred| / s_next), at least 1, at most 255, with H = max(2 ms, 4 ticks) the
+time to the next update with slack (the board port refreshes an unchanged drive every
+1 ms) and s_next the step the drive's own amplitude makes by (1.18). The board parks at
+0 V when they have run (``virtual_board.board``). So a tick that comes late, or a
+stalled firmware, pauses stepping at a period boundary instead of running blind: the
+stage stops short of the target (within the friction map's variation of N steps), never
+more than a step past it, and nothing faults unless the stall outlasts the board's
+watchdog. Steady stepping never pauses (N covers two refresh intervals); open-loop
+sawtooth drives state no lease (the board's own 100-period lease bounds them).
+
 Arrival (:func:`firmware_py.coarse.planned_last_step`): within one full step of the target
 the last period is U = U0 + d / alpha, so fine starts next to the target at 0 V; the move
 is handed over once |e_pred| <= ``coarse.last_step_window`` or no step would reduce it.
@@ -136,9 +147,17 @@ _PRE_RAMP_TICKS = 0.25
 
 
 #: at most this share of the predicted error is travelled between two ticks in coarse mode:
-#: a quarter, so that a tick or two missed on a loaded machine (the board steps on with the
-#: last command) still ends short of the target or just past it, not microns past
+#: a quarter, so that a tick or two late on a loaded machine changes little; the drive's lease
+#: (below) is what bounds a longer gap
 _TICK_TRAVEL_FRACTION = 0.25
+
+#: a coarse drive's lease covers at least this long (s): two of the board port's 1 ms
+#: refreshes of an unchanged drive, so steady stepping never pauses between them
+_LEASE_HORIZON_S = 2e-3
+#: ... and at least this many ticks (slow wall-clock ticks: one late tick must not pause)
+_LEASE_HORIZON_TICKS = 4
+#: the DRIVE_SAWTOOTH lease field's largest value (u8)
+_MAX_LEASE = 255
 
 
 class _Phase:
@@ -286,6 +305,7 @@ class Firmware:
         # a DC level above this is ramped to 0 V before stepping starts (_coarse_tick)
         self._pre_ramp_v = _PRE_RAMP_TICKS * self.tick_s * self._stop_rate
         self._board_timeout = pv["watchdog.board_timeout"]
+        self._lease_horizon_s = max(_LEASE_HORIZON_S, _LEASE_HORIZON_TICKS * self.tick_s)
         self._host_timeout = pv["watchdog.host_timeout"]
         self._fine_enter = pv["handover.fine_enter"]
         self._last_step_window = pv["coarse.last_step_window"]
@@ -984,13 +1004,23 @@ class Firmware:
             return stop
         self._last_saw = cmd
         freq, rise = cmd.frequency_hz, cfg.rise_fraction
+        # The drive's lease (periods it may start): as many as run until the next update
+        # with slack, and never more than the predicted error needs, so that a late or
+        # stalled tick pauses the board at 0 V short of the target instead of stepping past
+        # it blind (module docstring, "Lease"). nxt != 0 here (else "arrived" above).
+        lease = abs_e / abs(nxt)  # int(max(1, min(...))), written out
+        horizon = freq * self._lease_horizon_s
+        if horizon < lease:
+            lease = horizon
+        lease = 1 if lease < 1.0 else (_MAX_LEASE if lease >= _MAX_LEASE else int(lease))
         # unchanged (saturated, far from the target: most coarse ticks)? Send the same
-        # object again: drives are never modified once built
+        # object again: drives are never modified once built. Not when the generator is
+        # IDLE (parked at a lease's end): a new object, so that the port sends it now
         prev = self._drive
         if (type(prev) is DriveSawtooth and prev.amplitude_v == amp and prev.frequency_hz == freq
-                and prev.rise_fraction == rise):
+                and prev.rise_fraction == rise and prev.lease_periods == lease and self._generator != GEN_IDLE):
             return prev
-        return DriveSawtooth(amp, freq, rise)
+        return DriveSawtooth(amp, freq, rise, lease)
 
     def _on_periods(self, n: int, completed: SawtoothCommand | None) -> None:
         """The board completed ``n`` sawtooth periods since the last sample, running

@@ -1,7 +1,9 @@
-"""The board bounds what it does alone (issue 10, items 1-2): a sawtooth drive is a lease of
-``drive_lease_periods`` (100) periods; a firmware that stops refreshing it (killed,
-stalled) leaves at most 100 steps (18 um) of blind travel, the board ramps to 0 V without a
-slip and latches LEASE. A firmware that was only late counts the trip and steps on; one
+"""The board bounds what it does alone (issue 10, items 1-2; issue 11, item 4): a sawtooth
+drive is a lease. Its own (DRIVE_SAWTOOTH.lease, stated by the coarse loop): the board
+starts at most that many periods, then parks at 0 V at the period boundary without a fault
+and resumes on the next drive. The board's (``drive_lease_periods``, 100 periods, for a
+drive that states none): unrefreshed, at most 100 steps (18 um) of blind travel, the board
+ramps to 0 V without a slip and latches LEASE. A firmware that was only late steps on; one
 that was gone long enough for the board's watchdog faults (BOARD_FAULT) instead of resuming
 silently. Judged on the board's true position (SPEC §6)."""
 
@@ -60,10 +62,11 @@ def test_a_refreshed_drive_runs_on_and_a_dc_level_is_not_leased() -> None:
 @pytest.mark.parametrize("seconds_dead", [20e-3, 1.0])
 def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds_dead: float) -> None:
     """The firmware stops ticking mid-move (killed, or SIGSTOPped and continued); the board
-    runs on alone. Blind travel <= 20 um on truth, 0 slips after the lease. Back after 20 ms
-    (late, the board's watchdog did not trip): the lease trip is counted and stepping goes
-    on to the target. Back after 1 s: the board's watchdog has tripped and the firmware
-    latches FAULT with BOARD_FAULT; it does not resume the move."""
+    runs on alone, at most the last drive's lease (20 periods at 10 kHz: 2 ms), then parks
+    at 0 V: blind travel <= lease x step on truth, 0 slips after it. Back after 20 ms (late,
+    the board's watchdog did not trip): nothing faulted, stepping goes on to the target.
+    Back after 1 s: the board's watchdog has tripped and the firmware latches FAULT with
+    BOARD_FAULT; it does not resume the move."""
     with build_lockstep(seed=3, board_config=BoardConfig()) as stack:
         fw, board, ex = stack.firmware, stack.board, stack.executive
         assert fw.set_mode(Mode.AUTO) == ErrorCode.OK
@@ -71,10 +74,16 @@ def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds
         assert fw.move_abs(1e-3) == ErrorCode.OK
         ex.advance(2000)  # 100 ms: stepping at full speed
         assert board.amplifier.generator == GeneratorState.RUNNING
-        x_dead, t_dead = _truth(board), board.t_s
+        x_dead, t_dead, periods_dead = _truth(board), board.t_s, board.amplifier.periods_completed
+        left = board.amplifier.lease_periods_left  # what the last drive the board got allows
+        assert left is not None and 10 <= left <= 21  # 20 periods (f H = 10 kHz x 2 ms) + the one running
         board.advance_to(t_dead + seconds_dead)  # the firmware is gone; board time goes on
         blind = abs(_truth(board) - x_dead)
-        assert 0.5 * LEASE * STEP <= blind <= 20e-6  # (it was 539 um with the watchdog alone)
+        run = board.amplifier.periods_completed - periods_dead
+        assert run == left and board.amplifier.lease_pauses == 1  # parked at the lease's end
+        # (it was 539 um with the watchdog alone, <= 18 um with the board's 100-period lease)
+        assert 0.9 * (run - 1) * STEP <= blind <= 1.1 * run * STEP + 200e-9
+        assert not board.status().faults & BoardFault.LEASE
         slips = board.contact.slip_events
         board.advance_to(board.t_s + 10e-3)
         assert board.contact.slip_events == slips
@@ -84,12 +93,12 @@ def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds
         ex.advance(int(round(board.t_s * 20_000.0)) - ex.slot + 2)
         st = fw.status()
         if seconds_dead < board.config.watchdog_timeout_s:
-            assert st.mode == Mode.AUTO and st.counters.lease_trips == 1 and not st.flags & StatusFlag.FAULT
+            assert st.mode == Mode.AUTO and st.counters.lease_trips == 0 and not st.flags & StatusFlag.FAULT
             for _ in range(2000):
                 ex.advance(20)
                 if fw.status().counters.moves_completed:
                     break
-            assert abs(_truth(board) - 1e-3) <= 2.48e-9 and fw.status().counters.lease_trips == 1
+            assert abs(_truth(board) - 1e-3) <= 2.48e-9 and fw.status().counters.faults == 0
             assert not board.status().faults & BoardFault.LEASE
             return
         assert st.mode == Mode.FAULT and st.flags & StatusFlag.BOARD_FAULT
@@ -145,7 +154,7 @@ def test_a_latched_board_watchdog_refuses_drives_until_cleared() -> None:
         x = _truth(board)
         peer = port.peer
         before = peer.stream_nacks
-        peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=5000.0, rise_fraction=1.0)
+        peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=5000.0, rise_fraction=1.0, lease=0)
         peer.send("DRIVE_DC", volts=80.0, ramp_time=0.0)
         peer.pump()
         assert peer.stream_nacks - before == 2

@@ -18,6 +18,13 @@ Drive modes (SPEC §2.3):
   period boundary, so leaving sawtooth mode always ends at 0 V (bumpless). Started from
   a DC level other than 0 V, the board first ramps to 0 V below the stick limit.
   f = 0 or U = 0 parks the generator at 0 V.
+* Sawtooth lease (``periods`` N >= 1 on a sawtooth command): the generator starts at most
+  N periods after the command, the period in progress not counted; at the end of the
+  last one it parks at 0 V (the period boundary: no edge is cut, nothing slips) and waits
+  for the next command, which starts a period at once (:attr:`Amplifier.lease_pauses`
+  counts the parks). Every sawtooth command restates its lease. N = 0: no lease of its
+  own (the board's ``drive_lease_periods`` still bounds it, see ``board.py``). This is a
+  function generator's burst count: the board runs what it was fed, nothing more.
 * Safe ramp: a ramp to 0 V at the board's safe slope (watchdog, stop), then DC hold.
 
 The clamp is absolute: every requested level beyond +-v_limit is clamped and counted,
@@ -33,7 +40,7 @@ from protocol.enums import BoardMode, GeneratorState
 from protocol.messages import spec
 from virtual_board.config import BoardConfig
 
-__all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ", "GENERATOR_MIN_HZ"]
+__all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ", "GENERATOR_MIN_HZ", "MAX_LEASE_PERIODS"]
 
 #: Highest sawtooth frequency the generator accepts (Hz): the generator's hardware limit,
 #: which is also the range of the protocol's DRIVE_SAWTOOTH frequency field. It is wider
@@ -50,6 +57,9 @@ GENERATOR_MIN_HZ = next(f.scale for f in spec("DRIVE_SAWTOOTH").fields if f.name
 _DC = BoardMode.DC
 _SAWTOOTH = BoardMode.SAWTOOTH
 _SAFE_RAMP = BoardMode.SAFE_RAMP
+#: longest sawtooth lease a command may state (periods): DRIVE_SAWTOOTH's u8 lease field
+MAX_LEASE_PERIODS = 255
+_NO_PARK = 1 << 62  # a period count no lease reaches
 _IDLE = int(GeneratorState.IDLE)
 _PRE_RAMP = int(GeneratorState.PRE_RAMP)
 _RUNNING = int(GeneratorState.RUNNING)
@@ -100,6 +110,10 @@ class Amplifier:
         self._fall = 0.0
         # safe ramp: sawtooth to start when the ramp reaches 0 V
         self._after_ramp: SawtoothParams | None = None
+        # the sawtooth lease: periods_completed at which the generator parks (_NO_PARK: none)
+        self._park_at = _NO_PARK
+        self.lease_pauses: int = 0
+        """Times the generator parked at 0 V because a sawtooth command's lease had run out."""
 
     # ----------------------------------------------------------------- commands
     def _level(self, volts: float) -> float:
@@ -117,13 +131,19 @@ class Amplifier:
         if not (math.isfinite(ramp_s) and ramp_s >= 0.0):
             raise ValueError(f"ramp time {ramp_s!r} must be >= 0")
         target = self._level(volts)
+        self._park_at = _NO_PARK
         self._saw = self._pending = self._after_ramp = None
         self._stop_requested = False
         self._ramp_to(target, abs(target - self.v) / ramp_s if ramp_s > 0.0 else math.inf)
         self.mode = _DC
 
-    def command_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None) -> None:
-        """Run the sawtooth generator (parameters apply at the next period boundary)."""
+    def command_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None,
+                         periods: int = 0) -> None:
+        """Run the sawtooth generator (parameters apply at the next period boundary) for at
+        most ``periods`` (0..255; 0 = no lease of its own) periods started after this command."""
+        if not (isinstance(periods, int | float) and 0 <= periods <= MAX_LEASE_PERIODS and periods == int(periods)):
+            raise ValueError(f"sawtooth lease {periods!r} is not a whole number in [0, {MAX_LEASE_PERIODS}] periods")
+        periods = int(periods)  # (the wire decodes a field with a unit as a float)
         if rise_fraction is None:
             rise_fraction = self._cfg.default_rise_fraction
         if not (math.isfinite(rise_fraction) and 0.0 <= rise_fraction <= 1.0):
@@ -135,6 +155,13 @@ class Amplifier:
         amplitude = self._level(amplitude_v)
         frequency, rise = float(frequency_hz), float(rise_fraction)
         self._stop_requested = False
+        if periods:
+            # the period in progress (if any) runs on: the lease counts the ones after it
+            saw = self._saw
+            running = self.mode is _SAWTOOTH and saw is not None and not saw.parked
+            self._park_at = self.periods_completed + periods + (1 if running else 0)
+        else:
+            self._park_at = _NO_PARK
         if self.mode is _SAWTOOTH:
             saw = self._saw
             if saw is None or saw.parked:
@@ -172,6 +199,7 @@ class Amplifier:
 
     def safe_ramp(self) -> None:
         """Abandon whatever runs and ramp to 0 V at the safe slope (watchdog)."""
+        self._park_at = _NO_PARK
         self._saw = self._pending = self._after_ramp = None
         self._stop_requested = False
         self._ramp_to(0.0, self._cfg.safe_ramp_v_per_s)
@@ -183,6 +211,14 @@ class Amplifier:
         if self.mode is _SAWTOOTH:
             return self._saw is not None and not self._saw.parked
         return self._after_ramp is not None
+
+    @property
+    def lease_periods_left(self) -> int | None:
+        """Periods the generator may still complete (the one in progress included) before
+        the last sawtooth command's lease parks it; None without a lease."""
+        if self._park_at == _NO_PARK:
+            return None
+        return max(0, self._park_at - self.periods_completed)
 
     @property
     def generator(self) -> int:
@@ -288,6 +324,12 @@ class Amplifier:
             self._saw = None
             self._target, self._rate = 0.0, 0.0
             self.mode = _DC
+        elif self.periods_completed >= self._park_at:
+            # the lease has run out: park at 0 V (generator IDLE) until the next command
+            self._park_at = _NO_PARK
+            self._saw = self._pending = None
+            self._tau = 0.0
+            self.lease_pauses += 1
         elif self._pending is not None:
             self._start_period(self._pending)
         else:

@@ -51,7 +51,7 @@ class DirectBoardPort(BoardPort):
         b = self.board
         try:
             if isinstance(drive, DriveSawtooth):  # (the most frequent first: coarse ticks)
-                b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction)
+                b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction, drive.lease_periods)
             elif isinstance(drive, DriveDC):
                 b.drive_dc(drive.volts, drive.ramp_s)
         except DriveRefused:
@@ -111,9 +111,12 @@ def build_lockstep(
     via_protocol: bool = True,
     drive_refresh_s: float = 1e-3,
     missed_tick_rate: float = 0.0,
+    stalls: Sequence[tuple[float, float]] = (),
 ) -> LockstepStack:
     """A lock-step stack. ``via_protocol=False`` bypasses the link (benchmark baseline);
-    ``drive_refresh_s``: how often the board port re-sends an unchanged drive (s, 0 = every tick)."""
+    ``drive_refresh_s``: how often the board port re-sends an unchanged drive (s, 0 = every tick);
+    ``jitter``, ``missed_tick_rate`` and ``stalls`` ((t_s, duration_s) pairs, s) go to the
+    :class:`~firmware_py.clocks.VirtualClock`."""
     cfg = replace(board_config or BoardConfig(), noise_rms_m=noise_m)
     board = VirtualBoard(cfg, seed=seed)
     server: BoardServer | None = None
@@ -126,7 +129,7 @@ def build_lockstep(
     else:
         port = DirectBoardPort(board)
     firmware = Firmware(port, tick_hz=tick_hz, params=params)
-    clock = VirtualClock(tick_hz, jitter=jitter, seed=seed ^ 0x5EED, missed_rate=missed_tick_rate)
+    clock = VirtualClock(tick_hz, jitter=jitter, seed=seed ^ 0x5EED, missed_rate=missed_tick_rate, stalls=stalls)
     executive = Executive(clock)
     firmware.use_executive(executive)
     executive.add_task("control", firmware.tick, period_ticks=1, priority=0)
