@@ -6,19 +6,33 @@ Ki = 7,940 1/s). The proportional path is direct; the integrator is trapezoidal 
 
     I_k = I_{k-1} + Kp Ki dt_k (e_k + e_{k-1}) / 2,     u_k = FF_k + Kp e_k + I_k
 
-with dt_k the measured interval between the samples (time is an argument; under jitter
-the integrator integrates the time that actually passed). Tustin keeps the continuous
-design's phase at the crossover (~2.7e3 rad/s, where Ki T/2 ~ 0.2 rad adds < 1 deg of
-error), unlike forward Euler.
+with dt_k the real time between the samples (the tick's actual start times: time is an
+argument), clamped to ``MAX_DT_TICKS`` (2) nominal ticks T (below). Tustin keeps the
+continuous design's phase at the crossover (~2.7e3 rad/s, where Ki T/2 ~ 0.2 rad adds
+< 1 deg of error), unlike forward Euler.
 
 Output path (in this order): clamp |u| <= ``fine.voltage_limit`` (150 V), then the rate
-limiter |u_k - v_k| <= R T, where v_k is the *board's reported output* at the sample and
-T the nominal tick: the command is sent as ``DriveDC(u_k, ramp_s=T)``, which the board
-ramps from its present output, so the slope the contact sees is (u_k - v_k)/T <= R
-(``fine.rate_limit``, default 1e6 V/s, below the 1.7e6 V/s stick limit) even when jitter
-cuts a ramp short. R carries a 0.1 % margin for DAC quantisation. With
-``fine.rate_limit_enabled`` = 0 the command is a bare jump (ramp_s = 0): it slips beyond
-~35 V (for study only).
+limiter |u_k - v_k| <= R dt_k, where v_k is the *board's reported output* at the sample:
+the limiter is in volts per second of real time (``fine.rate_limit`` R, default 1e6 V/s,
+below the 1.7e6 V/s stick limit), so a late tick (jitter, dt_k > T) gets the voltage its
+longer interval allows and the drive is not slower than designed. The command is sent as
+``DriveDC(u_k, ramp_s)`` with ramp_s = max(T, |u_k - v_k| / R), which the board ramps from
+its present output: the slope the contact sees is at most R whatever the interval (a
+change bigger than R T, allowed after a late tick, is ramped over longer than a tick, and
+the next tick starts from wherever that ramp is). R carries a 0.1 % margin for DAC
+quantisation. With ``fine.rate_limit_enabled`` = 0 the command is a bare jump
+(ramp_s = 0): it slips beyond ~35 V (for study only).
+
+Why dt_k is clamped to 2 T. A tick up to one period late is jitter: the executive runs it
+and the limiter grants its whole interval. Anything longer means slots were missed (the
+executive skipped them, SPEC §3.1) or the firmware stalled, and the loop must not catch
+up in a burst: granted R x 50 ms after a 50 ms stall, the limiter would bound nothing
+(50 kV) and one stale sample would commit the PI's whole demand, plus an integrator that
+integrated the error across the gap (Kp Ki x 50 ms = 1.5e11 V/m: 150 V for 1 nm), to an
+open-loop ramp tens of ticks long: no slip (the ramp is at R), but motion the loop did not
+decide tick by tick. Clamped, the loop resumes at its designed rate after any gap: the
+limiter grants at most 2 R T, the integrator adds at most two ticks' worth, and both use
+the same dt_k, so P, I and the limiter stay on one time base (anti-windup as below).
 
 Anti-windup: conditional integration (clamping). Whenever the applied output differs
 from the unlimited command (clamp *or* rate limiter active) and the tick's integrator
@@ -46,10 +60,14 @@ from dataclasses import dataclass
 from firmware_py.feedforward import SubStepModel, plan_profile
 from protocol.enums import FineController
 
-__all__ = ["FineConfig", "FineOutput", "PIController", "FineLoop", "rate_limit"]
+__all__ = ["FineConfig", "FineOutput", "PIController", "FineLoop", "rate_limit", "RATE_MARGIN", "MAX_DT_TICKS"]
 
 #: the rate limiter uses this share of fine.rate_limit (DAC-quantisation margin)
 RATE_MARGIN = 0.999
+
+#: the interval a tick's limiter and integrator use is clamped to this many nominal ticks
+#: (a late tick gets its real interval; a stall or missed slots never a burst: see the module)
+MAX_DT_TICKS = 2.0
 
 # FineController.TWO_DOF as a module constant: an Enum member read through its class costs
 # ~65 ns on Python 3.11 (EnumType.__getattr__ disables the fast attribute path), and
@@ -234,27 +252,33 @@ class FineLoop:
         pi = self.pi
         tick_s = self.tick_s
         t_prev = self._t_prev
-        dt = tick_s if t_prev is None else t_s - t_prev
+        dt = tick_s if t_prev is None else t_s - t_prev  # real time since the last sample
         self._t_prev = t_s
         enabled = cfg.rate_limit_enabled
-        ramp_s = tick_s if enabled else 0.0
         ff = 0.0
         if self.kind is _TWO_DOF:
-            # the model followed last tick's feedforward ramp for dt
-            self._m, self._ff_v = self._model.advance(self._m, self._ff_v, self._ff_cmd, ramp_s, dt)
+            # the model followed last tick's feedforward ramp (over that command's ramp time)
+            # for the real dt: the model is a simulation of the stage, not a controller state
+            last_ramp = self.ramp_s if self._last_parts is not None else (tick_s if enabled else 0.0)
+            self._m, self._ff_v = self._model.advance(self._m, self._ff_v, self._ff_cmd, last_ramp, dt)
             if self._profile:
                 self._ff_cmd = self._profile.pop(0)
             ff = self._ff_cmd
             ref = self._x0 + self._m + self._offset_m  # reference_m
         else:
             ref = self.target_m
+        # the interval the integrator and the limiter use: real, clamped (module: "Why dt_k
+        # is clamped"); max(0, min(dt, MAX_DT_TICKS T)), written out
+        dt_max = MAX_DT_TICKS * tick_s
+        dt = dt_max if dt > dt_max else (dt if dt > 0.0 else 0.0)
         e = ref - position_m
         p_v = pi.kp * e
         # PIController.increment, inlined (same expression)
         e_prev = pi._e_prev
-        inc = pi.kp * pi.ki * max(dt, 0.0) * 0.5 * (e + (e if e_prev is None else e_prev))
+        inc = pi.kp * pi.ki * dt * 0.5 * (e + (e if e_prev is None else e_prev))
         lim = cfg.voltage_limit_v
-        max_step = cfg.rate_limit_v_per_s * RATE_MARGIN * tick_s  # the rate limiter's, per tick
+        rate = cfg.rate_limit_v_per_s * RATE_MARGIN
+        max_step = rate * dt  # the rate limiter's, in V/s of real time
         base = ff + p_v + pi.integrator_v
         u_free = base + inc
         u = max(-lim, min(lim, u_free))  # _limit, inlined: the clamp, then the rate limiter
@@ -275,6 +299,13 @@ class FineLoop:
         pi.integrator_v = i_v = max(-ilim, min(ilim, pi.integrator_v + inc))
         pi._e_prev = e
         rate_limited = enabled and abs(max(-lim, min(lim, u_free)) - u) > 1e-12
+        if enabled:
+            # ramped over a tick, or longer when the change is bigger than R T (a late
+            # tick's): the slope stays <= R whatever the interval
+            change = u - board_v if u > board_v else board_v - u
+            ramp_s = change / rate if change > rate * tick_s else tick_s
+        else:
+            ramp_s = 0.0
         self._last_volts = u
         self.ramp_s = ramp_s
         self.saturated = saturated

@@ -21,7 +21,7 @@ from test_firmware_fakes import FakeBoard
 
 from firmware_py.board_port import COUNT_M, BoardPort, DriveDC
 from firmware_py.feedforward import SubStepModel, plan_profile
-from firmware_py.fine import RATE_MARGIN, FineConfig, FineLoop, FineOutput
+from firmware_py.fine import MAX_DT_TICKS, RATE_MARGIN, FineConfig, FineLoop, FineOutput
 from host.sim.lockstep import DirectBoardPort
 from protocol.enums import FineController
 from virtual_board import BoardConfig, VirtualBoard
@@ -245,7 +245,8 @@ def test_fine_loop_start_is_bumpless() -> None:
 )
 def test_rate_limit_never_exceeded(kind: FineController, rate: float, targets: list[float], noise: float,
                                    seed: int) -> None:
-    """|u_k - v_k| <= R T for every command, whatever the targets and the sensor do."""
+    """|u_k - v_k| <= R dt_k (the real interval, clamped to MAX_DT_TICKS ticks) and a ramp at
+    <= R for every command, whatever the targets and the sensor do."""
     rng = np.random.default_rng(seed)
     loop = FineLoop(FineConfig(controller=kind, rate_limit_v_per_s=rate), TS)
     board = FakeBoard()
@@ -253,6 +254,7 @@ def test_rate_limit_never_exceeded(kind: FineController, rate: float, targets: l
     loop.start(0.0, 0.0, 0.0, 0.0)
     drive: DriveDC | None = None
     k = 0
+    t_prev = 0.0
     for tgt in targets:
         loop.set_target(tgt)
         for _ in range(15):
@@ -263,7 +265,13 @@ def test_rate_limit_never_exceeded(kind: FineController, rate: float, targets: l
             x = s.counts * COUNT_M + noise * rng.standard_normal()
             out = loop.update(t, x, s.voltage_v)
             assert abs(out.volts) <= 150.0
-            assert abs(out.volts - s.voltage_v) <= rate * TS * RATE_MARGIN * (1 + 1e-12)
+            # (+ 1e-12 V: the difference of two voltages near 150 V carries ~1e-14 V of
+            # rounding, which matters when the interval is a nanosecond, as it is here when
+            # a jittered instant falls before the board's time)
+            change = abs(out.volts - s.voltage_v)
+            assert change <= rate * min(t - t_prev, MAX_DT_TICKS * TS) * RATE_MARGIN * (1 + 1e-12) + 1e-12
+            assert out.ramp_s >= TS and change <= rate * out.ramp_s * (1 + 1e-12) + 1e-12
+            t_prev = t
             drive = DriveDC(out.volts, out.ramp_s)
     # the board saw no piece steeper than the limit
     assert all(abs(r) <= rate * (1 + 1e-9) for _, h, _, r in board.pieces if h > 0)

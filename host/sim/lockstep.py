@@ -212,6 +212,7 @@ def run_moves(
     via_protocol: bool = True,
     board_config: BoardConfig | None = None,
     missed_tick_rate: float = 0.0,
+    stalls: Sequence[tuple[float, float]] = (),
 ) -> tuple[dict[str, Any], Trace | None]:
     """Run absolute targets in sequence in AUTO mode; return (report, trace).
 
@@ -222,7 +223,10 @@ def run_moves(
     :func:`virtual_board.stage.load_stage` or :func:`~virtual_board.stage.draw_mismatch`);
     ``noise_m`` replaces its noise. Only the board gets it: the firmware keeps its own
     nominal parameters (SPEC §3.3, mismatch). The report's ``config.stage`` lists the
-    stage's values that may differ from the model.
+    stage's values that may differ from the model. ``stalls``: (t_s, duration_s) pairs (s of
+    board time) during which the firmware gets no CPU (:class:`~firmware_py.clocks.VirtualClock`);
+    their total length is added to every segment's timeout (settle times may grow by a stall,
+    the judge's other figures do not change).
     """
     if controller not in ("uf", "bc"):
         raise ValueError(f"controller {controller!r} is not 'uf' or 'bc'")
@@ -237,7 +241,7 @@ def run_moves(
     trace = Trace(every=trace_every) if trace_every else None
     with build_lockstep(tick_hz=tick_hz, seed=seed, noise_m=noise_m, jitter=jitter, params=merged,
                         board_config=board_config, via_protocol=via_protocol,
-                        missed_tick_rate=missed_tick_rate) as stack:
+                        missed_tick_rate=missed_tick_rate, stalls=stalls) as stack:
         fw, board = stack.firmware, stack.board
         monitor = _Monitor(stack, trace)
         stack.executive.add_task("host-monitor", monitor, period_ticks=1, priority=100)
@@ -246,6 +250,7 @@ def run_moves(
             raise RuntimeError(f"firmware refused AUTO mode: {code.name}")
         stack.executive.advance(int(round(tick_hz * 1e-3)))  # 1 ms at rest: first samples, filters primed
         window = fw.params["ontarget.window"]
+        stall_s = sum(float(d) for _, d in stalls)
         # the judge's speed limit is the stage's (SPEC §6), not the firmware's model
         v_max = v_max_m_per_s(board.config.alpha_m_per_v, board.config.u0_v, board.config.v_limit_v)
         results: list[dict[str, Any]] = []
@@ -257,6 +262,7 @@ def run_moves(
                 continue
             monitor.target = target
             tracker = SegmentTracker(board.t_s, position, target, window_m=window, dwell_s=dwell_s, v_max=v_max)
+            tracker.timeout += stall_s
             monitor.tracker = tracker
             chunk = max(1, int(tick_hz * 1e-3))
             before, fine_slips = fw.status().counters, monitor.fine_slips
@@ -295,6 +301,7 @@ def run_moves(
             "handovers_to_coarse": status.counters.handovers_to_coarse,
             "arrival_resteps": status.counters.arrival_resteps,
             "board_clamp_count": bstatus.clamp_count,
+            "board_lease_pauses": board.amplifier.lease_pauses,
             "sim_time_s": board.t_s,
             "ticks": status.counters.ticks,
             "missed_ticks": status.counters.missed_ticks,
@@ -302,6 +309,7 @@ def run_moves(
                 "controller": controller, "fine_controller": fine_controller, "tick_hz": tick_hz,
                 "noise_nm": noise_m * 1e9, "jitter": jitter, "rate_limit": rate_limit, "seed": seed,
                 "dwell_ms": dwell_s * 1e3, "missed_tick_rate": missed_tick_rate,
+                "stalls_ms": [[float(t) * 1e3, float(d) * 1e3] for t, d in stalls],
                 "stage": stage_summary(board.config),
             },
         }
