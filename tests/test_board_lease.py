@@ -164,3 +164,59 @@ def test_a_latched_board_watchdog_refuses_drives_until_cleared() -> None:
         peer.send("DRIVE_DC", volts=80.0, ramp_time=0.0)
         board.advance_to(board.t_s + 0.01)
         assert board.amplifier.v == pytest.approx(80.0) and peer.stream_nacks - before == 2
+
+
+@pytest.mark.parametrize("running", [False, True])
+def test_a_drive_with_its_own_lease_parks_at_0v_and_the_next_drive_resumes(running: bool) -> None:
+    """DRIVE_SAWTOOTH.lease = N: the generator starts at most N periods on that drive (the
+    one in progress not counted), then parks at 0 V at the period boundary: generator IDLE,
+    no fault, no slip after it, the stage where the N steps left it. The next drive starts a
+    period at once. The board does this from what it was fed alone (SPEC §2.2)."""
+    board = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=4)
+    f = 10_000.0
+    if running:  # a period is in progress when the leased drive arrives: it runs on
+        board.drive_sawtooth(150.0, f)
+        board.advance_to(2.5 / f)
+        assert board.amplifier.generator == GeneratorState.RUNNING
+    p0 = board.amplifier.periods_completed
+    board.drive_sawtooth(150.0, f, 1.0, lease_periods=5)
+    assert board.amplifier.lease_periods_left == 5 + (1 if running else 0)
+    board.advance_to(board.t_s + 0.1)  # 1000 periods' time
+    amp = board.amplifier
+    assert amp.periods_completed - p0 == 5 + (1 if running else 0)
+    assert amp.generator == GeneratorState.IDLE and amp.v == 0.0 and amp.lease_pauses == 1
+    assert board.status().faults == 0  # not the board's LEASE: a planned pause
+    slips, x = board.contact.slip_events, _truth(board)
+    assert slips == amp.periods_completed  # one slip per period, none after the park
+    assert 0.9 * amp.periods_completed * STEP <= board.contact.w <= 1.1 * amp.periods_completed * STEP
+    board.advance_to(board.t_s + 0.1)
+    assert board.contact.slip_events == slips and abs(_truth(board) - x) < 1e-12
+    # the next drive resumes stepping at once, with its own lease
+    t = board.t_s
+    board.drive_sawtooth(150.0, f, 1.0, lease_periods=3)
+    assert amp.generator == GeneratorState.RUNNING
+    board.advance_to(t + 0.1)
+    assert amp.periods_completed - p0 == 8 + (1 if running else 0) and amp.lease_pauses == 2
+    assert board.status().faults == 0
+
+
+def test_a_bad_lease_is_refused_whole() -> None:
+    """A lease that is not a whole number of periods in [0, 255] is refused (NACK
+    OUT_OF_RANGE on the wire) and nothing of the drive is applied."""
+    board = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=1)
+    for bad in (-1, 256, 2.5, float("nan")):
+        with pytest.raises(ValueError, match="lease"):
+            board.drive_sawtooth(150.0, 1_000.0, 1.0, lease_periods=bad)  # type: ignore[arg-type]
+    assert board.amplifier.generator == GeneratorState.IDLE and board.amplifier.lease_periods_left is None
+    with build_lockstep(seed=1) as stack:
+        from firmware_py.board_link import LinkBoardPort
+
+        port = stack.port
+        assert isinstance(port, LinkBoardPort)
+        peer = port.peer
+        before = peer.stream_nacks
+        with pytest.raises(ValueError):  # the wire cannot carry it: refused at the sender
+            peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=1000.0, rise_fraction=1.0, lease=256)
+        peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=1000.0, rise_fraction=1.0, lease=7)
+        peer.pump()
+        assert peer.stream_nacks == before and stack.board.amplifier.lease_periods_left == 7
