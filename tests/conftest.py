@@ -5,16 +5,118 @@ The ``_no_leaks`` fixture (autouse) fails a test that leaves behind an open file
 python-can's own ``test/conftest.py`` does for virtual channels (STYLE item 10). A test
 that deliberately keeps something across tests must say so with
 ``@pytest.mark.allow_leaks``.
+
+CPU-burner mode (issue 11): ``STICKSLIP_CPU_BURNERS=N`` (0-8, default 0) runs the session on
+a machine loaded by N busy loops, one process each, as a user's laptop is when the
+firmware process must share it. They start once per session in the main pytest process
+(under pytest-xdist, the controller: the workers inherit the load, not N burners each),
+before the first test, and are killed and reaped when the session ends; one that outlives
+its kill fails the session. Each also ends itself after ``BURNER_MAX_S`` or as soon as
+its parent is gone, so a killed session leaves no burner behind. The header names them and
+the summary reports the CPU time they took. ``.ci/run`` runs the end-to-end process tests
+once in this mode; wall-clock bounds there must hold on a loaded machine.
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
 
 import pytest
+
+#: the environment variable of the CPU-burner mode, and its largest value
+BURNERS_ENV = "STICKSLIP_CPU_BURNERS"
+MAX_BURNERS = 8
+#: a burner ends itself after this long (s), whatever happens to the session
+BURNER_MAX_S = 1800.0
+# a pure busy loop (what `python3 -c 'while 1: pass'` does), bounded: it looks at the clock
+# and its parent every 100k iterations (~2 ms), so it still takes all of one core
+_BURNER_CODE = (
+    "import os, time\n"
+    "parent, end = os.getppid(), time.monotonic() + {max_s!r}\n"
+    "while time.monotonic() < end and os.getppid() == parent:\n"
+    "    for _ in range(100_000):\n"
+    "        pass\n"
+)
+_burners: list[subprocess.Popen[bytes]] = []
+_burner_report: list[str] = []
+
+
+def _burner_count(config: pytest.Config) -> int:
+    raw = os.environ.get(BURNERS_ENV, "").strip()
+    if not raw:
+        return 0
+    try:
+        n = int(raw)
+    except ValueError:
+        n = -1
+    if not 0 <= n <= MAX_BURNERS:
+        raise pytest.UsageError(f"{BURNERS_ENV}={raw!r}: not a whole number of CPU burners in [0, {MAX_BURNERS}]")
+    return n
+
+
+def _is_xdist_worker(config: pytest.Config) -> bool:
+    return hasattr(config, "workerinput")
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of ``pid`` so far (s; 0 if it cannot be read)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionstart(session: pytest.Session) -> None:
+    config = session.config
+    n = _burner_count(config)
+    if n == 0 or _is_xdist_worker(config):
+        return
+    code = _BURNER_CODE.format(max_s=BURNER_MAX_S)
+    for _ in range(n):
+        _burners.append(subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+
+
+def pytest_report_header(config: pytest.Config) -> str | None:
+    if not _burners:
+        return None
+    return f"CPU burners: {len(_burners)} ({BURNERS_ENV}), pids " + " ".join(str(p.pid) for p in _burners)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    if not _burners:
+        return
+    cpu = sum(_cpu_seconds(p.pid) for p in _burners)
+    alive_before = sum(p.poll() is None for p in _burners)
+    for p in _burners:
+        if p.poll() is None:
+            p.kill()
+    leaked = []
+    for p in _burners:
+        try:
+            p.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            leaked.append(p.pid)
+    _burner_report.append(f"CPU burners: {len(_burners)} took {cpu:.0f} CPU-s; {alive_before} still burning at the "
+                          f"end, killed and reaped")
+    _burners.clear()
+    if leaked:
+        _burner_report.append(f"CPU burners outlived their kill: pids {leaked}")
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    for line in _burner_report:
+        terminalreporter.write_line(line)
 
 try:
     from hypothesis import HealthCheck, settings
@@ -34,6 +136,7 @@ except ImportError:  # pragma: no cover - hypothesis is a test dependency
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "allow_leaks: the test may leave fds/threads/CAN channels open")
+    _burner_count(config)  # a bad STICKSLIP_CPU_BURNERS is a usage error before anything runs
 
 
 def _open_fds() -> set[int]:
