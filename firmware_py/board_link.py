@@ -99,7 +99,8 @@ class LinkBoardPort(BoardPort):
                 assert isinstance(drive, DriveSawtooth)
                 peer.send("DRIVE_SAWTOOTH", amplitude=max(-300.0, min(300.0, drive.amplitude_v)),
                           frequency=min(50_000.0, max(0.0, drive.frequency_hz)),
-                          rise_fraction=drive.rise_fraction, lease=drive.lease_periods)
+                          rise_fraction=drive.rise_fraction, leased=drive.lease_end is not None,
+                          lease_end=(drive.lease_end or 0) & 0x7F)
             elif kind is DriveStop:
                 assert isinstance(drive, DriveStop)
                 peer.command("DRIVE_STOP", timeout=max(self.timeout_s * (self.retries + 1), 0.05),

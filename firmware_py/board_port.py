@@ -33,15 +33,17 @@ class DriveDC:
 class DriveSawtooth:
     """Board-generated sawtooth: signed amplitude (V, sign = direction), frequency (Hz,
     0 = hold at 0 V) and rise fraction (0..1, the share of each period spent rising).
-    New parameters take effect at the next period boundary (at 0 V). ``lease_periods``
-    (0..255): the board starts at most this many periods on this drive (the one in
-    progress not counted), then parks at 0 V until the next drive; 0 = no lease of its
-    own (the board's drive lease applies, with its LEASE fault)."""
+    New parameters take effect at the next period boundary (at 0 V). ``lease_end``: the
+    board's completed-period count (the running count of :class:`BoardSample.periods`) at
+    which no further period starts: the generator parks at 0 V until the next drive (no
+    fault); within 63 periods of the count the drive was planned from (the wire carries
+    it modulo 128). None: no lease of its own (the board's drive lease applies, with its
+    LEASE fault)."""
 
     amplitude_v: float
     frequency_hz: float
     rise_fraction: float = 1.0
-    lease_periods: int = 0
+    lease_end: int | None = None
 
 
 @dataclass(slots=True)  # not frozen: built every tick (frozen costs 5x); treat as immutable

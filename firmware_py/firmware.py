@@ -35,16 +35,21 @@ the board's period count moved. A PRE_RAMP sample (the board ramping a DC level 
 books no step. Coarse also starts the generator from 0 V itself when a DC level would take
 more than a quarter tick to ramp down (``DriveStop`` below the stick limit first).
 
-Lease. Every coarse DRIVE_SAWTOOTH states how many periods the board may start on it:
-N = min(f H, |e_pred| / s_next), at least 1, at most 255, with H = max(2 ms, 4 ticks) the
-time to the next update with slack (the board port refreshes an unchanged drive every
-1 ms) and s_next the step the drive's own amplitude makes by (1.18). The board parks at
-0 V when they have run (``virtual_board.board``). So a tick that comes late, or a
-stalled firmware, pauses stepping at a period boundary instead of running blind: the
-stage stops short of the target (within the friction map's variation of N steps), never
-more than a step past it, and nothing faults unless the stall outlasts the board's
-watchdog. Steady stepping never pauses (N covers two refresh intervals); open-loop
-sawtooth drives state no lease (the board's own 100-period lease bounds them).
+Lease. Every coarse DRIVE_SAWTOOTH states the period count at which the board stops
+starting periods: lease_end = P + N, with P the completed-period count of the sample the
+tick planned from (+1 for a period in progress: it completes whatever is sent) and
+N = min(f H, |e_pred| / s_next), at least 1, at most 62 (the wire's 7-bit window), with
+H = max(4 ms, 4 ticks) the time to the next update with slack (the drive is restated
+every H / 2; the board port refreshes an unchanged drive every 1 ms) and s_next the step the drive's own amplitude makes by
+(1.18). The board parks at 0 V there (``virtual_board.board``). Because the end is an
+absolute count, the periods that run while a drive is on its way (wall clock: the tick's
+compute time and the link) count against it. So a tick that comes late, or a stalled
+firmware, pauses stepping at a period boundary instead of running blind: the stage stops
+short of the target (within the friction map's variation of N steps), never more than a
+step past it, and nothing faults unless the stall outlasts the board's watchdog. Steady
+stepping never pauses (a drive is restated once half its lease has run, and N covers two
+refresh intervals); open-loop sawtooth drives state no lease (the board's own 100-period
+lease bounds them).
 
 Arrival (:func:`firmware_py.coarse.planned_last_step`): within one full step of the target
 the last period is U = U0 + d / alpha, so fine starts next to the target at 0 V; the move
@@ -151,13 +156,16 @@ _PRE_RAMP_TICKS = 0.25
 #: (below) is what bounds a longer gap
 _TICK_TRAVEL_FRACTION = 0.25
 
-#: a coarse drive's lease covers at least this long (s): two of the board port's 1 ms
-#: refreshes of an unchanged drive, so steady stepping never pauses between them
-_LEASE_HORIZON_S = 2e-3
+#: a coarse drive's lease covers at least this long (s). It is restated once half of it has
+#: run (2 ms), so steady stepping never pauses and costs one new drive per two of the board
+#: port's 1 ms refreshes of an unchanged one; far from the target a dead firmware leaves at
+#: most f x 4 ms of steps (7.2 um at 10 kHz), near it the remaining error bounds the lease
+_LEASE_HORIZON_S = 4e-3
 #: ... and at least this many ticks (slow wall-clock ticks: one late tick must not pause)
 _LEASE_HORIZON_TICKS = 4
-#: the DRIVE_SAWTOOTH lease field's largest value (u8)
-_MAX_LEASE = 255
+#: the longest lease a coarse drive states (periods): the board reads DRIVE_SAWTOOTH's 7-bit
+#: lease_end within +-64 of its count, less one for the period in progress
+_MAX_LEASE = 62
 
 
 class _Phase:
@@ -1004,23 +1012,32 @@ class Firmware:
             return stop
         self._last_saw = cmd
         freq, rise = cmd.frequency_hz, cfg.rise_fraction
-        # The drive's lease (periods it may start): as many as run until the next update
-        # with slack, and never more than the predicted error needs, so that a late or
-        # stalled tick pauses the board at 0 V short of the target instead of stepping past
-        # it blind (module docstring, "Lease"). nxt != 0 here (else "arrived" above).
-        lease = abs_e / abs(nxt)  # int(max(1, min(...))), written out
+        # The drive's lease: as many periods as run until the next update with slack, and
+        # never more than the predicted error needs, counted from the sample this plan is
+        # made from (an absolute period count: the periods that run while the drive travels
+        # to the board count against it). A late or stalled tick then pauses the board at
+        # 0 V short of the target instead of stepping past it blind (module docstring,
+        # "Lease"). nxt != 0 here (else "arrived" above).
+        n = abs_e / abs(nxt)  # int(max(1, min(n, f H, _MAX_LEASE))), written out
         horizon = freq * self._lease_horizon_s
-        if horizon < lease:
-            lease = horizon
-        lease = 1 if lease < 1.0 else (_MAX_LEASE if lease >= _MAX_LEASE else int(lease))
-        # unchanged (saturated, far from the target: most coarse ticks)? Send the same
-        # object again: drives are never modified once built. Not when the generator is
-        # IDLE (parked at a lease's end): a new object, so that the port sends it now
+        if horizon < n:
+            n = horizon
+        n = 1 if n < 1.0 else (_MAX_LEASE if n >= _MAX_LEASE else int(n))
+        gen = self._generator
+        base = self._periods or 0
+        if gen in (GEN_RUNNING, GEN_FINISHING):
+            base += 1  # the period in progress completes whatever is sent now
+        # unchanged (far from the target: most coarse ticks)? Send the same object again
+        # while its lease still ends within this plan and at least half of it is left:
+        # drives are never modified once built, and the port refreshes an unchanged one
+        # every 1 ms. Not when the generator is IDLE (parked at a lease's end): a new
+        # object, so that the port sends it now
         prev = self._drive
         if (type(prev) is DriveSawtooth and prev.amplitude_v == amp and prev.frequency_hz == freq
-                and prev.rise_fraction == rise and prev.lease_periods == lease and self._generator != GEN_IDLE):
+                and prev.rise_fraction == rise and gen != GEN_IDLE and prev.lease_end is not None
+                and base + (n + 1) // 2 <= prev.lease_end <= base + n):
             return prev
-        return DriveSawtooth(amp, freq, rise, lease)
+        return DriveSawtooth(amp, freq, rise, base + n)
 
     def _on_periods(self, n: int, completed: SawtoothCommand | None) -> None:
         """The board completed ``n`` sawtooth periods since the last sample, running

@@ -446,11 +446,13 @@ _TABLE: tuple[MessageSpec, ...] = (
         Field("ramp_time", "u32", "s", 1e-9, 0.0, 1.0, "reach the target linearly over this time; 0 = at the slew limit"),
     ), "DC (fine) output command; takes effect at once from the present output, also while a sawtooth runs (stop the sawtooth first for a bumpless hand-over)."),
     MessageSpec(6, "DRIVE_SAWTOOTH", F2B, STREAM, _SAW_FIELDS + (
-        Field("lease", "u8", "periods", doc="periods this drive may start (the one in progress not counted); "
-                                            "then the generator parks at 0 V until the next drive, no fault. "
-                                            "0 = no lease of its own (the board's drive_lease_periods, with LEASE)"),
+        Field("leased", "b1", doc="the drive carries a lease of its own (lease_end); false: the board's "
+                                  "drive_lease_periods applies, with LEASE"),
+        Field("lease_end", "u7", "periods", doc="the completed-period count (mod 128) at which the generator parks "
+                                               "at 0 V until the next drive, no fault; read within +-64 of the "
+                                               "board's count (at or behind it: no new period starts)"),
     ), "Run the board's sawtooth generator; new parameters take effect at the next period boundary. A drive "
-       "is a lease: it starts at most `lease` periods."),
+       "is a lease: with `leased`, no period starts once the board's period count has reached `lease_end`."),
     MessageSpec(7, "DRIVE_STOP", F2B, CMD, (
         Field("ramp_rate", "u32", "V/s", 1.0, 1.0, 1e8, "slope of the ramp of a DC level to 0 V"),
     ), "Stop: a sawtooth ends its period at 0 V; a DC level ramps to 0 V at ramp_rate."),

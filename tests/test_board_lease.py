@@ -62,7 +62,7 @@ def test_a_refreshed_drive_runs_on_and_a_dc_level_is_not_leased() -> None:
 @pytest.mark.parametrize("seconds_dead", [20e-3, 1.0])
 def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds_dead: float) -> None:
     """The firmware stops ticking mid-move (killed, or SIGSTOPped and continued); the board
-    runs on alone, at most the last drive's lease (20 periods at 10 kHz: 2 ms), then parks
+    runs on alone, at most the last drive's lease (40 periods at 10 kHz: 4 ms), then parks
     at 0 V: blind travel <= lease x step on truth, 0 slips after it. Back after 20 ms (late,
     the board's watchdog did not trip): nothing faulted, stepping goes on to the target.
     Back after 1 s: the board's watchdog has tripped and the firmware latches FAULT with
@@ -76,7 +76,7 @@ def test_firmware_dead_mid_coarse_move_blind_travel_and_no_silent_resume(seconds
         assert board.amplifier.generator == GeneratorState.RUNNING
         x_dead, t_dead, periods_dead = _truth(board), board.t_s, board.amplifier.periods_completed
         left = board.amplifier.lease_periods_left  # what the last drive the board got allows
-        assert left is not None and 10 <= left <= 21  # 20 periods (f H = 10 kHz x 2 ms) + the one running
+        assert left is not None and 20 <= left <= 41  # <= 40 periods (f H = 10 kHz x 4 ms) + the one running
         board.advance_to(t_dead + seconds_dead)  # the firmware is gone; board time goes on
         blind = abs(_truth(board) - x_dead)
         run = board.amplifier.periods_completed - periods_dead
@@ -154,7 +154,8 @@ def test_a_latched_board_watchdog_refuses_drives_until_cleared() -> None:
         x = _truth(board)
         peer = port.peer
         before = peer.stream_nacks
-        peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=5000.0, rise_fraction=1.0, lease=0)
+        peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=5000.0, rise_fraction=1.0, leased=False,
+                  lease_end=0)
         peer.send("DRIVE_DC", volts=80.0, ramp_time=0.0)
         peer.pump()
         assert peer.stream_nacks - before == 2
@@ -168,10 +169,10 @@ def test_a_latched_board_watchdog_refuses_drives_until_cleared() -> None:
 
 @pytest.mark.parametrize("running", [False, True])
 def test_a_drive_with_its_own_lease_parks_at_0v_and_the_next_drive_resumes(running: bool) -> None:
-    """DRIVE_SAWTOOTH.lease = N: the generator starts at most N periods on that drive (the
-    one in progress not counted), then parks at 0 V at the period boundary: generator IDLE,
-    no fault, no slip after it, the stage where the N steps left it. The next drive starts a
-    period at once. The board does this from what it was fed alone (SPEC §2.2)."""
+    """DRIVE_SAWTOOTH.lease_end = E: no period starts once the board's completed-period
+    count has reached E; the generator parks at 0 V at the period boundary: IDLE, no fault,
+    no slip after it, the stage where the steps left it. The next drive starts a period at
+    once. The board does this from what it was fed alone (SPEC §2.2)."""
     board = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=4)
     f = 10_000.0
     if running:  # a period is in progress when the leased drive arrives: it runs on
@@ -179,11 +180,11 @@ def test_a_drive_with_its_own_lease_parks_at_0v_and_the_next_drive_resumes(runni
         board.advance_to(2.5 / f)
         assert board.amplifier.generator == GeneratorState.RUNNING
     p0 = board.amplifier.periods_completed
-    board.drive_sawtooth(150.0, f, 1.0, lease_periods=5)
-    assert board.amplifier.lease_periods_left == 5 + (1 if running else 0)
+    board.drive_sawtooth(150.0, f, 1.0, lease_end=p0 + 6)
+    assert board.amplifier.lease_periods_left == 6
     board.advance_to(board.t_s + 0.1)  # 1000 periods' time
     amp = board.amplifier
-    assert amp.periods_completed - p0 == 5 + (1 if running else 0)
+    assert amp.periods_completed == p0 + 6
     assert amp.generator == GeneratorState.IDLE and amp.v == 0.0 and amp.lease_pauses == 1
     assert board.status().faults == 0  # not the board's LEASE: a planned pause
     slips, x = board.contact.slip_events, _truth(board)
@@ -193,20 +194,38 @@ def test_a_drive_with_its_own_lease_parks_at_0v_and_the_next_drive_resumes(runni
     assert board.contact.slip_events == slips and abs(_truth(board) - x) < 1e-12
     # the next drive resumes stepping at once, with its own lease
     t = board.t_s
-    board.drive_sawtooth(150.0, f, 1.0, lease_periods=3)
+    board.drive_sawtooth(150.0, f, 1.0, lease_end=amp.periods_completed + 3)
     assert amp.generator == GeneratorState.RUNNING
     board.advance_to(t + 0.1)
-    assert amp.periods_completed - p0 == 8 + (1 if running else 0) and amp.lease_pauses == 2
-    assert board.status().faults == 0
+    assert amp.periods_completed == p0 + 9 and amp.lease_pauses == 2 and board.status().faults == 0
+
+
+@pytest.mark.parametrize("behind", [0, 5, 63])
+def test_a_late_drive_cannot_extend_its_lease(behind: int) -> None:
+    """The lease end is an absolute count: a drive that arrives when the board's count is
+    already at or past it (the periods ran while it travelled) starts no period; one in
+    progress finishes. Read modulo 128 within +-64, as the wire's 7 bits carry it."""
+    board = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=4)
+    board.drive_sawtooth(150.0, 10_000.0)
+    board.advance_to(70.5e-4)  # 70 periods done, the 71st in progress
+    done = board.amplifier.periods_completed
+    assert done == 70
+    board.drive_sawtooth(150.0, 10_000.0, 1.0, lease_end=(done - behind) % 128)
+    board.advance_to(board.t_s + 0.01)
+    assert board.amplifier.periods_completed == done + 1  # the one in progress, no more
+    assert board.amplifier.generator == GeneratorState.IDLE and board.status().faults == 0
+    board.drive_sawtooth(150.0, 10_000.0, 1.0, lease_end=(done + 1 - behind) % 128)  # parked: none starts
+    board.advance_to(board.t_s + 0.01)
+    assert board.amplifier.periods_completed == done + 1 and board.amplifier.v == 0.0
 
 
 def test_a_bad_lease_is_refused_whole() -> None:
-    """A lease that is not a whole number of periods in [0, 255] is refused (NACK
-    OUT_OF_RANGE on the wire) and nothing of the drive is applied."""
+    """A lease end that is not a whole period count is refused (NACK OUT_OF_RANGE on the
+    wire) and nothing of the drive is applied; the wire carries 7 bits."""
     board = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=1)
-    for bad in (-1, 256, 2.5, float("nan")):
+    for bad in (2.5, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="lease"):
-            board.drive_sawtooth(150.0, 1_000.0, 1.0, lease_periods=bad)  # type: ignore[arg-type]
+            board.drive_sawtooth(150.0, 1_000.0, 1.0, lease_end=bad)  # type: ignore[arg-type]
     assert board.amplifier.generator == GeneratorState.IDLE and board.amplifier.lease_periods_left is None
     with build_lockstep(seed=1) as stack:
         from firmware_py.board_link import LinkBoardPort
@@ -216,7 +235,8 @@ def test_a_bad_lease_is_refused_whole() -> None:
         peer = port.peer
         before = peer.stream_nacks
         with pytest.raises(ValueError):  # the wire cannot carry it: refused at the sender
-            peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=1000.0, rise_fraction=1.0, lease=256)
-        peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=1000.0, rise_fraction=1.0, lease=7)
+            peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=1000.0, rise_fraction=1.0, leased=True,
+                      lease_end=128)
+        peer.send("DRIVE_SAWTOOTH", amplitude=150.0, frequency=1000.0, rise_fraction=1.0, leased=True, lease_end=7)
         peer.pump()
         assert peer.stream_nacks == before and stack.board.amplifier.lease_periods_left == 7

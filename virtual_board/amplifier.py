@@ -18,13 +18,16 @@ Drive modes (SPEC §2.3):
   period boundary, so leaving sawtooth mode always ends at 0 V (bumpless). Started from
   a DC level other than 0 V, the board first ramps to 0 V below the stick limit.
   f = 0 or U = 0 parks the generator at 0 V.
-* Sawtooth lease (``periods`` N >= 1 on a sawtooth command): the generator starts at most
-  N periods after the command, the period in progress not counted; at the end of the
-  last one it parks at 0 V (the period boundary: no edge is cut, nothing slips) and waits
-  for the next command, which starts a period at once (:attr:`Amplifier.lease_pauses`
-  counts the parks). Every sawtooth command restates its lease. N = 0: no lease of its
-  own (the board's ``drive_lease_periods`` still bounds it, see ``board.py``). This is a
-  function generator's burst count: the board runs what it was fed, nothing more.
+* Sawtooth lease (``lease_end`` E on a sawtooth command): no period starts once the
+  completed-period count has reached E; the generator then parks at 0 V at the period
+  boundary (no edge is cut, nothing slips) and waits for the next command
+  (:attr:`Amplifier.lease_pauses` counts the parks). E is an absolute count, so the
+  sender anchors it to the count it last saw, and a command that arrives late (the
+  periods run in the meantime) cannot extend it. E is read modulo 128 within +-64 of the
+  present count (the wire's 7 bits); at or behind it, the period in progress finishes and
+  none follows. Every sawtooth command restates its lease; None: no lease of its own (the
+  board's ``drive_lease_periods`` still bounds it, see ``board.py``). A function
+  generator's burst count: the board runs what it was fed, nothing more.
 * Safe ramp: a ramp to 0 V at the board's safe slope (watchdog, stop), then DC hold.
 
 The clamp is absolute: every requested level beyond +-v_limit is clamped and counted,
@@ -40,7 +43,7 @@ from protocol.enums import BoardMode, GeneratorState
 from protocol.messages import spec
 from virtual_board.config import BoardConfig
 
-__all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ", "GENERATOR_MIN_HZ", "MAX_LEASE_PERIODS"]
+__all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ", "GENERATOR_MIN_HZ", "LEASE_WINDOW"]
 
 #: Highest sawtooth frequency the generator accepts (Hz): the generator's hardware limit,
 #: which is also the range of the protocol's DRIVE_SAWTOOTH frequency field. It is wider
@@ -57,8 +60,10 @@ GENERATOR_MIN_HZ = next(f.scale for f in spec("DRIVE_SAWTOOTH").fields if f.name
 _DC = BoardMode.DC
 _SAWTOOTH = BoardMode.SAWTOOTH
 _SAFE_RAMP = BoardMode.SAFE_RAMP
-#: longest sawtooth lease a command may state (periods): DRIVE_SAWTOOTH's u8 lease field
-MAX_LEASE_PERIODS = 255
+#: a lease end is read modulo 2 x this within +-this of the present count (DRIVE_SAWTOOTH's
+#: 7-bit lease_end); so a sender may lease at most this many periods ahead, less one
+LEASE_WINDOW = 64
+_LEASE_HALF = LEASE_WINDOW
 _NO_PARK = 1 << 62  # a period count no lease reaches
 _IDLE = int(GeneratorState.IDLE)
 _PRE_RAMP = int(GeneratorState.PRE_RAMP)
@@ -138,12 +143,13 @@ class Amplifier:
         self.mode = _DC
 
     def command_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None,
-                         periods: int = 0) -> None:
-        """Run the sawtooth generator (parameters apply at the next period boundary) for at
-        most ``periods`` (0..255; 0 = no lease of its own) periods started after this command."""
-        if not (isinstance(periods, int | float) and 0 <= periods <= MAX_LEASE_PERIODS and periods == int(periods)):
-            raise ValueError(f"sawtooth lease {periods!r} is not a whole number in [0, {MAX_LEASE_PERIODS}] periods")
-        periods = int(periods)  # (the wire decodes a field with a unit as a float)
+                         lease_end: int | None = None) -> None:
+        """Run the sawtooth generator (parameters apply at the next period boundary) until the
+        completed-period count reaches ``lease_end`` (an int, read modulo 128 within +-64 of
+        the present count; None = no lease of its own)."""
+        if lease_end is not None and not (isinstance(lease_end, int | float) and math.isfinite(lease_end)
+                                          and lease_end == int(lease_end)):
+            raise ValueError(f"sawtooth lease end {lease_end!r} is not a whole period count")
         if rise_fraction is None:
             rise_fraction = self._cfg.default_rise_fraction
         if not (math.isfinite(rise_fraction) and 0.0 <= rise_fraction <= 1.0):
@@ -155,11 +161,13 @@ class Amplifier:
         amplitude = self._level(amplitude_v)
         frequency, rise = float(frequency_hz), float(rise_fraction)
         self._stop_requested = False
-        if periods:
-            # the period in progress (if any) runs on: the lease counts the ones after it
+        if lease_end is not None:
+            done = self.periods_completed
+            ahead = (int(lease_end) - done + _LEASE_HALF) % (2 * _LEASE_HALF) - _LEASE_HALF
             saw = self._saw
             running = self.mode is _SAWTOOTH and saw is not None and not saw.parked
-            self._park_at = self.periods_completed + periods + (1 if running else 0)
+            # at or behind the count: the period in progress (if any) finishes, none follows
+            self._park_at = done + (ahead if ahead > 0 else (1 if running else 0))
         else:
             self._park_at = _NO_PARK
         if self.mode is _SAWTOOTH:
@@ -244,6 +252,11 @@ class Amplifier:
 
     def _start_period(self, params: SawtoothParams) -> None:
         self.mode = _SAWTOOTH
+        if self.periods_completed >= self._park_at and not params.parked:
+            # the lease ended before this period could start (a late drive, or the board's
+            # own ramp to 0 V took its time): park instead (no period ran: not a pause)
+            self._park(counted=False)
+            return
         self._saw = params
         self._pending = None
         self._tau = 0.0
@@ -325,15 +338,20 @@ class Amplifier:
             self._target, self._rate = 0.0, 0.0
             self.mode = _DC
         elif self.periods_completed >= self._park_at:
-            # the lease has run out: park at 0 V (generator IDLE) until the next command
-            self._park_at = _NO_PARK
-            self._saw = self._pending = None
-            self._tau = 0.0
-            self.lease_pauses += 1
+            self._park()
         elif self._pending is not None:
             self._start_period(self._pending)
         else:
             self._tau = 0.0
+
+    def _park(self, counted: bool = True) -> None:
+        """The lease has run out: park at 0 V (generator IDLE) until the next command;
+        ``counted``: a running sawtooth paused (:attr:`lease_pauses`)."""
+        self._park_at = _NO_PARK
+        self._saw = self._pending = None
+        self._tau = 0.0
+        if counted:
+            self.lease_pauses += 1
 
     def take_max_rate(self) -> float:
         """Return and reset :attr:`max_abs_rate` (an instrument for slew measurements)."""

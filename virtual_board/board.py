@@ -14,12 +14,14 @@ and :meth:`note_command`, which a protocol server calls for every valid frame) f
 a stick-slip stage holds by friction at 0 V) and the WATCHDOG fault latches until
 :meth:`clear_faults`. Drive lease, two layers (SPEC §2.5):
 
-* the drive's own: a DRIVE_SAWTOOTH states how many periods it may start (``lease``,
-  1-255; the firmware plans it from the time to its next update and from the remaining
-  error). When they have run, the generator parks at 0 V at the period boundary and waits
-  for the next drive, which resumes stepping: a late or stalled firmware loses speed, not
-  position, and nothing faults (a stall longer than the link watchdog does, below);
-* the board's: whatever a drive states (``lease`` 0, or more than the board allows), it is
+* the drive's own: a DRIVE_SAWTOOTH states the period count at which it ends
+  (``lease_end``, an absolute count the firmware anchors to the sample it planned from, so
+  the periods that ran while the drive travelled count against it; it plans from the time
+  to its next update and from the remaining error). There the generator parks at 0 V at
+  the period boundary and waits for the next drive, which resumes stepping: a late or
+  stalled firmware loses speed, not position, and nothing faults (a stall longer than the
+  link watchdog does, below);
+* the board's: whatever a drive states (no lease, or more than the board allows), it is
   good for ``drive_lease_periods`` (100) periods; if no drive follows, the board ends the
   sawtooth the same way as the watchdog (also mid-period: the safe ramp is slow, it never
   slips) and latches LEASE, so a dead or stalled firmware leaves at most 100 steps (18 um)
@@ -283,10 +285,11 @@ class VirtualBoard:
             self._faults |= _CLAMPED
 
     def drive_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None = None,
-                       lease_periods: int = 0) -> None:
-        """Run the sawtooth generator (signed amplitude V, frequency Hz, rise fraction 0..1)
-        for at most ``lease_periods`` (1..255) periods started after this command, then park
-        at 0 V until the next command (no fault); 0 = no lease of its own (the board's
+                       lease_end: int | None = None) -> None:
+        """Run the sawtooth generator (signed amplitude V, frequency Hz, rise fraction 0..1);
+        no period starts once the completed-period count has reached ``lease_end`` (read
+        modulo 128 within +-64 of the present count): the generator parks at 0 V until the
+        next command (no fault). None = no lease of its own (the board's
         ``drive_lease_periods`` bounds it, with the LEASE fault). Raises
         :class:`DriveRefused` while WATCHDOG is latched."""
         self._last_command_t = self._t  # note_command, inlined: once per coarse-mode tick
@@ -296,7 +299,7 @@ class VirtualBoard:
         n = self.config.drive_lease_periods  # _renew_lease, inlined
         self._lease_end = amp.periods_completed + n if n > 0 else _NEVER
         before = amp.clamp_count
-        amp.command_sawtooth(amplitude_v, frequency_hz, rise_fraction, lease_periods)
+        amp.command_sawtooth(amplitude_v, frequency_hz, rise_fraction, lease_end)
         if amp.clamp_count != before:
             self._faults |= _CLAMPED
 

@@ -106,7 +106,8 @@ class BoardServer:
     def _drive_sawtooth(self, msg: Message) -> HandlerResult:
         v = msg.values
         try:
-            self._arrived().drive_sawtooth(v["amplitude"], v["frequency"], v["rise_fraction"], v["lease"])
+            self._arrived().drive_sawtooth(v["amplitude"], v["frequency"], v["rise_fraction"],
+                                           int(v["lease_end"]) if v["leased"] else None)
         except ValueError as exc:
             raise _refused("DRIVE_SAWTOOTH", exc) from exc
         except DriveRefused as exc:

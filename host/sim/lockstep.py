@@ -51,7 +51,7 @@ class DirectBoardPort(BoardPort):
         b = self.board
         try:
             if isinstance(drive, DriveSawtooth):  # (the most frequent first: coarse ticks)
-                b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction, drive.lease_periods)
+                b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction, drive.lease_end)
             elif isinstance(drive, DriveDC):
                 b.drive_dc(drive.volts, drive.ramp_s)
         except DriveRefused:
