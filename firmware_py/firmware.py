@@ -655,8 +655,10 @@ class Firmware:
         return self._executive
 
     def _on_overrun(self, event: OverrunEvent) -> None:
-        # counted by the executive; a late fine tick only lengthens a ramp (no slip), so
-        # the firmware keeps running -- the counters make every miss visible
+        # counted by the executive; a late tick costs time, not position (the fine limiter
+        # grants the real interval, at most two ticks, ramped at <= R; a coarse drive's
+        # lease ends where the plan did), so the firmware keeps running -- the counters
+        # make every miss visible
         del event
 
     def tick(self, t_s: float) -> None:
