@@ -18,6 +18,16 @@ Drive modes (SPEC §2.3):
   period boundary, so leaving sawtooth mode always ends at 0 V (bumpless). Started from
   a DC level other than 0 V, the board first ramps to 0 V below the stick limit.
   f = 0 or U = 0 parks the generator at 0 V.
+* Sawtooth lease (``lease_end`` E on a sawtooth command): no period starts once the
+  completed-period count has reached E; the generator then parks at 0 V at the period
+  boundary (no edge is cut, nothing slips) and waits for the next command
+  (:attr:`Amplifier.lease_pauses` counts the parks). E is an absolute count, so the
+  sender anchors it to the count it last saw, and a command that arrives late (the
+  periods run in the meantime) cannot extend it. E is read modulo 128 within +-64 of the
+  present count (the wire's 7 bits); at or behind it, the period in progress finishes and
+  none follows. Every sawtooth command restates its lease; None: no lease of its own (the
+  board's ``drive_lease_periods`` still bounds it, see ``board.py``). A function
+  generator's burst count: the board runs what it was fed, nothing more.
 * Safe ramp: a ramp to 0 V at the board's safe slope (watchdog, stop), then DC hold.
 
 The clamp is absolute: every requested level beyond +-v_limit is clamped and counted,
@@ -33,7 +43,7 @@ from protocol.enums import BoardMode, GeneratorState
 from protocol.messages import spec
 from virtual_board.config import BoardConfig
 
-__all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ", "GENERATOR_MIN_HZ"]
+__all__ = ["Amplifier", "SawtoothParams", "GENERATOR_MAX_HZ", "GENERATOR_MIN_HZ", "LEASE_WINDOW"]
 
 #: Highest sawtooth frequency the generator accepts (Hz): the generator's hardware limit,
 #: which is also the range of the protocol's DRIVE_SAWTOOTH frequency field. It is wider
@@ -50,6 +60,11 @@ GENERATOR_MIN_HZ = next(f.scale for f in spec("DRIVE_SAWTOOTH").fields if f.name
 _DC = BoardMode.DC
 _SAWTOOTH = BoardMode.SAWTOOTH
 _SAFE_RAMP = BoardMode.SAFE_RAMP
+#: a lease end is read modulo 2 x this within +-this of the present count (DRIVE_SAWTOOTH's
+#: 7-bit lease_end); so a sender may lease at most this many periods ahead, less one
+LEASE_WINDOW = 64
+_LEASE_HALF = LEASE_WINDOW
+_NO_PARK = 1 << 62  # a period count no lease reaches
 _IDLE = int(GeneratorState.IDLE)
 _PRE_RAMP = int(GeneratorState.PRE_RAMP)
 _RUNNING = int(GeneratorState.RUNNING)
@@ -100,6 +115,10 @@ class Amplifier:
         self._fall = 0.0
         # safe ramp: sawtooth to start when the ramp reaches 0 V
         self._after_ramp: SawtoothParams | None = None
+        # the sawtooth lease: periods_completed at which the generator parks (_NO_PARK: none)
+        self._park_at = _NO_PARK
+        self.lease_pauses: int = 0
+        """Times the generator parked at 0 V because a sawtooth command's lease had run out."""
 
     # ----------------------------------------------------------------- commands
     def _level(self, volts: float) -> float:
@@ -117,13 +136,20 @@ class Amplifier:
         if not (math.isfinite(ramp_s) and ramp_s >= 0.0):
             raise ValueError(f"ramp time {ramp_s!r} must be >= 0")
         target = self._level(volts)
+        self._park_at = _NO_PARK
         self._saw = self._pending = self._after_ramp = None
         self._stop_requested = False
         self._ramp_to(target, abs(target - self.v) / ramp_s if ramp_s > 0.0 else math.inf)
         self.mode = _DC
 
-    def command_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None) -> None:
-        """Run the sawtooth generator (parameters apply at the next period boundary)."""
+    def command_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None,
+                         lease_end: int | None = None) -> None:
+        """Run the sawtooth generator (parameters apply at the next period boundary) until the
+        completed-period count reaches ``lease_end`` (an int, read modulo 128 within +-64 of
+        the present count; None = no lease of its own)."""
+        if lease_end is not None and not (isinstance(lease_end, int | float) and math.isfinite(lease_end)
+                                          and lease_end == int(lease_end)):
+            raise ValueError(f"sawtooth lease end {lease_end!r} is not a whole period count")
         if rise_fraction is None:
             rise_fraction = self._cfg.default_rise_fraction
         if not (math.isfinite(rise_fraction) and 0.0 <= rise_fraction <= 1.0):
@@ -135,6 +161,15 @@ class Amplifier:
         amplitude = self._level(amplitude_v)
         frequency, rise = float(frequency_hz), float(rise_fraction)
         self._stop_requested = False
+        if lease_end is not None:
+            done = self.periods_completed
+            ahead = (int(lease_end) - done + _LEASE_HALF) % (2 * _LEASE_HALF) - _LEASE_HALF
+            saw = self._saw
+            running = self.mode is _SAWTOOTH and saw is not None and not saw.parked
+            # at or behind the count: the period in progress (if any) finishes, none follows
+            self._park_at = done + (ahead if ahead > 0 else (1 if running else 0))
+        else:
+            self._park_at = _NO_PARK
         if self.mode is _SAWTOOTH:
             saw = self._saw
             if saw is None or saw.parked:
@@ -172,6 +207,7 @@ class Amplifier:
 
     def safe_ramp(self) -> None:
         """Abandon whatever runs and ramp to 0 V at the safe slope (watchdog)."""
+        self._park_at = _NO_PARK
         self._saw = self._pending = self._after_ramp = None
         self._stop_requested = False
         self._ramp_to(0.0, self._cfg.safe_ramp_v_per_s)
@@ -183,6 +219,14 @@ class Amplifier:
         if self.mode is _SAWTOOTH:
             return self._saw is not None and not self._saw.parked
         return self._after_ramp is not None
+
+    @property
+    def lease_periods_left(self) -> int | None:
+        """Periods the generator may still complete (the one in progress included) before
+        the last sawtooth command's lease parks it; None without a lease."""
+        if self._park_at == _NO_PARK:
+            return None
+        return max(0, self._park_at - self.periods_completed)
 
     @property
     def generator(self) -> int:
@@ -208,6 +252,11 @@ class Amplifier:
 
     def _start_period(self, params: SawtoothParams) -> None:
         self.mode = _SAWTOOTH
+        if self.periods_completed >= self._park_at and not params.parked:
+            # the lease ended before this period could start (a late drive, or the board's
+            # own ramp to 0 V took its time): park instead (no period ran: not a pause)
+            self._park(counted=False)
+            return
         self._saw = params
         self._pending = None
         self._tau = 0.0
@@ -288,10 +337,21 @@ class Amplifier:
             self._saw = None
             self._target, self._rate = 0.0, 0.0
             self.mode = _DC
+        elif self.periods_completed >= self._park_at:
+            self._park()
         elif self._pending is not None:
             self._start_period(self._pending)
         else:
             self._tau = 0.0
+
+    def _park(self, counted: bool = True) -> None:
+        """The lease has run out: park at 0 V (generator IDLE) until the next command;
+        ``counted``: a running sawtooth paused (:attr:`lease_pauses`)."""
+        self._park_at = _NO_PARK
+        self._saw = self._pending = None
+        self._tau = 0.0
+        if counted:
+            self.lease_pauses += 1
 
     def take_max_rate(self) -> float:
         """Return and reset :attr:`max_abs_rate` (an instrument for slew measurements)."""
