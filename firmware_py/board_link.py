@@ -26,7 +26,7 @@ from protocol.errors import LinkError, LinkTimeout, NackError, SchemaMismatch
 from protocol.messages import Message, Role, spec
 from protocol.peer import Handler, HandlerResult, Peer
 
-__all__ = ["LinkBoardPort"]
+__all__ = ["LinkBoardPort", "StreamBoardPort"]
 
 #: a longer gap between two samples may hide a wrap of the 8-bit period counter (s)
 _MAX_UNWRAP_GAP_S = 5e-3
@@ -178,3 +178,203 @@ class LinkBoardPort(BoardPort):
 
     def close(self) -> None:
         self.peer.close()
+
+
+#: GET_BOARD_STATUS, sent without waiting by the streaming port
+_GET_BOARD_STATUS = spec("GET_BOARD_STATUS")
+_SAMPLE = spec("BOARD_SAMPLE")
+
+
+class StreamBoardPort(LinkBoardPort):
+    """The board behind ``peer`` streaming its samples (wall clock): a tick never waits.
+
+    The board samples on its own clock and sends each sample unrequested (its server's
+    ``sample_hz``). :meth:`exchange` sends the drive if it changed (or is due for its
+    refresh; :meth:`post` sends it right after the control tick computed it, so it does not
+    wait a tick), takes in whatever has arrived, without waiting, and returns the newest
+    sample it holds. Every arrival is processed in order, so the 8-bit period counter is
+    unwrapped on every sample, not only the used ones. Commands (DRIVE_STOP,
+    CLEAR_BOARD_FAULT) go out without waiting for their ACK (retransmitted by the Peer);
+    the 32-bit counters (period count, slips) are asked for without waiting and applied when
+    they arrive. The loop delay this adds (a sample is up to one sample period plus the
+    link's latency old) is part of ``stickslip design``'s model (``--delay-ticks``).
+
+    ``max_age_s``: a held sample older than this (s of tick time since it arrived) is not
+    used: :meth:`exchange` raises ``TimeoutError`` and the firmware holds its output and
+    counts it (board watchdog). ``max_drain``: messages taken in per exchange at most (a
+    backlog after a stall is worked off over a few ticks, never in one burst).
+    """
+
+    def __init__(self, peer: Peer, *, timeout_s: float = 0.02, retries: int = 1, refresh_s: float = 1e-3,
+                 max_age_s: float = 2e-3, max_drain: int = 64) -> None:
+        super().__init__(peer, timeout_s=timeout_s, retries=retries, refresh_s=refresh_s)
+        if not max_age_s > 0.0:
+            raise ValueError(f"max_age_s {max_age_s!r} must be > 0")
+        if max_drain < 1:
+            raise ValueError(f"max_drain {max_drain!r} must be >= 1")
+        self.max_age_s = float(max_age_s)
+        self.max_drain = int(max_drain)
+        self._newest: BoardSample | None = None
+        self._newest_t = -1.0  # tick time at which the newest sample arrived
+        self._fresh = False
+        self._sample_seq: int | None = None
+        self._commands: list[int] = []  # seqs of commands in flight (ACK/NACK collected later)
+        self._status_asked_t: float | None = None  # GET_BOARD_STATUS in flight since
+        self._t_now = 0.0
+        #: samples taken in, samples the board sent that never arrived (seq gaps), ticks without
+        #: a fresh sample, commands the board refused, counter reads asked for
+        self.samples = 0
+        self.samples_lost = 0
+        self.stale_ticks = 0
+        self.commands_refused = 0
+        self.anchors_asked = 0
+
+    def wait_first_sample(self, timeout_s: float) -> bool:
+        """Block (at start-up only) until the first streamed sample arrives; False if none
+        came within ``timeout_s`` (the board does not stream: lock-step, or no sample rate)."""
+        end = self.peer.clock() + timeout_s
+        while self.peer.clock() < end:
+            msg = self.peer.poll(0.01)
+            if msg is not None and msg.name == "BOARD_SAMPLE":
+                self._take(msg, 0.0)
+                return True
+        return False
+
+    def post(self, t_s: float, drive: Drive | None) -> None:
+        """Send ``drive`` now if it changed or its refresh is due (no wait, no sample)."""
+        # a failed link is the next exchange's to report (TimeoutError): the watchdog's business
+        with contextlib.suppress(LinkError):
+            self._send_drive(t_s, drive)
+
+    def _send_drive(self, t_s: float, drive: Drive | None) -> None:
+        if drive is None or (drive is self._sent and t_s - self._sent_t < self.refresh_s):
+            if drive is not None:
+                self.drives_skipped += 1
+            return
+        peer = self.peer
+        if type(drive) is DriveDC:
+            peer.send("DRIVE_DC", volts=max(-300.0, min(300.0, drive.volts)),
+                      ramp_time=min(1.0, max(0.0, drive.ramp_s)))
+        elif type(drive) is DriveSawtooth:
+            peer.send("DRIVE_SAWTOOTH", amplitude=max(-300.0, min(300.0, drive.amplitude_v)),
+                      frequency=min(50_000.0, max(0.0, drive.frequency_hz)), rise_fraction=drive.rise_fraction)
+        elif type(drive) is DriveStop and not self._command(
+                "DRIVE_STOP", ramp_rate=int(min(1e8, max(1.0, drive.ramp_rate_v_per_s)))):
+            return  # the window is full (the board is not answering): try again next tick
+        self._sent, self._sent_t = drive, t_s
+        self.drives_sent += 1
+
+    def _command(self, name: str, **values: float) -> bool:
+        peer = self.peer
+        if not peer.sender.can_submit():
+            return False
+        self._commands.append(peer.command_nowait(name, **values))
+        return True
+
+    def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
+        self._t_now = t_s
+        self._fresh = False
+        peer = self.peer
+        try:
+            self._send_drive(t_s, drive)
+            if self._clear_pending and self._command("CLEAR_BOARD_FAULT"):
+                self._clear_pending = False
+            if self._commands:
+                try:
+                    peer.pump(0)  # retransmit what is due (commands in flight only)
+                except LinkTimeout:  # out of retransmissions: the board is not answering
+                    peer.sender.reset()
+                    self._commands.clear()
+            inbox = peer.inbox  # what arrived while someone waited (a handshake, a command)
+            while inbox:
+                self._arrived(inbox.popleft(), t_s)
+            recv, handle = peer.link.recv, peer.handle
+            for _ in range(self.max_drain):
+                msg = recv(0)
+                if msg is None:
+                    break
+                if msg.name == "BOARD_SAMPLE":  # the stream: no Peer bookkeeping for it
+                    self._take(msg, t_s)
+                    continue
+                out = handle(msg)  # ACKs, NACKs, HEARTBEAT (handler); unsolicited replies come back
+                if out is not None:
+                    self._arrived(out, t_s)
+            if self._commands:
+                self._collect_answers()
+            if (self._resync or t_s - self._t_anchor >= _ANCHOR_S) and (
+                    self._status_asked_t is None or t_s - self._status_asked_t > self.timeout_s):
+                self._ask_counters(t_s)
+        except LinkError as exc:  # closed, lost or garbled: the board watchdog's business, not a crash
+            raise TimeoutError(f"board link failed: {exc}") from exc
+        newest = self._newest
+        if not self._fresh:
+            self.stale_ticks += 1
+            if newest is None or t_s - self._newest_t > self.max_age_s:
+                raise TimeoutError(f"no board sample for {(t_s - self._newest_t) * 1e3:.1f} ms"
+                                   if newest is not None else "no board sample yet")
+        assert newest is not None
+        return newest
+
+    def _arrived(self, msg: Message, t_s: float) -> None:
+        name = msg.name
+        if name == "BOARD_SAMPLE":
+            self._take(msg, t_s)
+        elif name == "BOARD_COUNTERS":
+            self._on_counters(msg)
+
+    def _take(self, msg: Message, t_s: float) -> None:
+        """One streamed sample, in arrival order: unwrap the period counter, keep it as the newest."""
+        seq = msg.seq
+        if self._sample_seq is not None and self.peer.link.carries_seq:
+            gap = (seq - self._sample_seq - 1) & 0xFF
+            self.samples_lost += gap
+        self._sample_seq = seq
+        v = msg.values
+        raw = v["periods"]
+        if self._period_raw is None:
+            self._periods = raw
+        else:
+            self._periods += (raw - self._period_raw) & 0xFF
+        self._period_raw = raw
+        self.samples += 1
+        self._newest = BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._periods, v["generator"],
+                                   v["faults"], self._slips)
+        self._newest_t = t_s
+        self._fresh = True
+
+    def _ask_counters(self, t_s: float) -> None:
+        """GET_BOARD_STATUS without waiting: the replies are applied as they arrive."""
+        peer = self.peer
+        peer._request_seq = seq = (peer._request_seq + 1) & 0xFF
+        peer.link.send_encoded(_GET_BOARD_STATUS, {}, seq, peer._node, _GET_BOARD_STATUS.pack())
+        self._status_asked_t = t_s
+        self.anchors_asked += 1
+
+    def _on_counters(self, msg: Message) -> None:
+        """BOARD_COUNTERS: re-anchor the period count on the 32-bit counter (read after the
+        last sample that arrived before it, so its low byte tells how many periods that
+        sample had not seen) and take the slip count."""
+        count = int(msg.values["period_count"])
+        raw = self._period_raw
+        if raw is not None:
+            self._periods = count - ((count - raw) & 0xFF)
+        self._slips = int(msg.values["slip_count"])
+        self._t_anchor = self._t_now
+        self._status_asked_t = None
+        self._resync = False
+
+    def _collect_answers(self) -> None:
+        peer = self.peer
+        still: list[int] = []
+        for seq in self._commands:
+            answer = peer.result(seq)
+            if answer is None:
+                if seq in peer.sender._pending:
+                    still.append(seq)
+                continue
+            if answer.name == "NACK":
+                self.commands_refused += 1
+                code = ErrorCode(answer["error"])
+                if code is ErrorCode.SCHEMA_MISMATCH:
+                    self._reidentify()
+        self._commands = still

@@ -93,18 +93,37 @@ class VirtualClock(TickSource):
         self._now_ns += int(ns)
 
 
+def _set_timer_slack(ns: int) -> bool:
+    """Linux: shrink this thread's timer slack (default 50 us), by which the kernel may defer a
+    sleep's wake-up to batch timers. Best effort; False where it is not available."""
+    try:
+        import ctypes
+        import ctypes.util
+
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return bool(libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
 class WallClock(TickSource):
     """Real time: hybrid sleep + spin on ``time.perf_counter_ns``.
 
     ``spin_ns``: the final stretch before a deadline is spun rather than slept (OS sleep
-    granularity is ~50-100 us on Linux); default 200 us.
+    granularity is ~50-100 us on Linux); default 200 us. ``timer_slack_ns``: the thread's
+    timer slack is set to this (Linux ``PR_SET_TIMERSLACK``; None: left at the OS default,
+    50 us), so that a sleep ends closer to when it was asked to (``slack_set`` says whether
+    it took).
     """
 
-    def __init__(self, tick_hz: float = 1_000.0, spin_ns: int = 200_000) -> None:
+    def __init__(self, tick_hz: float = 1_000.0, spin_ns: int = 200_000, timer_slack_ns: int | None = None) -> None:
         super().__init__(tick_hz)
         if spin_ns < 0:
             raise ValueError("spin_ns must be >= 0")
+        if timer_slack_ns is not None and timer_slack_ns < 1:
+            raise ValueError("timer_slack_ns must be >= 1 ns")
         self.spin_ns = int(spin_ns)
+        self.slack_set = _set_timer_slack(timer_slack_ns) if timer_slack_ns is not None else False
         self._origin = time.perf_counter_ns()
 
     def now_ns(self) -> int:

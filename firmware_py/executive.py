@@ -11,7 +11,9 @@ Contract
   actual start time in seconds. Tasks never read the clock; time is their argument.
 * **Measurements.** Per slot: lateness = actual start - S_k, in a :class:`LatenessStats`
   histogram (p50 / p99 / max). Per task: call count, execution time (mean / max, real
-  ``perf_counter_ns`` CPU time even under the virtual clock) and skipped releases.
+  ``perf_counter_ns`` time even under the virtual clock), skipped releases, and *task
+  overruns*: calls that took longer than the task's budget (``budget_ns``, default one tick
+  period: a task that alone takes a whole period cannot leave the slot on time).
 * **Deadline.** A slot's work must end before S_{k+1}. If it does not, that is an
   *overrun* (counted, reported to ``on_overrun``).
 * **Missed-tick policy: count and skip, never catch up.** When the executive gets the CPU
@@ -134,6 +136,8 @@ class TaskStats:
     skipped: int = 0  #: releases that fell in missed slots
     total_ns: int = 0
     max_ns: int = 0
+    budget_ns: int = 0  #: a call longer than this is a task overrun (0: no budget)
+    overruns: int = 0  #: calls longer than ``budget_ns``
 
     @property
     def mean_ns(self) -> float:
@@ -150,6 +154,7 @@ class _Task:
     order: int
     next_release: int
     stats: TaskStats
+    budget: int  #: ns; a call longer than this is counted in stats.overruns
 
 
 @dataclass(frozen=True)
@@ -181,20 +186,32 @@ class Executive:
         self.missed_ticks = 0
 
     def add_task(
-        self, name: str, fn: Callable[[float], None], period_ticks: int = 1, priority: int = 0, phase: int = 0
+        self, name: str, fn: Callable[[float], None], period_ticks: int = 1, priority: int = 0, phase: int = 0,
+        budget_ns: int | None = None,
     ) -> TaskStats:
-        """Register ``fn(t_s)``; returns its live :class:`TaskStats`. Names must be unique."""
+        """Register ``fn(t_s)``; returns its live :class:`TaskStats`. Names must be unique.
+        ``budget_ns``: the execution time (ns, >= 0; 0 = none) beyond which a call counts as
+        a task overrun; default one tick period."""
         if any(t.name == name for t in self._tasks):
             raise ValueError(f"task {name!r} already registered")
         if int(period_ticks) != period_ticks or period_ticks < 1:
             raise ValueError(f"task {name!r}: period_ticks {period_ticks!r} must be an integer >= 1")
         if int(phase) != phase or not (0 <= phase < period_ticks):
             raise ValueError(f"task {name!r}: phase {phase!r} outside [0, {period_ticks})")
+        budget = self.clock.period_ns if budget_ns is None else budget_ns
+        if int(budget) != budget or budget < 0:
+            raise ValueError(f"task {name!r}: budget_ns {budget_ns!r} must be an integer >= 0")
         first = self._slot + ((phase - self._slot) % period_ticks)
-        stats = TaskStats(name, int(period_ticks), int(priority))
-        self._tasks.append(_Task(name, fn, int(period_ticks), int(phase), int(priority), len(self._tasks), first, stats))
+        stats = TaskStats(name, int(period_ticks), int(priority), budget_ns=int(budget))
+        self._tasks.append(_Task(name, fn, int(period_ticks), int(phase), int(priority), len(self._tasks), first,
+                                 stats, int(budget) or (1 << 62)))
         self._tasks.sort(key=lambda t: (t.priority, t.order))
         return stats
+
+    @property
+    def task_stats(self) -> tuple[TaskStats, ...]:
+        """The live :class:`TaskStats` of every task, in priority order (no copy)."""
+        return tuple(t.stats for t in self._tasks)
 
     @property
     def slot(self) -> int:
@@ -270,6 +287,8 @@ class Executive:
                 st.total_ns += spent
                 if spent > st.max_ns:
                     st.max_ns = spent
+                if spent > task.budget:
+                    st.overruns += 1
                 task.next_release = nxt
             self.ticks_run += 1
             k += 1
@@ -294,7 +313,7 @@ class Executive:
             lateness_mean_ns=lat.mean_ns,
             tasks=tuple(
                 TaskStats(t.stats.name, t.stats.period_ticks, t.stats.priority, t.stats.calls,
-                          t.stats.skipped, t.stats.total_ns, t.stats.max_ns)
+                          t.stats.skipped, t.stats.total_ns, t.stats.max_ns, t.stats.budget_ns, t.stats.overruns)
                 for t in self._tasks
             ),
         )

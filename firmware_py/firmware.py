@@ -622,6 +622,12 @@ class Firmware:
         self._executive = executive
 
     @property
+    def drive(self) -> Drive | None:
+        """The drive the last tick computed: sent with the next exchange, or at once by a
+        streaming board port's ``post`` (firmware_py.board_link.StreamBoardPort)."""
+        return self._drive
+
+    @property
     def executive(self) -> Executive | None:
         """The executive :meth:`run_for` created (None before)."""
         return self._executive

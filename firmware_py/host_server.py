@@ -48,6 +48,7 @@ from typing import Any
 
 from firmware_py.firmware import Firmware
 from firmware_py.supervisor import Phase
+from firmware_py.timing import timing_rows
 from protocol.enums import Access, ErrorCode, Mode, SessionReason, SessionRequest, StatusFlag
 from protocol.errors import LinkClosed, LinkError, NackError
 from protocol.links.base import Link
@@ -75,6 +76,7 @@ _OK = ErrorCode.OK
 _NEEDS: dict[str, Access] = {
     "SESSION": Access.NONE,
     "GET_STATUS": Access.OBSERVER,
+    "GET_TIMING": Access.OBSERVER,
     "GET_PARAM": Access.OBSERVER,
     "STOP": Access.OBSERVER,
     "ESTOP": Access.OBSERVER,
@@ -172,6 +174,7 @@ class FirmwareServer:
             "SET_PARAM": self._set_param,
             "GET_PARAM": self._get_param,
             "GET_STATUS": self._get_status,
+            "GET_TIMING": self._get_timing,
         }
         assert set(self.handlers) == set(_NEEDS)
 
@@ -395,6 +398,19 @@ class FirmwareServer:
     def _get_status(self, s: HostSession, msg: Message) -> HandlerResult:
         self.firmware.host_heartbeat()  # every valid host message feeds the host watchdog
         return self.status_messages()
+
+    def _get_timing(self, s: HostSession, msg: Message) -> HandlerResult:
+        self.firmware.host_heartbeat()
+        ex = self.firmware.executive
+        page = msg.values["page"]
+        if ex is None:
+            raise NackError("GET_TIMING: no executive runs this firmware", ErrorCode.NOT_CONNECTED, 255)
+        try:
+            rows = timing_rows(ex, page, getattr(self.firmware.board, "stale_ticks", 0))
+        except ValueError as exc:
+            raise NackError(f"GET_TIMING: {exc}", ErrorCode.OUT_OF_RANGE, 0) from exc
+        return [make("TIMING", item=item, task=task, value_lo=v & 0xFFFFFFFF, value_hi=v >> 32)
+                for item, task, v in rows]
 
     def _get_param(self, s: HostSession, msg: Message) -> HandlerResult:
         pid = msg.values["param_id"]

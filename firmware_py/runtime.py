@@ -2,36 +2,50 @@
 
 :class:`FirmwareRuntime` registers the tasks on one :class:`~firmware_py.executive.Executive`:
 
-====================  ======  ========  =====================================================
-task                  period  priority  does
-====================  ======  ========  =====================================================
-``control``           1       0         the control tick (board exchange, loops, supervisor)
-``host``              1       10        host messages in, status/telemetry out (never blocks)
-``accept``            ~20 ms  20        a new host connection becomes a session (TCP listener)
-====================  ======  ========  =====================================================
+================  ======  ========  ==========================================================
+task              period  priority  does
+================  ======  ========  ==========================================================
+``control``       1       0         the control tick (board sample in, loops, supervisor)
+``board_out``     1       1         a streaming board port only: sends the drive the control
+                                    tick has just computed (it does not wait for the next tick)
+``host``          1       10        host messages in (at most HOST_MESSAGES_PER_TICK), status
+                                    and telemetry out: budgeted, never blocks
+``accept``        ~20 ms  20        a new host connection becomes a session (TCP listener)
+``housekeeping``  ~50 ms  30        the garbage collector, out of the tick (:meth:`realtime`),
+                                    and the missed-tick watch (``on_late``)
+================  ======  ========  ==========================================================
 
 It runs until ``stop()`` is true, checked between chunks of slots, then ramps the output
 to 0 V below the stick limit (a stick-slip stage holds by friction at 0 V) before the
 links close. The tick source decides wall clock or lock-step; nothing here reads a clock.
+
+:meth:`FirmwareRuntime.realtime` prepares the process for a shared machine (SPEC §3.1):
+optional CPU pinning, ``gc.freeze()`` after start-up with the automatic collector off (the
+``housekeeping`` task collects, a few tens of us, at the lowest priority), and SCHED_FIFO
+when asked and permitted; what was refused is reported, never assumed.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
+import os
 import select
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 from firmware_py.clocks import TickSource
 from firmware_py.executive import Executive, ExecutiveStats
 from firmware_py.firmware import Firmware
 from firmware_py.host_server import FirmwareServer
+from firmware_py.timing import MissedTickWatch
 from protocol.errors import LinkError
 from protocol.links.base import Link
 from protocol.links.tcp import TcpServer
 
-__all__ = ["FirmwareRuntime", "HostListener"]
+__all__ = ["FirmwareRuntime", "HostListener", "RealtimeReport"]
 
 log = logging.getLogger("firmware_py.runtime")
 
@@ -76,6 +90,23 @@ class HostListener:
             self.link.close()
 
 
+@dataclass(frozen=True)
+class RealtimeReport:
+    """What :meth:`FirmwareRuntime.realtime` got: ``cpus`` pinned to (None: not pinned),
+    ``sched`` ("fifo" or "other"), ``gc_frozen`` objects, and ``refused``: one line per
+    request the OS refused (empty if none)."""
+
+    cpus: tuple[int, ...] | None
+    sched: str
+    gc_frozen: int
+    refused: tuple[str, ...] = ()
+
+    def line(self) -> str:
+        """``cpus=0 sched=fifo gc=frozen`` style text for the ready line."""
+        cpus = ",".join(map(str, self.cpus)) if self.cpus is not None else "any"
+        return f"cpus={cpus} sched={self.sched} gc=frozen"
+
+
 class FirmwareRuntime:
     """Run ``firmware`` on ``clock`` serving hosts from ``listener``; ``token``: what TCP
     hosts must present in their SESSION (None: no token)."""
@@ -90,9 +121,58 @@ class FirmwareRuntime:
         self.executive = Executive(clock)
         firmware.use_executive(self.executive)
         self.executive.add_task("control", firmware.tick, period_ticks=1, priority=0)
+        post = getattr(firmware.board, "post", None)
+        if post is not None:  # a streaming port: the drive leaves as soon as it is computed
+            def board_out(t_s: float) -> None:
+                post(t_s, firmware.drive)
+
+            self.executive.add_task("board_out", board_out, period_ticks=1, priority=1)
         self.executive.add_task("host", self.server.tick, period_ticks=1, priority=10)
         accept_every = max(1, round(0.02 / clock.period_s))
         self.executive.add_task("accept", self._accept, period_ticks=accept_every, priority=20)
+        #: called with the missed fraction of a 1 s window above 5 % (``stickslip up`` warns)
+        self.on_late: Callable[[float], None] | None = None
+        self.watch = MissedTickWatch(self.executive, window_slots=max(1, round(1.0 / clock.period_s)))
+        self._collect = False
+        house_every = max(1, round(0.05 / clock.period_s))
+        self.executive.add_task("housekeeping", self._housekeeping, period_ticks=house_every, priority=30,
+                                phase=house_every // 2)
+
+    def _housekeeping(self, t_s: float) -> None:
+        if self._collect:
+            gc.collect()  # everything from start-up is frozen: this walks only what is new (~15 us)
+        late = self.watch.check()
+        if late is not None and self.on_late is not None:
+            self.on_late(late)
+
+    def realtime(self, *, cpus: Iterable[int] | None = None, fifo_priority: int | None = None) -> RealtimeReport:
+        """Prepare the process for its loop: pin to ``cpus`` (None: leave), freeze what
+        start-up allocated and keep the automatic collector out of the tick, and switch to
+        SCHED_FIFO at ``fifo_priority`` (1..99; None: stay SCHED_OTHER). Call once, after
+        start-up, before :meth:`run`. A refusal by the OS is reported in the result."""
+        refused: list[str] = []
+        pinned: tuple[int, ...] | None = None
+        if cpus is not None:
+            want = sorted(set(cpus))
+            try:
+                os.sched_setaffinity(0, want)
+                pinned = tuple(sorted(os.sched_getaffinity(0)))
+            except (OSError, ValueError) as exc:
+                refused.append(f"CPU pinning to {want} refused: {exc}")
+        sched = "other"
+        if fifo_priority is not None:
+            if not 1 <= fifo_priority <= 99:
+                raise ValueError(f"SCHED_FIFO priority {fifo_priority} outside [1, 99]")
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+                sched = "fifo"
+            except (OSError, AttributeError) as exc:
+                refused.append(f"SCHED_FIFO refused ({exc}): running SCHED_OTHER")
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self._collect = True
+        return RealtimeReport(pinned, sched, gc.get_freeze_count(), tuple(refused))
 
     def _accept(self, t_s: float) -> None:
         link = self.listener.poll_new()
@@ -117,3 +197,7 @@ class FirmwareRuntime:
         self.server.detach()
         self.listener.close()
         fw.board.close()
+        if self._collect:
+            self._collect = False
+            gc.enable()
+            gc.unfreeze()

@@ -47,7 +47,16 @@ from typing import Any
 from host.config import UNIT_DIMENSIONS
 from host.sim.metrics import V_MAX_M_PER_S
 from host.units import UnitError, parse_quantity
-from protocol.enums import Access, ErrorCode, Mode, SessionReason, SessionRequest, StatusFlag
+from protocol.enums import (
+    Access,
+    ErrorCode,
+    Mode,
+    SessionReason,
+    SessionRequest,
+    StatusFlag,
+    TimingItem,
+    TimingTask,
+)
 from protocol.errors import LinkError, LinkTimeout, NackError, ProtocolError, SchemaMismatch
 from protocol.links import open_link
 from protocol.links.base import Link
@@ -129,6 +138,8 @@ class Status:
     faults: int
     tick_overruns: int
     moves_done: int
+    #: the executive's live timing, read with ``status(timing=True)`` (None otherwise)
+    timing: Timing | None = None
 
     @property
     def on_target(self) -> bool:
@@ -192,6 +203,51 @@ class Status:
             "fault_reason": self.fault_reason,
             "voltage_v": self.voltage_v, "frequency_hz": self.frequency_hz, "slip_events": self.slip_events,
             "faults": self.faults, "tick_overruns": self.tick_overruns, "moves_done": self.moves_done,
+        } | ({"timing": self.timing.as_dict()} if self.timing is not None else {})
+
+
+@dataclass(frozen=True)
+class TaskTiming:
+    """One executive task's live figures (GET_TIMING): calls, task overruns (calls longer
+    than the task's budget), mean and max execution time in s."""
+
+    name: str
+    calls: int
+    overruns: int
+    mean_s: float
+    max_s: float
+
+
+@dataclass(frozen=True)
+class Timing:
+    """The firmware executive's live timing (GET_TIMING). Counters are 48-bit, not modulo
+    65536; times in s. ``control`` is the tick's own compute time (its task)."""
+
+    ticks: int  #: slots executed
+    missed_ticks: int  #: slots skipped (the firmware got the CPU back too late; never run late)
+    overruns: int  #: executed slots whose work ended after the next slot's start
+    lateness_p50_s: float
+    lateness_p99_s: float
+    lateness_max_s: float
+    stale_ticks: int  #: control ticks that found no fresh board sample (streamed samples)
+    tasks: tuple[TaskTiming, ...]
+
+    @property
+    def missed_fraction(self) -> float:
+        """Missed ticks / schedule slots since start (0..1)."""
+        slots = self.ticks + self.missed_ticks
+        return self.missed_ticks / slots if slots else 0.0
+
+    def task(self, name: str) -> TaskTiming | None:
+        return next((t for t in self.tasks if t.name == name), None)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "ticks": self.ticks, "missed_ticks": self.missed_ticks, "missed_fraction": self.missed_fraction,
+            "overruns": self.overruns, "lateness_p50_s": self.lateness_p50_s, "lateness_p99_s": self.lateness_p99_s,
+            "lateness_max_s": self.lateness_max_s, "stale_ticks": self.stale_ticks,
+            "tasks": {t.name: {"calls": t.calls, "overruns": t.overruns, "mean_s": t.mean_s, "max_s": t.max_s}
+                      for t in self.tasks},
         }
 
 
@@ -503,17 +559,36 @@ class Positioner:
             raise ConnectionFailed(f"{name}: {exc}") from exc
 
     # ------------------------------------------------------------------ status
-    def status(self) -> Status:
-        """Read STATUS, STATUS_TARGET and STATUS_COUNTERS."""
+    def status(self, *, timing: bool = False) -> Status:
+        """Read STATUS, STATUS_TARGET and STATUS_COUNTERS; ``timing=True`` also reads the
+        executive's live timing into ``Status.timing`` (:meth:`timing`)."""
         s, t, c = self._request("GET_STATUS")
         st = Status(
             position_m=round(s["position"], _POSITION_DIGITS), target_m=round(t["target"], _POSITION_DIGITS), mode=Mode(s["mode"]), flags=StatusFlag(s["flags"]),
             last_error=ErrorCode(s["last_error"]), voltage_v=t["voltage"], frequency_hz=float(t["frequency"]),
             slip_events=c["slip_events"], faults=c["faults"], tick_overruns=c["tick_overruns"],
-            moves_done=c["moves_done"],
+            moves_done=c["moves_done"], timing=self.timing() if timing else None,
         )
         self.last_status = st
         return st
+
+    def timing(self) -> Timing:
+        """The executive's live timing: GET_TIMING pages 0, 1 and one per task."""
+        def page(n: int) -> list[tuple[TimingItem, TimingTask, int]]:
+            return [(TimingItem(r["item"]), TimingTask(r["task"]), r["value_hi"] << 32 | r["value_lo"])
+                    for r in self._request("GET_TIMING", page=n)]
+
+        counts = {item: v for item, _, v in page(0)}
+        lat = {item: v for item, _, v in page(1)}
+        tasks = []
+        for i in range(counts[TimingItem.TASKS]):
+            got = page(2 + i)
+            by = {item: v for item, _, v in got}
+            tasks.append(TaskTiming(got[0][1].name.lower(), by[TimingItem.TASK_CALLS], by[TimingItem.TASK_OVERRUNS],
+                                    by[TimingItem.TASK_MEAN_NS] * 1e-9, by[TimingItem.TASK_MAX_NS] * 1e-9))
+        return Timing(counts[TimingItem.TICKS], counts[TimingItem.MISSED], counts[TimingItem.OVERRUNS],
+                      lat[TimingItem.LATENESS_P50_NS] * 1e-9, lat[TimingItem.LATENESS_P99_NS] * 1e-9,
+                      lat[TimingItem.LATENESS_MAX_NS] * 1e-9, lat[TimingItem.STALE_TICKS], tuple(tasks))
 
     @property
     def position(self) -> float:

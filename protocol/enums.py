@@ -9,7 +9,7 @@ from enum import IntEnum, IntFlag
 
 __all__ = [
     "Mode", "StatusFlag", "ErrorCode", "BoardMode", "BoardFault", "FineController", "CoarseLaw",
-    "GeneratorState", "SessionRequest", "Access", "SessionReason",
+    "GeneratorState", "SessionRequest", "Access", "SessionReason", "TimingItem", "TimingTask",
 ]
 
 
@@ -135,3 +135,32 @@ class SessionReason(IntEnum):
     IMPLICIT = 1  #: control granted by this connection's first command (no other controller)
     TAKEN_OVER = 2  #: another client took control with TAKE_OVER: this one is an observer now
     RELEASED = 3  #: this connection released control
+
+
+class TimingItem(IntEnum):
+    """What one TIMING row carries (GET_TIMING pages; PROTOCOL.md "Timing")."""
+
+    TICKS = 0  #: executive slots executed
+    MISSED = 1  #: slots skipped because the firmware got the CPU back too late (never run late)
+    OVERRUNS = 2  #: executed slots whose work ended after the next slot's start
+    TASKS = 3  #: number of tasks (pages 2 .. 1 + TASKS carry one task each)
+    LATENESS_P50_NS = 4  #: tick lateness, median (ns; histogram bin resolution)
+    LATENESS_P99_NS = 5  #: tick lateness, 99th percentile (ns)
+    LATENESS_MAX_NS = 6  #: tick lateness, exact maximum (ns)
+    STALE_TICKS = 7  #: control ticks that found no fresh board sample (wall clock, streamed samples)
+    TASK_CALLS = 8  #: calls of the task
+    TASK_OVERRUNS = 9  #: calls of the task that took longer than its budget
+    TASK_MEAN_NS = 10  #: the task's mean execution time (ns of real time)
+    TASK_MAX_NS = 11  #: the task's longest execution (ns)
+
+
+class TimingTask(IntEnum):
+    """Which executive task a TIMING row is about (the firmware's task names)."""
+
+    CONTROL = 0  #: the control tick: board sample in, loops, supervisor
+    BOARD_OUT = 1  #: sends the drive the control tick computed (wall clock, streamed samples)
+    HOST = 2  #: host messages in, status and telemetry out (budgeted per tick)
+    ACCEPT = 3  #: new host connections
+    HOUSEKEEPING = 4  #: garbage collection out of the tick, the missed-tick watch
+    OTHER = 254  #: a task without a name of its own here
+    EXECUTIVE = 255  #: the row is about the executive as a whole, not one task

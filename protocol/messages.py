@@ -43,6 +43,8 @@ from protocol.enums import (
     SessionReason,
     SessionRequest,
     StatusFlag,
+    TimingItem,
+    TimingTask,
 )
 from protocol.errors import DecodeError, EncodeError
 from protocol.framing import (
@@ -463,8 +465,10 @@ _TABLE: tuple[MessageSpec, ...] = (
         Field("generator", "u2", enum=GeneratorState,
               doc="sawtooth generator: IDLE, PRE_RAMP (DC level to 0 V first), RUNNING, FINISHING (last period)"),
         Field("faults", "u5", enum=BoardFault, doc="BoardFault bits (3 defined, 2 reserved)"),
-    ), "Interferometer sample at the time of the ADVANCE it answers, with the generator's state. The "
-       "slip count is not here: a real board cannot sense slips (BOARD_COUNTERS carries the emulator's)."),
+    ), "Interferometer sample at the time of the ADVANCE it answers, with the generator's state; a "
+       "wall-clock board started with a sample rate also sends it unrequested, on its own sample clock "
+       "(seq: a free-running sample counter, modulo 256; latest wins). The slip count is not here: a real "
+       "board cannot sense slips (BOARD_COUNTERS carries the emulator's)."),
     MessageSpec(10, "GET_BOARD_STATUS", F2B, REQ, (), "Ask for BOARD_STATUS and BOARD_COUNTERS.",
                 replies=("BOARD_STATUS", "BOARD_COUNTERS")),
     MessageSpec(11, "BOARD_STATUS", B2F, REPLY, (
@@ -569,6 +573,18 @@ _TABLE: tuple[MessageSpec, ...] = (
     ), "Open-loop stepping by a count (mode OPEN_LOOP): run exactly `count` sawtooth periods, then "
        "stop at 0 V. Counted on the board's completed periods (BOARD_SAMPLE.periods); exact while "
        "the frequency is at most half the tick rate."),
+    # ---- live timing of the firmware's executive (host <-> firmware; extended CAN ids) ----------
+    MessageSpec(36, "GET_TIMING", H2F, REQ, (
+        Field("page", "u8", doc="0: tick counts; 1: lateness; 2 + i: task i in priority order (NACK "
+                                "OUT_OF_RANGE past the last task)"),
+    ), "Ask for one page of the executive's live timing: four TIMING rows.",
+        replies=("TIMING", "TIMING", "TIMING", "TIMING")),
+    MessageSpec(37, "TIMING", F2H, REPLY, (
+        Field("item", "u8", enum=TimingItem, doc="what value is"),
+        Field("task", "u8", enum=TimingTask, doc="the task the row is about (EXECUTIVE: the whole tick)"),
+        Field("value_lo", "u32", doc="value, low 32 bits (counts, or ns)"),
+        Field("value_hi", "u16", doc="value, high 16 bits: 48-bit counters, never modulo 65536"),
+    ), "One row of a GET_TIMING page: value = value_hi * 2^32 + value_lo."),
 )
 
 for _m in _TABLE:

@@ -13,6 +13,16 @@ Two time bases, chosen at construction, never inside the physics:
   integrated to ``clock()``, ADVANCE samples at ``clock()`` and ignores its time field,
   and :meth:`BoardServer.housekeeping` keeps integrating while the link is quiet so the
   watchdog fires on time. Real scheduling jitter then reaches the plant.
+
+Streamed samples (wall clock only, ``sample_hz`` > 0): the board samples the interferometer
+on its own fixed sample clock, as a real driver board does, and sends each sample as an
+unrequested BOARD_SAMPLE (seq: a free-running sample counter) once a firmware has
+identified itself on the link; the firmware uses the newest it holds and never waits on a
+round trip (SPEC §2.5). A sample instant that passed while the board was descheduled is
+skipped and counted (``samples_skipped``), never sent late in a burst; a sample the reader
+has not drained (more than :data:`STREAM_BACKLOG_BYTES` unread on a pty) is dropped and
+counted (``samples_dropped``): a stalled firmware costs itself stale samples, never the
+board its sample clock. ADVANCE is still answered (a sample at the present instant).
 """
 
 from __future__ import annotations
@@ -29,10 +39,15 @@ from protocol.peer import Handler, HandlerResult, Peer
 from virtual_board.board import DriveRefused, VirtualBoard
 from virtual_board.observer import TruthStream
 
-__all__ = ["BoardServer", "HEARTBEAT_S"]
+__all__ = ["BoardServer", "HEARTBEAT_S", "STREAM_BACKLOG_BYTES", "MAX_SAMPLE_HZ"]
 
 #: the board's HEARTBEAT period (s of board time), as the firmware's default
 HEARTBEAT_S = 0.1
+#: streamed samples are dropped while more than this many bytes wait unread on a pty
+#: (about 70 samples: a bounded queue, so a stalled reader finds fresh samples when it returns)
+STREAM_BACKLOG_BYTES = 1024
+#: highest streamed sample rate (Hz): what one Python board process can integrate and send
+MAX_SAMPLE_HZ = 20_000.0
 
 
 def _refused(name: str, exc: ValueError) -> NackError:
@@ -51,9 +66,22 @@ class BoardServer:
         clock: Callable[[], float] | None = None,
         node_id: int = 0,
         truth: TruthStream | None = None,
+        sample_hz: float = 0.0,
     ) -> None:
+        if not (sample_hz == 0.0 or 100.0 <= sample_hz <= MAX_SAMPLE_HZ):
+            raise ValueError(f"sample_hz {sample_hz!r}: 0 (no stream) or in [100, {MAX_SAMPLE_HZ:g}] Hz")
+        if sample_hz and clock is None:
+            raise ValueError("streamed samples need the wall clock: in lock-step the firmware's ADVANCE is the sample clock")
         self.board = board
         self.clock = clock
+        #: streamed sample rate (Hz, 0: samples only on ADVANCE)
+        self.sample_hz = float(sample_hz)
+        #: streamed samples sent, sample instants skipped (board descheduled), samples dropped (reader behind)
+        self.samples_sent = 0
+        self.samples_skipped = 0
+        self.samples_dropped = 0
+        self._sample_seq = 0
+        self._backlog = getattr(link, "tx_backlog", None)  # unread bytes on the link, where it can tell
         self.node_id = node_id
         #: the simulation-only observer port (virtual_board.observer), or None
         self.truth = truth
@@ -183,10 +211,58 @@ class BoardServer:
                        flags=board.status().faults & 0xFFFF)
 
     def serve(self, stop: Callable[[], bool], *, poll_s: float = 0.005) -> None:
-        """Serve until ``stop()`` is true: dispatch arrivals, integrate between them."""
+        """Serve until ``stop()`` is true: dispatch arrivals, integrate between them, and
+        stream samples on the sample clock if ``sample_hz`` is set."""
+        if self.sample_hz:
+            self._serve_streaming(stop, poll_s)
+            return
         while not stop():
             self.peer.poll(poll_s)
             self.housekeeping()
+
+    def _serve_streaming(self, stop: Callable[[], bool], poll_s: float) -> None:
+        assert self.clock is not None
+        clock, poll = self.clock, self.peer.poll
+        period = 1.0 / self.sample_hz
+        origin = clock()
+        k = 1  # index of the next sample instant, origin + k * period
+        while not stop():
+            due = origin + k * period
+            wait = due - clock()
+            if wait > 0.0:
+                poll(min(wait, poll_s))  # returns at the first arrival: drives act at once
+                continue
+            self._catch_up()
+            self._stream_sample()
+            now = self.board.t_s
+            # the next instant on the grid after now: instants that passed are skipped, never burst
+            nxt = int((now - origin) / period) + 1
+            if nxt > k + 1:
+                self.samples_skipped += nxt - k - 1
+            k = max(k + 1, nxt)
+            if self.truth is not None:
+                self.truth.offer(self.board)
+            if now >= self._next_heartbeat:
+                self._heartbeat()
+
+    def _stream_sample(self) -> None:
+        """Send the sample at the board's present instant, unless the reader is behind."""
+        if self.peer.peer_identity is None:
+            return  # no firmware has identified itself: nobody to stream to
+        backlog = self._backlog
+        if backlog is not None and backlog() > STREAM_BACKLOG_BYTES:
+            self.samples_dropped += 1
+            return
+        counts, valid, volts, periods, generator, faults = self.board.read()
+        if not -160.0 <= volts <= 160.0:
+            volts = max(-160.0, min(160.0, volts))
+        self._sample_seq = seq = (self._sample_seq + 1) & 0xFF
+        spec = BY_NAME["BOARD_SAMPLE"]
+        self.peer.link.send_encoded(spec, {"counts": counts, "voltage": volts, "periods": periods & 0xFF,
+                                           "valid": valid, "generator": generator, "faults": faults}, seq,
+                                    self.node_id, self._pack_sample(counts, volts, periods & 0xFF, valid, generator,
+                                                                    faults))
+        self.samples_sent += 1
 
     def close(self) -> None:
         self.peer.close()

@@ -17,9 +17,10 @@ numbers go into BENCHMARKS.md with the command that produced them.
   the same run calling the board directly: wall and CPU microseconds per tick, real-time
   factor (simulated s per wall s) and CPU real-time factor (simulated s per CPU s; a
   loaded machine stretches the wall figure but hardly the CPU one).
-* wall clock: tick lateness of the firmware process at its wall-clock rate during a move
-  (board and firmware processes over a pty), vs the bare sleep+spin tick source running
-  an empty task in this process for the same number of slots.
+* wall clock: the firmware process (board streaming its samples over a pty) at 2, 5 and
+  10 kHz while moving, vs the firmware's tick source running an empty task and a naive
+  ``time.sleep`` loop at the default rate: missed ticks, lateness, the 100 nm fine step's
+  settle time on truth (:mod:`host.analysis.bench_realtime`).
 
 Method (every part): the candidate and its baselines run interleaved, A B A B ..., never
 A A A B B B, ``repeats`` times (5 by default, 3 for the wall clock to stay under ~40 s,
@@ -37,12 +38,10 @@ import datetime
 import math
 import os
 import platform
-import re
-import resource
 import statistics
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -74,7 +73,7 @@ class Workload:
         if quick:
             return cls(repeats={"codec": 3, "plant": 3, "lockstep": 3, "wallclock": 1}, sample_s=0.15,
                        ivp_pieces=12, wallclock_s=2.0, quick=True)
-        return cls(repeats={"codec": 5, "plant": 5, "lockstep": 5, "wallclock": 3}, sample_s=0.4,
+        return cls(repeats={"codec": 5, "plant": 5, "lockstep": 5, "wallclock": 5}, sample_s=0.4,
                    ivp_pieces=32, wallclock_s=4.0)
 
 
@@ -450,86 +449,26 @@ def lockstep_part(repeats: int, targets_m: Sequence[float] = (1e-3,), seed: int 
 
 
 # ---------------------------------------------------------------------------- wall clock
-_STATS = re.compile(r"firmware: (\d+) ticks, (\d+) missed, (\d+) overruns, lateness p50 ([\d.]+) us "
-                    r"p99 ([\d.]+) us max ([\d.]+) us")
-
-
-@dataclass
-class _WallRuns:
-    firmware: list[dict[str, float]] = field(default_factory=list)
-    baseline: list[dict[str, float]] = field(default_factory=list)
-
-
-def wallclock_part(repeats: int, seconds: float) -> dict[str, Any]:
-    """Firmware process moving for ``seconds`` vs the empty-task tick source, interleaved."""
-    from firmware_py.clocks import WallClock
-    from firmware_py.executive import Executive
+def wallclock_part(repeats: int, seconds: float, rates: Sequence[float] | None = None,
+                   extra_firmware: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The real-time firmware process against the empty task and a naive sleep loop
+    (:mod:`host.analysis.bench_realtime`), at ``rates`` (default 2, 5 and 10 kHz)."""
+    from host.analysis import bench_realtime
     from host.cli.stack import WALL_TICK_HZ
-    from host.stack.processes import Stack
 
-    runs = _WallRuns()
-
-    def firmware() -> float:
-        ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        w0 = time.perf_counter()
-        stack = Stack()
-        with stack, stack.positioner() as axis:
-            t_end = time.monotonic() + seconds
-            target = 1e-3
-            while time.monotonic() < t_end:
-                axis.move_to(target).wait(timeout=10)
-                target = -target
-        wall = time.perf_counter() - w0
-        ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        match = None
-        for line in stack.logs.get("firmware", "").splitlines():
-            match = _STATS.search(line) or match
-        if match is None:
-            raise RuntimeError("the firmware printed no statistics")
-        ticks, missed, overruns = (int(match.group(i)) for i in (1, 2, 3))
-        cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
-        runs.firmware.append({
-            "ticks": ticks, "missed_ticks": missed, "overruns": overruns,
-            "missed_fraction": missed / max(1, ticks + missed),
-            "p50_us": float(match.group(4)), "p99_us": float(match.group(5)), "max_us": float(match.group(6)),
-            "children_cpu_s_per_wall_s": cpu / wall,
-        })
-        return float(ticks)
-
-    def baseline() -> float:
-        ex = Executive(WallClock(WALL_TICK_HZ, spin_ns=100_000))
-        ex.add_task("empty", lambda t: None)
-        st = ex.run(int(seconds * WALL_TICK_HZ))
-        runs.baseline.append({
-            "ticks": st.ticks_run, "missed_ticks": st.missed_ticks,
-            "missed_fraction": st.missed_ticks / max(1, st.ticks_run + st.missed_ticks),
-            "p50_us": st.lateness_p50_ns / 1e3, "p99_us": st.lateness_p99_ns / 1e3,
-            "max_us": st.lateness_max_ns / 1e3,
-        })
-        return float(st.ticks_run)
-
-    interleave([("firmware", firmware), ("baseline", baseline)], repeats)
-    paths = {name: {k: summary([r[k] for r in rs]) for k in rs[0]}
-             for name, rs in (("firmware", runs.firmware), ("baseline", runs.baseline))}
-    out: dict[str, Any] = {
-        "tick_hz": WALL_TICK_HZ, "seconds": seconds,
-        "what": "firmware process (board process over a pty) moving +-1 mm, lateness from its exit "
-                "statistics; baseline: the sleep+spin tick source (100 us spin) with an empty task in "
-                "this process for seconds x tick_hz slots, right after",
-        "paths": paths,
-        "p99_over_baseline": ratio_summary([r["p99_us"] for r in runs.firmware],
-                                           [max(r["p99_us"], 1e-3) for r in runs.baseline]),
-        "missed_fraction_excess": summary([f["missed_fraction"] - b["missed_fraction"]
-                                           for f, b in zip(runs.firmware, runs.baseline, strict=True)]),
-    }
-    return out
+    return bench_realtime.wallclock_part(repeats, seconds, tuple(rates or (2_000.0, 5_000.0, 10_000.0)),
+                                         WALL_TICK_HZ, interleave=interleave, summary=summary,
+                                         ratio_summary=ratio_summary, extra_firmware=extra_firmware)
 
 
 # ---------------------------------------------------------------------------- all of it
 def run_bench(*, quick: bool = False, parts: Sequence[str] = PARTS, repeats: int | None = None,
-              workload: Workload | None = None, command: str | None = None) -> dict[str, Any]:
+              workload: Workload | None = None, command: str | None = None,
+              rates: Sequence[float] | None = None, extra_firmware: tuple[str, ...] = ()) -> dict[str, Any]:
     """Run the selected parts; ``quick`` shortens each (less precise, fewer repeats);
-    ``repeats`` overrides every part's repeat count; ``workload`` replaces the sizes."""
+    ``repeats`` overrides every part's repeat count; ``workload`` replaces the sizes;
+    ``rates``: the wall-clock part's tick rates (Hz); ``extra_firmware``: more firmware
+    arguments there (e.g. ``--fifo 10``)."""
     if repeats is not None and (isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1):
         raise ValueError(f"repeats must be an integer >= 1, got {repeats!r}")
     unknown = [p for p in parts if p not in PARTS]
@@ -560,7 +499,7 @@ def run_bench(*, quick: bool = False, parts: Sequence[str] = PARTS, repeats: int
         elif name == "lockstep":
             rec.update(lockstep_part(n, wl.lockstep_targets_m))
         else:
-            rec.update(wallclock_part(n, wl.wallclock_s))
+            rec.update(wallclock_part(n, wl.wallclock_s, rates, extra_firmware))
         rec["loadavg_end"] = _loadavg()
         rec["elapsed_s"] = round(time.perf_counter() - t_part, 3)
         out[name] = rec

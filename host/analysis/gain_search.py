@@ -31,13 +31,13 @@ Objective = Literal["settle", "crossover"]
 
 
 def _margins_at_crossover(
-    wc: float, ratio: float, tick_hz: float, method: PiMethod
+    wc: float, ratio: float, tick_hz: float, method: PiMethod, delay_ticks: int = 0
 ) -> tuple[float, float, Margins]:
     """Kp, Ki placing the crossover at ``wc`` (rad/s) with the PI zero at ``ratio * wc``."""
     ki = ratio * wc
-    unit = discrete_loop_response(1.0, ki, tick_hz, np.array([wc]), method)[0]
+    unit = discrete_loop_response(1.0, ki, tick_hz, np.array([wc]), method, delay_ticks)[0]
     kp = 1.0 / abs(unit)
-    return kp, ki, discrete_margins(kp, ki, tick_hz, method)
+    return kp, ki, discrete_margins(kp, ki, tick_hz, method, delay_ticks)
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,7 @@ class _Candidate:
 
 
 def _max_crossover(
-    ratio: float, tick_hz: float, method: PiMethod, pm_min_deg: float, gm_min_db: float
+    ratio: float, tick_hz: float, method: PiMethod, pm_min_deg: float, gm_min_db: float, delay_ticks: int = 0
 ) -> _Candidate | None:
     """Largest feasible crossover for one zero ratio (log bisection), or None."""
 
@@ -63,15 +63,15 @@ def _max_crossover(
 
     w_top = min(0.6 * math.pi * tick_hz, 2.0e5)
     lo, hi = math.log(w_top) - math.log(1e4), math.log(w_top)
-    kp, ki, m = _margins_at_crossover(math.exp(lo), ratio, tick_hz, method)
+    kp, ki, m = _margins_at_crossover(math.exp(lo), ratio, tick_hz, method, delay_ticks)
     if not feasible(m):
         return None
-    k_hi, ki_hi, m_hi = _margins_at_crossover(math.exp(hi), ratio, tick_hz, method)
+    k_hi, ki_hi, m_hi = _margins_at_crossover(math.exp(hi), ratio, tick_hz, method, delay_ticks)
     if feasible(m_hi):
         return _Candidate(ratio, k_hi, ki_hi, m_hi)
     while hi - lo > 2e-3:
         mid = 0.5 * (lo + hi)
-        k_m, ki_m, m_m = _margins_at_crossover(math.exp(mid), ratio, tick_hz, method)
+        k_m, ki_m, m_m = _margins_at_crossover(math.exp(mid), ratio, tick_hz, method, delay_ticks)
         if feasible(m_m):
             lo, kp, ki, m = mid, k_m, ki_m, m_m
         else:
@@ -86,6 +86,7 @@ def propose_fine_gains(
     gm_min_db: float = 10.0,
     method: PiMethod = "tustin",
     objective: Objective = "settle",
+    delay_ticks: int = 0,
 ) -> tuple[float, float, Margins]:
     """Propose (Kp in V/m, Ki in 1/s, sampled-loop margins) for the fine PI at ``tick_hz`` (Hz).
 
@@ -110,6 +111,8 @@ def propose_fine_gains(
     ``rho > 1``: a mostly integral controller whose small ``Kp G0`` keeps the gain margin
     near Nyquist. Maximising ``w_c`` alone drives ``rho`` to the edge of the grid (a slow
     integral tail at fast ticks, overshoot at slow ticks), hence the settle objective.
+    ``delay_ticks``: whole ticks of loop delay beyond the one-tick ramp (the wall-clock
+    firmware on streamed samples), in the margins, the poles and the simulated step.
     Valid from ~500 Hz to 50 kHz (the search caps ``w_c`` at 0.6 pi/T and 2e5 rad/s). The
     margins are for the linear loop. Raises ValueError if nothing meets the targets.
     """
@@ -118,7 +121,8 @@ def propose_fine_gains(
         raise ValueError("targets must be 0 < pm_min_deg < 90 and 0 < gm_min_db < 40")
     if objective not in ("settle", "crossover"):
         raise ValueError(f"unknown objective {objective!r} (settle, crossover)")
-    cands = [c for r in _ZERO_RATIOS if (c := _max_crossover(r, tick_hz, method, pm_min_deg, gm_min_db))]
+    cands = [c for r in _ZERO_RATIOS
+             if (c := _max_crossover(r, tick_hz, method, pm_min_deg, gm_min_db, delay_ticks))]
     if not cands:
         raise ValueError(f"no PI meets PM >= {pm_min_deg} deg and GM >= {gm_min_db} dB at {tick_hz} Hz")
     if objective == "crossover":
@@ -129,11 +133,12 @@ def propose_fine_gains(
     for top in cands:
         ladder = [top]
         for j in range(1, _DETUNE_STEPS + 1):
-            kp, ki, m = _margins_at_crossover(top.margins.crossover_rad_s * _DETUNE**j, top.ratio, tick_hz, method)
+            kp, ki, m = _margins_at_crossover(top.margins.crossover_rad_s * _DETUNE**j, top.ratio, tick_hz, method,
+                                              delay_ticks)
             if m.stable and m.n_gain_crossovers == 1 and m.phase_margin_deg >= pm_min_deg and m.gain_margin_db >= gm_min_db:
                 ladder.append(_Candidate(top.ratio, kp, ki, m))
         for c in ladder:
-            st = simulate_step(c.kp, c.ki, tick_hz, duration_s=duration)
+            st = simulate_step(c.kp, c.ki, tick_hz, duration_s=duration, delay_ticks=delay_ticks)
             settle = math.inf if st.settle_time_s is None else st.settle_time_s
             scored.append(((0 if st.overshoot_m <= ON_TARGET_M else 1, settle, -c.margins.crossover_rad_s), c))
     best = min(scored, key=lambda sc: sc[0])[1]

@@ -230,26 +230,49 @@ def discrete_pi(kp: float, ki: float, tick_hz: float, method: PiMethod = "tustin
     return num, np.array([1.0, -1.0])
 
 
+def check_delay(delay_ticks: int) -> None:
+    """``delay_ticks``: whole ticks of loop delay beyond the one-tick ramp, 0..8."""
+    if isinstance(delay_ticks, bool) or int(delay_ticks) != delay_ticks or not 0 <= delay_ticks <= 8:
+        raise ValueError(f"delay_ticks {delay_ticks!r} must be an integer in [0, 8]")
+
+
 def discrete_loop_response(
-    kp: float, ki: float, tick_hz: float, w_rad_s: np.ndarray, method: PiMethod = "tustin"
+    kp: float, ki: float, tick_hz: float, w_rad_s: np.ndarray, method: PiMethod = "tustin", delay_ticks: int = 0
 ) -> np.ndarray:
-    """Sampled loop gain L(e^{jwT}) = C(z) P(z) at ``w_rad_s`` (rad/s, 0 < w <= pi T^-1)."""
+    """Sampled loop gain L(e^{jwT}) = C(z) z^-D P(z) at ``w_rad_s`` (rad/s, 0 < w <= pi T^-1);
+    ``delay_ticks`` D: the wall-clock loop's extra delay (a sample that is older than the tick,
+    a drive that reaches the board later), in whole ticks."""
+    check_delay(delay_ticks)
     dp = discretise_plant(float(tick_hz))
     num, den = discrete_pi(kp, ki, tick_hz, method)
     z = np.exp(1j * np.asarray(w_rad_s, dtype=float) * dp.period_s)
-    return np.polyval(num, z) / np.polyval(den, z) * dp.response(w_rad_s)
+    return np.polyval(num, z) / np.polyval(den, z) * dp.response(w_rad_s) * z ** (-int(delay_ticks))
 
 
-def discrete_closed_loop_poles(kp: float, ki: float, tick_hz: float, method: PiMethod = "tustin") -> np.ndarray:
-    """Poles (z-plane) of the sampled loop: the 5-state plant and the PI's state."""
+def discrete_closed_loop_poles(kp: float, ki: float, tick_hz: float, method: PiMethod = "tustin",
+                               delay_ticks: int = 0) -> np.ndarray:
+    """Poles (z-plane) of the sampled loop: the 5-state plant, the PI's state, and
+    ``delay_ticks`` D shift states of the command (the plant runs u_{k-D})."""
+    check_delay(delay_ticks)
     dp = discretise_plant(float(tick_hz))
     num, _ = discrete_pi(kp, ki, tick_hz, method)
     # C(z) = d + r/(z - 1): s_{k+1} = s_k + e_k, u_k = r s_k + d e_k, e_k = -y_k
     d, r = float(num[0]), float(num[0] + num[1])
     f, g, h = dp.augmented()
-    acl = np.zeros((6, 6))
-    acl[:5, :5] = f - d * np.outer(g, h)
-    acl[:5, 5] = r * g
-    acl[5, :5] = -h
+    n_d = int(delay_ticks)
+    n = 6 + n_d
+    acl = np.zeros((n, n))
+    acl[:5, :5] = f
+    acl[5, :5] = -h  # s_{k+1} = s_k - y_k
     acl[5, 5] = 1.0
+    u_row = np.zeros(n)  # u_k as a row over the state: r s_k - d h x_k
+    u_row[:5] = -d * h
+    u_row[5] = r
+    if n_d == 0:
+        acl[:5, :] += np.outer(g, u_row)
+    else:
+        acl[:5, 5 + n_d] += g  # the plant is driven by the oldest stored command u_{k-D}
+        acl[6, :] = u_row  # q1_{k+1} = u_k
+        for i in range(1, n_d):
+            acl[6 + i, 5 + i] = 1.0  # q_{i+1, k+1} = q_{i, k}
     return np.asarray(np.linalg.eigvals(acl))

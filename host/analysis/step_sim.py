@@ -21,13 +21,14 @@ tick for the settle measurement.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from firmware_py.fine import FineConfig, FineLoop
-from host.analysis.loop_models import check_gains, check_tick
+from host.analysis.loop_models import check_delay, check_gains, check_tick
 from protocol.enums import FineController
 from virtual_board import BoardConfig, VirtualBoard
 
@@ -115,13 +116,16 @@ def simulate_step(
     window_m: float = ON_TARGET_M,
     quantise: bool = False,
     substeps: int = 8,
+    delay_ticks: int = 0,
 ) -> StepResult:
     """A step of ``step_m`` (m) from rest: the firmware's ``FineLoop`` (PI, or 2-DOF with
     ``feedforward=True``) on the virtual board (module docstring), for ``duration_s``.
 
     The firmware is fed the true position, or with ``quantise`` the interferometer's
     counts (1.24 nm) as on the wire; ``rate_v_per_s=None`` disables the firmware's rate
-    limiter (bare jumps at the amplifier's slew: they slip beyond ~35 V)."""
+    limiter (bare jumps at the amplifier's slew: they slip beyond ~35 V). ``delay_ticks``: the
+    board receives each command that many ticks after it was computed (the wall-clock loop's
+    extra delay)."""
     check_gains(kp, ki)
     check_tick(tick_hz)
     if not (substeps >= 1 and duration_s > 0.0 and math.isfinite(step_m)):
@@ -130,6 +134,8 @@ def simulate_step(
     loop = FineLoop(fine_config(kp, ki, two_dof=feedforward, rate_v_per_s=rate_v_per_s, v_limit_v=v_limit_v), t)
     board = VirtualBoard(BoardConfig(noise_rms_m=0.0))
     count = board.config.count_m
+    check_delay(delay_ticks)
+    pending: deque[tuple[float, float]] = deque()
     loop.start(-t, 0.0, 0.0, 0.0)
     loop.set_target(step_m)
     n = int(math.ceil(duration_s / t))
@@ -140,7 +146,10 @@ def simulate_step(
     xs[0] = s.position_m
     for k in range(n):
         out = loop.update(k * t, s.counts * count if quantise else s.position_m, s.voltage_v)
-        board.drive_dc(out.volts, out.ramp_s)
+        pending.append((out.volts, out.ramp_s))
+        if len(pending) > delay_ticks:
+            volts, ramp = pending.popleft()
+            board.drive_dc(volts, ramp)
         us[k] = out.volts
         for j in range(1, substeps + 1):
             board.advance_to((k * substeps + j) * h)

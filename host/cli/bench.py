@@ -7,6 +7,7 @@ import sys
 from typing import Any
 
 from host.cli.common import CliError, emit
+from host.units import parse_quantity
 
 __all__ = ["register"]
 
@@ -68,12 +69,21 @@ def _rows(data: dict[str, Any]) -> list[tuple[str, str]]:
                                   f"load {_load(ls['loadavg_start'])}->{_load(ls['loadavg_end'])}"))
     if "wallclock" in data:
         w, p = data["wallclock"], data["wallclock"]["paths"]
-        f, b = p["firmware"], p["baseline"]
-        rows.append(("wall clock", f"{w['tick_hz']:g} Hz firmware: lateness p50 {f['p50_us']['median']:.0f} us, p99 "
-                                   f"{_m(f['p99_us'], '.0f')} us, missed {100 * f['missed_fraction']['median']:.1f} %; "
-                                   f"baseline empty task: p50 {b['p50_us']['median']:.0f} us, p99 "
-                                   f"{_m(b['p99_us'], '.0f')} us, missed {100 * b['missed_fraction']['median']:.1f} %; "
-                                   f"n={w['repeats']}, load {_load(w['loadavg_start'])}->{_load(w['loadavg_end'])}"))
+        for r in w["rates"]:
+            f = p[f"firmware@{r:g}"]
+            rows.append((f"firmware {r / 1e3:g} kHz",
+                         f"missed {100 * f['missed_fraction']['median']:.2f} % ({_m(f['missed_fraction'], '.3f')}), "
+                         f"lateness p99 {_m(f['p99_us'], '.0f')} us, control {f['control_mean_us']['median']:.0f} us "
+                         f"mean, stale {100 * f['stale_fraction']['median']:.0f} %, 100 nm settle "
+                         f"{f['settle_ms_median']['median']:.2f} ms median (worst run {f['settle_ms_max']['max']:.2f})"))
+        e, n = p["empty"], p["naive"]
+        rows.append(("baselines", f"at {w['default_hz'] / 1e3:g} kHz: empty task missed "
+                                  f"{100 * e['missed_fraction']['median']:.2f} %, p99 {e['p99_us']['median']:.0f} us; "
+                                  f"naive sleep loop p99 {n['p99_us']['median']:.0f} us"))
+        rows.append(("ratios", f"missed / empty x{_m(w['missed_fraction_over_empty'], '.2f')} (target <= 2); "
+                               f"p99 / naive x{_m(w['p99_over_naive'], '.2f')} (target <= 0.25); proposed default "
+                               f"{w['proposed_default_hz']} Hz; n={w['repeats']}, load "
+                               f"{_load(w['loadavg_start'])}->{_load(w['loadavg_end'])}, sched {','.join(w['sched'])}"))
     notes = sorted({data[part]["note"] for part in data["parts"] if not data[part]["enough_repeats"]})
     rows.extend(("note", n) for n in notes)
     return rows
@@ -88,7 +98,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from host.analysis.bench import run_bench
 
     command = "stickslip " + " ".join(sys.argv[1:])
-    data = run_bench(quick=args.quick, parts=tuple(args.only or _PARTS), repeats=args.repeats, command=command)
+    rates = None
+    if args.rates:
+        try:
+            rates = [parse_quantity(r, "frequency", name="--rates") for r in args.rates.split(",")]
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        if not all(100.0 <= r <= 20_000.0 for r in rates):
+            raise CliError(f"--rates: {args.rates!r}: each rate in [100 Hz, 20 kHz]")
+    extra = ("--fifo", str(args.fifo)) if args.fifo is not None else ()
+    data = run_bench(quick=args.quick, parts=tuple(args.only or _PARTS), repeats=args.repeats, command=command,
+                     rates=rates, extra_firmware=extra)
     return emit(args, data, _rows(data))
 
 
@@ -98,5 +118,9 @@ def register(sub: Any) -> None:
     p.add_argument("--only", action="append", choices=_PARTS, help="run only this part (repeatable)")
     p.add_argument("--repeats", type=_repeats_type, default=None, metavar="N",
                    help="interleaved repeats of every part (default 5, wall clock 3; --quick 3, wall clock 1)")
+    p.add_argument("--rates", default=None, metavar="R[,R...]",
+                   help="wall clock: firmware tick rates to measure (default 2kHz,5kHz,10kHz)")
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="wall clock: run the firmware SCHED_FIFO at this priority (reported if refused)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_bench)

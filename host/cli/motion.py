@@ -39,6 +39,7 @@ from host.client import (
     MoveTimeout,
     Positioner,
     Status,
+    Timing,
 )
 from host.units import format_length, parse_quantity
 from protocol.enums import ErrorCode, Mode
@@ -199,10 +200,26 @@ def _status_rows(st: Status) -> list[tuple[str, str]]:
     ]
 
 
+def _timing_rows(tm: Timing) -> list[tuple[str, str]]:
+    us = 1e6
+    rows = [
+        ("ticks", f"{tm.ticks} run, {tm.missed_ticks} missed ({tm.missed_fraction * 100:.2f} %), "
+                  f"{tm.overruns} overran"),
+        ("lateness", f"p50 {tm.lateness_p50_s * us:.1f} us, p99 {tm.lateness_p99_s * us:.1f} us, "
+                     f"max {tm.lateness_max_s * us:.1f} us"),
+        ("stale ticks", f"{tm.stale_ticks} (no fresh board sample)"),
+    ]
+    for t in tm.tasks:
+        rows.append((f"task {t.name}", f"{t.calls} calls, {t.overruns} over budget, mean {t.mean_s * us:.1f} us, "
+                                       f"max {t.max_s * us:.1f} us"))
+    return rows
+
+
 def _cmd_status(args: argparse.Namespace) -> int:
     with _errors("status"), _connect(args) as p:
-        st = p.status()
-        return emit(args, st.as_dict() | {"url": p.url}, _status_rows(st))
+        st = p.status(timing=args.timing)
+        rows = _status_rows(st) + (_timing_rows(st.timing) if st.timing is not None else [])
+        return emit(args, st.as_dict() | {"url": p.url}, rows)
 
 
 def _cmd_action(args: argparse.Namespace) -> int:
@@ -234,6 +251,9 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("status", help="one state word, flags and counters of the axis")
     _link_opts(p)
+    p.add_argument("--timing", action="store_true",
+                   help="also the firmware's live timing: lateness p50/p99/max, missed ticks, overruns and "
+                        "execution time per task")
     p.set_defaults(func=_cmd_status)
 
     for action, text in (("stop", "stop the move and hold position"),

@@ -21,9 +21,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
 import os
 import select
 import signal
+import stat
 import sys
 import time
 from typing import Any
@@ -40,6 +42,14 @@ WALL_TICK_HZ = 2_000.0
 LOCKSTEP_TICK_HZ = 20_000.0
 #: below this tick rate the chapter's gains are replaced by gains designed for the rate
 _CHAPTER_GAINS_MIN_HZ = 10_000.0
+#: the wall-clock tick source spins this last stretch before a deadline (ns). With the timer
+#: slack at 1 us a sleep ends ~10-60 us late, and a short spin leaves the CPU to the board
+#: process and the rest of a shared machine (measured: BENCHMARKS.md "Real-time firmware")
+WALL_SPIN_NS = 30_000
+#: the board's streamed sample rate on the wall clock (``board --sample-hz``)
+DEFAULT_SAMPLE_HZ = 10_000.0
+#: one-way latency of a frame across the pty between the processes (s; measured, BENCHMARKS.md)
+PTY_LATENCY_S = 100e-6
 
 
 class _Stop:
@@ -88,16 +98,65 @@ def _load_config(args: argparse.Namespace) -> Any:
         raise CliError(str(exc)) from None
 
 
-def firmware_gains(tick_hz: float) -> dict[str, float]:
-    """Fine-loop gains for a tick rate: the chapter's at >= 10 kHz, else designed ones
-    (``stickslip design --tick-hz N``; the chapter's go unstable at 1 kHz with the
-    loop's delays)."""
-    if tick_hz >= _CHAPTER_GAINS_MIN_HZ:
+def firmware_gains(tick_hz: float, delay_ticks: int | None = None) -> dict[str, float]:
+    """Fine-loop gains for a tick rate: the chapter's at >= 10 kHz in lock-step, else designed
+    ones (``stickslip design --tick-hz N [--delay-ticks D]``; the chapter's go unstable at
+    1 kHz with the loop's delays). ``delay_ticks``: the wall-clock loop's extra delay on
+    streamed samples (:func:`wall_delay_ticks`), None in lock-step."""
+    if tick_hz >= _CHAPTER_GAINS_MIN_HZ and not delay_ticks:
         return {}
+    known = DESIGNED_GAINS.get((float(tick_hz), delay_ticks or 0))
+    if known is not None:  # the design's answer, stored: it takes seconds (tests compare them)
+        return {"fine.kp": known[0], "fine.ki": known[1]}
     from host.analysis.design import propose_fine_gains
 
-    kp, ki, _ = propose_fine_gains(tick_hz)
+    kp, ki, _ = propose_fine_gains(tick_hz, delay_ticks=delay_ticks or 0)
     return {"fine.kp": kp, "fine.ki": ki}
+
+
+#: ``propose_fine_gains(tick_hz, delay_ticks=D)`` for the wall-clock rates the firmware is
+#: measured at, with their :func:`wall_delay_ticks`: (Kp V/m, Ki 1/s). Computing one takes
+#: 3-10 s, which every firmware start would pay; tests/test_realtime.py checks they agree
+DESIGNED_GAINS: dict[tuple[float, int], tuple[float, float]] = {
+    (2_000.0, 1): (261095553.7830096, 2306.5422945057817),
+    (5_000.0, 2): (260941309.3002611, 3441.7580549431814),
+    (10_000.0, 3): (187126842.13767746, 5295.882753636041),
+}
+
+
+def wall_tick_source(tick_hz: float) -> Any:
+    """The wall-clock firmware's tick source: sleep with a 1 us timer slack, spin the last
+    :data:`WALL_SPIN_NS` (the benchmark's empty task and naive loop use the same one)."""
+    from firmware_py.clocks import WallClock
+
+    return WallClock(tick_hz, spin_ns=WALL_SPIN_NS, timer_slack_ns=1_000)
+
+
+def wall_delay_ticks(tick_hz: float) -> int:
+    """Loop delay (whole ticks, beyond the lock-step model's one-tick DAC ramp) of the wall-clock
+    firmware on streamed samples: the sample is up to one board sample period plus the pty's
+    latency old when the tick starts, and the drive reaches the board a latency after it is
+    computed (measured: BENCHMARKS.md "Real-time firmware")."""
+    return max(1, math.ceil((1.0 / DEFAULT_SAMPLE_HZ + 2 * PTY_LATENCY_S) * tick_hz - 1e-9))
+
+
+def _cpu_list(text: str) -> list[int]:
+    try:
+        cpus = [int(c) for c in text.split(",") if c.strip()]
+    except ValueError:
+        raise CliError(f"--cpu: {text!r} is not a comma-separated list of CPU numbers") from None
+    n = os.cpu_count() or 1
+    bad = [c for c in cpus if not 0 <= c < n]
+    if not cpus or bad:
+        raise CliError(f"--cpu: {text!r}: CPUs are 0..{n - 1}")
+    return cpus
+
+
+def _late_line(fraction: float) -> None:
+    """The missed-tick warning, a line on stdout for ``up`` (never blocks: dropped if the pipe is full)."""
+    line = f"FIRMWARE_LATE missed={fraction * 100:.1f}% window=1s\n".encode()
+    with contextlib.suppress(OSError):
+        os.write(sys.stdout.fileno(), line)
 
 
 def _node_id(given: int | None, link: Link[Any] | None) -> int:
@@ -136,6 +195,13 @@ def _cmd_board(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else (cfg.board_seed or 0)
     board = VirtualBoard(board_cfg, seed=seed)
     clock = None if args.lockstep else wall_clock()
+    sample_hz = 0.0 if args.lockstep else DEFAULT_SAMPLE_HZ
+    if args.sample_hz is not None:
+        sample_hz = parse_quantity(args.sample_hz, "frequency", name="--sample-hz")
+        if args.lockstep and sample_hz:
+            raise CliError("--sample-hz: in lock-step the firmware's ADVANCE is the sample clock (give 0 or leave it)")
+        if sample_hz and not 100.0 <= sample_hz <= 20_000.0:
+            raise CliError(f"--sample-hz: {sample_hz:g} Hz outside [100 Hz, 20 kHz] (0: no stream)")
     stop = _Stop()
     listen = args.listen or cfg.board_listen or "pty"
     logging.basicConfig(level=logging.WARNING, format="board: %(message)s", stream=sys.stderr)
@@ -172,7 +238,7 @@ def _cmd_board(args: argparse.Namespace) -> int:
         except (ValueError, OSError) as exc:
             _close_links(fixed, tcp)
             raise CliError(f"--truth: cannot listen on {args.truth!r}: {exc}") from None
-    _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)}"
+    _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)} sample_hz={sample_hz:g}"
            + (f" truth={truth.url}" if truth is not None else ""))
     try:
         while not stop():
@@ -186,7 +252,7 @@ def _cmd_board(args: argparse.Namespace) -> int:
                     if clock is not None:
                         board.advance_to(max(board.t_s, clock()))
                     continue
-            server = BoardServer(board, link, clock=clock, node_id=node_id, truth=truth)
+            server = BoardServer(board, link, clock=clock, node_id=node_id, truth=truth, sample_hz=sample_hz)
 
             def done(conn: Link[Any] = link) -> bool:
                 return stop() or conn.closed
@@ -216,8 +282,8 @@ def _close_links(link: Link[Any] | None, tcp: Any) -> None:
 
 
 # ---------------------------------------------------------------------- firmware
-def _connect_board(url: str, timeout_s: float) -> Any:
-    from firmware_py.board_link import LinkBoardPort
+def _connect_board(url: str, timeout_s: float, stream: bool = False) -> Any:
+    from firmware_py.board_link import LinkBoardPort, StreamBoardPort
     from protocol.errors import LinkError, ProtocolError, SchemaMismatch
     from protocol.links import open_link
     from protocol.messages import Role
@@ -233,10 +299,15 @@ def _connect_board(url: str, timeout_s: float) -> Any:
             time.sleep(0.1)
             continue
         # on CAN, firmware<->board frames carry the board's node id (the device's)
-        port = LinkBoardPort(Peer(link, role=Role.FIRMWARE, node_id=getattr(link, "node", 0)),
-                             timeout_s=0.05, retries=2)
+        kind = StreamBoardPort if stream else LinkBoardPort
+        port = kind(Peer(link, role=Role.FIRMWARE, node_id=getattr(link, "node", 0)), timeout_s=0.05, retries=2)
         try:
             port.handshake(timeout_s=0.3)
+            if isinstance(port, StreamBoardPort) and not port.wait_first_sample(1.0):
+                port.close()
+                raise CliError(f"--board: the board on {url!r} streams no samples (a lock-step board, or one "
+                               "started with --sample-hz 0): run both with --lockstep, or this one with "
+                               "--board-io advance", code=3)
             return port
         except SchemaMismatch as exc:
             port.close()
@@ -276,7 +347,7 @@ def _firmware_token(path: str | None) -> int | None:
 
 
 def _cmd_firmware(args: argparse.Namespace) -> int:
-    from firmware_py.clocks import VirtualClock, WallClock
+    from firmware_py.clocks import VirtualClock
     from firmware_py.firmware import Firmware
     from firmware_py.runtime import FirmwareRuntime, HostListener
     from protocol.links import open_link
@@ -290,13 +361,19 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
         LOCKSTEP_TICK_HZ if args.lockstep else WALL_TICK_HZ)
     if not 100.0 <= tick <= 100_000.0:
         raise CliError(f"--tick-hz: {tick:g} Hz outside [100 Hz, 100 kHz]")
+    board_io = args.board_io or ("advance" if args.lockstep else "stream")
+    if args.lockstep and board_io == "stream":
+        raise CliError("--board-io stream: in lock-step the firmware's ADVANCE drives the board's time")
+    cpus = _cpu_list(args.cpu) if args.cpu else None
+    if args.fifo is not None and not 1 <= args.fifo <= 99:
+        raise CliError(f"--fifo: priority {args.fifo} outside [1, 99]")
     board_url = args.board or cfg.firmware_board
     if not board_url:
         raise CliError("--board URL is required (the board's pty path, socket:// or can: URL)")
     listen = args.listen or cfg.firmware_listen or "socket://127.0.0.1:0"
     node_given = args.node_id if args.node_id is not None else cfg.firmware_node_id
     params: dict[str | int, float] = {}
-    params.update(firmware_gains(tick))
+    params.update(firmware_gains(tick, wall_delay_ticks(tick) if board_io == "stream" else None))
     params.update(cfg.firmware_params)
     logging.basicConfig(level=logging.WARNING, format="firmware: %(message)s", stream=sys.stderr)
     token = _firmware_token(args.token_file)
@@ -320,7 +397,7 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
         raise CliError(f"--listen: {listen!r} is not socket://127.0.0.1:PORT, pty or can:IFACE:CHANNEL?node=N")
     try:
         node_id = _node_id(node_given, listener.link)
-        port = _connect_board(board_url, args.board_timeout)
+        port = _connect_board(board_url, args.board_timeout, stream=board_io == "stream")
         try:
             firmware = Firmware(port, tick_hz=tick, params=params)
         except (KeyError, ValueError) as exc:
@@ -329,15 +406,23 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
     except BaseException:
         listener.close()
         raise
-    clock = VirtualClock(tick) if args.lockstep else WallClock(tick, spin_ns=100_000)
+    clock = VirtualClock(tick) if args.lockstep else wall_tick_source(tick)
     runtime = FirmwareRuntime(firmware, clock, listener, node_id=node_id, token=token)
     if token is None and listener.tcp is not None:
         logging.getLogger("firmware").warning(
             "no token ($STICKSLIP_TOKEN or --token-file): any local user may connect to %s", listener.url)
     stop = _Stop()
     kp, ki = firmware.params["fine.kp"], firmware.params["fine.ki"]
+    if not args.lockstep:
+        with contextlib.suppress(OSError):
+            if stat.S_ISFIFO(os.fstat(sys.stdout.fileno()).st_mode):
+                os.set_blocking(sys.stdout.fileno(), False)  # our own pipe: a full one drops a warning
+        runtime.on_late = _late_line
+    report = runtime.realtime(cpus=cpus, fifo_priority=args.fifo)
+    for line in report.refused:
+        logging.getLogger("firmware").warning("%s", line)
     _ready(f"FIRMWARE_READY host={listener.url} tick_hz={tick:g} lockstep={int(args.lockstep)} "
-           f"kp={kp:.6g} ki={ki:.6g}")
+           f"kp={kp:.6g} ki={ki:.6g} board_io={board_io} {report.line()}")
     try:
         stats = runtime.run(stop)
     finally:
@@ -394,8 +479,9 @@ def _cmd_up(args: argparse.Namespace) -> int:
               f"{'lock-step' if args.lockstep else 'wall clock'}); Ctrl-C stops", flush=True)
         print(f"stickslip up: clients of this user find the port and token in {path} (mode 0600); "
               f"elsewhere: --port {stack.host_url} with $STICKSLIP_TOKEN", flush=True)
+        late = _LateRelay(stack)
         while not stop() and stack.alive():
-            time.sleep(0.1)
+            late.poll(0.1)
         if not stack.alive():
             print("stickslip up: a process exited; stopping", file=sys.stderr)
             return 1
@@ -403,6 +489,37 @@ def _cmd_up(args: argparse.Namespace) -> int:
     finally:
         stack.stop()
         clear_state(os.getpid())
+
+
+class _LateRelay:
+    """``up``'s missed-tick warning: the firmware prints ``FIRMWARE_LATE missed=X% window=1s``
+    on its stdout (a pipe only ``up`` reads) for each 1 s window with more than 5 % missed
+    ticks; this turns each into one warning line on stderr."""
+
+    def __init__(self, stack: Any) -> None:
+        self.fd = stack.firmware.proc.stdout.fileno() if stack.firmware and stack.firmware.proc.stdout else None
+        self.buf = b""
+        self.warnings = 0
+
+    def poll(self, timeout: float) -> None:
+        if self.fd is None:
+            time.sleep(timeout)
+            return
+        ready, _, _ = select.select([self.fd], [], [], timeout)
+        if not ready:
+            return
+        chunk = os.read(self.fd, 4096)
+        if not chunk:
+            self.fd = None
+            return
+        self.buf += chunk
+        while b"\n" in self.buf:
+            line, self.buf = self.buf.split(b"\n", 1)
+            parts = dict(p.partition("=")[::2] for p in line.decode(errors="replace").split()[1:])
+            if line.startswith(b"FIRMWARE_LATE"):
+                self.warnings += 1
+                print(f"stickslip up: warning: the firmware missed {parts.get('missed', '?')} of its ticks in the "
+                      "last 1 s (a loaded machine: see `stickslip status --timing`)", file=sys.stderr, flush=True)
 
 
 def _up_can(args: argparse.Namespace, tick: float | None) -> int:
@@ -437,6 +554,9 @@ def register(sub: Any) -> None:
     p.add_argument("--noise-nm", default=None, help="interferometer noise RMS, e.g. 1nm")
     p.add_argument("--watchdog", default=None, help="board link watchdog timeout (default 300ms; 0 = off)")
     p.add_argument("--lockstep", action="store_true", help="board time moves only with ADVANCE")
+    p.add_argument("--sample-hz", default=None,
+                   help="wall clock: stream interferometer samples at this rate of the board's own clock "
+                        f"(default {DEFAULT_SAMPLE_HZ:g} Hz; 0 = only on ADVANCE)")
     p.add_argument("--node-id", type=int, default=None,
                    help="node id the board announces (default: the CAN URL's ?node=, else 0)")
     p.add_argument("--truth", metavar="socket://127.0.0.1:PORT", default=None,
@@ -452,6 +572,13 @@ def register(sub: Any) -> None:
     p.add_argument("--lockstep", action="store_true", help="virtual clock: the firmware drives the board's time")
     p.add_argument("--node-id", type=int, default=None, help="CAN node id of this axis (default 0)")
     p.add_argument("--board-timeout", type=float, default=10.0, help="seconds to wait for the board (default 10)")
+    p.add_argument("--board-io", choices=("stream", "advance"), default=None,
+                   help="stream: use the board's streamed samples, never wait on a round trip (wall-clock "
+                        "default); advance: ask for each tick's sample and wait (lock-step default)")
+    p.add_argument("--cpu", default=None, metavar="N[,M...]", help="pin the firmware to these CPUs (default: any)")
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="run SCHED_FIFO at this priority (1-99) if the OS permits; refused: reported, "
+                        "SCHED_OTHER (default: SCHED_OTHER)")
     p.add_argument("--config", help="TOML config file")
     p.add_argument("--token-file", metavar="PATH",
                    help="file (mode 0600) with the 12-hex-digit token hosts must present (default: "

@@ -8,6 +8,7 @@ Every message travels as one frame of :mod:`protocol.framing`, written with one 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
 import select
 import socket
@@ -98,12 +99,48 @@ class SerialLink(StreamLink):
             self._fd: int | None = port.fileno()
         except Exception:  # loop:// has no descriptor
             self._fd = None
+        # a terminal (a pty, a serial device; pyserial opens it O_NONBLOCK) is read and written
+        # with plain os.read / os.write: pyserial's read(n) and write() wrap each call in
+        # select and timeout objects, ~4x the cost, on the per-tick path of the firmware
+        self._tty = self._fd is not None and os.isatty(self._fd) and not os.get_blocking(self._fd)
 
     def _write(self, data: bytes) -> None:
-        self.port.write(data)
+        if not self._tty:
+            self.port.write(data)
+            return
+        fd = self._fd
+        assert fd is not None
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(fd, view)
+            except BlockingIOError:
+                _, ready, _ = select.select([], [fd], [], self.port.write_timeout)
+                if not ready:
+                    raise LinkError(f"{self.name}: write timed out after {self.port.write_timeout:g} s") from None
+                continue
+            view = view[n:]
 
     def _read(self, timeout: float | None) -> bytes:
         port = self.port
+        if self._tty:
+            fd = self._fd
+            assert fd is not None
+            try:
+                return os.read(fd, _READ_CHUNK)
+            except BlockingIOError:
+                if timeout == 0:
+                    return b""
+            ready, _, _ = select.select([fd], [], [], timeout)
+            if not ready:
+                return b""
+            try:
+                data = os.read(fd, _READ_CHUNK)
+            except BlockingIOError:
+                return b""
+            if not data:  # readable, yet nothing: the other end is gone (as pyserial reports it)
+                raise LinkError(f"{self.name}: device reports readiness to read but returned no data")
+            return data
         if self._fd is not None:
             data = port.read(_READ_CHUNK)
             if data or timeout == 0:
@@ -240,6 +277,13 @@ class PtyMasterLink(StreamLink):
         super().__init__(name or pty.name)
         self.pty = pty
         os.set_blocking(pty.master_fd, False)
+
+    def tx_backlog(self) -> int:
+        """Bytes written here that the peer has not read yet (the slave's input queue)."""
+        try:
+            return struct.unpack("i", fcntl.ioctl(self.pty.slave_fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+        except OSError:
+            return 0
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
