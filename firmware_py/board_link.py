@@ -199,23 +199,21 @@ class StreamBoardPort(LinkBoardPort):
     they arrive. The loop delay this adds (a sample is up to one sample period plus the
     link's latency old) is part of ``stickslip design``'s model (``--delay-ticks``).
 
-    ``max_age_s``: a held sample older than this (s of tick time since it arrived) is not
-    used: :meth:`exchange` raises ``TimeoutError`` and the firmware holds its output and
-    counts it (board watchdog). ``max_drain``: messages taken in per exchange at most (a
-    backlog after a stall is worked off over a few ticks, never in one burst).
+    When nothing new has arrived, :meth:`exchange` returns the same sample object as last
+    time (counted in ``stale_ticks``): the firmware then holds its output for that tick and
+    never runs its loops twice on one sample; its board watchdog counts the time without a
+    fresh one. Before the first sample it raises ``TimeoutError``. ``max_drain``: messages
+    taken in per exchange at most (a backlog after a stall is worked off over a few ticks,
+    never in one burst).
     """
 
     def __init__(self, peer: Peer, *, timeout_s: float = 0.02, retries: int = 1, refresh_s: float = 1e-3,
-                 max_age_s: float = 2e-3, max_drain: int = 64) -> None:
+                 max_drain: int = 64) -> None:
         super().__init__(peer, timeout_s=timeout_s, retries=retries, refresh_s=refresh_s)
-        if not max_age_s > 0.0:
-            raise ValueError(f"max_age_s {max_age_s!r} must be > 0")
         if max_drain < 1:
             raise ValueError(f"max_drain {max_drain!r} must be >= 1")
-        self.max_age_s = float(max_age_s)
         self.max_drain = int(max_drain)
         self._newest: BoardSample | None = None
-        self._newest_t = -1.0  # tick time at which the newest sample arrived
         self._fresh = False
         self._sample_seq: int | None = None
         self._commands: list[int] = []  # seqs of commands in flight (ACK/NACK collected later)
@@ -307,12 +305,10 @@ class StreamBoardPort(LinkBoardPort):
         except LinkError as exc:  # closed, lost or garbled: the board watchdog's business, not a crash
             raise TimeoutError(f"board link failed: {exc}") from exc
         newest = self._newest
+        if newest is None:
+            raise TimeoutError("no board sample yet")
         if not self._fresh:
-            self.stale_ticks += 1
-            if newest is None or t_s - self._newest_t > self.max_age_s:
-                raise TimeoutError(f"no board sample for {(t_s - self._newest_t) * 1e3:.1f} ms"
-                                   if newest is not None else "no board sample yet")
-        assert newest is not None
+            self.stale_ticks += 1  # the same object again: the firmware holds this tick
         return newest
 
     def _arrived(self, msg: Message, t_s: float) -> None:
@@ -339,7 +335,6 @@ class StreamBoardPort(LinkBoardPort):
         self.samples += 1
         self._newest = BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._periods, v["generator"],
                                    v["faults"], self._slips)
-        self._newest_t = t_s
         self._fresh = True
 
     def _ask_counters(self, t_s: float) -> None:

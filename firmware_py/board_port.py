@@ -94,7 +94,9 @@ class BoardPort(ABC):
         A tick therefore reads ``exchange(t_k, drive computed at t_{k-1})``: the drive
         computed from sample k-1 acts over [t_{k-1}, t_k] (a DC ramp over one tick is the
         DAC reconstruction of SPEC §2.3). Raises ``TimeoutError`` if the board does not
-        answer (the firmware's board watchdog counts these)."""
+        answer (the firmware's board watchdog counts these). A port on a board that streams
+        its samples (wall clock) returns the newest it holds; with nothing new since the
+        last call, the very same object again, and the firmware holds that tick."""
 
     @abstractmethod
     def clear_faults(self) -> None:

@@ -221,6 +221,7 @@ class Firmware:
         self._steps_left: int | None = None
         self._steps_started = False  # the counted sawtooth has been seen running
         self._slips_prev: int | None = None
+        self._held: BoardSample | None = None  # the last sample the tick used (a stream may repeat it)
         self._saw_sent: SawtoothCommand | None = None  # sawtooth sent on the previous tick
         self._saw_running: SawtoothCommand | None = None  # the period in progress (estimated)
         self._resteps = 0  # re-centring steps of the present move
@@ -654,6 +655,14 @@ class Firmware:
         except TimeoutError:
             sample = None
             c["board_timeouts"] += 1
+        # a streaming port with nothing new returns the sample it gave last time: hold the
+        # output, never run the loops twice on one sample (its delay would grow unmodelled);
+        # the board watchdog still counts the time without a fresh sample
+        stale = sample is not None and sample is self._held
+        if stale:
+            sample = None
+        else:
+            self._held = sample
         if sample is None:
             valid = False
         else:
@@ -705,7 +714,7 @@ class Firmware:
                 c["slip_events"] = slips
             else:
                 c["invalid_samples"] += 1
-        if not valid:
+        if not valid and not stale:
             self._flags |= _Flag.SENSOR_INVALID
         # host watchdog: any command since the last tick restarts it; silence for longer
         # than watchdog.host_timeout (0 = off) stops and holds (once, until a command)

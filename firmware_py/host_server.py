@@ -46,6 +46,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+from firmware_py.executive import ExecutiveStats
 from firmware_py.firmware import Firmware
 from firmware_py.supervisor import Phase
 from firmware_py.timing import timing_rows
@@ -120,6 +121,8 @@ class HostSession:
         self.engineering = False
         #: close after this tick's replies are out (a wrong token)
         self.doomed = False
+        #: the timing snapshot (executive stats, stale ticks) GET_TIMING page 0 took for this reader
+        self.timing: tuple[ExecutiveStats, int] | None = None
 
     @property
     def name(self) -> str:
@@ -405,8 +408,10 @@ class FirmwareServer:
         page = msg.values["page"]
         if ex is None:
             raise NackError("GET_TIMING: no executive runs this firmware", ErrorCode.NOT_CONNECTED, 255)
+        if page == 0 or s.timing is None:  # a read starts at page 0: one snapshot for all its pages
+            s.timing = (ex.stats(), getattr(self.firmware.board, "stale_ticks", 0))
         try:
-            rows = timing_rows(ex, page, getattr(self.firmware.board, "stale_ticks", 0))
+            rows = timing_rows(s.timing[0], page, s.timing[1])
         except ValueError as exc:
             raise NackError(f"GET_TIMING: {exc}", ErrorCode.OUT_OF_RANGE, 0) from exc
         return [make("TIMING", item=item, task=task, value_lo=v & 0xFFFFFFFF, value_hi=v >> 32)

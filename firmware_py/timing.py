@@ -1,7 +1,9 @@
 """The executive's live timing as the wire carries it (GET_TIMING -> four TIMING rows a page),
 and the missed-tick watch behind ``stickslip up``'s warning.
 
-Pages (PROTOCOL.md, GET_TIMING): 0 the tick counts (ticks run, missed, slot overruns,
+A read is a snapshot: page 0 takes one (:meth:`~firmware_py.executive.Executive.stats`), the
+pages after it come from the same one, so that a reader's figures agree with each other
+although each page is its own request. Pages (PROTOCOL.md, GET_TIMING): 0 the tick counts (ticks run, missed, slot overruns,
 number of tasks); 1 lateness p50 / p99 / max (ns) and the control ticks that found no
 fresh board sample; 2 + i task i in priority order (calls, task overruns, mean and max
 execution time, ns). Values are 48-bit (``value_hi:value_lo``), never modulo 65536; a
@@ -12,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from firmware_py.executive import Executive
+from firmware_py.executive import Executive, ExecutiveStats
 from protocol.enums import TimingItem, TimingTask
 
 __all__ = ["timing_rows", "task_id", "MissedTickWatch", "VALUE_MAX"]
@@ -30,26 +32,26 @@ def task_id(name: str) -> TimingTask:
     return _TASK_IDS.get(name, TimingTask.OTHER)
 
 
-def timing_rows(executive: Executive, page: int, stale_ticks: int = 0) -> list[tuple[TimingItem, TimingTask, int]]:
-    """The four ``(item, task, value)`` rows of ``page``; ``ValueError`` past the last page."""
-    ex = executive
+def timing_rows(stats: ExecutiveStats, page: int, stale_ticks: int = 0) -> list[tuple[TimingItem, TimingTask, int]]:
+    """The four ``(item, task, value)`` rows of ``page`` of a snapshot (``Executive.stats()``:
+    every page of one read comes from one snapshot, so they agree); ``ValueError`` past the
+    last page."""
     everything = TimingTask.EXECUTIVE
     if page == 0:
-        rows = [(TimingItem.TICKS, everything, ex.ticks_run), (TimingItem.MISSED, everything, ex.missed_ticks),
-                (TimingItem.OVERRUNS, everything, ex.overruns), (TimingItem.TASKS, everything, len(ex.task_stats))]
+        rows = [(TimingItem.TICKS, everything, stats.ticks_run), (TimingItem.MISSED, everything, stats.missed_ticks),
+                (TimingItem.OVERRUNS, everything, stats.overruns), (TimingItem.TASKS, everything, len(stats.tasks))]
     elif page == 1:
-        lat = ex.lateness
-        rows = [(TimingItem.LATENESS_P50_NS, everything, lat.p50_ns),
-                (TimingItem.LATENESS_P99_NS, everything, lat.p99_ns),
-                (TimingItem.LATENESS_MAX_NS, everything, lat.max_ns),
+        rows = [(TimingItem.LATENESS_P50_NS, everything, stats.lateness_p50_ns),
+                (TimingItem.LATENESS_P99_NS, everything, stats.lateness_p99_ns),
+                (TimingItem.LATENESS_MAX_NS, everything, stats.lateness_max_ns),
                 (TimingItem.STALE_TICKS, TimingTask.CONTROL, stale_ticks)]
-    elif 2 <= page < 2 + len(ex.task_stats):
-        st = ex.task_stats[page - 2]
+    elif 2 <= page < 2 + len(stats.tasks):
+        st = stats.tasks[page - 2]
         tid = task_id(st.name)
         rows = [(TimingItem.TASK_CALLS, tid, st.calls), (TimingItem.TASK_OVERRUNS, tid, st.overruns),
                 (TimingItem.TASK_MEAN_NS, tid, round(st.mean_ns)), (TimingItem.TASK_MAX_NS, tid, st.max_ns)]
     else:
-        raise ValueError(f"timing page {page} outside [0, {1 + len(ex.task_stats)}]")
+        raise ValueError(f"timing page {page} outside [0, {1 + len(stats.tasks)}]")
     return [(item, task, min(VALUE_MAX, max(0, int(v)))) for item, task, v in rows]
 
 

@@ -22,7 +22,9 @@ round trip (SPEC §2.5). A sample instant that passed while the board was desche
 skipped and counted (``samples_skipped``), never sent late in a burst; a sample the reader
 has not drained (more than :data:`STREAM_BACKLOG_BYTES` unread on a pty) is dropped and
 counted (``samples_dropped``): a stalled firmware costs itself stale samples, never the
-board its sample clock. ADVANCE is still answered (a sample at the present instant).
+board its sample clock. ADVANCE is still answered (a sample at the present instant), and it
+ends the stream until the next IDENTIFY: a firmware that asks for each sample itself
+(``firmware --board-io advance``) gets no unrequested ones beside its replies.
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ class BoardServer:
         self.samples_dropped = 0
         self._sample_seq = 0
         self._backlog = getattr(link, "tx_backlog", None)  # unread bytes on the link, where it can tell
+        self._no_stream_for: object = None  # the identity (session) that sent ADVANCE: no stream to it
         self.node_id = node_id
         #: the simulation-only observer port (virtual_board.observer), or None
         self.truth = truth
@@ -153,6 +156,8 @@ class BoardServer:
         return None
 
     def _advance(self, msg: Message) -> HandlerResult:
+        if self.sample_hz:
+            self._no_stream_for = self.peer.peer_identity
         if self.clock is None:  # lock-step: the firmware's clock says where board time is
             self.messages += 1
             t_s = msg.values["time_ns"] * 1e-9
@@ -247,8 +252,9 @@ class BoardServer:
 
     def _stream_sample(self) -> None:
         """Send the sample at the board's present instant, unless the reader is behind."""
-        if self.peer.peer_identity is None:
-            return  # no firmware has identified itself: nobody to stream to
+        ident = self.peer.peer_identity
+        if ident is None or ident is self._no_stream_for:
+            return  # no firmware has identified itself, or it asks for its samples (ADVANCE)
         backlog = self._backlog
         if backlog is not None and backlog() > STREAM_BACKLOG_BYTES:
             self.samples_dropped += 1

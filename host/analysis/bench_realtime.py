@@ -78,7 +78,9 @@ def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...]
 
     settles: list[float] = []
     reached = steps = 0
-    with Stack(tick_hz=tick_hz, extra_firmware=extra_firmware) as stack, stack.positioner() as axis, \
+    # the board is the simulation's hardware: it runs at the firmware's scheduling class
+    extra_board = tuple(a for i, a in enumerate(extra_firmware) if a == "--fifo" or (i and extra_firmware[i - 1] == "--fifo"))
+    with Stack(tick_hz=tick_hz, extra_firmware=extra_firmware, extra_board=extra_board) as stack, stack.positioner() as axis, \
             TruthClient(stack.truth_url) as truth:
         t0 = axis.timing()
         end = time.monotonic() + seconds

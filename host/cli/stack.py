@@ -238,7 +238,8 @@ def _cmd_board(args: argparse.Namespace) -> int:
         except (ValueError, OSError) as exc:
             _close_links(fixed, tcp)
             raise CliError(f"--truth: cannot listen on {args.truth!r}: {exc}") from None
-    _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)} sample_hz={sample_hz:g}"
+    sched = _board_fifo(args.fifo)
+    _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)} sample_hz={sample_hz:g} sched={sched}"
            + (f" truth={truth.url}" if truth is not None else ""))
     try:
         while not stop():
@@ -273,6 +274,21 @@ def _cmd_board(args: argparse.Namespace) -> int:
     return 0
 
 
+def _board_fifo(priority: int | None) -> str:
+    """``board --fifo PRIO``: the board is the hardware of this simulation; a SCHED_FIFO firmware
+    on a board starved by SCHED_OTHER load would only find stale samples. Refusal is reported."""
+    if priority is None:
+        return "other"
+    if not 1 <= priority <= 99:
+        raise CliError(f"--fifo: priority {priority} outside [1, 99]")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        logging.getLogger("board").warning("SCHED_FIFO refused (%s): running SCHED_OTHER", exc)
+        return "other"
+    return "fifo"
+
+
 def _close_links(link: Link[Any] | None, tcp: Any) -> None:
     """Release what ``board`` opened before a late option error."""
     if link is not None:
@@ -282,7 +298,7 @@ def _close_links(link: Link[Any] | None, tcp: Any) -> None:
 
 
 # ---------------------------------------------------------------------- firmware
-def _connect_board(url: str, timeout_s: float, stream: bool = False) -> Any:
+def _connect_board(url: str, timeout_s: float, stream: bool = False, lockstep: bool = True) -> Any:
     from firmware_py.board_link import LinkBoardPort, StreamBoardPort
     from protocol.errors import LinkError, ProtocolError, SchemaMismatch
     from protocol.links import open_link
@@ -303,7 +319,13 @@ def _connect_board(url: str, timeout_s: float, stream: bool = False) -> Any:
         port = kind(Peer(link, role=Role.FIRMWARE, node_id=getattr(link, "node", 0)), timeout_s=0.05, retries=2)
         try:
             port.handshake(timeout_s=0.3)
-            if isinstance(port, StreamBoardPort) and not port.wait_first_sample(1.0):
+            if not isinstance(port, StreamBoardPort) and not lockstep:
+                # a wall-clock board streams after IDENTIFY until it hears ADVANCE: ask once
+                # now and drop what it streamed before, so no stale sample is taken for a reply
+                with contextlib.suppress(TimeoutError):
+                    port.exchange(0.0, None)
+                port.peer.inbox.clear()
+            elif isinstance(port, StreamBoardPort) and not port.wait_first_sample(1.0):
                 port.close()
                 raise CliError(f"--board: the board on {url!r} streams no samples (a lock-step board, or one "
                                "started with --sample-hz 0): run both with --lockstep, or this one with "
@@ -397,7 +419,7 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
         raise CliError(f"--listen: {listen!r} is not socket://127.0.0.1:PORT, pty or can:IFACE:CHANNEL?node=N")
     try:
         node_id = _node_id(node_given, listener.link)
-        port = _connect_board(board_url, args.board_timeout, stream=board_io == "stream")
+        port = _connect_board(board_url, args.board_timeout, stream=board_io == "stream", lockstep=args.lockstep)
         try:
             firmware = Firmware(port, tick_hz=tick, params=params)
         except (KeyError, ValueError) as exc:
@@ -554,6 +576,8 @@ def register(sub: Any) -> None:
     p.add_argument("--noise-nm", default=None, help="interferometer noise RMS, e.g. 1nm")
     p.add_argument("--watchdog", default=None, help="board link watchdog timeout (default 300ms; 0 = off)")
     p.add_argument("--lockstep", action="store_true", help="board time moves only with ADVANCE")
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="run SCHED_FIFO at this priority (1-99) if the OS permits (default: SCHED_OTHER)")
     p.add_argument("--sample-hz", default=None,
                    help="wall clock: stream interferometer samples at this rate of the board's own clock "
                         f"(default {DEFAULT_SAMPLE_HZ:g} Hz; 0 = only on ADVANCE)")

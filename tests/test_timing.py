@@ -1,0 +1,314 @@
+"""The real-time firmware's pieces that run without the wall clock (deterministic, seeded):
+per-task budgets, the GET_TIMING wire form, the missed-tick watch, the streaming board
+port's bookkeeping, the firmware holding on a repeated sample, the design's loop delay and
+the CLI's refusals. The wall-clock side is tests/test_realtime.py."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from firmware_py.board_link import StreamBoardPort
+from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC
+from firmware_py.clocks import VirtualClock
+from firmware_py.executive import Executive
+from firmware_py.firmware import Firmware
+from firmware_py.timing import VALUE_MAX, MissedTickWatch, timing_rows
+from host.analysis.loop_models import discrete_closed_loop_poles, discrete_loop_response
+from host.analysis.margins import discrete_margins
+from host.analysis.step_sim import simulate_step
+from host.sim.axis import SimulatedAxis
+from protocol.enums import Mode, TimingItem, TimingTask
+from protocol.links import open_link
+from protocol.links.pty import open_pty
+from protocol.messages import Role, spec
+from protocol.peer import Peer
+from virtual_board import VirtualBoard
+from virtual_board.server import BoardServer
+
+
+def _spin(ns: int) -> None:
+    end = time.perf_counter_ns() + ns
+    while time.perf_counter_ns() < end:
+        pass
+
+
+# ---------------------------------------------------------------------- executive budgets
+def test_task_budget_counts_every_call_longer_than_it() -> None:
+    ex = Executive(VirtualClock(10_000.0))
+    slow = ex.add_task("slow", lambda t: _spin(20_000), budget_ns=1_000)  # 20 us of work, 1 us budget
+    quick = ex.add_task("quick", lambda t: None, budget_ns=10_000_000)
+    free = ex.add_task("free", lambda t: _spin(20_000), budget_ns=0)  # 0: no budget
+    ex.run(50)
+    assert (slow.calls, slow.overruns) == (50, 50)
+    assert (quick.calls, quick.overruns) == (50, 0)
+    assert (free.calls, free.overruns) == (50, 0)
+    assert ex.stats().tasks[0].overruns == 50  # the snapshot carries it too
+    assert ex.task_stats[0].budget_ns == 1_000
+
+
+def test_default_budget_is_one_period_and_bad_budgets_are_refused() -> None:
+    ex = Executive(VirtualClock(5_000.0))
+    assert ex.add_task("a", lambda t: None).budget_ns == 200_000
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="budget_ns"):
+            ex.add_task(f"b{bad}", lambda t: None, budget_ns=bad)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------- GET_TIMING rows
+def test_timing_pages_carry_the_executive_counters() -> None:
+    ex = Executive(VirtualClock(20_000.0, missed_rate=0.05, seed=3))
+    ex.add_task("control", lambda t: None)
+    ex.add_task("host", lambda t: None, priority=10)
+    ex.run(4_000)
+    p0 = timing_rows(ex.stats(), 0)
+    assert [r[0] for r in p0] == [TimingItem.TICKS, TimingItem.MISSED, TimingItem.OVERRUNS, TimingItem.TASKS]
+    ticks, missed, _, tasks = (r[2] for r in p0)
+    assert ticks == ex.ticks_run and missed == ex.missed_ticks and tasks == 2
+    assert ticks + missed == 4_000 and missed > 0
+    p1 = timing_rows(ex.stats(), 1, stale_ticks=7)
+    assert [r[2] for r in p1] == [ex.lateness.p50_ns, ex.lateness.p99_ns, ex.lateness.max_ns, 7]
+    control = timing_rows(ex.stats(), 2)
+    assert {r[1] for r in control} == {TimingTask.CONTROL}
+    assert control[0] == (TimingItem.TASK_CALLS, TimingTask.CONTROL, ticks)
+    assert timing_rows(ex.stats(), 3)[0][1] is TimingTask.HOST
+    with pytest.raises(ValueError, match="page 4"):
+        timing_rows(ex.stats(), 4)
+
+
+def test_timing_values_are_48_bit_on_the_wire_and_saturate() -> None:
+    ex = Executive(VirtualClock(20_000.0))
+    ex.add_task("control", lambda t: None)
+    ex.missed_ticks = 5 * 2**32 + 7  # a count no 32-bit field holds
+    assert timing_rows(ex.stats(), 0)[1][2] == 5 * 2**32 + 7
+    ex.ticks_run = 2**60
+    assert timing_rows(ex.stats(), 0)[0][2] == VALUE_MAX
+    with SimulatedAxis() as sim:
+        sim.stack.executive.missed_ticks = 3 * 2**32 + 70_000
+        tm = sim.axis.timing()
+    assert tm.missed_ticks == 3 * 2**32 + 70_000  # not modulo 65536, not modulo 2**32
+
+
+def test_client_timing_agrees_with_the_executive() -> None:
+    with SimulatedAxis(seed=2) as sim:
+        sim.axis.move_to(100e-9).wait(timeout=1)
+        st = sim.axis.status(timing=True)
+        ex = sim.stack.executive
+        tm = st.timing
+        assert tm is not None
+        # the request itself runs in a host task of a slot: at most that slot apart
+        assert abs(tm.ticks - ex.ticks_run) <= 1 and tm.missed_ticks == 0 and tm.overruns == 0
+        assert [t.name for t in tm.tasks] == ["control", "host"]
+        control = tm.task("control")
+        assert control is not None and abs(control.calls - tm.ticks) <= 1
+        assert 0.0 < control.mean_s <= control.max_s
+        assert tm.lateness_p50_s == tm.lateness_p99_s == tm.lateness_max_s == 0.0  # virtual clock, no jitter
+        assert st.as_dict()["timing"]["tasks"]["control"]["calls"] == control.calls
+
+
+# ---------------------------------------------------------------------- missed-tick watch
+def test_missed_tick_watch_flags_windows_over_the_threshold() -> None:
+    ex = Executive(VirtualClock(10_000.0, missed_rate=0.1, seed=5))  # ~9 % of slots missed
+    ex.add_task("control", lambda t: None)
+    watch = MissedTickWatch(ex, window_slots=10_000, threshold=0.05)
+    flagged = []
+    for _ in range(30):
+        ex.run(1_000)
+        f = watch.check()
+        if f is not None:
+            flagged.append(f)
+    assert len(flagged) == watch.bad_windows == 3  # 30 000 slots: three 1 s windows
+    assert all(0.05 < f < 0.15 for f in flagged)
+    quiet = Executive(VirtualClock(10_000.0))
+    quiet.add_task("control", lambda t: None)
+    calm = MissedTickWatch(quiet, window_slots=10_000)
+    quiet.run(30_000)
+    assert calm.check() is None and calm.bad_windows == 0
+    with pytest.raises(ValueError):
+        MissedTickWatch(quiet, window_slots=0)
+
+
+# ---------------------------------------------------------------------- the streaming port
+def _stream_pair() -> tuple[int, StreamBoardPort, object]:
+    pty = open_pty()
+    link = open_link(pty.name)
+    return pty.master_fd, StreamBoardPort(Peer(link, role=Role.FIRMWARE)), pty
+
+
+def _feed(fd: int, *frames: bytes) -> None:
+    for f in frames:
+        os.write(fd, f)
+
+
+def _exchange_fresh(port: StreamBoardPort, t_s: float, before: int) -> BoardSample:
+    deadline = time.monotonic() + 2.0  # the pty hands bytes over asynchronously
+    while True:
+        s = port.exchange(t_s, None)
+        if port.samples > before or time.monotonic() > deadline:
+            return s
+        time.sleep(0.001)
+
+
+def test_stream_port_unwraps_periods_counts_gaps_and_repeats_when_nothing_is_new() -> None:
+    fd, port, pty = _stream_pair()
+    sample = spec("BOARD_SAMPLE")
+    try:
+        with pytest.raises(TimeoutError, match="no board sample yet"):
+            port.exchange(0.0, None)
+        _feed(fd, sample.frame(1, 100, 1.0, 250, True, 2, 0))
+        s1 = _exchange_fresh(port, 1e-4, 0)
+        assert (s1.counts, s1.periods, s1.generator) == (100, 250, 2)
+        # four samples, one lost on the way (seq 4 missing); the 8-bit count wraps 254 -> 3
+        _feed(fd, sample.frame(2, 101, 1.0, 252, True, 2, 0), sample.frame(3, 102, 1.0, 254, True, 2, 0),
+              sample.frame(5, 103, 1.0, 3, True, 2, 0))
+        s2 = _exchange_fresh(port, 2e-4, 1)
+        while port.samples < 4:
+            s2 = _exchange_fresh(port, 2e-4, port.samples)
+        assert (s2.counts, s2.periods) == (103, 256 + 3)
+        assert port.samples_lost == 1
+        stale_before = port.stale_ticks
+        again = port.exchange(3e-4, None)
+        assert again is s2 and port.stale_ticks == stale_before + 1  # nothing new: the same object
+        # BOARD_COUNTERS re-anchors on the 32-bit count (2 periods completed after the last sample)
+        _feed(fd, spec("BOARD_COUNTERS").frame(9, 17, 1024 + 5))
+        deadline = time.monotonic() + 2.0
+        while port._slips != 17 and time.monotonic() < deadline:
+            port.exchange(4e-4, None)
+            time.sleep(0.001)
+        _feed(fd, sample.frame(6, 104, 1.0, 5, True, 2, 0))
+        s3 = _exchange_fresh(port, 5e-4, port.samples)
+        assert s3.periods == 1024 + 5 and s3.slip_events == 17
+    finally:
+        port.close()
+        pty.close()  # type: ignore[attr-defined]
+
+
+def test_stream_port_posts_a_drive_once_and_refreshes_it() -> None:
+    fd, port, pty = _stream_pair()
+    try:
+        d = DriveDC(1.0, 1e-4)
+        port.post(0.0, d)
+        port.post(0.0002, d)  # unchanged within refresh_s (1 ms): not sent again
+        port.post(0.0015, d)  # due for its refresh
+        assert (port.drives_sent, port.drives_skipped) == (2, 1)
+    finally:
+        port.close()
+        pty.close()  # type: ignore[attr-defined]
+
+
+# ---------------------------------------------------------------------- the firmware holds
+class _RepeatingPort(BoardPort):
+    """Hands out a scripted list of samples; ``None`` entries repeat the previous object."""
+
+    def __init__(self, samples: list[BoardSample | None]) -> None:
+        self.samples = samples
+        self.last: BoardSample | None = None
+        self.drives: list[Drive | None] = []
+
+    def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
+        self.drives.append(drive)
+        nxt = self.samples.pop(0) if self.samples else None
+        if nxt is not None:
+            self.last = nxt
+        assert self.last is not None
+        return self.last
+
+    def clear_faults(self) -> None:
+        pass
+
+
+def test_firmware_holds_its_output_on_a_repeated_sample() -> None:
+    def sample(k: int) -> BoardSample:
+        return BoardSample(k * 1e-4, 0, True, 0.0, 0, 0)
+
+    fresh = [sample(k) for k in range(40)]
+    port = _RepeatingPort(list(fresh))
+    fw = Firmware(port, tick_hz=10_000.0)
+    assert fw.set_mode(Mode.FINE).name == "OK"
+    for k in range(20):
+        fw.tick(k * 1e-4)
+    assert fw.move_abs(100e-9).name == "OK"
+    fw.tick(20 * 1e-4)
+    fw.tick(21 * 1e-4)
+    before = fw.drive
+    port.samples = [None, None, None]  # three ticks with nothing new
+    for k in range(22, 25):
+        fw.tick(k * 1e-4)
+        assert fw.drive is before  # held: the fine loop did not run on the old sample again
+        assert not fw.status().flags & 512  # SENSOR_INVALID: a repeat is not a bad sample
+    port.samples = [sample(25)]
+    fw.tick(25 * 1e-4)
+    assert fw.drive is not before  # the next fresh sample runs the loop again
+    assert fw.status().counters.board_timeouts == 0
+
+
+# ---------------------------------------------------------------------- the design's delay
+def test_loop_delay_in_the_model() -> None:
+    kp, ki, hz = 2.6e8, 3400.0, 5_000.0
+    w = np.array([2e3, 8e3])
+    base = discrete_loop_response(kp, ki, hz, w)
+    late = discrete_loop_response(kp, ki, hz, w, delay_ticks=2)
+    assert np.allclose(np.abs(late), np.abs(base))  # a pure delay: same gain
+    assert np.allclose(np.angle(late / base), np.angle(np.exp(-2j * w / hz)))  # phase -2 w T
+    assert len(discrete_closed_loop_poles(kp, ki, hz, delay_ticks=2)) == 8
+    assert np.allclose(np.sort_complex(discrete_closed_loop_poles(kp, ki, hz)),
+                       np.sort_complex(discrete_closed_loop_poles(kp, ki, hz, delay_ticks=0)))
+    m0, m2 = discrete_margins(kp, ki, hz), discrete_margins(kp, ki, hz, delay_ticks=2)
+    assert m2.phase_margin_deg < m0.phase_margin_deg and m2.stable
+    for bad in (-1, 9, 1.5, True):
+        with pytest.raises(ValueError, match="delay_ticks"):
+            discrete_loop_response(kp, ki, hz, w, delay_ticks=bad)  # type: ignore[arg-type]
+
+
+def test_delayed_step_is_slower_and_the_stored_wall_gains_are_the_designs() -> None:
+    from host.analysis.design import propose_fine_gains
+    from host.cli.stack import DESIGNED_GAINS, WALL_TICK_HZ, firmware_gains, wall_delay_ticks
+
+    d = wall_delay_ticks(WALL_TICK_HZ)
+    kp, ki = DESIGNED_GAINS[(WALL_TICK_HZ, d)]
+    pk, pi, margins = propose_fine_gains(WALL_TICK_HZ, delay_ticks=d)
+    assert math.isclose(kp, pk, rel_tol=1e-9) and math.isclose(ki, pi, rel_tol=1e-9)
+    assert margins.phase_margin_deg >= 60.0 and margins.gain_margin_db >= 10.0
+    assert firmware_gains(WALL_TICK_HZ, d) == {"fine.kp": kp, "fine.ki": ki}
+    on_time = simulate_step(kp, ki, WALL_TICK_HZ)
+    late = simulate_step(kp, ki, WALL_TICK_HZ, delay_ticks=d)
+    assert late.settle_time_s is not None and late.settle_time_s <= 3e-3  # the acceptance's bound, modelled
+    assert on_time.settle_time_s is not None and late.slip_events == 0
+
+
+# ---------------------------------------------------------------------- boundaries
+def test_board_server_refuses_a_stream_it_cannot_run() -> None:
+    from protocol.links.inprocess import InProcessLink
+
+    a, b = InProcessLink.pair()
+    try:
+        with pytest.raises(ValueError, match="lock-step"):
+            BoardServer(VirtualBoard(), a, sample_hz=5_000.0)
+        for bad in (50.0, 30_000.0, -1.0):
+            with pytest.raises(ValueError, match="sample_hz"):
+                BoardServer(VirtualBoard(), a, clock=lambda: 0.0, sample_hz=bad)
+    finally:
+        a.close()
+        b.close()
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["board", "--lockstep", "--sample-hz", "5kHz"], "--sample-hz"),
+    (["board", "--sample-hz", "50Hz"], "--sample-hz"),
+    (["board", "--fifo", "0"], "--fifo"),
+    (["firmware", "--lockstep", "--board-io", "stream", "--board", "/dev/null"], "--board-io"),
+    (["firmware", "--cpu", "99", "--board", "/dev/null"], "--cpu"),
+    (["firmware", "--cpu", "x", "--board", "/dev/null"], "--cpu"),
+    (["firmware", "--fifo", "100", "--board", "/dev/null"], "--fifo"),
+])
+def test_cli_refuses_bad_realtime_options(args: list[str], needle: str) -> None:
+    r = subprocess.run([sys.executable, "-m", "host.cli", *args], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], r.stderr
