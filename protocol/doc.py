@@ -411,7 +411,8 @@ def generate_protocol_md() -> str:
         "* Board watchdog (board side): no valid command for its timeout (0.3 s on the virtual",
         "  board; longer than the firmware's, so the firmware notices first) -> the board ramps",
         "  to 0 V within the stick limit and sets `BoardFault.WATCHDOG`. The firmware sends at",
-        "  least one board command (`ADVANCE`) every tick.",
+        "  least one board command every tick in lock-step (`ADVANCE`), and on the wall clock a",
+        "  `DRIVE_*` at least every 1 ms (the refresh).",
         "* Drive lease (board side): a sawtooth is good for 100 periods after the last `DRIVE_*`",
         "  message (`drive_lease_periods`); unrefreshed, the board ramps the output to 0 V within the",
         "  stick limit from wherever it is in the period and sets `BoardFault.LEASE`: a dead or",
@@ -426,8 +427,22 @@ def generate_protocol_md() -> str:
         "* Telemetry: `TELEMETRY` immediately followed by `TELEMETRY_AUX` per sample, at",
         "  parameter 80 `telemetry.rate_hz` (default 0 = off; at most the tick rate); pair them by",
         "  `time_tag == time_us mod 256`. Unreliable: a receiver keeps the latest and counts gaps.",
-        "* Ticks: the firmware exchanges one DRIVE_* + ADVANCE/BOARD_SAMPLE with the board per",
-        "  tick: 20 kHz in lock-step, 2 kHz on the wall clock by default (`info.tick_hz`).",
+        "* Ticks, lock-step: the firmware exchanges one DRIVE_* + ADVANCE/BOARD_SAMPLE with the",
+        "  board per tick (20 kHz by default): the firmware's clock is the board's.",
+        "* Ticks, wall clock: no tick waits on a round trip. After `IDENTIFY` the board streams",
+        "  `BOARD_SAMPLE` unrequested on its own sample clock (`board --sample-hz`, default 10 kHz;",
+        "  seq = a sample counter mod 256, so a reader counts lost samples), dropping samples rather",
+        "  than queueing more than ~1 KB for a reader that has stalled. The firmware uses the newest",
+        "  sample it holds (a tick with none new holds its output), sends its `DRIVE_*` as soon as",
+        "  the tick computed it, `DRIVE_STOP` / `CLEAR_BOARD_FAULT` without waiting for the ACK,",
+        "  and asks `GET_BOARD_STATUS` without waiting (the replies re-anchor the period count when",
+        "  they arrive). An `ADVANCE` ends the stream until the next `IDENTIFY`: a firmware that asks",
+        "  for each sample (`firmware --board-io advance`) gets only its replies.",
+        "* Live timing: `GET_TIMING` page 0 (ticks run, missed, overrun slots, number of tasks),",
+        "  page 1 (lateness p50 / p99 / max in ns, control ticks without a fresh sample), page",
+        "  2 + i (task i in priority order: calls, calls over the task's budget, mean and max",
+        "  execution time in ns); 48-bit values. Page 0 takes a snapshot the later pages of the",
+        "  same connection read, so that one reading agrees with itself.",
         "* Up to 8 host connections at once on a TCP listener (one more is closed at once); 8 host",
         "  messages per tick in all, shared equally (at least 2 per connection).",
         "* Wrapping counters (`periods`, `clamp_count`, ...) are compared modulo their width.",
@@ -477,7 +492,7 @@ def generate_protocol_md() -> str:
     lines += ["## 9. Error codes (`ErrorCode`)", "", *_enum_table(enums.ErrorCode), ""]
     lines += ["## 10. Enumerations", ""]
     for enum in (Role, enums.Mode, enums.StatusFlag, enums.BoardMode, enums.GeneratorState, enums.BoardFault,
-                 enums.SessionRequest, enums.Access, enums.SessionReason):
+                 enums.SessionRequest, enums.Access, enums.SessionReason, enums.TimingItem, enums.TimingTask):
         lines += [f"### `{enum.__name__}`", "", (enum.__doc__ or "").strip().splitlines()[0], ""]
         lines += _enum_table(enum)
         lines.append("")

@@ -88,7 +88,7 @@ def test_required_sets_follow_the_table() -> None:
     assert required(Direction.FW_TO_HOST) == {"HEARTBEAT", "TELEMETRY", "TELEMETRY_AUX", "SESSION_STATE"}
     assert required(Direction.BOARD_TO_OBSERVER) == {"BOARD_TRUTH"}  # simulation only
     assert "GET_STATUS" in required(Direction.HOST_TO_FW) and "IDENTIFY" not in required(Direction.HOST_TO_FW)
-    assert {"BOARD_SAMPLE", "BOARD_STATUS", "BOARD_COUNTERS", "STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "PARAM_VALUE",
+    assert {"BOARD_SAMPLE", "BOARD_STATUS", "BOARD_COUNTERS", "STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "PARAM_VALUE", "TIMING",
             "IDENTIFY", "IDENTIFY_REPLY", "ACK", "NACK"} == peer_handled()
     # every message of the table is received by some role (nothing is dead on arrival)
     everything = set().union(*(required(d) for d in RECEIVES.values())) | peer_handled()
