@@ -232,6 +232,12 @@ class BoardServer:
         origin = clock()
         k = 1  # index of the next sample instant, origin + k * period
         while not stop():
+            ident = self.peer.peer_identity
+            if ident is None or ident is self._no_stream_for:  # nobody to stream to: serve as usual
+                poll(poll_s)
+                self.housekeeping()
+                origin, k = clock(), 1
+                continue
             due = origin + k * period
             wait = due - clock()
             if wait > 0.0:

@@ -153,6 +153,11 @@ class Stack:
                           *self.extra_board]
             if self.lockstep:
                 board_args.append("--lockstep")
+            elif not any(a == "--sample-hz" for a in self.extra_board):
+                # the board's sample clock at the firmware's tick (the rate its gains assume)
+                from host.cli.stack import WALL_TICK_HZ
+
+                board_args += ["--sample-hz", f"{self.tick_hz or WALL_TICK_HZ:g}"]
             if self.config:
                 board_args += ["--config", self.config]
             self.board = self._spawn("board", board_args)
