@@ -76,8 +76,10 @@ def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...]
     from host.sim.truth import TruthClient, judge_move
     from host.stack.processes import Stack
 
+    from host.client import MoveFailed, PositionerError
+
     settles: list[float] = []
-    reached = steps = 0
+    reached = steps = coarse_failed = 0
     # the board is the simulation's hardware: it runs at the firmware's scheduling class
     extra_board = tuple(a for i, a in enumerate(extra_firmware) if a == "--fifo" or (i and extra_firmware[i - 1] == "--fifo"))
     with Stack(tick_hz=tick_hz, extra_firmware=extra_firmware, extra_board=extra_board) as stack, stack.positioner() as axis, \
@@ -85,11 +87,22 @@ def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...]
         t0 = axis.timing()
         end = time.monotonic() + seconds
         for target in (0.5e-3, 0.0):
-            axis.move_to(target).wait(timeout=10)
+            try:
+                axis.move_to(target).wait(timeout=10)
+            except (MoveFailed, TimeoutError):
+                coarse_failed += 1  # counted, reported: a loaded machine's coarse moves may fail
+                if axis.status().fault:
+                    axis.clear()
         target = 0.0
         while time.monotonic() < end:
             target = 100e-9 if target == 0.0 else 0.0
-            r = judge_move(truth, partial(axis.move_to, target), target)
+            try:
+                r = judge_move(truth, partial(axis.move_to, target), target)
+            except PositionerError:
+                if axis.status().fault:
+                    axis.clear()
+                steps += 1
+                continue
             steps += 1
             if r.reached and r.settle_time_ms is not None:
                 reached += 1
@@ -103,7 +116,7 @@ def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...]
         "p50_us": t1.lateness_p50_s * 1e6, "p99_us": t1.lateness_p99_s * 1e6, "max_us": t1.lateness_max_s * 1e6,
         "overruns": t1.overruns - t0.overruns, "stale_fraction": (t1.stale_ticks - t0.stale_ticks) / max(1, ticks),
         "control_mean_us": control.mean_s * 1e6 if control else float("nan"),
-        "fine_steps": steps, "fine_reached": reached,
+        "fine_steps": steps, "fine_reached": reached, "coarse_failed": coarse_failed,
         "settle_ms_median": statistics.median(settles) if settles else float("nan"),
         "settle_ms_max": max(settles) if settles else float("nan"),
         "sched": info.get("sched", "?"),
