@@ -124,21 +124,27 @@ def design_report(
     method: PiMethod = "tustin",
     kp: float = CHAPTER_KP,
     ki: float = CHAPTER_KI,
+    delay_ticks: int = 0,
 ) -> dict[str, Any]:
     """Everything ``stickslip design`` prints, as one JSON-ready dict (keys: docs/design.md).
 
     Margins use the PI discretisation ``method``; every step is the firmware's own loop
-    (Tustin) on the virtual board."""
+    (Tustin) on the virtual board. ``delay_ticks``: whole ticks of loop delay beyond the
+    one-tick ramp (the wall-clock firmware on streamed samples: ``firmware`` uses
+    :func:`host.cli.stack.wall_delay_ticks`), in the sampled margins, poles, proposed gains
+    and steps."""
     check_tick(tick_hz)
     dur = max(0.02, 100.0 / tick_hz)
     cont = continuous_margins(kp, ki)
-    disc = discrete_margins(kp, ki, tick_hz, method)
-    pkp, pki, pm = propose_fine_gains(tick_hz, method=method)
+    d = delay_ticks
+    disc = discrete_margins(kp, ki, tick_hz, method, d)
+    pkp, pki, pm = propose_fine_gains(tick_hz, method=method, delay_ticks=d)
     ff = feedforward_profile(100e-9, tick_hz, config=fine_config(kp, ki, two_dof=True))
-    poles = discrete_closed_loop_poles(kp, ki, tick_hz, method)
-    ppoles = discrete_closed_loop_poles(pkp, pki, tick_hz, method)
+    poles = discrete_closed_loop_poles(kp, ki, tick_hz, method, d)
+    ppoles = discrete_closed_loop_poles(pkp, pki, tick_hz, method, d)
     return {
         "tick_hz": float(tick_hz),
+        "loop_delay_ticks": int(d),
         "pi_discretisation": method,
         "reconstruction": "linear ramp from u[k-1] to u[k] over [t_k, t_k+1] (one-tick ramp delay)",
         "plant": {
@@ -151,7 +157,7 @@ def design_report(
             "claimed": {"phase_margin_deg": CHAPTER_PM_DEG, "gain_margin_db": CHAPTER_GM_DB},
             "continuous": cont.as_dict(),
             "discrete": disc.as_dict() | {"max_pole_radius": float(np.max(np.abs(poles)))},
-            "step_100nm": simulate_step(kp, ki, tick_hz, duration_s=dur).summary(),
+            "step_100nm": simulate_step(kp, ki, tick_hz, duration_s=dur, delay_ticks=d).summary(),
             "why_different": _why(cont, disc, kp, ki, tick_hz),
         },
         "proposed": {
@@ -162,7 +168,7 @@ def design_report(
             "overshoot <= 2.48 nm (the firmware's loop on the virtual board: rate limit, clamp)",
             "discrete": pm.as_dict() | {"max_pole_radius": float(np.max(np.abs(ppoles)))},
             "continuous": continuous_margins(pkp, pki).as_dict(),
-            "step_100nm": simulate_step(pkp, pki, tick_hz, duration_s=dur).summary(),
+            "step_100nm": simulate_step(pkp, pki, tick_hz, duration_s=dur, delay_ticks=d).summary(),
         },
         "two_dof": {
             "feedforward": {
