@@ -73,10 +73,9 @@ def empty_task_run(tick_hz: float, seconds: float) -> dict[str, float]:
 
 def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...] = ()) -> dict[str, Any]:
     """A process stack at ``tick_hz`` moving for about ``seconds`` (module docstring)."""
+    from host.client import MoveFailed, PositionerError
     from host.sim.truth import TruthClient, judge_move
     from host.stack.processes import Stack
-
-    from host.client import MoveFailed, PositionerError
 
     settles: list[float] = []
     reached = steps = coarse_failed = 0
