@@ -262,8 +262,8 @@ def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert out.count("\n") == 1
     r = json.loads(out)
     assert set(r) == {"tick_hz", "pi_discretisation", "reconstruction", "plant", "chapter", "proposed",
-                      "two_dof", "limits"}
-    assert r["tick_hz"] == 2000.0
+                      "two_dof", "limits", "loop_delay_ticks"}
+    assert r["tick_hz"] == 2000.0 and r["loop_delay_ticks"] == 0
     margin_keys = {"phase_margin_deg", "gain_margin_db", "crossover_rad_s", "phase_crossover_rad_s",
                    "crossover_hz", "phase_crossover_hz", "stable", "tick_hz", "n_gain_crossovers"}
     ch = r["chapter"]

@@ -112,7 +112,8 @@ def propose_fine_gains(
     near Nyquist. Maximising ``w_c`` alone drives ``rho`` to the edge of the grid (a slow
     integral tail at fast ticks, overshoot at slow ticks), hence the settle objective.
     ``delay_ticks``: whole ticks of loop delay beyond the one-tick ramp (the wall-clock
-    firmware on streamed samples), in the margins, the poles and the simulated step.
+    firmware on streamed samples), in the margins and the poles; the step is scored at the
+    worse of ``delay_ticks - 1`` and ``delay_ticks`` (the real delay lies between).
     Valid from ~500 Hz to 50 kHz (the search caps ``w_c`` at 0.6 pi/T and 2e5 rad/s). The
     margins are for the linear loop. Raises ValueError if nothing meets the targets.
     """
@@ -138,8 +139,13 @@ def propose_fine_gains(
             if m.stable and m.n_gain_crossovers == 1 and m.phase_margin_deg >= pm_min_deg and m.gain_margin_db >= gm_min_db:
                 ladder.append(_Candidate(top.ratio, kp, ki, m))
         for c in ladder:
-            st = simulate_step(c.kp, c.ki, tick_hz, duration_s=duration, delay_ticks=delay_ticks)
-            settle = math.inf if st.settle_time_s is None else st.settle_time_s
-            scored.append(((0 if st.overshoot_m <= ON_TARGET_M else 1, settle, -c.margins.crossover_rad_s), c))
+            # a loop delay of D whole ticks is an upper bound (the wall clock's is fractional):
+            # the step is scored at the worst of D - 1 and D, so that the pick settles fast at both
+            worst_over, worst_settle = 0.0, 0.0
+            for dd in sorted({max(0, delay_ticks - 1), delay_ticks}):
+                st = simulate_step(c.kp, c.ki, tick_hz, duration_s=duration, delay_ticks=dd)
+                worst_over = max(worst_over, st.overshoot_m)
+                worst_settle = max(worst_settle, math.inf if st.settle_time_s is None else st.settle_time_s)
+            scored.append(((0 if worst_over <= ON_TARGET_M else 1, worst_settle, -c.margins.crossover_rad_s), c))
     best = min(scored, key=lambda sc: sc[0])[1]
     return best.kp, best.ki, best.margins

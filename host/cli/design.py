@@ -112,6 +112,6 @@ def register(sub: Any) -> None:
                    help="PI integrator discretisation (default tustin, as firmware_py/fine.py)")
     p.add_argument("--delay-ticks", type=int, default=0, metavar="D",
                    help="whole ticks of loop delay beyond the one-tick ramp (0..8; the wall-clock firmware "
-                        "on streamed samples: 2 at 2 and 5 kHz, 3 at 10 kHz)")
+                        "on streamed samples: 1 at 2 kHz, 2 at 5 kHz, 3 at 10 kHz)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_design)

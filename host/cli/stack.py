@@ -118,9 +118,9 @@ def firmware_gains(tick_hz: float, delay_ticks: int | None = None) -> dict[str, 
 #: measured at, with their :func:`wall_delay_ticks`: (Kp V/m, Ki 1/s). Computing one takes
 #: 3-10 s, which every firmware start would pay; tests/test_realtime.py checks they agree
 DESIGNED_GAINS: dict[tuple[float, int], tuple[float, float]] = {
-    (2_000.0, 2): (185321923.97813678, 2108.758313737089),
+    (2_000.0, 1): (261095553.7830096, 2306.5422945057817),
     (5_000.0, 2): (260941309.3002611, 3441.7580549431814),
-    (10_000.0, 3): (187126842.13767746, 5295.882753636041),
+    (10_000.0, 3): (361799515.36595213, 3306.148985837407),
 }
 
 
@@ -134,11 +134,12 @@ def wall_tick_source(tick_hz: float) -> Any:
 
 def wall_delay_ticks(tick_hz: float) -> int:
     """Loop delay (whole ticks, beyond the lock-step model's one-tick DAC ramp) of the wall-clock
-    firmware on streamed samples: the sample is up to one board sample period (the stack runs
-    the board's sample clock at the firmware's tick; a faster one only shortens it) plus the
-    pty's latency old when the tick starts, and the drive reaches the board a latency after it
-    is computed (measured: BENCHMARKS.md "Real-time firmware")."""
-    return max(1, math.ceil((1.0 / tick_hz + 2 * PTY_LATENCY_S) * tick_hz - 1e-9))
+    firmware on streamed samples, rounded up: the sample is on average half a board sample
+    period (the stack runs the board's sample clock at the firmware's tick; a faster one only
+    shortens it) plus the pty's latency old when the tick starts, and the drive reaches the
+    board a latency after it is computed (BENCHMARKS.md "Real-time firmware"). The design
+    scores its step at this delay and one tick less (the real one lies between)."""
+    return max(1, math.ceil((0.5 / tick_hz + 2 * PTY_LATENCY_S) * tick_hz - 1e-9))
 
 
 def _cpu_list(text: str) -> list[int]:
