@@ -21,7 +21,7 @@ from __future__ import annotations
 import contextlib
 
 from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
-from protocol.enums import ErrorCode
+from protocol.enums import BoardFault, ErrorCode
 from protocol.errors import LinkError, LinkTimeout, NackError, SchemaMismatch
 from protocol.messages import Message, Role, spec
 from protocol.peer import Handler, HandlerResult, Peer
@@ -180,6 +180,10 @@ class LinkBoardPort(BoardPort):
         self.peer.close()
 
 
+#: the board's latched fault bits (cleared by CLEAR_BOARD_FAULT)
+_LATCHED = int(BoardFault.WATCHDOG | BoardFault.LEASE)
+#: the latched bits of samples are masked at most this long after CLEAR_BOARD_FAULT (s)
+_CLEAR_MASK_S = 0.05
 #: GET_BOARD_STATUS, sent without waiting by the streaming port
 _GET_BOARD_STATUS = spec("GET_BOARD_STATUS")
 _SAMPLE = spec("BOARD_SAMPLE")
@@ -217,6 +221,11 @@ class StreamBoardPort(LinkBoardPort):
         self._fresh = False
         self._sample_seq: int | None = None
         self._commands: list[int] = []  # seqs of commands in flight (ACK/NACK collected later)
+        # CLEAR_BOARD_FAULT in flight: samples sent before the board executed it still carry
+        # the latched bits, which must not latch the firmware's fault again (the blocking port
+        # waits for the ACK before its next sample; this one masks them until the answer)
+        self._clearing: int | None = None
+        self._clearing_t = 0.0
         self._status_asked_t: float | None = None  # GET_BOARD_STATUS in flight since
         self._t_now = 0.0
         #: samples taken in, samples the board sent that never arrived (seq gaps), ticks without
@@ -277,12 +286,14 @@ class StreamBoardPort(LinkBoardPort):
             self._send_drive(t_s, drive)
             if self._clear_pending and self._command("CLEAR_BOARD_FAULT"):
                 self._clear_pending = False
+                self._clearing, self._clearing_t = self._commands[-1], t_s
             if self._commands:
                 try:
                     peer.pump(0)  # retransmit what is due (commands in flight only)
                 except LinkTimeout:  # out of retransmissions: the board is not answering
                     peer.sender.reset()
                     self._commands.clear()
+                    self._clearing = None
             inbox = peer.inbox  # what arrived while someone waited (a handshake, a command)
             while inbox:
                 self._arrived(inbox.popleft(), t_s)
@@ -297,8 +308,13 @@ class StreamBoardPort(LinkBoardPort):
                 out = handle(msg)  # ACKs, NACKs, HEARTBEAT (handler); unsolicited replies come back
                 if out is not None:
                     self._arrived(out, t_s)
+                elif self._clearing is not None and self._clearing in peer._answers:
+                    self._clearing = None  # answered: the samples after this one are post-clear
             if self._commands:
                 self._collect_answers()
+            if self._clearing is not None and (self._clearing not in self._commands
+                                               or t_s - self._clearing_t > _CLEAR_MASK_S):
+                self._clearing = None  # answered, given up, or too long: the bits count again
             if (self._resync or t_s - self._t_anchor >= _ANCHOR_S) and (
                     self._status_asked_t is None or t_s - self._status_asked_t > self.timeout_s):
                 self._ask_counters(t_s)
@@ -333,8 +349,11 @@ class StreamBoardPort(LinkBoardPort):
             self._periods += (raw - self._period_raw) & 0xFF
         self._period_raw = raw
         self.samples += 1
+        faults = v["faults"]
+        if self._clearing is not None and faults:
+            faults = int(faults) & ~_LATCHED
         self._newest = BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._periods, v["generator"],
-                                   v["faults"], self._slips)
+                                   faults, self._slips)
         self._fresh = True
 
     def _ask_counters(self, t_s: float) -> None:
