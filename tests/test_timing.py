@@ -312,3 +312,26 @@ def test_cli_refuses_bad_realtime_options(args: list[str], needle: str) -> None:
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+def test_stream_port_masks_latched_bits_only_until_the_clear_is_answered() -> None:
+    fd, port, pty = _stream_pair()
+    sample = spec("BOARD_SAMPLE")
+    try:
+        _feed(fd, sample.frame(1, 0, 0.0, 0, True, 0, 1))  # WATCHDOG latched
+        assert _exchange_fresh(port, 1e-4, 0).faults == 1
+        port.clear_faults()
+        port.exchange(2e-4, None)  # CLEAR_BOARD_FAULT goes out, not waited for
+        seq = port._clearing
+        assert seq is not None
+        # a sample the board sent before it executed the clear: the bit is not taken as a new fault
+        _feed(fd, sample.frame(2, 0, 0.0, 0, True, 0, 1 | 4))
+        s = _exchange_fresh(port, 3e-4, 1)
+        assert s.faults == 4  # WATCHDOG masked, SENSOR (not latched) kept
+        # the ACK, then a sample that still has it: after the answer the bit counts again
+        _feed(fd, spec("ACK").frame(seq, seq, spec("CLEAR_BOARD_FAULT").id), sample.frame(3, 0, 0.0, 0, True, 0, 1))
+        s = _exchange_fresh(port, 4e-4, 2)
+        assert s.faults == 1 and port._clearing is None
+    finally:
+        port.close()
+        pty.close()  # type: ignore[attr-defined]
