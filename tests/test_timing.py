@@ -335,3 +335,35 @@ def test_stream_port_masks_latched_bits_only_until_the_clear_is_answered() -> No
     finally:
         port.close()
         pty.close()  # type: ignore[attr-defined]
+
+
+def test_realtime_reports_what_the_os_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    import gc
+
+    from firmware_py.runtime import FirmwareRuntime, HostListener
+    from protocol.links.inprocess import InProcessLink
+
+    def refuse(*args: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    a, b = InProcessLink.pair()
+    port = _RepeatingPort([BoardSample(0.0, 0, True, 0.0, 0, 0)])
+    rt = FirmwareRuntime(Firmware(port, tick_hz=10_000.0), VirtualClock(10_000.0), HostListener(link=a))
+    try:
+        with pytest.raises(ValueError, match="priority"):
+            rt.realtime(fifo_priority=0)
+        report = rt.realtime(cpus=[0], fifo_priority=10)
+        assert report.sched == "other" and report.cpus is None and report.gc_frozen > 0
+        assert len(report.refused) == 2
+        assert "SCHED_FIFO refused" in report.refused[1] and "running SCHED_OTHER" in report.refused[1]
+        assert "CPU pinning" in report.refused[0]
+        assert "sched=other" in report.line() and not gc.isenabled()
+        rt.executive.run(1_000)  # the collector runs in the housekeeping task, not on its own
+        assert rt.executive.task_stats[-1].name == "housekeeping" and rt.executive.task_stats[-1].calls == 2
+    finally:
+        gc.enable()
+        gc.unfreeze()
+        a.close()
+        b.close()
