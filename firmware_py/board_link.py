@@ -182,6 +182,8 @@ class LinkBoardPort(BoardPort):
 
 #: the board's latched fault bits (cleared by CLEAR_BOARD_FAULT)
 _LATCHED = int(BoardFault.WATCHDOG | BoardFault.LEASE)
+#: after a stall of the firmware, the first exchange waits at most this long for a current sample (s)
+_RESUME_WAIT_S = 2e-3
 #: the latched bits of samples are masked at most this long after CLEAR_BOARD_FAULT (s)
 _CLEAR_MASK_S = 0.05
 #: GET_BOARD_STATUS, sent without waiting by the streaming port
@@ -226,6 +228,10 @@ class StreamBoardPort(LinkBoardPort):
         # waits for the ACK before its next sample; this one masks them until the answer)
         self._clearing: int | None = None
         self._clearing_t = 0.0
+        self._clear_mask = _LATCHED
+        #: exchanges that followed a stall of this firmware (their queued samples were old)
+        self.resumes = 0
+        self.samples_flushed = 0
         self._status_asked_t: float | None = None  # GET_BOARD_STATUS in flight since
         self._t_now = 0.0
         #: samples taken in, samples the board sent that never arrived (seq gaps), ticks without
@@ -278,10 +284,20 @@ class StreamBoardPort(LinkBoardPort):
         self._commands.append(peer.command_nowait(name, **values))
         return True
 
+    def clear_faults(self) -> None:
+        """Send CLEAR_BOARD_FAULT with the next exchange; until it is answered, the latched
+        bits the newest sample shows now are masked in the samples still in flight."""
+        self._clear_pending = True
+        newest = self._newest
+        self._clear_mask = int(newest.faults) & _LATCHED if newest is not None and newest.faults else _LATCHED
+
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
+        gap = t_s - self._t_now
         self._t_now = t_s
         self._fresh = False
         peer = self.peer
+        if gap > _MAX_UNWRAP_GAP_S and self._newest is not None:
+            self._resume(t_s)
         try:
             self._send_drive(t_s, drive)
             if self._clear_pending and self._command("CLEAR_BOARD_FAULT"):
@@ -327,6 +343,38 @@ class StreamBoardPort(LinkBoardPort):
             self.stale_ticks += 1  # the same object again: the firmware holds this tick
         return newest
 
+    def _resume(self, t_s: float) -> None:
+        """The firmware was away (a stall longer than 5 ms between two exchanges): what the
+        link holds was sent while it was gone, up to the board's backlog bound, and is old.
+        Take the answers in it, drop its samples and the held one, ask for the counters (the
+        8-bit period count may have wrapped over the gap), and wait for the board's next
+        sample -- at most :data:`_RESUME_WAIT_S`, once, on this recovery path only -- so that
+        the firmware acts on the board as it is now (a latched watchdog, where the stage went)."""
+        self.resumes += 1
+        peer = self.peer
+        recv, handle = peer.link.recv, peer.handle
+        with contextlib.suppress(LinkError):
+            while (msg := recv(0)) is not None:
+                if msg.name == "BOARD_SAMPLE":
+                    self.samples_flushed += 1
+                    self._sample_seq = msg.seq
+                    continue
+                handle(msg)
+            self._newest = None
+            self._resync = True  # (the period count goes on from the last sample; the anchor corrects it)
+            self._ask_counters(t_s)
+            end = peer.clock() + _RESUME_WAIT_S
+            while (left := end - peer.clock()) > 0.0:
+                msg = recv(left)
+                if msg is None:
+                    break
+                if msg.name == "BOARD_SAMPLE":
+                    self._take(msg, t_s)
+                    break
+                out = handle(msg)
+                if out is not None:
+                    self._arrived(out, t_s)
+
     def _arrived(self, msg: Message, t_s: float) -> None:
         name = msg.name
         if name == "BOARD_SAMPLE":
@@ -351,7 +399,7 @@ class StreamBoardPort(LinkBoardPort):
         self.samples += 1
         faults = v["faults"]
         if self._clearing is not None and faults:
-            faults = int(faults) & ~_LATCHED
+            faults = int(faults) & ~self._clear_mask
         self._newest = BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._periods, v["generator"],
                                    faults, self._slips)
         self._fresh = True

@@ -115,6 +115,9 @@ def test_a_stopped_firmware_comes_back_without_a_burst(stack: Stack) -> None:
             time.sleep(0.15)
         finally:
             os.kill(pid, signal.SIGCONT)
+        # the slot the signal stopped finishes first (a request already queued may be answered
+        # in it, before the executive sees the lost time): the stall counts from the next slot
+        time.sleep(0.05)
         after = axis.timing()
         wall = time.monotonic() - w0
         st = axis.status()
