@@ -36,7 +36,9 @@ from protocol.links.base import Link
 
 __all__ = ["register", "WALL_TICK_HZ", "LOCKSTEP_TICK_HZ", "firmware_gains"]
 
-#: default firmware tick on the wall clock: held by this 2-core machine with margin
+#: default firmware tick on the wall clock: the highest of 2, 5 and 10 kHz this 2-core machine
+#: held with <= 2 % missed ticks in `stickslip bench --only wallclock` (its proposed_default_hz;
+#: BENCHMARKS.md "Real-time firmware": 2 kHz 0.3 %, 5 kHz 3.1 % on the quietest run, load 1.4-2.5)
 WALL_TICK_HZ = 2_000.0
 #: default firmware tick in lock-step (SPEC §3.1)
 LOCKSTEP_TICK_HZ = 20_000.0
