@@ -306,6 +306,8 @@ def test_board_server_refuses_a_stream_it_cannot_run() -> None:
     (["firmware", "--cpu", "99", "--board", "/dev/null"], "--cpu"),
     (["firmware", "--cpu", "x", "--board", "/dev/null"], "--cpu"),
     (["firmware", "--fifo", "100", "--board", "/dev/null"], "--fifo"),
+    (["up", "--fifo", "0"], "--fifo"),
+    (["up", "--can", "virtual:x", "--fifo", "5"], "--fifo"),
 ])
 def test_cli_refuses_bad_realtime_options(args: list[str], needle: str) -> None:
     r = subprocess.run([sys.executable, "-m", "host.cli", *args], capture_output=True, text=True, timeout=60)

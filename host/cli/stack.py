@@ -485,6 +485,10 @@ def _cmd_up(args: argparse.Namespace) -> int:
         args.host_port = _config_port(cfg.host_port) if cfg.host_port else DEFAULT_HOST_PORT
     if not 0 <= args.host_port <= 65535:
         raise CliError(f"--host-port: {args.host_port} outside [0, 65535]")
+    if args.fifo is not None and not 1 <= args.fifo <= 99:
+        raise CliError(f"--fifo: priority {args.fifo} outside [1, 99]")
+    if args.can and args.fifo is not None:
+        raise CliError("--fifo: not with --can (the CAN stack runs as threads of this process)")
     running = running_stack()
     if running is not None:  # taking over would leave the first stack running unadvertised
         raise CliError(f"a stack is already up (pid {running.get('pid')}, host {running.get('host')}); stop it, "
@@ -492,8 +496,9 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if args.can:
         return _up_can(args, tick)
     stop = _Stop()
+    rt = ("--fifo", str(args.fifo)) if args.fifo is not None else ()
     stack = Stack(lockstep=args.lockstep, tick_hz=tick, seed=args.seed or 0, host_port=args.host_port,
-                  config=args.config)
+                  config=args.config, extra_board=rt, extra_firmware=rt)
     try:
         stack.start()
     except StackError as exc:
@@ -622,5 +627,8 @@ def register(sub: Any) -> None:
     p.add_argument("--can", metavar="INTERFACE:CHANNEL",
                    help="run the stack on a python-can bus instead (e.g. virtual:bus0, socketcan:vcan0)")
     p.add_argument("--axes", type=int, default=1, help="with --can: number of axes on the bus (default 1)")
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="run board and firmware SCHED_FIFO at this priority (1-99) if the OS permits; a "
+                        "refusal is logged (default: SCHED_OTHER)")
     p.add_argument("--config", help="TOML config file")
     p.set_defaults(func=_cmd_up)
