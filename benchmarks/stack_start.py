@@ -3,7 +3,7 @@
 
     python benchmarks/stack_start.py [--repeats 5] [--json]
 
-Interleaves a wall-clock stack (2 kHz, gains from ``host.analysis.gain_table``) with a
+Interleaves a wall-clock stack (2 kHz, gains from ``host.cli.stack.DESIGNED_GAINS``) with a
 cross-process lock-step one and, as the floor, a bare ``python -c "import protocol.messages"``
 (interpreter start plus the generated codec). Prints the median and range of each (s) and
 the load average, because a shared machine stretches all three alike.

@@ -253,6 +253,7 @@ class Firmware:
         self._steps_left: int | None = None
         self._steps_started = False  # the counted sawtooth has been seen running
         self._slips_prev: int | None = None
+        self._held: BoardSample | None = None  # the last sample the tick used (a stream may repeat it)
         self._saw_sent: SawtoothCommand | None = None  # sawtooth sent on the previous tick
         self._saw_running: SawtoothCommand | None = None  # the period in progress (estimated)
         self._resteps = 0  # re-centring steps of the present move
@@ -750,6 +751,12 @@ class Firmware:
         self._executive = executive
 
     @property
+    def drive(self) -> Drive | None:
+        """The drive the last tick computed: sent with the next exchange, or at once by a
+        streaming board port's ``post`` (firmware_py.board_link.StreamBoardPort)."""
+        return self._drive
+
+    @property
     def executive(self) -> Executive | None:
         """The executive :meth:`run_for` created (None before)."""
         return self._executive
@@ -778,6 +785,14 @@ class Firmware:
         except TimeoutError:
             sample = None
             c["board_timeouts"] += 1
+        # a streaming port with nothing new returns the sample it gave last time: hold the
+        # output, never run the loops twice on one sample (its delay would grow unmodelled);
+        # the board watchdog still counts the time without a fresh sample
+        stale = sample is not None and sample is self._held
+        if stale:
+            sample = None
+        else:
+            self._held = sample
         if sample is None:
             valid = False
         else:
@@ -830,7 +845,7 @@ class Firmware:
                 c["slip_events"] = slips
             else:
                 c["invalid_samples"] += 1
-        if not valid:
+        if not valid and not stale:
             self._flags |= _Flag.SENSOR_INVALID
         # host watchdog: any command since the last tick restarts it; silence for longer
         # than watchdog.host_timeout (0 = off) stops and holds (once, until a command)

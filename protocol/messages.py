@@ -43,6 +43,8 @@ from protocol.enums import (
     SessionReason,
     SessionRequest,
     StatusFlag,
+    TimingItem,
+    TimingTask,
 )
 from protocol.errors import DecodeError, EncodeError
 from protocol.framing import (
@@ -472,8 +474,9 @@ _TABLE: tuple[MessageSpec, ...] = (
         Field("index", "b1", doc="low bit of the reference mark's crossing counter: it toggles at each "
                                  "crossing (BOARD_INDEX has the counter and the latched count)"),
     ), "Interferometer sample at the time of the ADVANCE it answers, with the generator's state and the "
-       "index bit. The slip count is not here: a real board cannot sense slips (BOARD_COUNTERS carries "
-       "the emulator's)."),
+       "index bit; a wall-clock board started with a sample rate also sends it unrequested, on its own "
+       "sample clock (seq: a free-running sample counter, modulo 256; latest wins). The slip count is not "
+       "here: a real board cannot sense slips (BOARD_COUNTERS carries the emulator's)."),
     MessageSpec(10, "GET_BOARD_STATUS", F2B, REQ, (), "Ask for BOARD_STATUS, BOARD_COUNTERS and BOARD_INDEX.",
                 replies=("BOARD_STATUS", "BOARD_COUNTERS", "BOARD_INDEX")),
     MessageSpec(11, "BOARD_STATUS", B2F, REPLY, (
@@ -594,6 +597,18 @@ _TABLE: tuple[MessageSpec, ...] = (
         Field("latched", "i32", "count", doc="interferometer count latched at the last crossing: the mark's "
                                              "position in counts of 1.24 nm (0 before any)"),
     ), "Board status, part 3: the reference mark's index channel."),
+    # ---- live timing of the firmware's executive (host <-> firmware; extended CAN ids) ----------
+    MessageSpec(36, "GET_TIMING", H2F, REQ, (
+        Field("page", "u8", doc="0: tick counts; 1: lateness; 2 + i: task i in priority order (NACK "
+                                "OUT_OF_RANGE past the last task)"),
+    ), "Ask for one page of the executive's live timing: four TIMING rows.",
+        replies=("TIMING", "TIMING", "TIMING", "TIMING")),
+    MessageSpec(37, "TIMING", F2H, REPLY, (
+        Field("item", "u8", enum=TimingItem, doc="what value is"),
+        Field("task", "u8", enum=TimingTask, doc="the task the row is about (EXECUTIVE: the whole tick)"),
+        Field("value_lo", "u32", doc="value, low 32 bits (counts, or ns)"),
+        Field("value_hi", "u16", doc="value, high 16 bits: 48-bit counters, never modulo 65536"),
+    ), "One row of a GET_TIMING page: value = value_hi * 2^32 + value_lo."),
 )
 
 for _m in _TABLE:
