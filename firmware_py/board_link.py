@@ -37,6 +37,20 @@ _ADVANCE = spec("ADVANCE")
 _pack_advance = _ADVANCE.pack
 
 
+def _send_stream_drive(peer: Peer, drive: DriveDC | DriveSawtooth) -> None:
+    """Send a DC or sawtooth drive as its stream message (latest wins), clamped into the
+    fields' ranges (the firmware's own limits are tighter) and with the drive's own lease."""
+    if type(drive) is DriveDC:
+        peer.send("DRIVE_DC", volts=max(-300.0, min(300.0, drive.volts)),
+                  ramp_time=min(1.0, max(0.0, drive.ramp_s)))
+    else:
+        assert isinstance(drive, DriveSawtooth)
+        peer.send("DRIVE_SAWTOOTH", amplitude=max(-300.0, min(300.0, drive.amplitude_v)),
+                  frequency=min(50_000.0, max(0.0, drive.frequency_hz)),
+                  rise_fraction=drive.rise_fraction, leased=drive.lease_end is not None,
+                  lease_end=(drive.lease_end or 0) & 0x7F)
+
+
 class LinkBoardPort(BoardPort):
     """The board behind ``peer`` (a commander-side :class:`protocol.peer.Peer`).
 
@@ -92,16 +106,9 @@ class LinkBoardPort(BoardPort):
             if drive is self._sent and t_s - self._sent_t < self.refresh_s:
                 kind = None  # unchanged and recently sent: the board has it
                 self.drives_skipped += 1
-            if kind is DriveDC:
-                assert isinstance(drive, DriveDC)
-                peer.send("DRIVE_DC", volts=max(-300.0, min(300.0, drive.volts)),
-                          ramp_time=min(1.0, max(0.0, drive.ramp_s)))
-            elif kind is DriveSawtooth:
-                assert isinstance(drive, DriveSawtooth)
-                peer.send("DRIVE_SAWTOOTH", amplitude=max(-300.0, min(300.0, drive.amplitude_v)),
-                          frequency=min(50_000.0, max(0.0, drive.frequency_hz)),
-                          rise_fraction=drive.rise_fraction, leased=drive.lease_end is not None,
-                          lease_end=(drive.lease_end or 0) & 0x7F)
+            if kind is DriveDC or kind is DriveSawtooth:
+                assert isinstance(drive, (DriveDC, DriveSawtooth))
+                _send_stream_drive(peer, drive)
             elif kind is DriveStop:
                 assert isinstance(drive, DriveStop)
                 peer.command("DRIVE_STOP", timeout=max(self.timeout_s * (self.retries + 1), 0.05),
@@ -271,13 +278,8 @@ class StreamBoardPort(LinkBoardPort):
             if drive is not None:
                 self.drives_skipped += 1
             return
-        peer = self.peer
-        if type(drive) is DriveDC:
-            peer.send("DRIVE_DC", volts=max(-300.0, min(300.0, drive.volts)),
-                      ramp_time=min(1.0, max(0.0, drive.ramp_s)))
-        elif type(drive) is DriveSawtooth:
-            peer.send("DRIVE_SAWTOOTH", amplitude=max(-300.0, min(300.0, drive.amplitude_v)),
-                      frequency=min(50_000.0, max(0.0, drive.frequency_hz)), rise_fraction=drive.rise_fraction)
+        if type(drive) is DriveDC or type(drive) is DriveSawtooth:
+            _send_stream_drive(self.peer, drive)
         elif type(drive) is DriveStop and not self._command(
                 "DRIVE_STOP", ramp_rate=int(min(1e8, max(1.0, drive.ramp_rate_v_per_s)))):
             return  # the window is full (the board is not answering): try again next tick
@@ -388,6 +390,9 @@ class StreamBoardPort(LinkBoardPort):
             self._take(msg, t_s)
         elif name == "BOARD_COUNTERS":
             self._on_counters(msg)
+        elif name == "BOARD_INDEX":  # the third reply of GET_BOARD_STATUS: the reference mark's latch
+            v = msg.values
+            self._index = (int(v["crossings"]), int(v["latched"]))
 
     def _take(self, msg: Message, t_s: float) -> None:
         """One streamed sample, in arrival order: unwrap the period counter, keep it as the newest."""
@@ -408,7 +413,7 @@ class StreamBoardPort(LinkBoardPort):
         if self._clearing is not None and faults:
             faults = int(faults) & ~self._clear_mask
         self._newest = BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._periods, v["generator"],
-                                   faults, self._slips)
+                                   faults, self._slips, v["index"])
         self._fresh = True
 
     def _ask_counters(self, t_s: float) -> None:

@@ -161,12 +161,12 @@ def test_stream_port_unwraps_periods_counts_gaps_and_repeats_when_nothing_is_new
     try:
         with pytest.raises(TimeoutError, match="no board sample yet"):
             port.exchange(0.0, None)
-        _feed(fd, sample.frame(1, 100, 1.0, 250, True, 2, 0))
+        _feed(fd, sample.frame(1, 100, 1.0, 250, True, 2, 0, False))
         s1 = _exchange_fresh(port, 1e-4, 0)
         assert (s1.counts, s1.periods, s1.generator) == (100, 250, 2)
         # four samples, one lost on the way (seq 4 missing); the 8-bit count wraps 254 -> 3
-        _feed(fd, sample.frame(2, 101, 1.0, 252, True, 2, 0), sample.frame(3, 102, 1.0, 254, True, 2, 0),
-              sample.frame(5, 103, 1.0, 3, True, 2, 0))
+        _feed(fd, sample.frame(2, 101, 1.0, 252, True, 2, 0, False), sample.frame(3, 102, 1.0, 254, True, 2, 0, False),
+              sample.frame(5, 103, 1.0, 3, True, 2, 0, False))
         s2 = _exchange_fresh(port, 2e-4, 1)
         while port.samples < 4:
             s2 = _exchange_fresh(port, 2e-4, port.samples)
@@ -181,9 +181,16 @@ def test_stream_port_unwraps_periods_counts_gaps_and_repeats_when_nothing_is_new
         while port._slips != 17 and time.monotonic() < deadline:
             port.exchange(4e-4, None)
             time.sleep(0.001)
-        _feed(fd, sample.frame(6, 104, 1.0, 5, True, 2, 0))
+        _feed(fd, sample.frame(6, 104, 1.0, 5, True, 2, 0, True))  # the index bit toggled: the mark was crossed
         s3 = _exchange_fresh(port, 5e-4, port.samples)
-        assert s3.periods == 1024 + 5 and s3.slip_events == 17
+        assert s3.periods == 1024 + 5 and s3.slip_events == 17 and s3.index == 1 and s2.index == 0
+        # BOARD_INDEX (GET_BOARD_STATUS's third reply) is the reference latch the referencing reads
+        _feed(fd, spec("BOARD_INDEX").frame(9, 3, -41_935))
+        deadline = time.monotonic() + 2.0
+        while port.index_state() != (3, -41_935) and time.monotonic() < deadline:
+            port.exchange(6e-4, None)
+            time.sleep(0.001)
+        assert port.index_state() == (3, -41_935)
     finally:
         port.close()
         pty.close()  # type: ignore[attr-defined]
@@ -324,18 +331,18 @@ def test_stream_port_masks_latched_bits_only_until_the_clear_is_answered() -> No
     fd, port, pty = _stream_pair()
     sample = spec("BOARD_SAMPLE")
     try:
-        _feed(fd, sample.frame(1, 0, 0.0, 0, True, 0, 1))  # WATCHDOG latched
+        _feed(fd, sample.frame(1, 0, 0.0, 0, True, 0, 1, False))  # WATCHDOG latched
         assert _exchange_fresh(port, 1e-4, 0).faults == 1
         port.clear_faults()
         port.exchange(2e-4, None)  # CLEAR_BOARD_FAULT goes out, not waited for
         seq = port._clearing
         assert seq is not None
         # a sample the board sent before it executed the clear: the bit is not taken as a new fault
-        _feed(fd, sample.frame(2, 0, 0.0, 0, True, 0, 1 | 4))
+        _feed(fd, sample.frame(2, 0, 0.0, 0, True, 0, 1 | 4, False))
         s = _exchange_fresh(port, 3e-4, 1)
         assert s.faults == 4  # WATCHDOG masked, SENSOR (not latched) kept
         # the ACK, then a sample that still has it: after the answer the bit counts again
-        _feed(fd, spec("ACK").frame(seq, seq, spec("CLEAR_BOARD_FAULT").id), sample.frame(3, 0, 0.0, 0, True, 0, 1))
+        _feed(fd, spec("ACK").frame(seq, seq, spec("CLEAR_BOARD_FAULT").id), sample.frame(3, 0, 0.0, 0, True, 0, 1, False))
         s = _exchange_fresh(port, 4e-4, 2)
         assert s.faults == 1 and port._clearing is None
     finally:

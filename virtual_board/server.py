@@ -279,11 +279,13 @@ class BoardServer:
         if not -160.0 <= volts <= 160.0:
             volts = max(-160.0, min(160.0, volts))
         self._sample_seq = seq = (self._sample_seq + 1) & 0xFF
+        index = self.board.index.crossings & 1 == 1  # as in the ADVANCE reply: toggles at each crossing
         spec = BY_NAME["BOARD_SAMPLE"]
         self.peer.link.send_encoded(spec, {"counts": counts, "voltage": volts, "periods": periods & 0xFF,
-                                           "valid": valid, "generator": generator, "faults": faults}, seq,
+                                           "valid": valid, "generator": generator, "faults": faults,
+                                           "index": index}, seq,
                                     self.node_id, self._pack_sample(counts, volts, periods & 0xFF, valid, generator,
-                                                                    faults))
+                                                                    faults, index))
         self.samples_sent += 1
 
     def close(self) -> None:
