@@ -147,8 +147,9 @@ class Amplifier:
         """Run the sawtooth generator (parameters apply at the next period boundary) until the
         completed-period count reaches ``lease_end`` (an int, read modulo 128 within +-64 of
         the present count; None = no lease of its own)."""
-        if lease_end is not None and not (isinstance(lease_end, int | float) and math.isfinite(lease_end)
-                                          and lease_end == int(lease_end)):
+        # (an int, the per-tick case, is checked by its type alone: this runs every coarse tick)
+        if lease_end is not None and type(lease_end) is not int and not (
+                isinstance(lease_end, (int, float)) and math.isfinite(lease_end) and lease_end == int(lease_end)):
             raise ValueError(f"sawtooth lease end {lease_end!r} is not a whole period count")
         if rise_fraction is None:
             rise_fraction = self._cfg.default_rise_fraction
