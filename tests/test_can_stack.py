@@ -234,7 +234,11 @@ def test_observer_sees_our_ids_and_cantools_decodes_like_our_codec() -> None:
     for name in ("BOARD_SAMPLE", "ADVANCE", "DRIVE_DC", "TELEMETRY", "TELEMETRY_AUX", "STATUS",
                  "STATUS_TARGET", "STATUS_COUNTERS", "MOVE_ABS", "ACK", "SET_PARAM", "SESSION_STATE"):
         assert seen.get(name, 0) >= 1, (name, seen)
-    assert seen["BOARD_SAMPLE"] > 200 and seen["TELEMETRY"] >= 3
+    # one BOARD_SAMPLE per tick of axis 0 alone (20 kHz lock-step) over the firmware time the
+    # telemetry spans, and the move's own >= 5 ms on-target dwell (100 ticks): counts in the
+    # firmware's time, not the wall's (a loaded machine runs fewer ticks per wall second)
+    span_ticks = (tel[-1].time_us - tel[0].time_us) * 20e3 / 1e6
+    assert seen["BOARD_SAMPLE"] >= max(100, span_ticks) and seen["TELEMETRY"] >= 3, (seen, span_ticks)
 
 
 # ---------------------------------------------------------------------- helpers
