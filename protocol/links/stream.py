@@ -41,6 +41,29 @@ def set_raw(fd: int) -> None:
     termios.tcsetattr(fd, termios.TCSANOW, attrs)
 
 
+
+def _read_fd(fd: int, timeout: float | None, *, gone: str = "") -> bytes:
+    """What a non-blocking ``fd`` holds (one ``os.read`` of up to ``_READ_CHUNK`` bytes),
+    waiting up to ``timeout`` s for it (None: forever; 0: never): b"" if nothing came. With
+    ``gone``, an fd that select() calls readable but that reads nothing (the other end
+    closed) raises :class:`LinkError` with that text instead of returning b"" (plain
+    ``os.read`` / ``select`` on ttys: pyserial's wrappers cost twice as much per tick)."""
+    try:
+        return os.read(fd, _READ_CHUNK)
+    except BlockingIOError:
+        if timeout == 0:
+            return b""
+    ready, _, _ = select.select([fd], [], [], timeout)
+    if not ready:
+        return b""
+    try:
+        data = os.read(fd, _READ_CHUNK)
+    except BlockingIOError:
+        return b""
+    if not data and gone:
+        raise LinkError(gone)
+    return data
+
 class StreamLink(Link[Any]):
     """A link over a byte stream. Backends implement :meth:`_write` and :meth:`_read`."""
 
@@ -124,23 +147,10 @@ class SerialLink(StreamLink):
     def _read(self, timeout: float | None) -> bytes:
         port = self.port
         if self._tty:
-            fd = self._fd
-            assert fd is not None
-            try:
-                return os.read(fd, _READ_CHUNK)
-            except BlockingIOError:
-                if timeout == 0:
-                    return b""
-            ready, _, _ = select.select([fd], [], [], timeout)
-            if not ready:
-                return b""
-            try:
-                data = os.read(fd, _READ_CHUNK)
-            except BlockingIOError:
-                return b""
-            if not data:  # readable, yet nothing: the other end is gone (as pyserial reports it)
-                raise LinkError(f"{self.name}: device reports readiness to read but returned no data")
-            return data
+            assert self._fd is not None
+            # readable, yet nothing: the other end is gone (as pyserial reports it)
+            return _read_fd(self._fd, timeout,
+                            gone=f"{self.name}: device reports readiness to read but returned no data")
         if self._fd is not None:
             data = port.read(_READ_CHUNK)
             if data or timeout == 0:
@@ -298,19 +308,7 @@ class PtyMasterLink(StreamLink):
             view = view[n:]
 
     def _read(self, timeout: float | None) -> bytes:
-        fd = self.pty.master_fd
-        try:
-            return os.read(fd, _READ_CHUNK)
-        except BlockingIOError:
-            if timeout == 0:
-                return b""
-        ready, _, _ = select.select([fd], [], [], timeout)
-        if not ready:
-            return b""
-        try:
-            return os.read(fd, _READ_CHUNK)
-        except BlockingIOError:
-            return b""
+        return _read_fd(self.pty.master_fd, timeout)
 
     def _close_internal(self) -> None:
         self.pty.close()
