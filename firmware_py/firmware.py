@@ -234,6 +234,9 @@ class Firmware:
         self._fault_reason = ""
         self._last_error = ErrorCode.OK
         self._t: float | None = None
+        #: a gap between two ticks longer than this is the firmware's own stall (s): 5 ms, as
+        #: the streaming board port's, or two ticks at slow rates
+        self._own_stall_s = max(5e-3, 2.0 * self.tick_s)
         self._t_first: float | None = None
         self._position: float | None = None
         self._board_v = 0.0
@@ -776,6 +779,14 @@ class Firmware:
             self._t_first = t_s
             self._last_valid_t = t_s
             self._last_host_t = t_s
+        elif (prev := self._t) is not None and t_s - prev > self._own_stall_s:
+            # The firmware itself did not run (a stopped or starved process): time it was
+            # away is not the board's or the host's silence. Their watchdogs count running
+            # time, so after a stall the board gets a whole board_timeout to be heard (and
+            # says why it stopped: its own watchdog, BOARD_FAULT) before it is called lost.
+            away = t_s - prev - self.tick_s
+            self._last_valid_t += away
+            self._last_host_t += away
         self._t = t_s
         c = self._c
         c["ticks"] += 1

@@ -187,6 +187,29 @@ def test_board_watchdog_faults_and_safe_ramps() -> None:
     assert board.v == 0.0
 
 
+def test_the_firmware_s_own_stall_is_not_the_board_s_silence() -> None:
+    """After the firmware itself stood still for 1 s (a stopped or starved process), its
+    board watchdog counts running time: a streaming port that needs a few ticks for a fresh
+    sample is not called lost; a board that stays silent for a board_timeout of running time
+    still is."""
+    timeout = param("watchdog.board_timeout").default
+    for silent_ticks, lost in ((40, False), (round(timeout * 20_000) + 40, True)):
+        fw, board, clock = make()
+        fw.set_mode(Mode.AUTO)
+        fw.move_abs(100e-9)
+        fw.run_for(clock, 20)
+        clock.consume(1_000_000_000)  # the firmware's process stopped for 1 s
+        n = board.n
+        board.timeouts = set(range(n, n + silent_ticks))  # no fresh sample for a while after
+        fw.run_for(clock, 20_000 + silent_ticks + 5)  # the stall's 20,000 slots are missed, not run
+        st = fw.status()
+        assert st.counters.board_timeouts == silent_ticks and st.counters.missed_ticks >= 19_990
+        if lost:
+            assert st.mode == Mode.FAULT and st.last_error is ErrorCode.BOARD_LOST, st
+        else:
+            assert st.mode == Mode.AUTO and not st.flags & StatusFlag.BOARD_WATCHDOG, st
+
+
 def test_invalid_samples_hold_the_last_output() -> None:
     fw, board, clock = make()
     fw.set_mode(Mode.AUTO)
