@@ -66,7 +66,9 @@ the next accepted move). Board watchdog: no valid sample (``exchange`` raising
 ``TimeoutError`` or ``valid`` False) for ``watchdog.board_timeout`` -> FAULT
 (``BOARD_WATCHDOG``) and the safe ramp; shorter gaps hold the last output
 (``SENSOR_INVALID``). Host watchdog: no command for ``watchdog.host_timeout`` (0 = off)
--> ``HOST_WATCHDOG`` and a stop that holds the position; the next command clears it.
+-> ``HOST_WATCHDOG`` and a stop that holds the position; the next command clears it. Both
+count the firmware's running time: a gap between two ticks over 5 ms (or two ticks) is
+the firmware's own stall and is not counted as the board's or the host's silence.
 
 Commands validate everything first and return an :class:`~protocol.enums.ErrorCode`;
 a refused command changes nothing except ``last_error`` and the nack counter. Accepted
