@@ -53,6 +53,19 @@ def _drain(bus: can.BusABC) -> list[can.Message]:
     return frames
 
 
+def _held_error(stack: CanStack, axis: int, target_m: float, seconds: float = 0.05) -> float:
+    """Median |true position - target| (m) over ``seconds`` of a hold on the wall clock: the
+    hold's position, not one instant of its noise-driven jitter (one reading right after
+    ON_TARGET was 5.26 nm off once in a CI run; here single readings were 0.6-2.7 nm and
+    the holds' medians 0.4-1.1 nm, three idle runs)."""
+    errors: list[float] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end or len(errors) < 5:
+        errors.append(abs(_true_position(stack, axis) - target_m))
+        time.sleep(0.002)
+    return sorted(errors)[len(errors) // 2]
+
+
 def _true_position(stack: CanStack, axis: int) -> float:
     """The board's body position (slider + sub-step), as a logic analyser sees it."""
     b = stack.board(axis)
@@ -309,9 +322,9 @@ def test_wall_clock_two_axes_at_the_default_tick() -> None:
         assert a.get_param("fine.kp") == pytest.approx(stack.firmware(0).params["fine.kp"], rel=1e-6)
         ma, mb = a.move_to("100nm"), b.move_to("-20um")
         assert ma.wait(10).on_target
-        assert abs(_true_position(stack, 0) - 100 * NM) <= 5 * NM
+        assert _held_error(stack, 0, 100 * NM) <= 5 * NM
         assert mb.wait(10).on_target
-        assert abs(_true_position(stack, 1) + 20e-6) <= 5 * NM
+        assert _held_error(stack, 1, -20e-6) <= 5 * NM
         for axis in (0, 1):
             assert stack.firmware(axis).status().counters.faults == 0
         time.sleep(0.5)  # the executives run on, holding
