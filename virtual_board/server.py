@@ -45,6 +45,7 @@ __all__ = ["BoardServer", "HEARTBEAT_S", "STREAM_BACKLOG_BYTES", "MAX_SAMPLE_HZ"
 
 #: the board's HEARTBEAT period (s of board time), as the firmware's default
 HEARTBEAT_S = 0.1
+_BOARD_SAMPLE = BY_NAME["BOARD_SAMPLE"]
 #: streamed samples are dropped while more than this many bytes wait unread on a pty
 #: (about 70 samples: a bounded queue, so a stalled reader finds fresh samples when it returns)
 STREAM_BACKLOG_BYTES = 1024
@@ -172,15 +173,20 @@ class BoardServer:
             counts, valid, volts, periods, generator, faults = board.read()
         if t_s >= self._next_heartbeat:  # (the board is at t_s; a heartbeat reads, never draws)
             self._heartbeat()
+        values, payload = self._sample(counts, valid, volts, periods, generator, faults)
+        # the reply already echoes the request's seq and carries our node: sent as it is
+        return Message("BOARD_SAMPLE", values, msg.seq, self.node_id, payload)
+
+    def _sample(self, counts: int, valid: bool, volts: float, periods: int, generator: int,
+                faults: int) -> tuple[dict[str, Any], bytes]:
+        """BOARD_SAMPLE's values and payload from one reading (ADVANCE's reply and the stream)."""
         if not -160.0 <= volts <= 160.0:  # the field's range (the amplifier never leaves +-150 V)
             volts = max(-160.0, min(160.0, volts))
         periods &= 0xFF
         index = self.board.index.crossings & 1 == 1  # the index bit: toggles at each crossing of the mark
-        # the reply already echoes the request's seq and carries our node: sent as it is
-        return Message("BOARD_SAMPLE", {"counts": counts, "voltage": volts, "periods": periods, "valid": valid,
-                                        "generator": generator, "faults": faults, "index": index},
-                       msg.seq, self.node_id,
-                       self._pack_sample(counts, volts, periods, valid, generator, faults, index))
+        return ({"counts": counts, "voltage": volts, "periods": periods, "valid": valid, "generator": generator,
+                 "faults": faults, "index": index},
+                self._pack_sample(counts, volts, periods, valid, generator, faults, index))
 
     def _status(self, msg: Message) -> HandlerResult:
         board = self._arrived()
@@ -275,17 +281,9 @@ class BoardServer:
         if backlog is not None and backlog() > STREAM_BACKLOG_BYTES:
             self.samples_dropped += 1
             return
-        counts, valid, volts, periods, generator, faults = self.board.read()
-        if not -160.0 <= volts <= 160.0:
-            volts = max(-160.0, min(160.0, volts))
+        values, payload = self._sample(*self.board.read())
         self._sample_seq = seq = (self._sample_seq + 1) & 0xFF
-        index = self.board.index.crossings & 1 == 1  # as in the ADVANCE reply: toggles at each crossing
-        spec = BY_NAME["BOARD_SAMPLE"]
-        self.peer.link.send_encoded(spec, {"counts": counts, "voltage": volts, "periods": periods & 0xFF,
-                                           "valid": valid, "generator": generator, "faults": faults,
-                                           "index": index}, seq,
-                                    self.node_id, self._pack_sample(counts, volts, periods & 0xFF, valid, generator,
-                                                                    faults, index))
+        self.peer.link.send_encoded(_BOARD_SAMPLE, values, seq, self.node_id, payload)
         self.samples_sent += 1
 
     def close(self) -> None:
