@@ -7,8 +7,9 @@ every byte both ways unchanged (TCP_NODELAY on all four ends, one ``sendall`` pe
 ``recv``). The client's IDENTIFY and SESSION (with its token) pass through like any other
 bytes; the tap never originates a frame.
 
-Forwarding never waits for decoding: each forwarding thread hands the chunk it has just
-sent on to a bounded queue (``queue_size`` chunks) without blocking, and one decoder
+Forwarding never waits for decoding: each forwarding thread counts the chunk it has just
+read and hands it to a bounded queue (``queue_size`` chunks) without blocking, then
+sends it on, and one decoder
 thread deframes both directions (:class:`~host.monitor.rows.StreamDecoder`) and calls the
 sinks (printer, CSV log). A slow terminal therefore costs the monitor, never the relay:
 when the queue is full chunks are not decoded (:attr:`TapStats.dropped_chunks`, and a
@@ -145,7 +146,9 @@ class Tap:
                 data = src.recv(65536)
                 if not data:
                     break
-                dst.sendall(data)
+                # count and queue before relaying: whoever has received these bytes may at
+                # once ask the tap (stats, drain) and must find them counted and queued. Seen
+                # in CI: a client read the whole reply, drained, and bytes_from_device was 0
                 t = time.time()
                 if to_device:
                     stats.bytes_to_device += len(data)
@@ -155,6 +158,7 @@ class Tap:
                     put((conn, direction, t, data))
                 except queue.Full:
                     stats.dropped_chunks += 1
+                dst.sendall(data)
         except OSError:
             pass
         finally:
