@@ -116,9 +116,14 @@ def test_a_stopped_firmware_comes_back_without_a_burst(stack: Stack) -> None:
         finally:
             os.kill(pid, signal.SIGCONT)
         # the slot the signal stopped finishes first (a request already queued may be answered
-        # in it, before the executive sees the lost time): the stall counts from the next slot
-        time.sleep(0.05)
+        # in it, before the executive sees the lost time): the stall counts from the next slot,
+        # which a loaded machine may schedule well after SIGCONT. So ask until it has run
+        # (once seen in a loaded suite: a fixed 50 ms wait read the counters before it)
+        deadline = time.monotonic() + 5.0
         after = axis.timing()
+        while after.missed_ticks - before.missed_ticks < 0.1 * RATE and time.monotonic() < deadline:
+            time.sleep(0.02)
+            after = axis.timing()
         wall = time.monotonic() - w0
         st = axis.status()
     slots = (after.ticks + after.missed_ticks) - (before.ticks + before.missed_ticks)
