@@ -124,6 +124,7 @@ def test_demo_json_reaches_every_target_within_60_s() -> None:
         assert r["reached"] and abs(r["final_error_nm"]) <= 2.48, r
         assert r["settle_time_ms"] < segment_timeout_s(r["distance_nm"] * 1e-9) * 1e3  # 2 d / v_max + 50 ms
         assert r["overshoot_nm"] >= 0.0
+        assert r["firmware"] == "on-target", r  # its own verdict, asked after the judge's
     assert report["targets"][0]["slip_events"] == 0  # the fine step never slips
     assert report["targets"][1]["slip_events"] > 5000  # 1 mm of ~180 nm steps
     assert report["stack"]["tick_hz"] == "2000"

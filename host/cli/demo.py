@@ -34,6 +34,9 @@ __all__ = ["register", "DEMO_TARGETS_M", "run_demo"]
 #: the scripted session: absolute targets (m)
 DEMO_TARGETS_M = (100e-9, 1e-3, -0.5e-3, 0.0)
 _TELEMETRY_HZ = 1_000.0
+#: how long the demo waits, after the judge's verdict, for the firmware's own (s): its
+#: on-target dwell and a status round trip, with room for a loaded machine
+_FIRMWARE_VERDICT_S = 0.5
 
 
 class _FirmwareVerdict:
@@ -53,17 +56,30 @@ class _FirmwareVerdict:
 
     def poll(self) -> None:
         """Between the judge's polls: telemetry, and every ~5 ms (a round trip) the move's status."""
-        from host.client import MoveFailed
-
         self.collect()
         now = time.monotonic()
-        if self.move is None or self.move.done or now - self._polled < 0.005:
+        if self.move is None or self.said != "moving" or now - self._polled < 0.005:
             return
         self._polled = now
+        self._ask()
+
+    def settle(self, timeout_s: float = _FIRMWARE_VERDICT_S) -> None:
+        """After the judge's verdict: give the firmware up to ``timeout_s`` (s) to say its own.
+        Truth settles first (the judge's 5 ms hold), the firmware's on-target dwell ends
+        later, so a table taken at the judge's instant said "moving" for every target."""
+        end = time.monotonic() + timeout_s
+        while self.move is not None and self.said == "moving" and time.monotonic() < end:
+            self._ask()
+            if self.said == "moving":
+                time.sleep(0.005)
+
+    def _ask(self) -> None:
+        from host.client import ControlLost, MoveFailed
+
         try:
-            if self.move.poll() is not None:
+            if self.move.poll() is not None:  # the final status: the firmware says on target
                 self.said = "on-target"
-        except MoveFailed as exc:
+        except (MoveFailed, ControlLost) as exc:
             self.said, self.reason = "failed", str(exc)
 
 
@@ -110,6 +126,7 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
             try:
                 row = judge_move(truth, partial(fw.command, target), target, on_poll=fw.poll,
                                  stall_s=timeout_s).as_dict()
+                fw.settle()
             except CommandRefused as exc:  # nothing moved: not reached, nothing to judge
                 row = {name: None for name in TargetResult.__dataclass_fields__}
                 row |= {"target_nm": target * 1e9, "reached": False}
