@@ -21,13 +21,17 @@ links close. The tick source decides wall clock or lock-step; nothing here reads
 
 :meth:`FirmwareRuntime.realtime` prepares the process for a shared machine (SPEC §3.1):
 optional CPU pinning, ``gc.freeze()`` after start-up with the automatic collector off (the
-``housekeeping`` task collects, a few tens of us, at the lowest priority), and SCHED_FIFO
-when asked and permitted; what was refused is reported, never assumed.
+``housekeeping`` task collects, a few tens of us, at the lowest priority), SCHED_FIFO
+when asked and permitted, and otherwise, when asked, a short SCHED_OTHER time slice (Linux
+>= 6.12's EEVDF scheduler: a task with a shorter slice gets an earlier virtual deadline,
+so its wake-up takes a CPU from a longer-slice task sooner; no privilege needed); what was
+refused is reported, never assumed.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import gc
 import logging
 import os
@@ -45,7 +49,7 @@ from protocol.errors import LinkError
 from protocol.links.base import Link
 from protocol.links.tcp import TcpServer
 
-__all__ = ["FirmwareRuntime", "HostListener", "RealtimeReport"]
+__all__ = ["FirmwareRuntime", "HostListener", "RealtimeReport", "set_sched_slice", "SLICE_MIN_NS", "SLICE_MAX_NS"]
 
 log = logging.getLogger("firmware_py.runtime")
 
@@ -93,18 +97,66 @@ class HostListener:
 @dataclass(frozen=True)
 class RealtimeReport:
     """What :meth:`FirmwareRuntime.realtime` got: ``cpus`` pinned to (None: not pinned),
-    ``sched`` ("fifo" or "other"), ``gc_frozen`` objects, and ``refused``: one line per
-    request the OS refused (empty if none)."""
+    ``sched`` ("fifo" or "other"), ``gc_frozen`` objects, ``slice_ns``: the SCHED_OTHER time
+    slice the kernel reports after a request (ns; None: not asked for, or not granted), and
+    ``refused``: one line per request the OS refused (empty if none)."""
 
     cpus: tuple[int, ...] | None
     sched: str
     gc_frozen: int
     refused: tuple[str, ...] = ()
+    slice_ns: int | None = None
 
     def line(self) -> str:
-        """``cpus=0 sched=fifo gc=frozen`` style text for the ready line."""
+        """``cpus=0 sched=fifo gc=frozen`` style text for the ready line (`` slice_us=100``
+        after it when a slice was granted)."""
         cpus = ",".join(map(str, self.cpus)) if self.cpus is not None else "any"
-        return f"cpus={cpus} sched={self.sched} gc=frozen"
+        text = f"cpus={cpus} sched={self.sched} gc=frozen"
+        return text + (f" slice_us={self.slice_ns / 1e3:g}" if self.slice_ns is not None else "")
+
+
+#: (sched_setattr, sched_getattr) syscall numbers by machine: the C library has no wrapper
+_SCHED_ATTR_SYSCALLS = {"x86_64": (314, 315), "aarch64": (274, 275)}
+#: the slice range Linux accepts for SCHED_OTHER (ns): 0.1 ms .. 100 ms
+SLICE_MIN_NS, SLICE_MAX_NS = 100_000, 100_000_000
+
+
+class _SchedAttr(ctypes.Structure):
+    """``struct sched_attr`` (SCHED_ATTR_SIZE_VER1, 56 bytes)."""
+
+    _fields_ = [("size", ctypes.c_uint32), ("sched_policy", ctypes.c_uint32), ("sched_flags", ctypes.c_uint64),
+                ("sched_nice", ctypes.c_int32), ("sched_priority", ctypes.c_uint32),
+                ("sched_runtime", ctypes.c_uint64), ("sched_deadline", ctypes.c_uint64),
+                ("sched_period", ctypes.c_uint64), ("sched_util_min", ctypes.c_uint32),
+                ("sched_util_max", ctypes.c_uint32)]
+
+
+def set_sched_slice(slice_ns: int) -> int:
+    """Ask for SCHED_OTHER with a time slice of ``slice_ns`` (ns, in [:data:`SLICE_MIN_NS`,
+    :data:`SLICE_MAX_NS`]) for the calling thread, keeping its nice value; returns the slice
+    the kernel reports afterwards (ns). Raises ``OSError`` if the call is refused or missing,
+    and when the kernel ignores the request (before 6.12 ``sched_runtime`` means nothing to
+    SCHED_OTHER)."""
+    if not SLICE_MIN_NS <= slice_ns <= SLICE_MAX_NS:
+        raise ValueError(f"slice {slice_ns!r} ns outside [{SLICE_MIN_NS}, {SLICE_MAX_NS}]")
+    numbers = _SCHED_ATTR_SYSCALLS.get(os.uname().machine)
+    if numbers is None:
+        raise OSError(f"sched_setattr: not known on {os.uname().machine}")
+    libc = ctypes.CDLL(None, use_errno=True)
+    attr = _SchedAttr()
+    if libc.syscall(numbers[1], 0, ctypes.byref(attr), ctypes.sizeof(attr), 0) != 0:
+        raise OSError(ctypes.get_errno(), f"sched_getattr: {os.strerror(ctypes.get_errno())}")
+    nice = attr.sched_nice
+    attr = _SchedAttr(size=ctypes.sizeof(_SchedAttr), sched_policy=os.SCHED_OTHER, sched_nice=nice,
+                      sched_runtime=int(slice_ns))
+    if libc.syscall(numbers[0], 0, ctypes.byref(attr), 0) != 0:
+        raise OSError(ctypes.get_errno(), f"sched_setattr: {os.strerror(ctypes.get_errno())}")
+    got = _SchedAttr()
+    if libc.syscall(numbers[1], 0, ctypes.byref(got), ctypes.sizeof(got), 0) != 0:
+        raise OSError(ctypes.get_errno(), f"sched_getattr: {os.strerror(ctypes.get_errno())}")
+    if got.sched_runtime != slice_ns:
+        raise OSError(f"the kernel ignored the slice (it reports {got.sched_runtime} ns; EEVDF slices need Linux >= 6.12)")
+    return int(got.sched_runtime)
 
 
 class FirmwareRuntime:
@@ -145,11 +197,16 @@ class FirmwareRuntime:
         if late is not None and self.on_late is not None:
             self.on_late(late)
 
-    def realtime(self, *, cpus: Iterable[int] | None = None, fifo_priority: int | None = None) -> RealtimeReport:
+    def realtime(self, *, cpus: Iterable[int] | None = None, fifo_priority: int | None = None,
+                 slice_ns: int | None = None) -> RealtimeReport:
         """Prepare the process for its loop: pin to ``cpus`` (None: leave), freeze what
         start-up allocated and keep the automatic collector out of the tick, and switch to
-        SCHED_FIFO at ``fifo_priority`` (1..99; None: stay SCHED_OTHER). Call once, after
-        start-up, before :meth:`run`. A refusal by the OS is reported in the result."""
+        SCHED_FIFO at ``fifo_priority`` (1..99; None: stay SCHED_OTHER). ``slice_ns``: while
+        SCHED_OTHER (no FIFO asked for, or refused), ask for this time slice (ns, 100 us ..
+        100 ms; None: the kernel's default, 0.7-3 ms): :func:`set_sched_slice`. Call once,
+        after start-up, before :meth:`run`. A refusal by the OS is reported in the result."""
+        if slice_ns is not None and not SLICE_MIN_NS <= slice_ns <= SLICE_MAX_NS:
+            raise ValueError(f"time slice {slice_ns} ns outside [{SLICE_MIN_NS}, {SLICE_MAX_NS}]")
         refused: list[str] = []
         pinned: tuple[int, ...] | None = None
         if cpus is not None:
@@ -168,11 +225,17 @@ class FirmwareRuntime:
                 sched = "fifo"
             except (OSError, AttributeError) as exc:
                 refused.append(f"SCHED_FIFO refused ({exc}): running SCHED_OTHER")
+        granted: int | None = None
+        if slice_ns is not None and sched == "other":  # (sched_setattr to OTHER would end FIFO)
+            try:
+                granted = set_sched_slice(slice_ns)
+            except OSError as exc:
+                refused.append(f"time slice of {slice_ns / 1e3:g} us not granted ({exc}): the kernel's default")
         gc.collect()
         gc.freeze()
         gc.disable()
         self._collect = True
-        return RealtimeReport(pinned, sched, gc.get_freeze_count(), tuple(refused))
+        return RealtimeReport(pinned, sched, gc.get_freeze_count(), tuple(refused), granted)
 
     def _accept(self, t_s: float) -> None:
         link = self.listener.poll_new()

@@ -317,6 +317,8 @@ def test_board_server_refuses_a_stream_it_cannot_run() -> None:
     (["firmware", "--cpu", "99", "--board", "/dev/null"], "--cpu"),
     (["firmware", "--cpu", "x", "--board", "/dev/null"], "--cpu"),
     (["firmware", "--fifo", "100", "--board", "/dev/null"], "--fifo"),
+    (["firmware", "--slice-us", "50", "--board", "/dev/null"], "--slice-us"),
+    (["firmware", "--slice-us", "nan", "--board", "/dev/null"], "--slice-us"),
     (["up", "--fifo", "0"], "--fifo"),
     (["up", "--can", "virtual:x", "--fifo", "5"], "--fifo"),
 ])
@@ -380,3 +382,61 @@ def test_realtime_reports_what_the_os_refused(monkeypatch: pytest.MonkeyPatch) -
         gc.unfreeze()
         a.close()
         b.close()
+
+
+def test_realtime_asks_for_a_short_slice_only_while_sched_other(monkeypatch: pytest.MonkeyPatch) -> None:
+    import gc
+
+    import firmware_py.runtime as runtime
+    from firmware_py.runtime import FirmwareRuntime, HostListener
+    from protocol.links.inprocess import InProcessLink
+
+    asked: list[int] = []
+
+    def grant(ns: int) -> int:
+        asked.append(ns)
+        return ns
+
+    def ignore(ns: int) -> int:
+        raise OSError("the kernel ignored the slice (it reports 0 ns; EEVDF slices need Linux >= 6.12)")
+
+    a, b = InProcessLink.pair()
+    port = _RepeatingPort([BoardSample(0.0, 0, True, 0.0, 0, 0)])
+    rt = FirmwareRuntime(Firmware(port, tick_hz=10_000.0), VirtualClock(10_000.0), HostListener(link=a))
+    try:
+        with pytest.raises(ValueError, match="slice"):
+            rt.realtime(slice_ns=50_000)
+        monkeypatch.setattr(runtime, "set_sched_slice", grant)
+        report = rt.realtime(slice_ns=100_000)
+        assert asked == [100_000] and report.slice_ns == 100_000 and report.refused == ()
+        assert report.line().endswith("gc=frozen slice_us=100")
+        # under SCHED_FIFO the slice is not asked for (sched_setattr to OTHER would end FIFO)
+        monkeypatch.setattr(os, "sched_setscheduler", lambda *args: None)
+        report = rt.realtime(fifo_priority=10, slice_ns=100_000)
+        assert report.sched == "fifo" and report.slice_ns is None and asked == [100_000]
+        monkeypatch.setattr(runtime, "set_sched_slice", ignore)
+        report = rt.realtime(slice_ns=100_000)
+        assert report.slice_ns is None and len(report.refused) == 1 and "not granted" in report.refused[0]
+        assert "slice_us" not in report.line()
+    finally:
+        gc.enable()
+        gc.unfreeze()
+        a.close()
+        b.close()
+
+
+def test_set_sched_slice_is_granted_or_refused_loudly() -> None:
+    # the real call, in a child (the slice would stay on this test process): granted and read
+    # back on Linux >= 6.12, else an OSError naming why; never silently ignored
+    code = ("from firmware_py.runtime import set_sched_slice\n"
+            "try:\n    print('granted', set_sched_slice(200_000))\n"
+            "except OSError as exc:\n    print('refused', exc)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    word, _, rest = r.stdout.strip().partition(" ")
+    assert word in ("granted", "refused"), r.stdout
+    if word == "granted":
+        assert rest == "200000"
+    with pytest.raises(ValueError, match="slice"):
+        from firmware_py.runtime import set_sched_slice
+
+        set_sched_slice(99_999)

@@ -48,6 +48,12 @@ _CHAPTER_GAINS_MIN_HZ = 10_000.0
 #: slack at 1 us a sleep ends ~10-60 us late, and a short spin leaves the CPU to the board
 #: process and the rest of a shared machine (measured: BENCHMARKS.md "Real-time firmware")
 WALL_SPIN_NS = 30_000
+#: the wall-clock firmware asks for this SCHED_OTHER time slice (us; ``firmware --slice-us``):
+#: on Linux >= 6.12 (EEVDF) a short slice lets its wake-ups take a CPU from the board process
+#: and the client (default slices 0.7-3 ms) sooner; it needs no privilege, unlike SCHED_FIFO.
+#: p99 lateness 10-20 % lower in 6 of 6 interleaved pairs at load 2-4 (BENCHMARKS.md
+#: "Real-time firmware", 2026-12-18 08:12)
+WALL_SLICE_US = 100.0
 #: the board's streamed sample rate on the wall clock (``board --sample-hz``)
 DEFAULT_SAMPLE_HZ = 10_000.0
 #: one-way latency of a frame across the pty between the processes (s; measured, BENCHMARKS.md)
@@ -400,6 +406,9 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
     cpus = _cpu_list(args.cpu) if args.cpu else None
     if args.fifo is not None and not 1 <= args.fifo <= 99:
         raise CliError(f"--fifo: priority {args.fifo} outside [1, 99]")
+    slice_us = args.slice_us if args.slice_us is not None else (0.0 if args.lockstep else WALL_SLICE_US)
+    if slice_us != 0.0 and not (math.isfinite(slice_us) and 100.0 <= slice_us <= 100_000.0):
+        raise CliError(f"--slice-us: {args.slice_us:g} outside [100, 100000] us (0: the kernel's default)")
     board_url = args.board or cfg.firmware_board
     if not board_url:
         raise CliError("--board URL is required (the board's pty path, socket:// or can: URL)")
@@ -451,7 +460,7 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
             if stat.S_ISFIFO(os.fstat(sys.stdout.fileno()).st_mode):
                 os.set_blocking(sys.stdout.fileno(), False)  # our own pipe: a full one drops a warning
         runtime.on_late = _late_line
-    report = runtime.realtime(cpus=cpus, fifo_priority=args.fifo)
+    report = runtime.realtime(cpus=cpus, fifo_priority=args.fifo, slice_ns=round(slice_us * 1e3) or None)
     for line in report.refused:
         logging.getLogger("firmware").warning("%s", line)
     _ready(f"FIRMWARE_READY host={listener.url} tick_hz={tick:g} lockstep={int(args.lockstep)} "
@@ -619,6 +628,9 @@ def register(sub: Any) -> None:
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="run SCHED_FIFO at this priority (1-99) if the OS permits; refused: reported, "
                         "SCHED_OTHER (default: SCHED_OTHER)")
+    p.add_argument("--slice-us", type=float, default=None, metavar="US",
+                   help="SCHED_OTHER time slice to ask for, 100-100000 us, 0: the kernel's default "
+                        f"(default {WALL_SLICE_US:g} on the wall clock, 0 in lock-step; Linux >= 6.12)")
     p.add_argument("--config", help="TOML config file")
     p.add_argument("--token-file", metavar="PATH",
                    help="file (mode 0600) with the 12-hex-digit token hosts must present (default: "
