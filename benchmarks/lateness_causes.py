@@ -15,7 +15,8 @@ firmware exits and classified here (the first second, start-up, is left out):
 * ``woke_late``: the sleep ended after the tick's due instant: the thread was runnable but
   got no CPU in time (timer slack is 1 us), i.e. descheduled by the other processes;
 * ``work_overran/cpu``: the previous slot's tasks were still running at the due instant and
-  used >= 70 % of that wall time on the CPU (the firmware's own compute);
+  used >= 70 % of that wall time on the CPU (the firmware's own compute; which task used the
+  most CPU in such a slot is counted in ``cpu_overruns_by_heaviest_task``);
 * ``work_overran/preempted``: ... but mostly off the CPU (descheduled inside a task);
 * ``spin_preempted``: slept in time, then lost the CPU while spinning.
 
@@ -94,6 +95,7 @@ def classify(trace: dict[str, Any], tick_hz: float, threshold_us: float, spin_ns
     starts = [t[0] for t in tasks]
     late = sorted(w[3] - w[0] for w in waits)
     classes: collections.Counter[str] = collections.Counter()
+    heaviest: collections.Counter[str] = collections.Counter()  # the task with most CPU in an overrun slot
     thr = threshold_us * 1e3
     for i in range(1, len(waits)):
         due, enter, after, start, slept, invol = waits[i]
@@ -104,6 +106,8 @@ def classify(trace: dict[str, Any], tick_hz: float, threshold_us: float, spin_ns
             wall = sum(t[2] for t in tasks[lo:hi])
             cpu = sum(t[3] for t in tasks[lo:hi])
             classes["work_overran/cpu" if cpu >= 0.7 * wall else "work_overran/preempted"] += 1
+            if cpu >= 0.7 * wall and hi > lo:
+                heaviest[max(tasks[lo:hi], key=lambda t: t[3])[1]] += 1
         elif slept and after > due:
             classes["woke_late"] += 1
         elif invol:
@@ -126,6 +130,7 @@ def classify(trace: dict[str, Any], tick_hz: float, threshold_us: float, spin_ns
     return {"ticks": len(waits), "lateness_p50": _pct(late, 50), "lateness_p90": _pct(late, 90),
             "lateness_p99": _pct(late, 99), "lateness_max": late[-1] / 1e3 if late else float("nan"),
             "threshold_us": threshold_us, "late_ticks_by_cause": dict(classes.most_common()),
+            "cpu_overruns_by_heaviest_task": dict(heaviest.most_common()),
             "wakeup_delay_p50": _pct(delays, 50), "wakeup_delay_p90": _pct(delays, 90),
             "wakeup_delay_p99": _pct(delays, 99), "tasks": task_stats}
 
