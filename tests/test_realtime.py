@@ -108,8 +108,10 @@ def test_a_stopped_firmware_comes_back_without_a_burst(stack: Stack) -> None:
     pid = stack.firmware.proc.pid
     with stack.positioner() as axis:
         axis.move_to(50e-9).wait(timeout=5)
-        before = axis.timing()
+        # the wall time brackets both snapshots: taken before the first request leaves, so a
+        # reply that reaches a loaded client late cannot make the firmware look ahead of it
         w0 = time.monotonic()
+        before = axis.timing()
         os.kill(pid, signal.SIGSTOP)
         try:
             time.sleep(0.15)
