@@ -51,8 +51,8 @@ WALL_SPIN_NS = 30_000
 #: the wall-clock firmware asks for this SCHED_OTHER time slice (us; ``firmware --slice-us``):
 #: on Linux >= 6.12 (EEVDF) a short slice lets its wake-ups take a CPU from the board process
 #: and the client (default slices 0.7-3 ms) sooner; it needs no privilege, unlike SCHED_FIFO.
-#: p99 lateness 10-20 % lower in 6 of 6 interleaved pairs at load 2-4 (BENCHMARKS.md
-#: "Real-time firmware", 2026-12-18 08:12)
+#: Measured (BENCHMARKS.md "Real-time firmware", 2026-12-18): p99 lateness 411 -> 205 us and
+#: missed ticks 5.4 -> 1.7 % in 6 interleaved pairs at load 2.6-4; no difference at load 3-4.7
 WALL_SLICE_US = 100.0
 #: the board's streamed sample rate on the wall clock (``board --sample-hz``)
 DEFAULT_SAMPLE_HZ = 10_000.0
