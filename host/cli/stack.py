@@ -52,7 +52,8 @@ WALL_SPIN_NS = 30_000
 #: on Linux >= 6.12 (EEVDF) a short slice lets its wake-ups take a CPU from the board process
 #: and the client (default slices 0.7-3 ms) sooner; it needs no privilege, unlike SCHED_FIFO.
 #: Measured (BENCHMARKS.md "Real-time firmware", 2026-12-18): p99 lateness 411 -> 205 us and
-#: missed ticks 5.4 -> 1.7 % in 6 interleaved pairs at load 2.6-4; no difference at load 3-4.7
+#: missed ticks 5.4 -> 1.7 % in 6 interleaved pairs at load 2.6-4; no difference in two runs at
+#: load 3-5, where the other load owns the CPUs (and no harm: no fault, every step reached)
 WALL_SLICE_US = 100.0
 #: the board's streamed sample rate on the wall clock (``board --sample-hz``)
 DEFAULT_SAMPLE_HZ = 10_000.0
