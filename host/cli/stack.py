@@ -53,7 +53,8 @@ WALL_SPIN_NS = 30_000
 #: and the client (default slices 0.7-3 ms) sooner; it needs no privilege, unlike SCHED_FIFO.
 #: Measured (BENCHMARKS.md "Real-time firmware", 2026-12-18): p99 lateness 411 -> 205 us and
 #: missed ticks 5.4 -> 1.7 % in 6 interleaved pairs at load 2.6-4; no difference in two runs at
-#: load 3-5, where the other load owns the CPUs (and no harm: no fault, every step reached)
+#: load 3-5, where the other load owns the CPUs (and no harm seen: no coarse move failed, fine
+#: steps missed 4 of 5,924 against 5 of 4,432 without it)
 WALL_SLICE_US = 100.0
 #: the board's streamed sample rate on the wall clock (``board --sample-hz``)
 DEFAULT_SAMPLE_HZ = 10_000.0
