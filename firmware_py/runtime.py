@@ -21,7 +21,7 @@ links close. The tick source decides wall clock or lock-step; nothing here reads
 
 :meth:`FirmwareRuntime.realtime` prepares the process for a shared machine (SPEC §3.1):
 optional CPU pinning, ``gc.freeze()`` after start-up with the automatic collector off (the
-``housekeeping`` task collects, a few tens of us, at the lowest priority), SCHED_FIFO
+``housekeeping`` task collects, 90-140 us every 50 ms measured, at the lowest priority), SCHED_FIFO
 when asked and permitted, and otherwise, when asked, a short SCHED_OTHER time slice (Linux
 >= 6.12's EEVDF scheduler: a task with a shorter slice gets an earlier virtual deadline,
 so its wake-up takes a CPU from a longer-slice task sooner; no privilege needed); what was
@@ -192,7 +192,7 @@ class FirmwareRuntime:
 
     def _housekeeping(self, t_s: float) -> None:
         if self._collect:
-            gc.collect()  # everything from start-up is frozen: this walks only what is new (~15 us)
+            gc.collect()  # everything from start-up is frozen: this walks only what is new (90-140 us measured at load 3-4)
         late = self.watch.check()
         if late is not None and self.on_late is not None:
             self.on_late(late)

@@ -71,6 +71,18 @@ def empty_task_run(tick_hz: float, seconds: float) -> dict[str, float]:
             "p50_us": st.lateness_p50_ns / 1e3, "p99_us": st.lateness_p99_ns / 1e3, "max_us": st.lateness_max_ns / 1e3}
 
 
+def _clear_if_faulted(axis: Any) -> None:
+    """Clear a latched fault so the run goes on; a refused clear (the board still lost) is
+    left to the next move, which fails and is counted, instead of ending the benchmark."""
+    from host.client import PositionerError
+
+    try:
+        if axis.status().fault:
+            axis.clear()
+    except PositionerError:
+        pass
+
+
 def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...] = ()) -> dict[str, Any]:
     """A process stack at ``tick_hz`` moving for about ``seconds`` (module docstring)."""
     from host.client import MoveFailed, PositionerError
@@ -90,16 +102,14 @@ def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...]
                 axis.move_to(target).wait(timeout=10)
             except (MoveFailed, TimeoutError):
                 coarse_failed += 1  # counted, reported: a loaded machine's coarse moves may fail
-                if axis.status().fault:
-                    axis.clear()
+                _clear_if_faulted(axis)
         target = 0.0
         while time.monotonic() < end:
             target = 100e-9 if target == 0.0 else 0.0
             try:
                 r = judge_move(truth, partial(axis.move_to, target), target)
             except PositionerError:
-                if axis.status().fault:
-                    axis.clear()
+                _clear_if_faulted(axis)
                 steps += 1
                 continue
             steps += 1
