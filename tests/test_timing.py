@@ -5,11 +5,13 @@ the CLI's refusals. The wall-clock side is tests/test_realtime.py."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC
 from firmware_py.clocks import VirtualClock
 from firmware_py.executive import Executive
 from firmware_py.firmware import Firmware
+from firmware_py.runtime import FirmwareRuntime
 from firmware_py.timing import VALUE_MAX, MissedTickWatch, timing_rows
 from host.analysis.loop_models import discrete_closed_loop_poles, discrete_loop_response
 from host.analysis.margins import discrete_margins
@@ -352,21 +355,35 @@ def test_stream_port_masks_latched_bits_only_until_the_clear_is_answered() -> No
         pty.close()  # type: ignore[attr-defined]
 
 
-def test_realtime_reports_what_the_os_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+@contextlib.contextmanager
+def _bare_runtime() -> Iterator[FirmwareRuntime]:
+    """A firmware runtime on in-process links, its collector state restored afterwards
+    (:meth:`FirmwareRuntime.realtime` freezes and disables it)."""
     import gc
 
-    from firmware_py.runtime import FirmwareRuntime, HostListener
+    from firmware_py.runtime import HostListener
     from protocol.links.inprocess import InProcessLink
+
+    a, b = InProcessLink.pair()
+    port = _RepeatingPort([BoardSample(0.0, 0, True, 0.0, 0, 0)])
+    try:
+        yield FirmwareRuntime(Firmware(port, tick_hz=10_000.0), VirtualClock(10_000.0), HostListener(link=a))
+    finally:
+        gc.enable()
+        gc.unfreeze()
+        a.close()
+        b.close()
+
+
+def test_realtime_reports_what_the_os_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    import gc
 
     def refuse(*args: object) -> None:
         raise PermissionError(1, "Operation not permitted")
 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     monkeypatch.setattr(os, "sched_setaffinity", refuse)
-    a, b = InProcessLink.pair()
-    port = _RepeatingPort([BoardSample(0.0, 0, True, 0.0, 0, 0)])
-    rt = FirmwareRuntime(Firmware(port, tick_hz=10_000.0), VirtualClock(10_000.0), HostListener(link=a))
-    try:
+    with _bare_runtime() as rt:
         with pytest.raises(ValueError, match="priority"):
             rt.realtime(fifo_priority=0)
         report = rt.realtime(cpus=[0], fifo_priority=10)
@@ -377,19 +394,10 @@ def test_realtime_reports_what_the_os_refused(monkeypatch: pytest.MonkeyPatch) -
         assert "sched=other" in report.line() and not gc.isenabled()
         rt.executive.run(1_000)  # the collector runs in the housekeeping task, not on its own
         assert rt.executive.task_stats[-1].name == "housekeeping" and rt.executive.task_stats[-1].calls == 2
-    finally:
-        gc.enable()
-        gc.unfreeze()
-        a.close()
-        b.close()
 
 
 def test_realtime_asks_for_a_short_slice_only_while_sched_other(monkeypatch: pytest.MonkeyPatch) -> None:
-    import gc
-
     import firmware_py.runtime as runtime
-    from firmware_py.runtime import FirmwareRuntime, HostListener
-    from protocol.links.inprocess import InProcessLink
 
     asked: list[int] = []
 
@@ -400,10 +408,7 @@ def test_realtime_asks_for_a_short_slice_only_while_sched_other(monkeypatch: pyt
     def ignore(ns: int) -> int:
         raise OSError("the kernel ignored the slice (it reports 0 ns; EEVDF slices need Linux >= 6.12)")
 
-    a, b = InProcessLink.pair()
-    port = _RepeatingPort([BoardSample(0.0, 0, True, 0.0, 0, 0)])
-    rt = FirmwareRuntime(Firmware(port, tick_hz=10_000.0), VirtualClock(10_000.0), HostListener(link=a))
-    try:
+    with _bare_runtime() as rt:
         with pytest.raises(ValueError, match="slice"):
             rt.realtime(slice_ns=50_000)
         monkeypatch.setattr(runtime, "set_sched_slice", grant)
@@ -418,11 +423,6 @@ def test_realtime_asks_for_a_short_slice_only_while_sched_other(monkeypatch: pyt
         report = rt.realtime(slice_ns=100_000)
         assert report.slice_ns is None and len(report.refused) == 1 and "not granted" in report.refused[0]
         assert "slice_us" not in report.line()
-    finally:
-        gc.enable()
-        gc.unfreeze()
-        a.close()
-        b.close()
 
 
 def test_set_sched_slice_is_granted_or_refused_loudly() -> None:
