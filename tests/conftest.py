@@ -15,13 +15,19 @@ its kill fails the session. Each also ends itself after ``BURNER_MAX_S`` or as s
 its parent is gone, so a killed session leaves no burner behind. The header names them and
 the summary reports the CPU time they took. ``.ci/run`` runs the end-to-end process tests
 once in this mode; wall-clock bounds there must hold on a loaded machine.
+
+Bytecode: under ``PYTHONDONTWRITEBYTECODE`` the session points its child processes at one
+temporary bytecode cache (``PYTHONPYCACHEPREFIX``), so that they do not each compile the
+package again (:func:`_share_bytecode`).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -134,9 +140,38 @@ except ImportError:  # pragma: no cover - hypothesis is a test dependency
     pass
 
 
+#: the session's bytecode cache (a temporary directory), if this session made one
+_pycache: list[str] = []
+
+
+def _share_bytecode(config: pytest.Config) -> None:
+    """Under ``PYTHONDONTWRITEBYTECODE`` (CI sets it) every child python the tests start
+    (boards, firmwares, CLI runs: over a hundred) compiled every module it imports from
+    source, ~0.3 s of CPU each (a stack's start-up 2.0 s -> 1.2 s here). The session gives them one bytecode cache outside the checkout instead
+    (``PYTHONPYCACHEPREFIX``, a temporary directory removed when the session ends): the first
+    child writes it, the others read it. Nothing is written into the tree, no source or test
+    changes; a stale entry is never used (Python checks the source's mtime and size)."""
+    if _is_xdist_worker(config) or not os.environ.get("PYTHONDONTWRITEBYTECODE"):
+        return
+    if os.environ.get("PYTHONPYCACHEPREFIX"):
+        return  # the user's own choice of cache
+    prefix = tempfile.mkdtemp(prefix="stickslip-pycache-")
+    _pycache.append(prefix)
+    os.environ["PYTHONPYCACHEPREFIX"] = prefix
+    del os.environ["PYTHONDONTWRITEBYTECODE"]
+
+
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "allow_leaks: the test may leave fds/threads/CAN channels open")
     _burner_count(config)  # a bad STICKSLIP_CPU_BURNERS is a usage error before anything runs
+    _share_bytecode(config)
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    while _pycache:
+        shutil.rmtree(_pycache.pop(), ignore_errors=True)
+        os.environ.pop("PYTHONPYCACHEPREFIX", None)
+        os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
 
 
 def _open_fds() -> set[int]:
