@@ -174,6 +174,54 @@ def pytest_unconfigure(config: pytest.Config) -> None:
         os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
 
 
+#: test modules in order of their measured worker-seconds, heaviest first (BENCHMARKS.md, "Test
+#: suite"); the modules not named follow in collection order. Only the balance of the two
+#: workers depends on it, never what a test checks.
+HEAVY_FIRST = (
+    "test_fault_matrix.py", "test_processes.py", "test_e2e_processes.py", "test_closed_loop.py",
+    "test_cli_host.py", "test_reference.py", "test_timing.py", "test_faults_processes.py",
+    "test_readme_examples.py", "test_realtime.py", "test_sweep.py", "test_protocol_messages.py",
+    "test_protocol_can.py", "test_protocol_framing.py", "test_supervisor_campaign.py", "test_can_stack.py",
+    "test_design.py",
+)
+_SHARED_SCOPES = ("module", "package", "class")
+
+
+def _shares_a_fixture(item: pytest.Item) -> bool:
+    """Does ``item`` use a fixture wider than a test (a module's stack, a module's sweep)?"""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return False
+    return any(fd.scope in _SHARED_SCOPES for defs in info.name2fixturedefs.values() for fd in defs)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Balance the two xdist workers (``--dist loadgroup``, pyproject.toml) without changing
+    any test: a module one of whose tests uses a module-scoped fixture (a shared process
+    stack, a shared sweep) stays whole, in its own order, on one worker (an ``xdist_group``
+    named after the file), as ``--dist loadfile`` kept every module; every other test is
+    scheduled on its own. The queue is ordered longest first (the ``slow`` tests, then
+    :data:`HEAVY_FIRST`), so that the two workers end together instead of one of them
+    running a big module alone at the end."""
+    by_file: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        by_file.setdefault(item.path.name, []).append(item)
+    for name, members in by_file.items():
+        if any(_shares_a_fixture(i) for i in members):
+            for i in members:
+                if not i.get_closest_marker("xdist_group"):
+                    i.add_marker(pytest.mark.xdist_group(name.removesuffix(".py")))
+    rank = {name: n for n, name in enumerate(HEAVY_FIRST)}
+    order = {id(item): n for n, item in enumerate(items)}
+
+    def key(item: pytest.Item) -> tuple[int, int, int]:
+        grouped = item.get_closest_marker("xdist_group") is not None
+        slow = 0 if (item.get_closest_marker("slow") and not grouped) else 1
+        return slow, rank.get(item.path.name, len(rank)), order[id(item)]
+
+    items.sort(key=key)
+
+
 def _open_fds() -> set[int]:
     try:
         names = os.listdir("/proc/self/fd")
