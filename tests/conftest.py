@@ -16,9 +16,9 @@ its parent is gone, so a killed session leaves no burner behind. The header name
 the summary reports the CPU time they took. ``.ci/run`` runs the end-to-end process tests
 once in this mode; wall-clock bounds there must hold on a loaded machine.
 
-Bytecode: under ``PYTHONDONTWRITEBYTECODE`` the session points its child processes at one
-temporary bytecode cache (``PYTHONPYCACHEPREFIX``), so that they do not each compile the
-package again (:func:`_share_bytecode`).
+Bytecode: under ``PYTHONDONTWRITEBYTECODE`` the session compiles the package once for the
+child processes it starts, so that they do not each compile it again, and removes that
+bytecode at the end (:func:`_share_bytecode`).
 """
 
 from __future__ import annotations
@@ -27,10 +27,10 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -140,25 +140,33 @@ except ImportError:  # pragma: no cover - hypothesis is a test dependency
     pass
 
 
-#: the session's bytecode cache (a temporary directory), if this session made one
-_pycache: list[str] = []
+#: the packages the tests' child processes import (boards, firmwares, CLI runs)
+_PACKAGES = ("protocol", "firmware_py", "host", "virtual_board")
+#: the ``__pycache__`` directories this session created (removed when it ends)
+_pycache_made: list[Path] = []
 
 
 def _share_bytecode(config: pytest.Config) -> None:
     """Under ``PYTHONDONTWRITEBYTECODE`` (CI sets it) every child python the tests start
-    (boards, firmwares, CLI runs: over a hundred) compiled every module it imports from
-    source, ~0.3 s of CPU each (a stack's start-up 2.0 s -> 1.2 s here). The session gives them one bytecode cache outside the checkout instead
-    (``PYTHONPYCACHEPREFIX``, a temporary directory removed when the session ends): the first
-    child writes it, the others read it. Nothing is written into the tree, no source or test
-    changes; a stale entry is never used (Python checks the source's mtime and size)."""
+    (boards, firmwares, CLI runs: ~140 a session) compiled the package from source again,
+    50-90 ms of CPU each (measured, interleaved, on the imports of a firmware process); the
+    compilation here takes ~0.35 s once. The flag stops writing
+    bytecode, not reading it: the session compiles the package once, before any test, into
+    its usual ``__pycache__`` directories (:mod:`compileall`; Python checks each entry
+    against its source's mtime and size), and removes the ones it created when it ends, so
+    the tree is left as found. No source or test is changed by it."""
     if _is_xdist_worker(config) or not os.environ.get("PYTHONDONTWRITEBYTECODE"):
         return
-    if os.environ.get("PYTHONPYCACHEPREFIX"):
-        return  # the user's own choice of cache
-    prefix = tempfile.mkdtemp(prefix="stickslip-pycache-")
-    _pycache.append(prefix)
-    os.environ["PYTHONPYCACHEPREFIX"] = prefix
-    del os.environ["PYTHONDONTWRITEBYTECODE"]
+    import compileall
+    import importlib.util
+
+    for name in _PACKAGES:
+        spec = importlib.util.find_spec(name)
+        for location in (spec.submodule_search_locations or []) if spec else []:
+            root = Path(location)
+            before = set(root.rglob("__pycache__"))
+            compileall.compile_dir(root, quiet=1)
+            _pycache_made.extend(sorted(set(root.rglob("__pycache__")) - before))
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -168,10 +176,8 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    while _pycache:
-        shutil.rmtree(_pycache.pop(), ignore_errors=True)
-        os.environ.pop("PYTHONPYCACHEPREFIX", None)
-        os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
+    while _pycache_made:
+        shutil.rmtree(_pycache_made.pop(), ignore_errors=True)
 
 
 #: test modules in order of their measured worker-seconds, heaviest first (BENCHMARKS.md, "Test
