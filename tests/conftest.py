@@ -171,6 +171,8 @@ def _share_bytecode(config: pytest.Config) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "allow_leaks: the test may leave fds/threads/CAN channels open")
+    # pytest-xdist registers it too; without xdist (-p no:xdist) the group is a plain mark
+    config.addinivalue_line("markers", "xdist_group(name): run on one xdist worker, whole (tests/conftest.py)")
     _burner_count(config)  # a bad STICKSLIP_CPU_BURNERS is a usage error before anything runs
     _share_bytecode(config)
 
