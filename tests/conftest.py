@@ -148,7 +148,7 @@ _pycache_made: list[Path] = []
 
 def _share_bytecode(config: pytest.Config) -> None:
     """Under ``PYTHONDONTWRITEBYTECODE`` (CI sets it) every child python the tests start
-    (boards, firmwares, CLI runs: ~140 a session) compiled the package from source again,
+    (boards, firmwares, CLI runs: ~136 a session) compiled the package from source again,
     50-90 ms of CPU each (measured, interleaved, on the imports of a firmware process); the
     compilation here takes ~0.35 s once. The flag stops writing
     bytecode, not reading it: the session compiles the package once, before any test, into
