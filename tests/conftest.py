@@ -15,16 +15,22 @@ its kill fails the session. Each also ends itself after ``BURNER_MAX_S`` or as s
 its parent is gone, so a killed session leaves no burner behind. The header names them and
 the summary reports the CPU time they took. ``.ci/run`` runs the end-to-end process tests
 once in this mode; wall-clock bounds there must hold on a loaded machine.
+
+Bytecode: under ``PYTHONDONTWRITEBYTECODE`` the session compiles the package once for the
+child processes it starts, so that they do not each compile it again, and removes that
+bytecode at the end (:func:`_share_bytecode`).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -134,9 +140,94 @@ except ImportError:  # pragma: no cover - hypothesis is a test dependency
     pass
 
 
+#: the packages the tests' child processes import (boards, firmwares, CLI runs)
+_PACKAGES = ("protocol", "firmware_py", "host", "virtual_board")
+#: the ``__pycache__`` directories this session created (removed when it ends)
+_pycache_made: list[Path] = []
+
+
+def _share_bytecode(config: pytest.Config) -> None:
+    """Under ``PYTHONDONTWRITEBYTECODE`` (CI sets it) every child python the tests start
+    (boards, firmwares, CLI runs: ~136 a session) compiled the package from source again,
+    50-90 ms of CPU each (measured, interleaved, on the imports of a firmware process); the
+    compilation here takes ~0.35 s once. The flag stops writing
+    bytecode, not reading it: the session compiles the package once, before any test, into
+    its usual ``__pycache__`` directories (:mod:`compileall`; Python checks each entry
+    against its source's mtime and size), and removes the ones it created when it ends, so
+    the tree is left as found. No source or test is changed by it."""
+    if _is_xdist_worker(config) or not os.environ.get("PYTHONDONTWRITEBYTECODE"):
+        return
+    import compileall
+    import importlib.util
+
+    for name in _PACKAGES:
+        spec = importlib.util.find_spec(name)
+        for location in (spec.submodule_search_locations or []) if spec else []:
+            root = Path(location)
+            before = set(root.rglob("__pycache__"))
+            compileall.compile_dir(root, quiet=1)
+            _pycache_made.extend(sorted(set(root.rglob("__pycache__")) - before))
+
+
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "allow_leaks: the test may leave fds/threads/CAN channels open")
+    # pytest-xdist registers it too; without xdist (-p no:xdist) the group is a plain mark
+    config.addinivalue_line("markers", "xdist_group(name): run on one xdist worker, whole (tests/conftest.py)")
     _burner_count(config)  # a bad STICKSLIP_CPU_BURNERS is a usage error before anything runs
+    _share_bytecode(config)
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    while _pycache_made:
+        shutil.rmtree(_pycache_made.pop(), ignore_errors=True)
+
+
+#: test modules in order of their measured worker-seconds, heaviest first (BENCHMARKS.md, "Test
+#: suite"); the modules not named follow in collection order. Only the balance of the two
+#: workers depends on it, never what a test checks.
+HEAVY_FIRST = (
+    "test_fault_matrix.py", "test_processes.py", "test_e2e_processes.py", "test_closed_loop.py",
+    "test_cli_host.py", "test_reference.py", "test_timing.py", "test_faults_processes.py",
+    "test_readme_examples.py", "test_realtime.py", "test_sweep.py", "test_protocol_messages.py",
+    "test_protocol_can.py", "test_protocol_framing.py", "test_supervisor_campaign.py", "test_can_stack.py",
+    "test_design.py",
+)
+_SHARED_SCOPES = ("module", "package", "class")
+
+
+def _shares_a_fixture(item: pytest.Item) -> bool:
+    """Does ``item`` use a fixture wider than a test (a module's stack, a module's sweep)?"""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return False
+    return any(fd.scope in _SHARED_SCOPES for defs in info.name2fixturedefs.values() for fd in defs)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Balance the two xdist workers (``--dist loadgroup``, pyproject.toml) without changing
+    any test: a module one of whose tests uses a module-scoped fixture (a shared process
+    stack, a shared sweep) stays whole, in its own order, on one worker (an ``xdist_group``
+    named after the file), as ``--dist loadfile`` kept every module; every other test is
+    scheduled on its own. The queue is ordered longest first (the ``slow`` tests, then
+    :data:`HEAVY_FIRST`), so that the two workers end together instead of one of them
+    running a big module alone at the end."""
+    by_file: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        by_file.setdefault(item.path.name, []).append(item)
+    for name, members in by_file.items():
+        if any(_shares_a_fixture(i) for i in members):
+            for i in members:
+                if not i.get_closest_marker("xdist_group"):
+                    i.add_marker(pytest.mark.xdist_group(name.removesuffix(".py")))
+    rank = {name: n for n, name in enumerate(HEAVY_FIRST)}
+    order = {id(item): n for n, item in enumerate(items)}
+
+    def key(item: pytest.Item) -> tuple[int, int, int]:
+        grouped = item.get_closest_marker("xdist_group") is not None
+        slow = 0 if (item.get_closest_marker("slow") and not grouped) else 1
+        return slow, rank.get(item.path.name, len(rank)), order[id(item)]
+
+    items.sort(key=key)
 
 
 def _open_fds() -> set[int]:
