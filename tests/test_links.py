@@ -304,6 +304,36 @@ def test_tcp_sets_nodelay_on_both_ends() -> None:
                 conn.recv(1.0)
 
 
+def test_closing_a_socket_url_ends_the_connection_without_pyserial_s_wait(monkeypatch: pytest.MonkeyPatch) -> None:
+    """pyserial's socket:// close() sleeps 0.3 s after closing (0.3 s at the end of every CLI
+    command); ours closes the same way (shutdown, close: the server sees the end at once)
+    without it. The handler's sleeps are recorded, not timed."""
+    import types
+
+    import serial.urlhandler.protocol_socket as handler
+
+    slept: list[float] = []
+    monkeypatch.setattr(handler, "time", types.SimpleNamespace(sleep=slept.append))
+    with TcpServer() as server:
+        client = open_link(server.url)
+        conn = server.accept()
+        assert isinstance(client, SerialLink)
+        port = client.port
+        client.close()
+        assert not port.is_open and port._socket is None and slept == []
+        with pytest.raises(LinkClosed):  # the server's end sees EOF, as after pyserial's close
+            conn.recv(1.0)
+        conn.close()
+        client.close()  # idempotent
+        # and pyserial's own close() does sleep: what the test would catch coming back
+        other = open_link(server.url)
+        server.accept().close()
+        assert isinstance(other, SerialLink)
+        other.port.close()
+        assert slept == [0.3]
+        other.close()
+
+
 def test_loop_and_spy_urls() -> None:
     with open_link("loop://") as loop:
         msg = make("ESTOP", seq=3)

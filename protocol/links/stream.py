@@ -169,7 +169,21 @@ class SerialLink(StreamLink):
         return bytes(data) + (bytes(port.read(n)) if n else b"")
 
     def _close_internal(self) -> None:
-        self.port.close()
+        port = self.port
+        sock = getattr(port, "_socket", None)
+        if isinstance(sock, socket.socket) and port.is_open:
+            # pyserial's socket:// close() shuts the socket down, closes it, then sleeps 0.3 s
+            # "in case of quick reconnects" (for servers that accept one client at a time,
+            # such as ser2net). Ours accept at once, and the wait was 0.3 s at the end of
+            # every CLI command and a quarter of the test suite's time: the same steps here,
+            # without the wait
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            sock.close()
+            port._socket = None
+            port.is_open = False
+            return
+        port.close()
 
 
 #: bytes a SocketLink queues for a slow reader before it drops telemetry (counted)
