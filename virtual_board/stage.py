@@ -27,8 +27,6 @@ from collections.abc import Mapping
 from dataclasses import asdict, fields, replace
 from pathlib import Path
 
-import numpy as np
-
 from virtual_board.config import BoardConfig
 
 __all__ = ["load_stage", "read_toml", "config_from_table", "draw_mismatch", "stage_summary", "MISMATCH_KEYS", "MAX_MISMATCH"]
@@ -111,6 +109,8 @@ def draw_mismatch(x: float, seed: int, base: BoardConfig | None = None) -> Board
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"mismatch seed {seed!r} must be an integer >= 0")
     cfg = base or BoardConfig()
+    import numpy as np  # here, not at import: hosts read stage files without numpy
+
     factors = np.random.default_rng(seed).uniform(1.0 - x, 1.0 + x, size=len(MISMATCH_KEYS))
     drawn = {key: getattr(cfg, key) * float(k) for key, k in zip(MISMATCH_KEYS, factors, strict=True)}
     try:
