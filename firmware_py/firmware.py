@@ -354,6 +354,12 @@ class Firmware:
         return self._mode
 
     @property
+    def output_at_rest(self) -> bool:
+        """The newest board sample shows the output at 0 V (within 10 mV) with no sawtooth
+        running or ramping: nothing left for a stop ramp to do."""
+        return self._generator == GEN_IDLE and abs(self._board_v) <= 0.01
+
+    @property
     def fine_reach_m(self) -> float:
         """How far from the rest position the fine loop can hold (m)."""
         p = self.params

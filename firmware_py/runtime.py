@@ -159,6 +159,12 @@ def set_sched_slice(slice_ns: int) -> int:
     return int(got.sched_runtime)
 
 
+#: slots a shutdown always runs (the ESTOP ramp's drive sent and its effect sampled), and the
+#: chunk it runs in while it waits for the board's output to reach 0 V
+_SHUTDOWN_MIN_SLOTS = 8
+_SHUTDOWN_CHUNK_SLOTS = 4
+
+
 class FirmwareRuntime:
     """Run ``firmware`` on ``clock`` serving hosts from ``listener``; ``token``: what TCP
     hosts must present in their SESSION (None: no token)."""
@@ -254,9 +260,17 @@ class FirmwareRuntime:
         fw = self.firmware
         with contextlib.suppress(Exception):
             fw.estop()
-            # 150 V at the stop ramp rate, plus margin
+            # at most 150 V at the stop ramp rate, plus margin; done as soon as the board's
+            # samples show 0 V and the generator idle (0.2 s of every stop at 2 kHz before),
+            # after a few slots for the ramp's drive to have gone out and been sampled
             n = ramp_slots if ramp_slots is not None else int(2e-3 / self.clock.period_s) + 400
-            self.executive.run(n)
+            least = min(n, _SHUTDOWN_MIN_SLOTS)
+            self.executive.run(least)
+            done = least
+            while done < n and not fw.output_at_rest:
+                step = min(_SHUTDOWN_CHUNK_SLOTS, n - done)
+                self.executive.run(step)
+                done += step
         self.server.detach()
         self.listener.close()
         fw.board.close()

@@ -27,7 +27,7 @@ from host.analysis.loop_models import discrete_closed_loop_poles, discrete_loop_
 from host.analysis.margins import discrete_margins
 from host.analysis.step_sim import simulate_step
 from host.sim.axis import SimulatedAxis
-from protocol.enums import Mode, TimingItem, TimingTask
+from protocol.enums import ErrorCode, Mode, TimingItem, TimingTask
 from protocol.links import open_link
 from protocol.links.pty import open_pty
 from protocol.messages import Role, spec
@@ -372,6 +372,53 @@ def _bare_runtime() -> Iterator[FirmwareRuntime]:
         gc.enable()
         gc.unfreeze()
         a.close()
+        b.close()
+
+
+def test_shutdown_ramps_the_output_to_0_v_and_stops_once_the_board_shows_it() -> None:
+    """The shutdown ramp (ESTOP) ran a fixed 2 ms + 400 slots (0.2 s at 2 kHz) whatever the
+    output; it ends once the board's samples show 0 V and the generator idle. Judged on the
+    board's own amplifier output, and bounded by the fixed count when that never happens."""
+    from firmware_py.board_link import LinkBoardPort
+    from firmware_py.runtime import FirmwareRuntime, HostListener
+    from host.sim.lockstep import connect_board
+    from protocol.links.inprocess import InProcessLink
+
+    rate = 1e4  # V/s: safety.stop_ramp_rate at its safe minimum, so that a ramp spans many slots
+    for volts in (60.0, -120.0, 0.0):
+        board = VirtualBoard(seed=3)
+        fw_peer, server = connect_board(board)
+        port = LinkBoardPort(fw_peer)
+        port.handshake()
+        a, b = InProcessLink.pair()
+        fw = Firmware(port, tick_hz=2_000.0, params={"safety.stop_ramp_rate": rate})
+        rt = FirmwareRuntime(fw, VirtualClock(2_000.0), HostListener(link=a))
+        try:
+            assert fw.set_mode(Mode.OPEN_LOOP) is ErrorCode.OK and fw.open_loop_dc(volts) is ErrorCode.OK
+            rt.executive.run(40)  # 20 ms: the board has ramped to the level
+            assert board.amplifier.v == pytest.approx(volts, abs=0.01)
+            slots0 = rt.executive.slot
+            rt.shutdown()
+            ran = rt.executive.slot - slots0
+            assert abs(board.amplifier.v) <= 0.01 and board.amplifier.generator == 0  # at rest, on the board
+            ramp = math.ceil(abs(volts) / rate * 2_000.0)  # slots the board's ramp takes
+            # the ramp, then the first sample that shows 0 V (a chunk of 4 slots); never
+            # fewer than 8 slots; not the 404 of the fixed count
+            assert max(8, ramp) <= ran <= max(8, ramp + 5), (volts, ran)
+        finally:
+            server.close()
+            b.close()
+    # a board that never shows 0 V: the fixed bound still ends it
+    port2 = _RepeatingPort([BoardSample(0.0, 0, True, 50.0, 0, 0)])
+    a, b = InProcessLink.pair()
+    fw2 = Firmware(port2, tick_hz=2_000.0)
+    rt2 = FirmwareRuntime(fw2, VirtualClock(2_000.0), HostListener(link=a))
+    try:
+        rt2.executive.run(2)
+        slots0 = rt2.executive.slot
+        rt2.shutdown()
+        assert rt2.executive.slot - slots0 == 404
+    finally:
         b.close()
 
 
