@@ -68,6 +68,17 @@ def _one_error_line(r: subprocess.CompletedProcess[str]) -> str:
 
 
 # ---------------------------------------------------------------------- offline errors (subprocess)
+def test_firmware_board_from_stdin_refuses_an_empty_or_missing_line(tmp_path: Path) -> None:
+    """``firmware --board -`` (how Stack starts both processes at once) reads the board's URL
+    from the first line of stdin; without one it says so in one line, exit 2."""
+    for given, words in ((b"", ("stdin ended",)), (b"\n", ("empty",)), (b"x" * 5000, ("4096",))):
+        r = subprocess.run([sys.executable, "-m", "host.cli", "firmware", "--board", "-"], input=given,
+                           capture_output=True, env=_env(tmp_path), cwd=REPO, timeout=30)
+        text = subprocess.CompletedProcess(r.args, r.returncode, r.stdout.decode(), r.stderr.decode())
+        line = _one_error_line(text)
+        assert r.returncode == 2 and "--board -" in line and all(w in line for w in words), (given[:10], line)
+
+
 def test_offline_errors_exit_nonzero_with_one_line(tmp_path: Path) -> None:
     cases: list[tuple[list[str], int, tuple[str, ...]]] = [
         # bad unit: refused before any connection

@@ -317,6 +317,35 @@ def _close_links(link: Link[Any] | None, tcp: Any) -> None:
 
 
 # ---------------------------------------------------------------------- firmware
+#: how long ``firmware --board -`` waits for the URL line on stdin (s): a board's start-up
+_BOARD_URL_WAIT_S = 30.0
+
+
+def _board_url_from_stdin(timeout_s: float) -> str:
+    """``--board -``: the first line of standard input is the board's URL. A supervisor
+    (:class:`~host.stack.processes.Stack`, ``up``) starts board and firmware at once and
+    writes it when the board is ready, so the two processes' imports (~0.5 s each) overlap.
+    Reads byte by byte up to the newline, so nothing after it is taken from the pipe."""
+    fd = sys.stdin.fileno()
+    deadline = time.monotonic() + timeout_s
+    line = b""
+    while not line.endswith(b"\n"):
+        left = deadline - time.monotonic()
+        ready, _, _ = select.select([fd], [], [], max(0.0, left))
+        if not ready:
+            raise CliError(f"--board -: no board URL on stdin within {timeout_s:g} s")
+        byte = os.read(fd, 1)
+        if not byte:
+            raise CliError("--board -: stdin ended before a board URL")
+        line += byte
+        if len(line) > 4096:
+            raise CliError("--board -: the first line of stdin is not a URL (over 4096 bytes)")
+    url = line.decode(errors="replace").strip()
+    if not url:
+        raise CliError("--board -: the first line of stdin is empty")
+    return url
+
+
 def _connect_board(url: str, timeout_s: float, stream: bool = False, lockstep: bool = True) -> Any:
     from firmware_py.board_link import LinkBoardPort, StreamBoardPort
     from protocol.errors import LinkError, ProtocolError, SchemaMismatch
@@ -441,6 +470,8 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
         raise CliError(f"--listen: {listen!r} is not socket://127.0.0.1:PORT, pty or can:IFACE:CHANNEL?node=N")
     try:
         node_id = _node_id(node_given, listener.link)
+        if board_url == "-":
+            board_url = _board_url_from_stdin(_BOARD_URL_WAIT_S)
         port = _connect_board(board_url, args.board_timeout, stream=board_io == "stream", lockstep=args.lockstep)
         try:
             firmware = Firmware(port, tick_hz=tick, params=params)
@@ -617,7 +648,8 @@ def register(sub: Any) -> None:
     p.set_defaults(func=_cmd_board)
 
     p = sub.add_parser("firmware", help="run the controller firmware as a process")
-    p.add_argument("--board", help="the board's link URL (pty path, socket://, can:)")
+    p.add_argument("--board", help="the board's link URL (pty path, socket://, can:); '-': read it from the "
+                                   "first line of stdin (a supervisor starting both processes at once)")
     p.add_argument("--listen", help="host link: socket://127.0.0.1:PORT (default port: any), pty or can:...")
     p.add_argument("--tick-hz", default=None, help="tick rate (default 2 kHz wall clock, 20 kHz lock-step)")
     p.add_argument("--lockstep", action="store_true", help="virtual clock: the firmware drives the board's time")

@@ -6,7 +6,9 @@ stdout (``BOARD_READY url=...`` / ``FIRMWARE_READY host=... tick_hz=...``) and s
 SIGTERM. :class:`Stack` waits for both ready lines (bounded), and on :meth:`Stack.stop`
 sends SIGTERM, waits, then SIGKILLs whatever is left and closes every pipe: nothing
 outlives it. The board serves on a pty it creates (the firmware opens its slave path),
-the firmware on a loopback TCP port for hosts. The board also opens its simulation-only
+the firmware on a loopback TCP port for hosts. Both start at once: the firmware is given
+the board's URL on its stdin (``firmware --board -``) when the board is ready, so their
+start-ups (~0.5 s of imports each) overlap. The board also opens its simulation-only
 observer port (``--truth``, an ephemeral loopback port): :attr:`Stack.truth_url` is where a
 judge (:class:`host.sim.truth.TruthClient`) reads the board's ground truth, SPEC §6.
 """
@@ -165,14 +167,9 @@ class Stack:
             if self.config:
                 board_args += ["--config", self.config]
             self.board = self._spawn("board", board_args)
-            board_ready = self._wait_ready(self.board, "BOARD_READY", timeout)
-            self.board_url = board_ready["url"]
-            self.truth_url = board_ready.get("truth", "")
-            if "powerup_m" in board_ready and "mark_m" in board_ready:
-                from virtual_board.index import frame_origins
-
-                self.truth_origins = frame_origins(float(board_ready["powerup_m"]), float(board_ready["mark_m"]))
-            fw_args = ["firmware", "--board", self.board_url, "--listen", f"socket://127.0.0.1:{self.host_port}",
+            # the firmware starts at once and reads the board's URL from its stdin (--board -):
+            # the two processes' start-up (imports, ~0.5 s each) overlaps
+            fw_args = ["firmware", "--board", "-", "--listen", f"socket://127.0.0.1:{self.host_port}",
                        *self.extra_firmware]
             if self.lockstep:
                 fw_args.append("--lockstep")
@@ -181,6 +178,18 @@ class Stack:
             if self.config:
                 fw_args += ["--config", self.config]
             self.firmware = self._spawn("firmware", fw_args)
+            board_ready = self._wait_ready(self.board, "BOARD_READY", timeout)
+            self.board_url = board_ready["url"]
+            self.truth_url = board_ready.get("truth", "")
+            if "powerup_m" in board_ready and "mark_m" in board_ready:
+                from virtual_board.index import frame_origins
+
+                self.truth_origins = frame_origins(float(board_ready["powerup_m"]), float(board_ready["mark_m"]))
+            stdin = self.firmware.proc.stdin
+            assert stdin is not None
+            with contextlib.suppress(BrokenPipeError):  # it has exited: its ready wait says why
+                stdin.write(self.board_url.encode() + b"\n")
+                stdin.flush()
             self.host_url = self._wait_ready(self.firmware, "FIRMWARE_READY", timeout)["host"]
         except BaseException:
             self.stop()
