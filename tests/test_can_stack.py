@@ -220,7 +220,8 @@ def test_observer_sees_our_ids_and_cantools_decodes_like_our_codec() -> None:
         assert tel[-1].mode == Mode.AUTO
 
     nodes = {n for pair in stack.nodes for n in (pair.firmware, pair.board)}
-    assert len(frames) > 500
+    # (the whole traffic is counted below in the firmware's time, not in the wall's: a loaded
+    # machine runs fewer lock-step ticks while the client waits)
     seen: dict[str, int] = {}
     for f in frames:
         assert not f.is_fd and not f.is_remote_frame and not f.is_error_frame
@@ -252,6 +253,8 @@ def test_observer_sees_our_ids_and_cantools_decodes_like_our_codec() -> None:
     # firmware's time, not the wall's (a loaded machine runs fewer ticks per wall second)
     span_ticks = (tel[-1].time_us - tel[0].time_us) * 20e3 / 1e6
     assert seen["BOARD_SAMPLE"] >= max(100, span_ticks) and seen["TELEMETRY"] >= 3, (seen, span_ticks)
+    # each of those ticks also sent its ADVANCE (one per sample, on the same board node)
+    assert seen["ADVANCE"] >= seen["BOARD_SAMPLE"] - 2 and len(frames) >= 2 * max(100, span_ticks), (seen, len(frames))
 
 
 # ---------------------------------------------------------------------- helpers

@@ -96,7 +96,15 @@ def test_can_monitor_sees_a_lockstep_move_logs_round_trip_and_cantools_agrees(tm
     session = by_name["SESSION"][0]  # message 32: a 29-bit identifier node << 8 | 32
     assert session.link == "1:00000120" and session.fields.endswith("request=OBSERVE")
     assert {r.link for r in by_name["SESSION_STATE"]} == {"1:00000121"}
-    assert {r.link for r in by_name["ADVANCE"]} == {"33:428"} and len(by_name["BOARD_SAMPLE"]) > 100
+    # every sample the firmware received crossed the bus and was shown: counted in its own
+    # ticks, not the wall's (a loaded machine runs fewer lock-step ticks per wall second, and
+    # the shutdown ramp ends as soon as the board shows 0 V)
+    counters = stack.firmware(0).status().counters
+    samples, advances = len(by_name["BOARD_SAMPLE"]), len(by_name["ADVANCE"])
+    print(f"FIGURE CAN monitor: {counters.ticks} ticks, {samples} BOARD_SAMPLE, {advances} ADVANCE")
+    assert {r.link for r in by_name["ADVANCE"]} == {"33:428"} and {r.link for r in by_name["BOARD_SAMPLE"]} == {"33:429"}
+    assert counters.ticks >= 20  # a fine step and its 0.2 ms on-target dwell: > 1 ms at 20 kHz
+    assert counters.ticks - counters.board_timeouts <= samples <= advances, (counters, samples, advances)
 
     # every log replays to the same rows, at the same relative times
     for path in logs:
