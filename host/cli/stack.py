@@ -419,7 +419,7 @@ def _firmware_token(path: str | None) -> int | None:
 def _cmd_firmware(args: argparse.Namespace) -> int:
     from firmware_py.clocks import VirtualClock
     from firmware_py.firmware import Firmware
-    from firmware_py.runtime import FirmwareRuntime, HostListener
+    from firmware_py.runtime import SLICE_MAX_NS, SLICE_MIN_NS, FirmwareRuntime, HostListener
     from protocol.links import open_link
     from protocol.links.pty import open_pty
     from protocol.links.stream import PtyMasterLink
@@ -438,8 +438,9 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
     if args.fifo is not None and not 1 <= args.fifo <= 99:
         raise CliError(f"--fifo: priority {args.fifo} outside [1, 99]")
     slice_us = args.slice_us if args.slice_us is not None else (0.0 if args.lockstep else WALL_SLICE_US)
-    if slice_us != 0.0 and not (math.isfinite(slice_us) and 100.0 <= slice_us <= 100_000.0):
-        raise CliError(f"--slice-us: {args.slice_us:g} outside [100, 100000] us (0: the kernel's default)")
+    if slice_us != 0.0 and not (math.isfinite(slice_us) and SLICE_MIN_NS <= slice_us * 1e3 <= SLICE_MAX_NS):
+        raise CliError(f"--slice-us: {args.slice_us:g} outside [{SLICE_MIN_NS / 1e3:g}, {SLICE_MAX_NS / 1e3:g}] us "
+                       "(0: the kernel's default)")
     board_url = args.board or cfg.firmware_board
     if not board_url:
         raise CliError("--board URL is required (the board's pty path, socket:// or can: URL)")
