@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from host.client import CommandRefused, ConnectionFailed, Positioner
-from host.sim.truth import TruthClient
+from host.sim.truth import TruthClient, TruthSample
 from host.stack.processes import Stack
 from protocol.enums import ErrorCode, StatusFlag
 
@@ -51,14 +51,29 @@ def _latest(truth: TruthClient, wait_s: float = 0.3) -> float:
 
 
 def _median_error(truth: TruthClient, goal_m: float, seconds: float = 0.2) -> float:
-    """Median |true position - goal| over ``seconds`` of the stream (m): a hold judged on
-    truth, robust to the tails of a non-real-time firmware on a loaded machine (issue 11)."""
-    truth.poll()  # drop what queued before now: judge the present hold
-    errors: list[float] = []
-    end = time.monotonic() + seconds
-    while time.monotonic() < end or len(errors) < 20:
-        errors += [abs(s.position_m - goal_m) for s in truth.poll(0.01)]
-        assert time.monotonic() < end + 5.0, "ground truth too slow"
+    """Median |true position - goal| over the last ``seconds`` of board time (m): a hold
+    judged on truth, robust to the tails of a non-real-time firmware on a loaded machine
+    (issue 11). The present hold, not the past: a judge that read nothing for a while (the
+    garbage test sends 10 MB first) finds seconds of old samples queued (the board keeps up
+    to 64 KiB for a slow observer, the kernel more), delivered faster than real time as it
+    drains; once in CI under two burners they were the settling just after the move. So
+    read until the stream is live (a 50 ms read spans no more board time than a live stream
+    would), then judge the samples within ``seconds`` of the newest."""
+    truth.poll()
+    samples: list[TruthSample] = []
+    start = time.monotonic()
+    live_since: float | None = None
+    while live_since is None or time.monotonic() - live_since < seconds or len(samples) < 20:
+        assert time.monotonic() - start < seconds + 5.0, "ground truth too slow, or never live"
+        t0 = time.monotonic()
+        chunk: list[TruthSample] = []
+        while time.monotonic() - t0 < 0.05:
+            chunk += truth.poll(0.01)
+        samples += chunk
+        if live_since is None and chunk and chunk[-1].t_s - chunk[0].t_s <= 1.5 * (time.monotonic() - t0) + 1e-3:
+            live_since = time.monotonic()
+    newest = samples[-1].t_s
+    errors = [abs(s.position_m - goal_m) for s in samples if s.t_s >= newest - seconds]
     return sorted(errors)[len(errors) // 2]
 
 
