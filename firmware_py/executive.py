@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_py.clocks import TickSource
+from firmware_py.errors import TaskError
 
 __all__ = [
     "Executive",
@@ -46,15 +47,6 @@ __all__ = [
     "TaskError",
     "TaskStats",
 ]
-
-
-class TaskError(RuntimeError):
-    """A task raised; the executive stopped. ``task`` and ``slot`` say where."""
-
-    def __init__(self, task: str, slot: int, cause: BaseException) -> None:
-        super().__init__(f"task {task!r} raised in slot {slot}: {cause!r}")
-        self.task = task
-        self.slot = slot
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,11 +179,13 @@ class Executive:
 
     def add_task(
         self, name: str, fn: Callable[[float], None], period_ticks: int = 1, priority: int = 0, phase: int = 0,
-        budget_ns: int | None = None,
+        budget_ns: int | float | None = None,
     ) -> TaskStats:
         """Register ``fn(t_s)``; returns its live :class:`TaskStats`. Names must be unique.
         ``budget_ns``: the execution time (ns, >= 0; 0 = none) beyond which a call counts as
-        a task overrun; default one tick period."""
+        a task overrun; default one tick period. (Annotated ``int | float`` so that a
+        fractional budget is refused with this ValueError in the compiled build too, not
+        with its argument check's TypeError.)"""
         if any(t.name == name for t in self._tasks):
             raise ValueError(f"task {name!r} already registered")
         if int(period_ticks) != period_ticks or period_ticks < 1:

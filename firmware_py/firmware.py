@@ -79,6 +79,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import ClassVar
 
 from firmware_py.board_port import (
     COUNT_M,
@@ -127,20 +128,20 @@ class _Flag:
     """:class:`StatusFlag` bits as plain ints: the status word is an int inside the tick
     (IntFlag arithmetic costs about 1 us per operation) and a StatusFlag at the edges."""
 
-    ON_TARGET = int(StatusFlag.ON_TARGET)
-    MOVING = int(StatusFlag.MOVING)
-    FAULT = int(StatusFlag.FAULT)
-    SATURATED = int(StatusFlag.SATURATED)
-    LIMIT_MIN = int(StatusFlag.LIMIT_MIN)
-    LIMIT_MAX = int(StatusFlag.LIMIT_MAX)
-    HOST_WATCHDOG = int(StatusFlag.HOST_WATCHDOG)
-    BOARD_WATCHDOG = int(StatusFlag.BOARD_WATCHDOG)
-    ESTOP = int(StatusFlag.ESTOP)
-    SENSOR_INVALID = int(StatusFlag.SENSOR_INVALID)
-    COARSE_ACTIVE = int(StatusFlag.COARSE_ACTIVE)
-    MOVE_FAILED = int(StatusFlag.MOVE_FAILED)
-    BOARD_FAULT = int(StatusFlag.BOARD_FAULT)
-    REFERENCED = int(StatusFlag.REFERENCED)
+    ON_TARGET: ClassVar[int] = int(StatusFlag.ON_TARGET)
+    MOVING: ClassVar[int] = int(StatusFlag.MOVING)
+    FAULT: ClassVar[int] = int(StatusFlag.FAULT)
+    SATURATED: ClassVar[int] = int(StatusFlag.SATURATED)
+    LIMIT_MIN: ClassVar[int] = int(StatusFlag.LIMIT_MIN)
+    LIMIT_MAX: ClassVar[int] = int(StatusFlag.LIMIT_MAX)
+    HOST_WATCHDOG: ClassVar[int] = int(StatusFlag.HOST_WATCHDOG)
+    BOARD_WATCHDOG: ClassVar[int] = int(StatusFlag.BOARD_WATCHDOG)
+    ESTOP: ClassVar[int] = int(StatusFlag.ESTOP)
+    SENSOR_INVALID: ClassVar[int] = int(StatusFlag.SENSOR_INVALID)
+    COARSE_ACTIVE: ClassVar[int] = int(StatusFlag.COARSE_ACTIVE)
+    MOVE_FAILED: ClassVar[int] = int(StatusFlag.MOVE_FAILED)
+    BOARD_FAULT: ClassVar[int] = int(StatusFlag.BOARD_FAULT)
+    REFERENCED: ClassVar[int] = int(StatusFlag.REFERENCED)
 
 
 _MODE_FLAGS_CLEARED_ON_MOVE = _Flag.LIMIT_MIN | _Flag.LIMIT_MAX
@@ -180,25 +181,25 @@ class _Phase:
     (``EnumType.__getattr__`` disables the fast attribute path), ``_Phase.FINE`` ~10 ns;
     the tick makes a dozen such reads."""
 
-    OFF = Phase.OFF
-    FINE_WAIT = Phase.FINE_WAIT
-    FINE = Phase.FINE
-    COARSE = Phase.COARSE
-    COARSE_STOPPING = Phase.COARSE_STOPPING
-    OPEN_DC = Phase.OPEN_DC
-    OPEN_SAWTOOTH = Phase.OPEN_SAWTOOTH
-    REFERENCE = Phase.REFERENCE
+    OFF: ClassVar[Phase] = Phase.OFF
+    FINE_WAIT: ClassVar[Phase] = Phase.FINE_WAIT
+    FINE: ClassVar[Phase] = Phase.FINE
+    COARSE: ClassVar[Phase] = Phase.COARSE
+    COARSE_STOPPING: ClassVar[Phase] = Phase.COARSE_STOPPING
+    OPEN_DC: ClassVar[Phase] = Phase.OPEN_DC
+    OPEN_SAWTOOTH: ClassVar[Phase] = Phase.OPEN_SAWTOOTH
+    REFERENCE: ClassVar[Phase] = Phase.REFERENCE
 
 
 class _Mode:
     """:class:`Mode` members as plain class attributes (as :class:`_Phase`)."""
 
-    IDLE = Mode.IDLE
-    FINE = Mode.FINE
-    COARSE = Mode.COARSE
-    AUTO = Mode.AUTO
-    OPEN_LOOP = Mode.OPEN_LOOP
-    FAULT = Mode.FAULT
+    IDLE: ClassVar[Mode] = Mode.IDLE
+    FINE: ClassVar[Mode] = Mode.FINE
+    COARSE: ClassVar[Mode] = Mode.COARSE
+    AUTO: ClassVar[Mode] = Mode.AUTO
+    OPEN_LOOP: ClassVar[Mode] = Mode.OPEN_LOOP
+    FAULT: ClassVar[Mode] = Mode.FAULT
 
 
 class Firmware:
@@ -1161,7 +1162,7 @@ class Firmware:
         horizon = freq * self._lease_horizon_s
         if horizon < n:
             n = horizon
-        n = 1 if n < 1.0 else (_MAX_LEASE if n >= _MAX_LEASE else int(n))
+        n_lease = 1 if n < 1.0 else (_MAX_LEASE if n >= _MAX_LEASE else int(n))
         gen = self._generator
         base = self._periods or 0
         if gen in (GEN_RUNNING, GEN_FINISHING):
@@ -1174,9 +1175,9 @@ class Firmware:
         prev = self._drive
         if (type(prev) is DriveSawtooth and prev.amplitude_v == amp and prev.frequency_hz == freq
                 and prev.rise_fraction == rise and gen != GEN_IDLE and prev.lease_end is not None
-                and base + (n + 1) // 2 <= prev.lease_end <= base + n):
+                and base + (n_lease + 1) // 2 <= prev.lease_end <= base + n_lease):
             return prev
-        return DriveSawtooth(amp, freq, rise, base + n)
+        return DriveSawtooth(amp, freq, rise, base + n_lease)
 
     def _on_periods(self, n: int, completed: SawtoothCommand | None) -> None:
         """The board completed ``n`` sawtooth periods since the last sample, running

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+import protocol  # noqa: F401  (first: it loads the compiled build of the hot path if there is one)
+
 if TYPE_CHECKING:
     from virtual_board.board import BoardReading, BoardSnapshot, BoardStatus, VirtualBoard
     from virtual_board.config import BoardConfig

@@ -143,10 +143,12 @@ class Amplifier:
         self.mode = _DC
 
     def command_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None,
-                         lease_end: int | None = None) -> None:
+                         lease_end: int | float | None = None) -> None:
         """Run the sawtooth generator (parameters apply at the next period boundary) until the
         completed-period count reaches ``lease_end`` (an int, read modulo 128 within +-64 of
-        the present count; None = no lease of its own)."""
+        the present count; None = no lease of its own; a whole float is taken as its int,
+        anything else is refused with ValueError: hence ``int | float``, which the compiled
+        build checks no further)."""
         # (an int, the per-tick case, is checked by its type alone: this runs every coarse tick)
         if lease_end is not None and type(lease_end) is not int and not (
                 isinstance(lease_end, (int, float)) and math.isfinite(lease_end) and lease_end == int(lease_end)):

@@ -55,6 +55,7 @@ from protocol.enums import BoardFault, BoardMode, GeneratorState
 from virtual_board.amplifier import Amplifier
 from virtual_board.config import BoardConfig
 from virtual_board.contact import Contact
+from virtual_board.errors import DriveRefused
 from virtual_board.index import TRUTH_FRAMES, IndexChannel
 from virtual_board.interferometer import Interferometer
 from virtual_board.plant import SERIES_ABS_A, SubStepPlant
@@ -70,10 +71,6 @@ _WATCHDOG = int(BoardFault.WATCHDOG)
 _LEASE = int(BoardFault.LEASE)
 
 
-class DriveRefused(RuntimeError):
-    """A drive command while the board's link watchdog is latched: like a real driver board
-    after a watchdog trip, it stays at 0 V until CLEAR_BOARD_FAULT (never resumed by the
-    next drive that happens to arrive, e.g. a stalled firmware's stale refresh)."""
 _NEVER = 1 << 62  # a period count no lease reaches
 _GEN_IDLE = int(GeneratorState.IDLE)
 _CLAMPED = int(BoardFault.CLAMPED)
@@ -327,7 +324,7 @@ class VirtualBoard:
             self._faults |= _CLAMPED
 
     def drive_sawtooth(self, amplitude_v: float, frequency_hz: float, rise_fraction: float | None = None,
-                       lease_end: int | None = None) -> None:
+                       lease_end: int | float | None = None) -> None:
         """Run the sawtooth generator (signed amplitude V, frequency Hz, rise fraction 0..1);
         no period starts once the completed-period count has reached ``lease_end`` (read
         modulo 128 within +-64 of the present count): the generator parks at 0 V until the

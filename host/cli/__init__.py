@@ -34,6 +34,7 @@ _COMMAND_MODULES = (
     "host.cli.bench",
     "host.cli.sweep",
     "host.cli.monitor",
+    "host.cli.native",
 )
 
 
