@@ -405,10 +405,49 @@ def plant_part(repeats: int, sample_s: float, n_pieces: int, ivp_method: str = "
 LOCKSTEP_RTF_TARGET = 2.0
 
 
-def lockstep_part(repeats: int, targets_m: Sequence[float] = (1e-3,), seed: int = 1) -> dict[str, Any]:
-    """``run_moves(targets, seed, via_protocol=True)`` vs ``via_protocol=False``, interleaved."""
-    from host.sim.lockstep import run_moves
+# the pure-Python baseline of a compiled build: the same move in a child process that loads
+# no build (STICKSLIP_NATIVE=0), one unmeasured warm-up move, then the move timed there as
+# timed() times it here (its start-up is not in the figure)
+_PURE_CHILD = """
+import json, sys, time
+from host.analysis.bench import timed
+from host.sim.lockstep import run_moves
+from protocol import native
+assert not native.status().active
+args = json.loads(sys.argv[1])
+run_moves(args["targets"], seed=args["seed"], via_protocol=True)
+box = []
+def run():
+    report, _ = run_moves(args["targets"], seed=args["seed"], via_protocol=True)
+    box.append(report)
+    return float(report["ticks"])
+t = timed(run)
+print(json.dumps({"timing": [t.units, t.wall_s, t.cpu_s, t.thread_s], "report": box[0]}))
+"""
 
+
+def _pure_python_run(targets_m: Sequence[float], seed: int) -> tuple[Timing, dict[str, Any]]:
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, STICKSLIP_NATIVE="0")
+    proc = subprocess.run([sys.executable, "-c", _PURE_CHILD, json.dumps({"targets": list(targets_m), "seed": seed})],
+                          env=env, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the pure-Python lock-step child failed: {proc.stderr.strip().splitlines()[-1:]}")
+    out = json.loads(proc.stdout)
+    return Timing(*out["timing"]), out["report"]
+
+
+def lockstep_part(repeats: int, targets_m: Sequence[float] = (1e-3,), seed: int = 1) -> dict[str, Any]:
+    """``run_moves(targets, seed, via_protocol=True)`` vs ``via_protocol=False``, interleaved;
+    with a compiled build loaded (``protocol.native``) also the protocol path as pure Python
+    in a child process, in the same rounds, and whether its reports are identical."""
+    from host.sim.lockstep import run_moves
+    from protocol import native
+
+    compiled = native.status()
     reports: dict[str, list[dict[str, Any]]] = {"protocol": [], "direct": []}
 
     def path(name: str, via: bool) -> Callable[[], float]:
@@ -418,30 +457,51 @@ def lockstep_part(repeats: int, targets_m: Sequence[float] = (1e-3,), seed: int 
             return float(report["ticks"])
         return run
 
-    runs = interleave([("protocol", path("protocol", True)), ("direct", path("direct", False))], repeats)
+    runs: dict[str, list[Timing]] = {"protocol": [], "direct": []}
+    pure: list[Timing] = []
+    pure_reports: list[dict[str, Any]] = []
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    for _ in range(repeats):  # interleave(), with the child's round in between when compiled
+        for name, fn in (("protocol", path("protocol", True)), ("direct", path("direct", False))):
+            runs[name].append(timed(fn))
+        if compiled.active:
+            t, r = _pure_python_run(targets_m, seed)
+            pure.append(t)
+            pure_reports.append(r)
     first = reports["protocol"][0]
     out: dict[str, Any] = {
         "targets_m": list(targets_m), "seed": seed, "tick_hz": first["config"]["tick_hz"],
         "sim_time_s": first["sim_time_s"], "ticks": first["ticks"],
+        "native": {"active": compiled.active, "reason": compiled.reason, "modules": list(compiled.modules)},
         # identical arguments give identical reports (each path against its own first run)
         "deterministic": all(r == rs[0] for rs in reports.values() for r in rs),
         "targets_reached": all(t.get("reached", False) for rs in reports.values() for r in rs
                                for t in r["targets"]),
         "paths": {},
     }
-    for name, ts in runs.items():
-        sim = [r["sim_time_s"] for r in reports[name]]
-        out["paths"][name] = {
-            "sim_time_s": sim[0], "ticks": reports[name][0]["ticks"],
+
+    def figures(ts: Sequence[Timing], sim: Sequence[float], ticks: int) -> dict[str, Any]:
+        return {
+            "sim_time_s": sim[0], "ticks": ticks,
             "wall_us_per_tick": summary([t.wall_s / t.units * 1e6 for t in ts]),
             "cpu_us_per_tick": summary([t.cpu_s / t.units * 1e6 for t in ts]),
             "thread_cpu_us_per_tick": summary([t.thread_s / t.units * 1e6 for t in ts]),
             "rtf": summary([s / t.wall_s for s, t in zip(sim, ts, strict=True)]),
             "cpu_rtf": summary([s / max(t.cpu_s, 1e-12) for s, t in zip(sim, ts, strict=True)]),
         }
+
+    for name, ts in runs.items():
+        out["paths"][name] = figures(ts, [r["sim_time_s"] for r in reports[name]], reports[name][0]["ticks"])
     p, d = out["paths"]["protocol"], out["paths"]["direct"]
     out["direct_over_protocol"] = ratio_summary(d["rtf"]["samples"], p["rtf"]["samples"])
     out["direct_over_protocol_cpu"] = ratio_summary(d["cpu_rtf"]["samples"], p["cpu_rtf"]["samples"])
+    if pure:
+        q = out["paths"]["protocol_pure_python"] = figures(pure, [r["sim_time_s"] for r in pure_reports],
+                                                           pure_reports[0]["ticks"])
+        out["native_over_pure_python_cpu"] = ratio_summary(p["cpu_rtf"]["samples"], q["cpu_rtf"]["samples"])
+        # the compiled build's promise: the same numbers (the JSON report of every run)
+        out["pure_python_identical"] = all(r == first for r in pure_reports)
     out["acceptance"] = {"protocol_rtf_min": LOCKSTEP_RTF_TARGET,
                          "met_wall": p["rtf"]["median"] >= LOCKSTEP_RTF_TARGET,
                          "met_cpu": p["cpu_rtf"]["median"] >= LOCKSTEP_RTF_TARGET}

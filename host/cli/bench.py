@@ -64,9 +64,15 @@ def _rows(data: dict[str, Any]) -> list[tuple[str, str]]:
             q = p[name]
             return (f"{name} RTF {q['rtf']['median']:.3f} (CPU RTF {q['cpu_rtf']['median']:.3f}), "
                     f"{q['wall_us_per_tick']['median']:.1f} us/tick wall, {q['cpu_us_per_tick']['median']:.1f} CPU")
+        nat = ls["native"]
         rows.append(("lock-step", f"{one('protocol')}; {one('direct')}; direct/protocol "
                                   f"x{_m(ls['direct_over_protocol'], '.2f')}; {ls['ticks']} ticks, n={ls['repeats']}, "
-                                  f"load {_load(ls['loadavg_start'])}->{_load(ls['loadavg_end'])}"))
+                                  f"load {_load(ls['loadavg_start'])}->{_load(ls['loadavg_end'])}; compiled build "
+                                  f"{'active' if nat['active'] else 'not active (' + nat['reason'] + ')'}"))
+        if "protocol_pure_python" in p:
+            rows.append(("pure Python", f"{one('protocol_pure_python')} (a child process, no build); compiled/pure "
+                                        f"CPU x{_m(ls['native_over_pure_python_cpu'], '.2f')}; reports "
+                                        f"{'identical' if ls['pure_python_identical'] else 'DIFFERENT'}"))
     if "wallclock" in data:
         w, p = data["wallclock"], data["wallclock"]["paths"]
         for r in w["rates"]:
