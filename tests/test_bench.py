@@ -17,6 +17,7 @@ from host.analysis import bench
 from host.analysis.bench_codec import framed_roundtrip
 from host.cli import main
 from host.cli.bench import _rows
+from protocol import native
 from protocol.messages import spec
 
 TINY = bench.Workload(repeats={"codec": 2, "plant": 2, "lockstep": 2, "wallclock": 1}, sample_s=0.003,
@@ -106,7 +107,15 @@ def test_lockstep_part(data: dict[str, Any]) -> None:
     _common(ls)
     assert ls["deterministic"] and ls["targets_reached"]
     assert ls["ticks"] > 0 and ls["sim_time_s"] > 0 and ls["tick_hz"] == 20_000
-    assert set(ls["paths"]) == {"protocol", "direct"}
+    # with a compiled build loaded, the pure-Python protocol path runs beside it (a child
+    # process) and must give the same reports
+    assert ls["native"]["active"] is native.status().active
+    pure = {"protocol_pure_python"} if ls["native"]["active"] else set()
+    assert set(ls["paths"]) == {"protocol", "direct"} | pure
+    if pure:
+        assert ls["pure_python_identical"] is True
+        _stats(ls["native_over_pure_python_cpu"])
+        assert ls["paths"]["protocol_pure_python"]["ticks"] == ls["ticks"]
     for path in ls["paths"].values():
         for key in ("wall_us_per_tick", "cpu_us_per_tick", "thread_cpu_us_per_tick", "rtf", "cpu_rtf"):
             _stats(path[key])
