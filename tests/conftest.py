@@ -16,15 +16,14 @@ its parent is gone, so a killed session leaves no burner behind. The header name
 the summary reports the CPU time they took. ``.ci/run`` runs the end-to-end process tests
 once in this mode; wall-clock bounds there must hold on a loaded machine.
 
-Bytecode: under ``PYTHONDONTWRITEBYTECODE`` the session compiles the package once for the
-child processes it starts, so that they do not each compile it again, and removes that
-bytecode at the end (:func:`_share_bytecode`).
+Bytecode: under ``PYTHONDONTWRITEBYTECODE`` the session and every process it starts keep
+bytecode in a cache outside the checkout, compiled and rewritten once
+(:func:`_bytecode_outside_the_tree`).
 """
 
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 import threading
@@ -142,31 +141,63 @@ except ImportError:  # pragma: no cover - hypothesis is a test dependency
 
 #: the packages the tests' child processes import (boards, firmwares, CLI runs)
 _PACKAGES = ("protocol", "firmware_py", "host", "virtual_board")
-#: the ``__pycache__`` directories this session created (removed when it ends)
-_pycache_made: list[Path] = []
 
 
-def _share_bytecode(config: pytest.Config) -> None:
-    """Under ``PYTHONDONTWRITEBYTECODE`` (CI sets it) every child python the tests start
-    (boards, firmwares, CLI runs: ~136 a session) compiled the package from source again,
-    50-90 ms of CPU each (measured, interleaved, on the imports of a firmware process); the
-    compilation here takes ~0.35 s once. The flag stops writing
-    bytecode, not reading it: the session compiles the package once, before any test, into
-    its usual ``__pycache__`` directories (:mod:`compileall`; Python checks each entry
-    against its source's mtime and size), and removes the ones it created when it ends, so
-    the tree is left as found. No source or test is changed by it."""
+def _bytecode_cache() -> Path:
+    """Where the session keeps bytecode under ``PYTHONDONTWRITEBYTECODE``: outside the
+    checkout, in the user's cache (kept between sessions; Python and pytest check every
+    entry against its source's mtime and size, so an edit is never missed)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "stickslip" / "pycache"
+
+
+def _bytecode_outside_the_tree(config: pytest.Config) -> None:
+    """``PYTHONDONTWRITEBYTECODE`` (CI sets it) keeps bytecode out of the checkout, but it
+    also made every process of a session compile from source again: the two workers each
+    rewrote the asserts of ~150 modules (the test files and the plugins' packages,
+    hypothesis's 74 among them: 5-7 s of CPU each), and each of the ~140 child pythons
+    the tests start (boards, firmwares, CLI runs) compiled the package again (50-90 ms).
+    So the session (before xdist starts its workers) keeps bytecode in
+    :func:`_bytecode_cache` instead, for itself and every process it starts
+    (``PYTHONPYCACHEPREFIX``), and compiles the package and rewrites the test files there
+    once, before any test. The checkout stays as it was; a prefix the user set is kept."""
     if _is_xdist_worker(config) or not os.environ.get("PYTHONDONTWRITEBYTECODE"):
         return
+    prefix = os.environ.get("PYTHONPYCACHEPREFIX") or str(_bytecode_cache())
+    try:
+        Path(prefix).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # no cache to write: compile as before
+    os.environ.pop("PYTHONDONTWRITEBYTECODE")
+    os.environ["PYTHONPYCACHEPREFIX"] = prefix
+    sys.dont_write_bytecode = False
+    sys.pycache_prefix = prefix
     import compileall
     import importlib.util
 
     for name in _PACKAGES:
         spec = importlib.util.find_spec(name)
         for location in (spec.submodule_search_locations or []) if spec else []:
-            root = Path(location)
-            before = set(root.rglob("__pycache__"))
-            compileall.compile_dir(root, quiet=1)
-            _pycache_made.extend(sorted(set(root.rglob("__pycache__")) - before))
+            compileall.compile_dir(location, quiet=1)
+    _rewrite_test_files_once(config)
+
+
+def _rewrite_test_files_once(config: pytest.Config) -> None:
+    """Rewrite the test files' asserts into the bytecode cache here, once, rather than in
+    both workers at the same time (each then finds the rewritten module). Uses pytest's
+    own rewriting functions; if they are not there (another pytest), the workers rewrite."""
+    try:
+        from _pytest.assertion import rewrite as rw
+
+        state = config.stash[rw.assertstate_key]
+        for fn in sorted(Path(__file__).parent.glob("test_*.py")):
+            pyc = rw.get_cache_dir(fn) / (fn.name[:-3] + rw.PYC_TAIL)
+            if rw._read_pyc(fn, pyc, state.trace) is None:
+                pyc.parent.mkdir(parents=True, exist_ok=True)
+                source_stat, co = rw._rewrite_test(fn, config)
+                rw._write_pyc(state, co, source_stat, pyc)
+    except (ImportError, AttributeError, KeyError, TypeError, OSError):
+        return
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -174,12 +205,7 @@ def pytest_configure(config: pytest.Config) -> None:
     # pytest-xdist registers it too; without xdist (-p no:xdist) the group is a plain mark
     config.addinivalue_line("markers", "xdist_group(name): run on one xdist worker, whole (tests/conftest.py)")
     _burner_count(config)  # a bad STICKSLIP_CPU_BURNERS is a usage error before anything runs
-    _share_bytecode(config)
-
-
-def pytest_unconfigure(config: pytest.Config) -> None:
-    while _pycache_made:
-        shutil.rmtree(_pycache_made.pop(), ignore_errors=True)
+    _bytecode_outside_the_tree(config)
 
 
 #: test modules in order of their measured worker-seconds, heaviest first (BENCHMARKS.md, "Test
