@@ -24,10 +24,17 @@ generated function is kept on the spec (``spec.source``) for reading and debuggi
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import importlib.util
+import marshal
 import math
 import numbers
 import operator
+import os
 import struct
+import sys
+import types
 from collections.abc import Callable
 from enum import IntEnum, IntFlag
 from typing import TYPE_CHECKING, Any
@@ -39,7 +46,7 @@ from protocol.framing import CRC_C, CRC_INIT, CRC_TABLE
 if TYPE_CHECKING:
     from protocol.messages import Field, MessageSpec
 
-__all__ = ["field_encoder", "field_decoder", "flag_mask", "Generated", "generate"]
+__all__ = ["field_encoder", "field_decoder", "flag_mask", "Generated", "generate", "save_code_cache"]
 
 _INT_FMT = {"u8": "B", "i8": "b", "u16": "H", "i16": "h", "u32": "I", "i32": "i", "u64": "Q", "i64": "q"}
 _SOF = 0x7E
@@ -338,6 +345,79 @@ def _decode_expr(i: int, f: Field, raw: str, ns: dict[str, Any], checks: list[st
     return f"{raw} * DS{i}" if kind == "scaled" else raw
 
 
+class _CodeCache:
+    """The compiled code of the generated sources, kept between processes: ``compile`` of
+    the table's ~40 codecs is ~65 ms of every process's start (a board, a firmware, each
+    CLI command), the rest of the generation ~10 ms. Entries are keyed by a hash of the
+    source text and the interpreter's bytecode magic, so a changed table, generator or
+    Python never finds an old entry. One file beside this module's bytecode
+    (``__pycache__``, or under ``sys.pycache_prefix``), read once and written once (atomic
+    rename) when something new was compiled; never written under
+    ``sys.dont_write_bytecode``. Any problem with the file only means compiling again."""
+
+    def __init__(self) -> None:
+        self._entries: dict[bytes, types.CodeType] | None = None
+        self._new = False
+        #: sources compiled in this process (0 when every codec came from the file)
+        self.compiled = 0
+
+    @staticmethod
+    def path() -> str:
+        base = importlib.util.cache_from_source(__file__)  # .../__pycache__/codegen.cpython-311.pyc
+        return base[: -len(".pyc")] + ".codecs"
+
+    def _load(self) -> dict[bytes, types.CodeType]:
+        entries: dict[bytes, types.CodeType] = {}
+        try:
+            with open(self.path(), "rb") as f:
+                if f.read(len(importlib.util.MAGIC_NUMBER)) == importlib.util.MAGIC_NUMBER:
+                    loaded = marshal.load(f)
+                    if isinstance(loaded, dict):
+                        entries = {k: v for k, v in loaded.items()
+                                   if isinstance(k, bytes) and isinstance(v, types.CodeType)}
+        except (OSError, EOFError, ValueError, TypeError):
+            pass
+        return entries
+
+    def code(self, source: str, filename: str) -> types.CodeType:
+        if self._entries is None:
+            self._entries = self._load()
+        key = hashlib.sha256(importlib.util.MAGIC_NUMBER + filename.encode() + b"\0" + source.encode()).digest()
+        co = self._entries.get(key)
+        if co is None:
+            co = compile(source, filename, "exec")
+            self._entries[key] = co
+            self._new = True
+            self.compiled += 1
+        return co
+
+    def save(self) -> None:
+        """Write the file if something was compiled (called once the table is built)."""
+        if not self._new or self._entries is None or sys.dont_write_bytecode:
+            return
+        self._new = False
+        path = self.path()
+        try:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            tmp = f"{path}.{os.getpid()}.tmp"
+            with open(tmp, "wb") as f:
+                f.write(importlib.util.MAGIC_NUMBER)
+                marshal.dump(self._entries, f)
+            os.replace(tmp, path)
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+_CODE_CACHE = _CodeCache()
+
+
+def save_code_cache() -> None:
+    """Keep what :func:`generate` compiled for the next process (``protocol.messages``
+    calls it once, after the whole table)."""
+    _CODE_CACHE.save()
+
+
 def generate(m: MessageSpec, message_class: Callable[..., Any]) -> Generated:
     """Compile the codec of one message (raises ``ValueError`` for an impossible layout);
     ``decode_message`` builds ``message_class(name, values, seq, node, payload)``."""
@@ -424,6 +504,6 @@ def generate(m: MessageSpec, message_class: Callable[..., Any]) -> Generated:
     src += ["def decode_message(p, seq, node):", *dec_head,
             f"    return make_message(NAME, {dec_dict}, seq, node, p if type(p) is bytes else bytes(p))", ""]
     source = "\n".join(src)
-    exec(compile(source, f"<codec {m.name}>", "exec"), ns)  # noqa: S102 - our own generated source
+    exec(_CODE_CACHE.code(source, f"<codec {m.name}>"), ns)  # noqa: S102 - our own generated source
     return Generated(ns["pack"], ns["encode"], ns["frame"], ns["frame_values"], ns["decode"], ns["decode_message"],
                      payload, source, tuple(offsets))

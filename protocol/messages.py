@@ -32,7 +32,7 @@ from enum import Enum, IntEnum, IntFlag
 from types import MappingProxyType
 from typing import Any
 
-from protocol.codegen import flag_mask, generate
+from protocol.codegen import flag_mask, generate, save_code_cache
 from protocol.enums import (
     Access,
     BoardFault,
@@ -613,6 +613,7 @@ _TABLE: tuple[MessageSpec, ...] = (
 
 for _m in _TABLE:
     _compile(_m)
+save_code_cache()  # the compiled codecs for the next process (protocol.codegen._CodeCache)
 
 MESSAGES: tuple[MessageSpec, ...] = _TABLE
 _BY_ID: dict[int, MessageSpec] = {m.id: m for m in _TABLE}  # plain dicts for the hot paths

@@ -3,7 +3,12 @@ and error for error (protocol.codegen)."""
 
 from __future__ import annotations
 
+import json
+import os
 import struct
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -132,3 +137,50 @@ def test_missing_and_unknown_keys_are_named() -> None:
 def test_the_generated_source_is_kept_for_reading() -> None:
     src = BY_NAME["BOARD_SAMPLE"].source
     assert "def pack(" in src and "def decode(p):" in src and "def frame(seq," in src
+
+
+# ---------------------------------------------------------------- the compiled-code cache
+_CACHE_PROBE = """
+import hashlib, json, sys
+import protocol.codegen as cg
+from protocol.messages import MESSAGES
+import marshal
+h = hashlib.sha256()
+for m in MESSAGES:  # the sources and the code of every generated function
+    h.update(m.source.encode())
+    for fn in (m.pack, m.encode, m.frame, m.frame_values, m.decode, m.decode_message):
+        h.update(marshal.dumps(fn.__code__))
+print(json.dumps({"compiled": cg._CODE_CACHE.compiled, "path": cg._CodeCache.path(), "digest": h.hexdigest(),
+                  "n": len(cg._CODE_CACHE._entries or {})}))
+"""
+
+
+def _probe(prefix: Path, *, write: bool = True) -> dict[str, Any]:
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONDONTWRITEBYTECODE", "PYTHONPYCACHEPREFIX")}
+    env["PYTHONPYCACHEPREFIX"] = str(prefix)
+    if not write:
+        env["PYTHONDONTWRITEBYTECODE"] = "1"
+    # -c: the probe itself is not a module; the package's bytecode goes to the prefix too
+    out = subprocess.run([sys.executable, "-c", _CACHE_PROBE], env=env, capture_output=True, text=True,
+                         timeout=60, check=True, stdin=subprocess.DEVNULL)
+    result: dict[str, Any] = json.loads(out.stdout)
+    return result
+
+
+def test_the_compiled_codecs_are_kept_for_the_next_process_and_give_the_same_codecs(tmp_path: Path) -> None:
+    first = _probe(tmp_path / "pyc")
+    assert first["compiled"] == first["n"] == len(MESSAGES)
+    cache = Path(first["path"])
+    assert cache.is_file() and str(cache).startswith(str(tmp_path)) and cache.name.endswith(".codecs")
+    second = _probe(tmp_path / "pyc")
+    # the second process compiled nothing (no new entry) and built the same codecs
+    assert second["compiled"] == 0 and second["n"] == len(MESSAGES)
+    assert second["digest"] == first["digest"]
+    # a damaged file is only a miss: the codecs are compiled again, the same
+    cache.write_bytes(cache.read_bytes()[:100])
+    third = _probe(tmp_path / "pyc")
+    assert third["digest"] == first["digest"] and third["compiled"] == len(MESSAGES)
+    # PYTHONDONTWRITEBYTECODE: read, never written
+    fresh = tmp_path / "ro"
+    ro = _probe(fresh, write=False)
+    assert ro["digest"] == first["digest"] and not Path(ro["path"]).exists()
