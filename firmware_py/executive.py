@@ -30,14 +30,17 @@ Contract
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from firmware_py.clocks import TickSource
 from firmware_py.errors import TaskError
+
+if TYPE_CHECKING:  # numpy only for histogram(): a firmware process does not load it
+    import numpy as np
 
 __all__ = [
     "Executive",
@@ -95,8 +98,14 @@ class LatenessStats:
             raise ValueError(f"quantile {q!r} outside [0, 100]")
         if self.count == 0:
             return 0
-        rank = max(1, int(np.ceil(q / 100.0 * self.count)))
-        i = int(np.searchsorted(np.cumsum(np.asarray(self._counts, dtype=np.int64)), rank))
+        rank = max(1, math.ceil(q / 100.0 * self.count))
+        # the first bin whose running count reaches the rank (numpy's searchsorted of the
+        # cumulative sum, written out: the firmware process does not load numpy for it)
+        i, running = 0, 0
+        for i, c in enumerate(self._counts):  # noqa: B007 - i is the result
+            running += c
+            if running >= rank:
+                break
         return min((i + 1) * self.bin_ns, self.max_ns)
 
     @property
@@ -113,6 +122,8 @@ class LatenessStats:
 
     def histogram(self) -> tuple[np.ndarray, np.ndarray]:
         """``(lower_edges_ns, counts)``; the last bin is the overflow bin."""
+        import numpy as np
+
         edges = np.arange(len(self._counts), dtype=np.int64) * self.bin_ns
         return edges, np.asarray(self._counts, dtype=np.int64)
 

@@ -33,8 +33,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 __all__ = ["SubStepModel", "plan_profile"]
 
 
@@ -96,6 +94,10 @@ def plan_profile(
     """
     if not (tick_s > 0.0 and rate_v_per_s > 0.0 and v_max >= 0.0 and max_ticks >= 1):
         raise ValueError("plan_profile: tick, rate and max_ticks must be > 0, v_max >= 0")
+    # numpy here, not at the top: only a 2-DOF move plans a profile, and a firmware process
+    # that never does starts ~0.1 s sooner without it
+    import numpy as np
+
     g, p = model.gain_m_per_v, model.pole_rad_s
     u_ss = target_m / g
     step_v = rate_v_per_s * tick_s
