@@ -215,8 +215,8 @@ HEAVY_FIRST = (
     "test_fault_matrix.py", "test_processes.py", "test_e2e_processes.py", "test_closed_loop.py",
     "test_cli_host.py", "test_reference.py", "test_timing.py", "test_faults_processes.py",
     "test_readme_examples.py", "test_realtime.py", "test_sweep.py", "test_protocol_messages.py",
-    "test_protocol_can.py", "test_protocol_framing.py", "test_supervisor_campaign.py", "test_can_stack.py",
-    "test_design.py",
+    "test_native.py", "test_protocol_can.py", "test_protocol_framing.py", "test_supervisor_campaign.py",
+    "test_can_stack.py", "test_design.py",
 )
 _SHARED_SCOPES = ("module", "package", "class")
 

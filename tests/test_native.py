@@ -46,15 +46,38 @@ _MOVES = [
     ["--target", "50um", "--target", "-50um", "--seed", "5", "--tick-hz", "10000"],
 ]
 
+# every move's `sim move --json` in one plain-Python process (one start-up, not five)
+_PURE_MOVES = """
+import contextlib, io, json, sys
+from host.cli import main
+from protocol import native
+assert not native.status().active, native.status()
+out = []
+for move in json.loads(sys.argv[1]):
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["sim", "move", *move, "--json"]) == 0
+    out.append(buf.getvalue())
+print(json.dumps(out))
+"""
+
 
 @needs_build
-@pytest.mark.parametrize("move", _MOVES, ids=["uf", "bc", "2dof-jitter", "mismatch-nolimit", "10khz"])
-def test_compiled_and_pure_python_give_the_same_sim_move_bit_for_bit(move: list[str]) -> None:
-    args = ["sim", "move", *move, "--json"]
-    pure, compiled = _run(args, pure=True), _run(args, pure=False)
-    assert json.loads(compiled)["targets"], compiled  # a real result, not an empty one
-    assert all(t["reached"] for t in json.loads(compiled)["targets"])
-    assert compiled == pure
+def test_compiled_and_pure_python_give_the_same_sim_move_bit_for_bit(capsys: pytest.CaptureFixture[str]) -> None:
+    from host.cli import main
+
+    env = dict(os.environ, STICKSLIP_NATIVE="0")
+    proc = subprocess.run([sys.executable, "-c", _PURE_MOVES, json.dumps(_MOVES)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr
+    pure = json.loads(proc.stdout)
+    assert len(pure) == len(_MOVES)
+    for move, expected in zip(_MOVES, pure, strict=True):
+        assert main(["sim", "move", *move, "--json"]) == 0  # here: this process runs the build
+        compiled = capsys.readouterr().out
+        targets = json.loads(compiled)["targets"]
+        assert targets and all(t["reached"] for t in targets), (move, compiled)  # a real result
+        assert compiled == expected, move
 
 
 @needs_build
@@ -69,6 +92,8 @@ def test_a_process_loads_every_compiled_module_from_the_build() -> None:
         assert mod.__file__.endswith(".so")
     out = json.loads(_run(["native", "status", "--json"], pure=True))
     assert out["active"] is False and out["reason"] == "disabled by STICKSLIP_NATIVE=0"
+    out = json.loads(_run(["native", "status", "--json"], pure=False))
+    assert out["active"] is True and out["directory"] == st.directory
 
 
 def _copy_sources(dest: Path) -> Path:
