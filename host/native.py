@@ -78,6 +78,13 @@ def build(*, force: bool = False, jobs: int | None = None, verbose: bool = False
     """Compile the hot-path modules for the present sources (nothing to do if that build
     exists, unless ``force``). Raises :class:`BuildError` with a one-line reason."""
     try:
+        return _build(force=force, jobs=jobs, verbose=verbose)
+    except OSError as exc:  # an unwritable cache, a full disk: one line, not a traceback
+        raise BuildError(f"{exc.strerror or exc} ({exc.filename or native.cache_root()})") from exc
+
+
+def _build(*, force: bool, jobs: int | None, verbose: bool) -> BuildResult:
+    try:
         import mypyc  # noqa: F401
     except ImportError as exc:
         raise BuildError("mypyc is not installed: pip install 'stickslip[native]' (mypy carries it)") from exc

@@ -173,3 +173,15 @@ def test_a_fresh_process_without_a_build_runs_pure_python_and_says_why(tmp_path:
     st = _status_in_fresh_process(dict(base, STICKSLIP_NATIVE="0"))
     assert st == {"active": False, "reason": "disabled by STICKSLIP_NATIVE=0", "directory": "", "digest": "",
                   "modules": []}
+
+
+def test_a_build_that_cannot_be_written_fails_with_one_line_and_exit_1(tmp_path: Path) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    env = dict(os.environ, STICKSLIP_NATIVE_DIR=str(blocker / "cache"))  # a directory inside a file
+    proc = subprocess.run([sys.executable, "-m", "host.cli", "native", "build"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("stickslip: error: native build: ") and "Not a directory" in lines[0]
+    assert not any(blocker.parent.glob("**/manifest.json"))
