@@ -391,9 +391,10 @@ class _CodeCache:
             self.compiled += 1
         return co
 
-    def save(self) -> None:
-        """Write the file if something was compiled (called once the table is built)."""
-        if not self._new or self._entries is None or sys.dont_write_bytecode:
+    def save(self, *, force: bool = False) -> None:
+        """Write the file if something was compiled (called once the table is built);
+        ``force``: write it even if nothing was, and under ``sys.dont_write_bytecode``."""
+        if self._entries is None or (not force and (not self._new or sys.dont_write_bytecode)):
             return
         self._new = False
         path = self.path()
@@ -412,10 +413,12 @@ class _CodeCache:
 _CODE_CACHE = _CodeCache()
 
 
-def save_code_cache() -> None:
+def save_code_cache(*, force: bool = False) -> None:
     """Keep what :func:`generate` compiled for the next process (``protocol.messages``
-    calls it once, after the whole table)."""
-    _CODE_CACHE.save()
+    calls it once, after the whole table). ``force`` writes the file even under
+    ``PYTHONDONTWRITEBYTECODE`` (the test session does, into the ``__pycache__`` it removes
+    when it ends, so that its child processes do not each compile the codecs)."""
+    _CODE_CACHE.save(force=force)
 
 
 def generate(m: MessageSpec, message_class: Callable[..., Any]) -> Generated:

@@ -16,14 +16,15 @@ its parent is gone, so a killed session leaves no burner behind. The header name
 the summary reports the CPU time they took. ``.ci/run`` runs the end-to-end process tests
 once in this mode; wall-clock bounds there must hold on a loaded machine.
 
-Bytecode: under ``PYTHONDONTWRITEBYTECODE`` the session and every process it starts keep
-bytecode in a cache outside the checkout, compiled and rewritten once
-(:func:`_bytecode_outside_the_tree`).
+Bytecode: under ``PYTHONDONTWRITEBYTECODE`` the session compiles the package, the codecs
+and the test files' rewritten asserts once for every process it starts, and removes that
+bytecode at the end (:func:`_share_bytecode`).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -143,49 +144,50 @@ except ImportError:  # pragma: no cover - hypothesis is a test dependency
 _PACKAGES = ("protocol", "firmware_py", "host", "virtual_board")
 
 
-def _bytecode_cache() -> Path:
-    """Where the session keeps bytecode under ``PYTHONDONTWRITEBYTECODE``: outside the
-    checkout, in the user's cache (kept between sessions; Python and pytest check every
-    entry against its source's mtime and size, so an edit is never missed)."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "stickslip" / "pycache"
+#: the ``__pycache__`` directories this session created (removed when it ends)
+_pycache_made: list[Path] = []
 
 
-def _bytecode_outside_the_tree(config: pytest.Config) -> None:
-    """``PYTHONDONTWRITEBYTECODE`` (CI sets it) keeps bytecode out of the checkout, but it
-    also made every process of a session compile from source again: the two workers each
-    rewrote the asserts of ~150 modules (the test files and the plugins' packages,
-    hypothesis's 74 among them: 5-7 s of CPU each), and each of the ~140 child pythons
-    the tests start (boards, firmwares, CLI runs) compiled the package again (50-90 ms).
-    So the session (before xdist starts its workers) keeps bytecode in
-    :func:`_bytecode_cache` instead, for itself and every process it starts
-    (``PYTHONPYCACHEPREFIX``), and compiles the package and rewrites the test files there
-    once, before any test. The checkout stays as it was; a prefix the user set is kept."""
+def _share_bytecode(config: pytest.Config) -> None:
+    """Under ``PYTHONDONTWRITEBYTECODE`` (CI sets it) no process of a session writes
+    bytecode, so each compiled our package again: every child python the tests start
+    (boards, firmwares, CLI runs: ~140 a session, 50-90 ms each), each worker's rewrite of
+    the test files' asserts, and each process's ``compile`` of the generated codecs
+    (~65 ms). The flag stops writing bytecode, not reading it: the session, before xdist
+    starts its workers, compiles the package into its usual ``__pycache__`` directories
+    (:mod:`compileall`; Python checks each entry against its source's mtime and size),
+    writes the codecs' code cache there (``protocol.codegen``), rewrites the test files
+    into ``tests/__pycache__``, and removes every directory it created when it ends, so the
+    tree is left as found. Third-party packages keep the bytecode they were installed with.
+    (A ``PYTHONPYCACHEPREFIX`` for the whole session was tried: it hides that installed
+    bytecode, so a session with an empty prefix compiled numpy, scipy and the rest in every
+    child: 179-205 CPU-s against 147 warm, BENCHMARKS.md "Test suite".)"""
     if _is_xdist_worker(config) or not os.environ.get("PYTHONDONTWRITEBYTECODE"):
         return
-    prefix = os.environ.get("PYTHONPYCACHEPREFIX") or str(_bytecode_cache())
-    try:
-        Path(prefix).mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # no cache to write: compile as before
-    os.environ.pop("PYTHONDONTWRITEBYTECODE")
-    os.environ["PYTHONPYCACHEPREFIX"] = prefix
-    sys.dont_write_bytecode = False
-    sys.pycache_prefix = prefix
     import compileall
     import importlib.util
 
+    roots = [Path(__file__).parent]
     for name in _PACKAGES:
         spec = importlib.util.find_spec(name)
-        for location in (spec.submodule_search_locations or []) if spec else []:
-            compileall.compile_dir(location, quiet=1)
+        roots += [Path(p) for p in ((spec.submodule_search_locations or []) if spec else [])]
+    before = {r: set(r.rglob("__pycache__")) for r in roots}
+    for root in roots[1:]:
+        compileall.compile_dir(root, quiet=1)
+    import protocol.messages  # noqa: F401  (the codecs are generated at its import)
+    from protocol.codegen import save_code_cache
+
+    save_code_cache(force=True)
     _rewrite_test_files_once(config)
+    for root in roots:
+        _pycache_made.extend(sorted(set(root.rglob("__pycache__")) - before[root]))
 
 
 def _rewrite_test_files_once(config: pytest.Config) -> None:
-    """Rewrite the test files' asserts into the bytecode cache here, once, rather than in
-    both workers at the same time (each then finds the rewritten module). Uses pytest's
-    own rewriting functions; if they are not there (another pytest), the workers rewrite."""
+    """Rewrite the test files' asserts into ``tests/__pycache__`` here, once, rather than in
+    both workers at the same time (each then reads the rewritten module; pytest reads a
+    cached one even under ``PYTHONDONTWRITEBYTECODE``). Uses pytest's own rewriting
+    functions; if they are not there (another pytest), the workers rewrite as before."""
     try:
         from _pytest.assertion import rewrite as rw
 
@@ -200,12 +202,17 @@ def _rewrite_test_files_once(config: pytest.Config) -> None:
         return
 
 
+def pytest_unconfigure(config: pytest.Config) -> None:
+    while _pycache_made:
+        shutil.rmtree(_pycache_made.pop(), ignore_errors=True)
+
+
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "allow_leaks: the test may leave fds/threads/CAN channels open")
     # pytest-xdist registers it too; without xdist (-p no:xdist) the group is a plain mark
     config.addinivalue_line("markers", "xdist_group(name): run on one xdist worker, whole (tests/conftest.py)")
     _burner_count(config)  # a bad STICKSLIP_CPU_BURNERS is a usage error before anything runs
-    _bytecode_outside_the_tree(config)
+    _share_bytecode(config)
 
 
 #: test modules in order of their measured worker-seconds, heaviest first (BENCHMARKS.md, "Test
