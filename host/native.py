@@ -63,7 +63,6 @@ def _stage(dest: Path) -> str:
 
 
 _SETUP = """\
-import sys
 from mypyc.build import mypycify
 from setuptools import setup
 

@@ -352,11 +352,13 @@ class _CodeCache:
     source text and the interpreter's bytecode magic, so a changed table, generator or
     Python never finds an old entry. One file beside this module's bytecode
     (``__pycache__``, or under ``sys.pycache_prefix``), read once and written once (atomic
-    rename) when something new was compiled; never written under
+    rename) when something new was compiled, with the entries this process used (so the
+    file holds one table's codecs, not every table's since the first); never written under
     ``sys.dont_write_bytecode``. Any problem with the file only means compiling again."""
 
     def __init__(self) -> None:
         self._entries: dict[bytes, types.CodeType] | None = None
+        self._used: dict[bytes, types.CodeType] = {}
         self._new = False
         #: sources compiled in this process (0 when every codec came from the file)
         self.compiled = 0
@@ -389,6 +391,7 @@ class _CodeCache:
             self._entries[key] = co
             self._new = True
             self.compiled += 1
+        self._used[key] = co
         return co
 
     def save(self, *, force: bool = False) -> None:
@@ -398,12 +401,12 @@ class _CodeCache:
             return
         self._new = False
         path = self.path()
+        tmp = f"{path}.{os.getpid()}.tmp"
         try:
             os.makedirs(os.path.dirname(path), exist_ok=True)
-            tmp = f"{path}.{os.getpid()}.tmp"
             with open(tmp, "wb") as f:
                 f.write(importlib.util.MAGIC_NUMBER)
-                marshal.dump(self._entries, f)
+                marshal.dump(self._used, f)
             os.replace(tmp, path)
         except OSError:
             with contextlib.suppress(OSError):

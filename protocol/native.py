@@ -65,6 +65,7 @@ COMPILED_MODULES: tuple[str, ...] = (
 PACKAGES: tuple[str, ...] = ("protocol", "firmware_py", "virtual_board", "host")
 
 MANIFEST = "manifest.json"
+_NO_BUILD = "no build for these sources (stickslip native build)"
 
 
 @dataclass(frozen=True)
@@ -159,7 +160,7 @@ def _load_manifest(directory: Path, digest: str) -> tuple[dict[str, str] | None,
     try:
         manifest = json.loads((directory / MANIFEST).read_text())
     except FileNotFoundError:
-        return None, "no build for these sources (stickslip native build)"
+        return None, _NO_BUILD
     except (OSError, ValueError) as exc:
         return None, f"unreadable manifest in {directory}: {exc}"
     if manifest.get("digest") != digest or manifest.get("tag") != build_tag():
@@ -185,7 +186,7 @@ def activate() -> NativeStatus:
         return _status
     root = cache_root()
     if not root.is_dir():  # no build was ever made: do not even hash the sources
-        _status = NativeStatus(False, "no build for these sources (stickslip native build)", "", "")
+        _status = NativeStatus(False, _NO_BUILD, "", "")
         return _status
     digest = source_digest()
     directory = build_dir(digest, root)

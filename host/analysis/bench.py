@@ -409,7 +409,7 @@ LOCKSTEP_RTF_TARGET = 2.0
 # no build (STICKSLIP_NATIVE=0), one unmeasured warm-up move, then the move timed there as
 # timed() times it here (its start-up is not in the figure)
 _PURE_CHILD = """
-import json, sys, time
+import json, sys
 from host.analysis.bench import timed
 from host.sim.lockstep import run_moves
 from protocol import native
