@@ -120,18 +120,18 @@ def plan_profile(
         b = (1.0 - np.exp(-p * t3)) / t3
         den = a - b
         with np.errstate(divide="ignore", invalid="ignore"):
-            u_h = (p * y0 * math.exp(-p * t_n) / g + u0_v * a - u_ss * b) / den
+            u_hold = (p * y0 * math.exp(-p * t_n) / g + u0_v * a - u_ss * b) / den
         feasible = (
             ok
-            & np.isfinite(u_h)
-            & (np.abs(u_h - u0_v) <= rate_v_per_s * t1 + tol)
-            & (np.abs(u_ss - u_h) <= rate_v_per_s * t3 + tol)
-            & (np.abs(u_h) <= v_max + tol)
+            & np.isfinite(u_hold)
+            & (np.abs(u_hold - u0_v) <= rate_v_per_s * t1 + tol)
+            & (np.abs(u_ss - u_hold) <= rate_v_per_s * t3 + tol)
+            & (np.abs(u_hold) <= v_max + tol)
         )
         if feasible.any():
-            cost = np.where(feasible, np.abs(u_h - u_ss), np.inf)
+            cost = np.where(feasible, np.abs(u_hold - u_ss), np.inf)
             i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
-            best = (float(u_h[i, j]), int(n1[i, 0]), int(nh[0, j]), int(n3[i, j]))
+            best = (float(u_hold[i, j]), int(n1[i, 0]), int(nh[0, j]), int(n3[i, j]))
             break
     if best is None:
         return _fallback(u0_v, u_ss, step_v), False
