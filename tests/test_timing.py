@@ -312,6 +312,48 @@ def test_board_server_refuses_a_stream_it_cannot_run() -> None:
         b.close()
 
 
+def test_a_board_behind_its_sample_clock_still_reads_its_drives() -> None:
+    """Every pass of the streaming loop finds a sample due (a clock that moves 1 ms a look,
+    two periods at 2 kHz): the board still handles the drives that arrived, at the first
+    pass, rather than streaming on until its own watchdog trips (the observer-port flood
+    of test_fault_matrix did this: 210-300 ms without a drive read)."""
+    from protocol.links.inprocess import InProcessLink
+
+    a, b = InProcessLink.pair()
+    now = [0.0]
+
+    def behind() -> float:
+        now[0] += 1e-3
+        return now[0]
+
+    try:
+        server = BoardServer(VirtualBoard(), a, clock=behind, sample_hz=2_000.0)
+        fw = Peer(b, role=Role.FIRMWARE)
+        a.set_handler(server.peer.handle)  # the handshake synchronously, then back to queued
+        b.set_handler(fw.handle)
+        fw.handshake()
+        a.set_handler(None)
+        b.set_handler(None)
+        handled, passes = [], [0]
+
+        def stop() -> bool:
+            passes[0] += 1
+            handled.append(server.messages)
+            return passes[0] > 6
+
+        for k in range(3):  # three drives wait unread when the loop starts
+            fw.send("DRIVE_DC", volts=1.0 + k, ramp_time=0.5e-3)
+        server.serve(stop)
+        assert handled[:2] == [0, 3]  # all three at the first pass, before its first sample
+        assert server.samples_sent == 6 and server.samples_skipped >= 6  # one a pass: it streamed on, behind
+        st = server.board.status()
+        assert st.voltage_v == pytest.approx(3.0, abs=0.01)  # the newest drive, ramped to its end
+        assert st.faults == 0 and st.slip_events == 0
+    finally:
+        a.close()
+        b.close()
+
+
 @pytest.mark.parametrize(("args", "needle"), [
     (["board", "--lockstep", "--sample-hz", "5kHz"], "--sample-hz"),
     (["board", "--sample-hz", "50Hz"], "--sample-hz"),

@@ -157,7 +157,10 @@ class TruthStream:
             self._accept()
         if cand is not None and cand is self._candidate and cand[0].sock in readable:
             try:
-                cand[1].pump(max_messages=4)  # bounded: a junk stream is read a chunk at a time
+                # bounded to one message or one read (4 KB), ~0.1-0.3 ms here: a candidate that
+                # floods the port gets ~8 MB/s at a 2 kHz tick; four a call took 2-4 ms and
+                # held the board ~5x behind its sample clock
+                cand[1].pump(max_messages=1)
             except (ProtocolError, OSError):
                 self._drop_candidate()
             else:

@@ -49,6 +49,9 @@ _BOARD_SAMPLE = BY_NAME["BOARD_SAMPLE"]
 #: streamed samples are dropped while more than this many bytes wait unread on a pty
 #: (about 70 samples: a bounded queue, so a stalled reader finds fresh samples when it returns)
 STREAM_BACKLOG_BYTES = 1024
+#: arrivals handled before each due sample at most (the firmware sends one drive a tick; the
+#: bound keeps a flooding link from holding the sample clock in turn)
+_DRAIN_MAX = 8
 #: highest streamed sample rate (Hz): what one Python board process can integrate and send
 MAX_SAMPLE_HZ = 20_000.0
 
@@ -243,7 +246,7 @@ class BoardServer:
 
     def _serve_streaming(self, stop: Callable[[], bool], poll_s: float) -> None:
         assert self.clock is not None
-        clock, poll = self.clock, self.peer.poll
+        clock, poll, stats = self.clock, self.peer.poll, self.peer.link.stats
         period = 1.0 / self.sample_hz
         origin = clock()
         k = 1  # index of the next sample instant, origin + k * period
@@ -259,6 +262,16 @@ class BoardServer:
             if wait > 0.0:
                 poll(min(wait, poll_s))  # returns at the first arrival: drives act at once
                 continue
+            # a sample is due: what has arrived acts first. A board behind its sample clock
+            # (a flooded observer port, a busy machine) reaches this branch on every pass;
+            # without this it streamed on and left its drives unread until its own watchdog
+            # tripped (210-300 ms without one at 2 kHz, test_fault_matrix's garbage test)
+            rx = stats.rx_messages
+            for _ in range(_DRAIN_MAX):
+                poll(0.0)
+                if stats.rx_messages == rx:
+                    break
+                rx = stats.rx_messages
             self._catch_up()
             self._stream_sample()
             now = self.board.t_s
