@@ -103,6 +103,10 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
             TruthClient(stack.truth_url) as truth:
         info = stack.info()
         axis.set_param("telemetry.rate_hz", _TELEMETRY_HZ)
+        # closed loop before the first target, as a move would switch it: the switch (a command
+        # and two status round trips, 10-30 ms on a loaded machine) is not part of the first
+        # target's settle time, which SPEC §6 counts from the setpoint change
+        axis.set_mode("auto")
         t0_us: int | None = None
         wrap = 0
         last_us = 0
