@@ -123,7 +123,10 @@ def e2e(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_Fixture]:
 
 
 def _judged(truth: TruthClient, p: Positioner, target_m: float) -> TargetResult:
-    """Move to ``target_m`` and judge it on the ground truth (SPEC §6 window, dwell, timeout)."""
+    """Move to ``target_m`` and judge it on the ground truth (SPEC §6 window, dwell, timeout),
+    from the setpoint change: an IDLE firmware is switched to AUTO before the segment starts."""
+    if p.status().mode == Mode.IDLE:
+        p.set_mode("auto")
     result = judge_move(truth, lambda: p.move_to(target_m), target_m)
     if not result.reached:
         st = p.status()

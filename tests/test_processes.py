@@ -80,6 +80,9 @@ def test_up_advertises_the_stack_and_cleans_up_on_sigterm(tmp_path: Path) -> Non
         assert url is not None and url.startswith("socket://127.0.0.1:")
         assert len(data["token"]) == 12  # the token clients present (this file is 0600)
         with Positioner(data["host"], token=data["token"]) as axis, TruthClient(url) as truth:
+            # closed loop first, as `stickslip demo` does: SPEC §6 times the settle from the
+            # setpoint change, not from a mode switch's command and status round trips
+            axis.set_mode("auto")
             result = judge_move(truth, lambda: axis.move_to("150nm"), 150e-9)
             assert result.reached, result
             assert abs(result.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
