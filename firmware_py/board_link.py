@@ -198,8 +198,12 @@ class LinkBoardPort(BoardPort):
 _LATCHED = int(BoardFault.WATCHDOG | BoardFault.LEASE)
 #: after a stall of the firmware, the first exchange waits at most this long for a current sample (s)
 _RESUME_WAIT_S = 2e-3
-#: the latched bits of samples are masked at most this long after CLEAR_BOARD_FAULT (s)
-_CLEAR_MASK_S = 0.05
+#: the latched bits of samples are masked at most this long after CLEAR_BOARD_FAULT (s),
+#: unless the board answers first. Below the board's 0.3 s watchdog, so a WATCHDOG bit seen
+#: sooner predates the clear (a new trip needs 0.3 s without a drive after it); 50 ms was too
+#: short on a slow host, where samples sent before the clear still arrived later and latched
+#: the fault again (test_fault_matrix's SIGSTOP case in CI)
+_CLEAR_MASK_S = 0.25
 #: GET_BOARD_STATUS, sent without waiting by the streaming port
 _GET_BOARD_STATUS = spec("GET_BOARD_STATUS")
 _SAMPLE = spec("BOARD_SAMPLE")
@@ -410,7 +414,9 @@ class StreamBoardPort(LinkBoardPort):
         self._period_raw = raw
         self.samples += 1
         faults = v["faults"]
-        if self._clearing is not None and faults:
+        if faults and (self._clearing is not None or self._clear_pending):
+            # a clear asked for and not yet answered (or not even sent: the sender's window was
+            # full): the latched bits of samples still in flight are the old fault's
             faults = int(faults) & ~self._clear_mask
         self._newest = BoardSample(t_s, v["counts"], v["valid"], v["voltage"], self._periods, v["generator"],
                                    faults, self._slips, v["index"])

@@ -392,6 +392,28 @@ def test_stream_port_masks_latched_bits_only_until_the_clear_is_answered() -> No
         _feed(fd, spec("ACK").frame(seq, seq, spec("CLEAR_BOARD_FAULT").id), sample.frame(3, 0, 0.0, 0, True, 0, 1, False))
         s = _exchange_fresh(port, 4e-4, 2)
         assert s.faults == 1 and port._clearing is None
+        # a clear the sender cannot send yet (its window full): masked while it waits
+        port.clear_faults()
+        full = port.peer.sender.can_submit
+        port.peer.sender.can_submit = lambda: False  # type: ignore[method-assign]
+        _feed(fd, sample.frame(4, 0, 0.0, 0, True, 0, 1, False))
+        s = _exchange_fresh(port, 5e-4, 3)
+        assert s.faults == 0 and port._clearing is None and port._clear_pending
+        port.peer.sender.can_submit = full  # type: ignore[method-assign]
+        port.exchange(6e-4, None)  # now it goes out
+        seq = port._clearing
+        assert seq is not None and not port._clear_pending
+        # unanswered, a sample from before the clear arrives 0.2 s later (ticks of 1 ms, none
+        # fresh): still the old fault
+        for k in range(1, 200):
+            port.exchange(6e-4 + k * 1e-3, None)
+        _feed(fd, sample.frame(5, 0, 0.0, 0, True, 0, 1, False))
+        assert _exchange_fresh(port, 0.2006, 4).faults == 0
+        # after the mask's 0.25 s without an answer the bits count again
+        for k in range(1, 60):
+            port.exchange(0.2006 + k * 1e-3, None)
+        _feed(fd, sample.frame(6, 0, 0.0, 0, True, 0, 1, False))
+        assert _exchange_fresh(port, 0.2606, 5).faults == 1 and port._clearing is None
     finally:
         port.close()
         pty.close()  # type: ignore[attr-defined]
