@@ -79,6 +79,20 @@ def test_firmware_board_from_stdin_refuses_an_empty_or_missing_line(tmp_path: Pa
         assert r.returncode == 2 and "--board -" in line and all(w in line for w in words), (given[:10], line)
 
 
+def test_a_reader_that_closed_stdout_ends_the_command_quietly() -> None:
+    """`stickslip native status | head -1`: the reader is gone before the output is written.
+    The command ends as SIGPIPE would end it (141), with no traceback (it printed 15 lines
+    ending in BrokenPipeError and exited 1)."""
+    r, w = os.pipe()
+    os.close(r)  # the reader is gone before the child writes a byte
+    try:
+        proc = subprocess.run([sys.executable, "-m", "host.cli", "native", "status"], stdout=w,
+                              stderr=subprocess.PIPE, text=True, timeout=60)
+    finally:
+        os.close(w)
+    assert proc.returncode == 141 and proc.stderr == "", proc.stderr
+
+
 def test_offline_errors_exit_nonzero_with_one_line(tmp_path: Path) -> None:
     cases: list[tuple[list[str], int, tuple[str, ...]]] = [
         # bad unit: refused before any connection

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import re
+import select
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -96,5 +98,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("stickslip: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        if not _stdout_gone():
+            raise  # a pipe of ours that is not stdout: a real error, with its traceback
+        # `stickslip ... | head`: the reader has what it wanted. stdout goes to /dev/null so
+        # that the interpreter's flush at exit does not fail again; exit as a tool that
+        # SIGPIPE ended (128 + 13), as the shell reports it
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     return int(result or 0)
+
+
+def _stdout_gone() -> bool:
+    """Is stdout a pipe or socket whose reader has closed it (poll reports an error)?"""
+    try:
+        watch = select.poll()
+        watch.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in watch.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return False
 
