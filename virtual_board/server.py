@@ -246,7 +246,7 @@ class BoardServer:
 
     def _serve_streaming(self, stop: Callable[[], bool], poll_s: float) -> None:
         assert self.clock is not None
-        clock, poll, stats = self.clock, self.peer.poll, self.peer.link.stats
+        clock, poll = self.clock, self.peer.poll
         period = 1.0 / self.sample_hz
         origin = clock()
         k = 1  # index of the next sample instant, origin + k * period
@@ -266,12 +266,7 @@ class BoardServer:
             # (a flooded observer port, a busy machine) reaches this branch on every pass;
             # without this it streamed on and left its drives unread until its own watchdog
             # tripped (210-300 ms without one at 2 kHz, test_fault_matrix's garbage test)
-            rx = stats.rx_messages
-            for _ in range(_DRAIN_MAX):
-                poll(0.0)
-                if stats.rx_messages == rx:
-                    break
-                rx = stats.rx_messages
+            self.peer.pump(_DRAIN_MAX)
             self._catch_up()
             self._stream_sample()
             now = self.board.t_s
