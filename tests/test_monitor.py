@@ -66,11 +66,12 @@ def _plain(values: dict[str, Any]) -> dict[str, Any]:
 
 def test_can_monitor_sees_a_lockstep_move_logs_round_trip_and_cantools_agrees(tmp_path: Path) -> None:
     ch = _channel()
-    live: list[Row] = []
     logs = [tmp_path / f"run{ext}" for ext in (".blf", ".asc", ".log")]
+    seen: list[list[Row]] = [[] for _ in logs]  # what each monitor showed live, in its order
+    live = seen[0]
     buses = [can.Bus(interface="virtual", channel=ch) for _ in logs]  # before the stack: all see every frame
-    monitors = [CanMonitor(bus, log=path, sinks=[live.append] if path is logs[0] else [])
-                for bus, path in zip(buses, logs, strict=True)]
+    monitors = [CanMonitor(bus, log=path, sinks=[rows.append])
+                for bus, path, rows in zip(buses, logs, seen, strict=True)]
     with CanStack(f"virtual:{ch}", lockstep=True, seed=1) as stack:
         try:
             with stack.positioner(0) as p:
@@ -85,6 +86,14 @@ def test_can_monitor_sees_a_lockstep_move_logs_round_trip_and_cantools_agrees(tm
     # a busy machine may make the host resend a command (its RTO is wall time): shown, not wrong
     assert not [r for r in live if r.problem and not _resend(r)], [r for r in live if r.problem][:3]
     assert monitors[0].frames == monitors[1].frames == monitors[2].frames == len(live) > 200
+    # python-can's virtual bus fans a frame out to its receivers one queue at a time, without a
+    # lock: when the host and the firmware send at once, two receivers may see the two frames in
+    # opposite orders (CI: a GET_STATUS and an ADVANCE swapped in the .log monitor). A real bus
+    # orders frames once; here each sender's own order holds, and every monitor sees every frame.
+    assert all(sorted(r.key() for r in rows) == sorted(r.key() for r in live) for rows in seen)
+    for rows in seen:
+        for sender in {r.link for r in live}:
+            assert [r.key() for r in rows if r.link == sender] == [r.key() for r in live if r.link == sender]
     by_name: dict[str, list[Row]] = {}
     for r in live:
         by_name.setdefault(r.name, []).append(r)
@@ -106,12 +115,12 @@ def test_can_monitor_sees_a_lockstep_move_logs_round_trip_and_cantools_agrees(tm
     assert counters.ticks >= 20  # a fine step and its 0.2 ms on-target dwell: > 1 ms at 20 kHz
     assert counters.ticks - counters.board_timeouts <= samples <= advances, (counters, samples, advances)
 
-    # every log replays to the same rows, at the same relative times
-    for path in logs:
+    # every log replays to the rows its monitor showed, in its order, at the same relative times
+    for path, shown in zip(logs, seen, strict=True):
         rows = list(replay(path))
-        assert [r.key() for r in rows] == [r.key() for r in live], path.suffix
-        t0, r0 = live[0].time, rows[0].time
-        assert max(abs((a.time - t0) - (b.time - r0)) for a, b in zip(live, rows, strict=True)) < 2e-6
+        assert [r.key() for r in rows] == [r.key() for r in shown], path.suffix
+        t0, r0 = shown[0].time, rows[0].time
+        assert max(abs((a.time - t0) - (b.time - r0)) for a, b in zip(shown, rows, strict=True)) < 2e-6
 
     # cantools with our DBC decodes every logged frame as our codec does
     db = cantools.database.load_file(str(DBC_PATH), strict=True)
