@@ -34,6 +34,26 @@ decide tick by tick. Clamped, the loop resumes at its designed rate after any ga
 limiter grants at most 2 R T, the integrator adds at most two ticks' worth, and both use
 the same dt_k, so P, I and the limiter stay on one time base (anti-windup as below).
 
+Loop delay (``fine.delay_comp``, PI only, on by default). The PI above is designed for a
+sample taken when last tick's command has just been reached. On the wall clock a sample is
+older than the tick and a drive reaches the board later (a pty, a late process): extra
+delay D. With D = 2-3 ticks at 2 kHz the designed PI overshoots a 100 nm step by 25-42 nm,
+and from D = 5 it never settles (``simulate_step``). The board reports its output v_k at
+each sample, so the firmware knows how much of its own last command u_{k-1} the sample
+cannot show yet; the PI is fed
+
+    y_hat_k = y_k + g (u_{k-1} - v_k)        (g = ``fine.model_gain``, 0.947 nm/V)
+
+the position once the board has applied u_{k-1} in the static model (a Smith predictor on
+the plant's DC gain: its dominant pole, 195 us, is shorter than a tick at <= 5 kHz). In
+lock-step, and whenever the board has reached the last command, v_k = u_{k-1} (to the
+wire's 5 mV: ``DELAY_COMP_DEADBAND_V``) and nothing changes; a change bigger than R T,
+ramped over more than a tick, is still under way at the next sample and is predicted too. The loop gain becomes C(z) [z^-D P(z) + g z^-1 (1 - z^-D)]
+(:func:`host.analysis.loop_models.discrete_loop_response`): for any D the command's
+effect is seen one tick later, and only the model error is delayed. The 2-DOF controller
+tracks its model's dynamic response, which this static prediction would contradict; it
+runs without it. ``error_m`` is the error the PI sees.
+
 Anti-windup: conditional integration (clamping). Whenever the applied output differs
 from the unlimited command (clamp *or* rate limiter active) and the tick's integrator
 increment would push the command further the same way, only the part of the increment
@@ -59,11 +79,18 @@ from dataclasses import dataclass
 
 from firmware_py.feedforward import SubStepModel, plan_profile
 from protocol.enums import FineController
+from protocol.messages import VOLT_SCALE_V
 
-__all__ = ["FineConfig", "FineOutput", "PIController", "FineLoop", "rate_limit", "RATE_MARGIN", "MAX_DT_TICKS"]
+__all__ = ["FineConfig", "FineOutput", "PIController", "FineLoop", "rate_limit", "RATE_MARGIN", "MAX_DT_TICKS",
+           "DELAY_COMP_DEADBAND_V"]
 
 #: the rate limiter uses this share of fine.rate_limit (DAC-quantisation margin)
 RATE_MARGIN = 0.999
+
+#: a last command within this of the board's reported output has been reached (V): the
+#: wire carries volts in 5 mV steps (``protocol.messages.VOLT_SCALE_V``), and rounding is no
+#: delay (so the compensation leaves lock-step's ticks bit for bit as they were)
+DELAY_COMP_DEADBAND_V = VOLT_SCALE_V
 
 #: the interval a tick's limiter and integrator use is clamped to this many nominal ticks
 #: (a late tick gets its real interval; a stall or missed slots never a burst: see the module)
@@ -90,6 +117,7 @@ class FineConfig:
     rate_limit_enabled: bool = True
     voltage_limit_v: float = 150.0
     controller: FineController = FineController.PI
+    delay_comp: bool = True
     model_gain_m_per_v: float = 0.947e-9
     model_pole_rad_s: float = 5_132.0
     ff_rate_fraction: float = 0.9
@@ -107,7 +135,7 @@ class FineOutput:
     p_v: float
     i_v: float
     ff_v: float
-    error_m: float  #: reference - measured position
+    error_m: float  #: reference - the position the PI sees (measured, plus the delay compensation)
     reference_m: float
     saturated: bool  #: the +-voltage_limit clamp is active
     rate_limited: bool
@@ -267,6 +295,12 @@ class FineLoop:
             ref = self._x0 + self._m + self._offset_m  # reference_m
         else:
             ref = self.target_m
+            if cfg.delay_comp:
+                # Delay compensation (module: "Loop delay"): the position once the board has
+                # applied the last command, in the static model; none when it has (lock-step)
+                pending_v = self._last_volts - board_v
+                if pending_v > DELAY_COMP_DEADBAND_V or pending_v < -DELAY_COMP_DEADBAND_V:
+                    position_m += cfg.model_gain_m_per_v * pending_v
         # the interval the integrator and the limiter use: real, clamped (module: "Why dt_k
         # is clamped"); max(0, min(dt, MAX_DT_TICKS T)), written out
         dt_max = MAX_DT_TICKS * tick_s

@@ -287,6 +287,7 @@ class Firmware:
             rate_limit_enabled=bool(p["fine.rate_limit_enabled"]),
             voltage_limit_v=p["fine.voltage_limit"],
             controller=FineController(int(p["fine.controller"])),
+            delay_comp=bool(p["fine.delay_comp"]),
             model_gain_m_per_v=p["fine.model_gain"],
             model_pole_rad_s=p["fine.model_pole"],
             ff_rate_fraction=p["fine.ff_rate_fraction"],

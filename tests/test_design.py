@@ -262,8 +262,8 @@ def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert out.count("\n") == 1
     r = json.loads(out)
     assert set(r) == {"tick_hz", "pi_discretisation", "reconstruction", "plant", "chapter", "proposed",
-                      "two_dof", "limits", "loop_delay_ticks"}
-    assert r["tick_hz"] == 2000.0 and r["loop_delay_ticks"] == 0
+                      "two_dof", "limits", "loop_delay_ticks", "delay_comp"}
+    assert r["tick_hz"] == 2000.0 and r["loop_delay_ticks"] == 0 and r["delay_comp"] is True
     margin_keys = {"phase_margin_deg", "gain_margin_db", "crossover_rad_s", "phase_crossover_rad_s",
                    "crossover_hz", "phase_crossover_hz", "stable", "tick_hz", "n_gain_crossovers"}
     ch = r["chapter"]
@@ -287,3 +287,18 @@ def test_cli_table_and_errors(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["design", "--tick-hz", "100Hz"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 2 and "Traceback" not in err
+
+
+def test_cli_design_without_the_delay_compensation(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--no-delay-comp`` designs for the plain PI: the report's margins are the plain
+    loop's at that delay, which the compensation improves (a delay hurts the plain loop)."""
+    assert main(["design", "--tick-hz", "2kHz", "--delay-ticks", "1", "--no-delay-comp", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["delay_comp"] is False and r["loop_delay_ticks"] == 1
+    plain = d.discrete_margins(KP, KI, 2000.0, delay_ticks=1, delay_comp=False)
+    comp = d.discrete_margins(KP, KI, 2000.0, delay_ticks=1)
+    assert r["chapter"]["discrete"]["phase_margin_deg"] == pytest.approx(plain.phase_margin_deg, abs=1e-9)
+    assert comp.phase_margin_deg > plain.phase_margin_deg
+    pk, pi = r["proposed"]["kp_v_per_m"], r["proposed"]["ki_per_s"]
+    step = d.simulate_step(pk, pi, 2000.0, duration_s=0.05, delay_ticks=1, delay_comp=False)
+    assert r["proposed"]["step_100nm"]["overshoot_nm"] == pytest.approx(step.overshoot_m * 1e9, abs=1e-9)

@@ -125,6 +125,7 @@ def design_report(
     kp: float = CHAPTER_KP,
     ki: float = CHAPTER_KI,
     delay_ticks: int = 0,
+    delay_comp: bool = True,
 ) -> dict[str, Any]:
     """Everything ``stickslip design`` prints, as one JSON-ready dict (keys: docs/design.md).
 
@@ -132,19 +133,22 @@ def design_report(
     (Tustin) on the virtual board. ``delay_ticks``: whole ticks of loop delay beyond the
     one-tick ramp (the wall-clock firmware on streamed samples: ``firmware`` uses
     :func:`host.cli.stack.wall_delay_ticks`), in the sampled margins, poles, proposed gains
-    and steps."""
+    and steps; ``delay_comp``: with the firmware's delay compensation (``fine.delay_comp``,
+    on by default; it changes the loop only for D >= 1)."""
     check_tick(tick_hz)
     dur = max(0.02, 100.0 / tick_hz)
     cont = continuous_margins(kp, ki)
     d = delay_ticks
-    disc = discrete_margins(kp, ki, tick_hz, method, d)
-    pkp, pki, pm = propose_fine_gains(tick_hz, method=method, delay_ticks=d)
+    comp = bool(delay_comp)
+    disc = discrete_margins(kp, ki, tick_hz, method, d, comp)
+    pkp, pki, pm = propose_fine_gains(tick_hz, method=method, delay_ticks=d, delay_comp=comp)
     ff = feedforward_profile(100e-9, tick_hz, config=fine_config(kp, ki, two_dof=True))
-    poles = discrete_closed_loop_poles(kp, ki, tick_hz, method, d)
-    ppoles = discrete_closed_loop_poles(pkp, pki, tick_hz, method, d)
+    poles = discrete_closed_loop_poles(kp, ki, tick_hz, method, d, comp)
+    ppoles = discrete_closed_loop_poles(pkp, pki, tick_hz, method, d, comp)
     return {
         "tick_hz": float(tick_hz),
         "loop_delay_ticks": int(d),
+        "delay_comp": comp,
         "pi_discretisation": method,
         "reconstruction": "linear ramp from u[k-1] to u[k] over [t_k, t_k+1] (one-tick ramp delay)",
         "plant": {
@@ -157,7 +161,7 @@ def design_report(
             "claimed": {"phase_margin_deg": CHAPTER_PM_DEG, "gain_margin_db": CHAPTER_GM_DB},
             "continuous": cont.as_dict(),
             "discrete": disc.as_dict() | {"max_pole_radius": float(np.max(np.abs(poles)))},
-            "step_100nm": simulate_step(kp, ki, tick_hz, duration_s=dur, delay_ticks=d).summary(),
+            "step_100nm": simulate_step(kp, ki, tick_hz, duration_s=dur, delay_ticks=d, delay_comp=comp).summary(),
             "why_different": _why(cont, disc, kp, ki, tick_hz),
         },
         "proposed": {
@@ -168,7 +172,7 @@ def design_report(
             "overshoot <= 2.48 nm (the firmware's loop on the virtual board: rate limit, clamp)",
             "discrete": pm.as_dict() | {"max_pole_radius": float(np.max(np.abs(ppoles)))},
             "continuous": continuous_margins(pkp, pki).as_dict(),
-            "step_100nm": simulate_step(pkp, pki, tick_hz, duration_s=dur, delay_ticks=d).summary(),
+            "step_100nm": simulate_step(pkp, pki, tick_hz, duration_s=dur, delay_ticks=d, delay_comp=comp).summary(),
         },
         "two_dof": {
             "feedforward": {

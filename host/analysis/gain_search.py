@@ -27,17 +27,23 @@ _ZERO_RATIOS = tuple(float(x) for x in np.round(0.25 * 2.0 ** (np.arange(13) / 2
 _DETUNE = 0.8
 _DETUNE_STEPS = 4
 
+#: ticks of delay beyond ``delay_ticks`` (when >= 1: streamed samples) that the step is also
+#: scored at: on a shared machine the streamed loop runs 2-4 ticks later than on an idle one
+#: (BENCHMARKS.md "Loop delay compensation": 100 nm steps on the process stack overshoot as
+#: the model does at D = 3-4 at 2 kHz)
+_LOADED_TICKS = 2
+
 Objective = Literal["settle", "crossover"]
 
 
 def _margins_at_crossover(
-    wc: float, ratio: float, tick_hz: float, method: PiMethod, delay_ticks: int = 0
+    wc: float, ratio: float, tick_hz: float, method: PiMethod, delay_ticks: int = 0, delay_comp: bool = True
 ) -> tuple[float, float, Margins]:
     """Kp, Ki placing the crossover at ``wc`` (rad/s) with the PI zero at ``ratio * wc``."""
     ki = ratio * wc
-    unit = discrete_loop_response(1.0, ki, tick_hz, np.array([wc]), method, delay_ticks)[0]
+    unit = discrete_loop_response(1.0, ki, tick_hz, np.array([wc]), method, delay_ticks, delay_comp)[0]
     kp = 1.0 / abs(unit)
-    return kp, ki, discrete_margins(kp, ki, tick_hz, method, delay_ticks)
+    return kp, ki, discrete_margins(kp, ki, tick_hz, method, delay_ticks, delay_comp)
 
 
 @dataclass(frozen=True)
@@ -49,7 +55,8 @@ class _Candidate:
 
 
 def _max_crossover(
-    ratio: float, tick_hz: float, method: PiMethod, pm_min_deg: float, gm_min_db: float, delay_ticks: int = 0
+    ratio: float, tick_hz: float, method: PiMethod, pm_min_deg: float, gm_min_db: float, delay_ticks: int = 0,
+    delay_comp: bool = True,
 ) -> _Candidate | None:
     """Largest feasible crossover for one zero ratio (log bisection), or None."""
 
@@ -63,15 +70,15 @@ def _max_crossover(
 
     w_top = min(0.6 * math.pi * tick_hz, 2.0e5)
     lo, hi = math.log(w_top) - math.log(1e4), math.log(w_top)
-    kp, ki, m = _margins_at_crossover(math.exp(lo), ratio, tick_hz, method, delay_ticks)
+    kp, ki, m = _margins_at_crossover(math.exp(lo), ratio, tick_hz, method, delay_ticks, delay_comp)
     if not feasible(m):
         return None
-    k_hi, ki_hi, m_hi = _margins_at_crossover(math.exp(hi), ratio, tick_hz, method, delay_ticks)
+    k_hi, ki_hi, m_hi = _margins_at_crossover(math.exp(hi), ratio, tick_hz, method, delay_ticks, delay_comp)
     if feasible(m_hi):
         return _Candidate(ratio, k_hi, ki_hi, m_hi)
     while hi - lo > 2e-3:
         mid = 0.5 * (lo + hi)
-        k_m, ki_m, m_m = _margins_at_crossover(math.exp(mid), ratio, tick_hz, method, delay_ticks)
+        k_m, ki_m, m_m = _margins_at_crossover(math.exp(mid), ratio, tick_hz, method, delay_ticks, delay_comp)
         if feasible(m_m):
             lo, kp, ki, m = mid, k_m, ki_m, m_m
         else:
@@ -87,6 +94,7 @@ def propose_fine_gains(
     method: PiMethod = "tustin",
     objective: Objective = "settle",
     delay_ticks: int = 0,
+    delay_comp: bool = True,
 ) -> tuple[float, float, Margins]:
     """Propose (Kp in V/m, Ki in 1/s, sampled-loop margins) for the fine PI at ``tick_hz`` (Hz).
 
@@ -114,6 +122,8 @@ def propose_fine_gains(
     ``delay_ticks``: whole ticks of loop delay beyond the one-tick ramp (the wall-clock
     firmware on streamed samples), in the margins and the poles; the step is scored at the
     worse of ``delay_ticks - 1`` and ``delay_ticks`` (the real delay lies between).
+    ``delay_comp``: the firmware's delay compensation (``fine.delay_comp``, on by default as
+    there) in the margins, the poles and the steps; it changes nothing for D = 0.
     Valid from ~500 Hz to 50 kHz (the search caps ``w_c`` at 0.6 pi/T and 2e5 rad/s). The
     margins are for the linear loop. Raises ValueError if nothing meets the targets.
     """
@@ -123,29 +133,37 @@ def propose_fine_gains(
     if objective not in ("settle", "crossover"):
         raise ValueError(f"unknown objective {objective!r} (settle, crossover)")
     cands = [c for r in _ZERO_RATIOS
-             if (c := _max_crossover(r, tick_hz, method, pm_min_deg, gm_min_db, delay_ticks))]
+             if (c := _max_crossover(r, tick_hz, method, pm_min_deg, gm_min_db, delay_ticks, delay_comp))]
     if not cands:
         raise ValueError(f"no PI meets PM >= {pm_min_deg} deg and GM >= {gm_min_db} dB at {tick_hz} Hz")
     if objective == "crossover":
         best = max(cands, key=lambda c: c.margins.crossover_rad_s)
         return best.kp, best.ki, best.margins
     duration = max(0.02, 100.0 / tick_hz)
+    delays = list(range(max(0, delay_ticks - 1), delay_ticks + (1 + _LOADED_TICKS if delay_ticks else 1)))
+
+    def feasible(m: Margins) -> bool:
+        return m.stable and m.n_gain_crossovers == 1 and m.phase_margin_deg >= pm_min_deg and m.gain_margin_db >= gm_min_db
+
+    def score(c: _Candidate) -> tuple[int, float, float]:
+        # a streamed sample's delay of D whole ticks is an idle machine's upper bound (the wall
+        # clock's is fractional) and a loaded one adds late ticks: the step is scored at the
+        # worst of D - 1 ... D + _LOADED_TICKS, so that the pick settles fast across them all
+        worst_over, worst_settle = 0.0, 0.0
+        for dd in delays:
+            st = simulate_step(c.kp, c.ki, tick_hz, duration_s=duration, delay_ticks=dd, delay_comp=delay_comp)
+            worst_over = max(worst_over, st.overshoot_m)
+            worst_settle = max(worst_settle, math.inf if st.settle_time_s is None else st.settle_time_s)
+        return (0 if worst_over <= ON_TARGET_M else 1, worst_settle, -c.margins.crossover_rad_s)
+
     scored: list[tuple[tuple[int, float, float], _Candidate]] = []
     for top in cands:
         ladder = [top]
         for j in range(1, _DETUNE_STEPS + 1):
             kp, ki, m = _margins_at_crossover(top.margins.crossover_rad_s * _DETUNE**j, top.ratio, tick_hz, method,
-                                              delay_ticks)
-            if m.stable and m.n_gain_crossovers == 1 and m.phase_margin_deg >= pm_min_deg and m.gain_margin_db >= gm_min_db:
+                                              delay_ticks, delay_comp)
+            if feasible(m):
                 ladder.append(_Candidate(top.ratio, kp, ki, m))
-        for c in ladder:
-            # a loop delay of D whole ticks is an upper bound (the wall clock's is fractional):
-            # the step is scored at the worst of D - 1 and D, so that the pick settles fast at both
-            worst_over, worst_settle = 0.0, 0.0
-            for dd in sorted({max(0, delay_ticks - 1), delay_ticks}):
-                st = simulate_step(c.kp, c.ki, tick_hz, duration_s=duration, delay_ticks=dd)
-                worst_over = max(worst_over, st.overshoot_m)
-                worst_settle = max(worst_settle, math.inf if st.settle_time_s is None else st.settle_time_s)
-            scored.append(((0 if worst_over <= ON_TARGET_M else 1, worst_settle, -c.margins.crossover_rad_s), c))
+        scored += [(score(c), c) for c in ladder]
     best = min(scored, key=lambda sc: sc[0])[1]
     return best.kp, best.ki, best.margins

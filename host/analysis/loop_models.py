@@ -45,6 +45,7 @@ from typing import Literal
 import numpy as np
 from scipy.linalg import expm
 
+from firmware_py.fine import FineConfig
 from virtual_board.plant import state_space
 
 __all__ = [
@@ -58,6 +59,7 @@ __all__ = [
     "DiscretePlant",
     "discretise_plant",
     "discrete_pi",
+    "delay_comp_gain",
     "discrete_loop_response",
     "discrete_closed_loop_poles",
 ]
@@ -236,23 +238,36 @@ def check_delay(delay_ticks: int) -> None:
         raise ValueError(f"delay_ticks {delay_ticks!r} must be an integer in [0, 8]")
 
 
+def delay_comp_gain(delay_comp: bool) -> float:
+    """The static gain g (m/V) the firmware's delay compensation predicts with
+    (``fine.model_gain`` at its default, the plant's DC gain), 0 without it."""
+    return FineConfig().model_gain_m_per_v if delay_comp else 0.0
+
+
 def discrete_loop_response(
-    kp: float, ki: float, tick_hz: float, w_rad_s: np.ndarray, method: PiMethod = "tustin", delay_ticks: int = 0
+    kp: float, ki: float, tick_hz: float, w_rad_s: np.ndarray, method: PiMethod = "tustin", delay_ticks: int = 0,
+    delay_comp: bool = True,
 ) -> np.ndarray:
-    """Sampled loop gain L(e^{jwT}) = C(z) z^-D P(z) at ``w_rad_s`` (rad/s, 0 < w <= pi T^-1);
-    ``delay_ticks`` D: the wall-clock loop's extra delay (a sample that is older than the tick,
-    a drive that reaches the board later), in whole ticks."""
+    """Sampled loop gain L(e^{jwT}) = C(z) [z^-D P(z) + g z^-1 (1 - z^-D)] at ``w_rad_s``
+    (rad/s, 0 < w <= pi T^-1); ``delay_ticks`` D: the wall-clock loop's extra delay (a sample
+    that is older than the tick, a drive that reaches the board later), in whole ticks;
+    ``delay_comp``: the firmware's ``fine.delay_comp`` (:mod:`firmware_py.fine`, "Loop
+    delay"), which feeds the PI y_k + g (u_{k-1} - u_{k-1-D}); g = 0 without it, and for
+    D = 0 the two are the same loop."""
     check_delay(delay_ticks)
     dp = discretise_plant(float(tick_hz))
     num, den = discrete_pi(kp, ki, tick_hz, method)
     z = np.exp(1j * np.asarray(w_rad_s, dtype=float) * dp.period_s)
-    return np.polyval(num, z) / np.polyval(den, z) * dp.response(w_rad_s) * z ** (-int(delay_ticks))
+    d = int(delay_ticks)
+    seen = dp.response(w_rad_s) * z ** (-d) + delay_comp_gain(delay_comp) * (1.0 - z ** (-d)) / z
+    return np.polyval(num, z) / np.polyval(den, z) * seen
 
 
 def discrete_closed_loop_poles(kp: float, ki: float, tick_hz: float, method: PiMethod = "tustin",
-                               delay_ticks: int = 0) -> np.ndarray:
+                               delay_ticks: int = 0, delay_comp: bool = True) -> np.ndarray:
     """Poles (z-plane) of the sampled loop: the 5-state plant, the PI's state, and
-    ``delay_ticks`` D shift states of the command (the plant runs u_{k-D})."""
+    ``delay_ticks`` D shift states of the command (the plant runs u_{k-D}); with
+    ``delay_comp`` the PI sees y_k + g (u_{k-1} - u_{k-1-D}) (:func:`discrete_loop_response`)."""
     check_delay(delay_ticks)
     dp = discretise_plant(float(tick_hz))
     num, _ = discrete_pi(kp, ki, tick_hz, method)
@@ -261,13 +276,19 @@ def discrete_closed_loop_poles(kp: float, ki: float, tick_hz: float, method: PiM
     f, g, h = dp.augmented()
     n_d = int(delay_ticks)
     n = 6 + n_d
+    y_row = np.zeros(n)  # what the PI sees, as a row over the state
+    y_row[:5] = h
+    if n_d:
+        # + g (u_{k-1} - u_{k-1-D}): q1 holds u_{k-1}, the plant's held input u_{k-1-D}
+        gc = delay_comp_gain(delay_comp)
+        y_row[6] += gc
+        y_row[4] -= gc
     acl = np.zeros((n, n))
     acl[:5, :5] = f
-    acl[5, :5] = -h  # s_{k+1} = s_k - y_k
-    acl[5, 5] = 1.0
-    u_row = np.zeros(n)  # u_k as a row over the state: r s_k - d h x_k
-    u_row[:5] = -d * h
-    u_row[5] = r
+    acl[5, :] = -y_row  # s_{k+1} = s_k - y_k
+    acl[5, 5] += 1.0
+    u_row = -d * y_row  # u_k as a row over the state: r s_k - d y_k
+    u_row[5] += r
     if n_d == 0:
         acl[:5, :] += np.outer(g, u_row)
     else:

@@ -172,13 +172,14 @@ def continuous_margins(kp: float, ki: float) -> Margins:
 
 
 def discrete_margins(kp: float, ki: float, tick_hz: float, method: PiMethod = "tustin",
-                     delay_ticks: int = 0) -> Margins:
+                     delay_ticks: int = 0, delay_comp: bool = True) -> Margins:
     """Margins of the sampled loop at ``tick_hz`` (Hz) with the ramp reconstruction's delay.
 
     Computed on the unit circle from the exact discretised plant
     (:func:`host.analysis.loop_models.discretise_plant`) and the discrete PI (``method``;
     ``tustin`` is the firmware's); ``stable`` from the closed-loop poles. ``delay_ticks``:
-    whole ticks of extra loop delay (the wall-clock firmware on streamed samples)."""
+    whole ticks of extra loop delay (the wall-clock firmware on streamed samples);
+    ``delay_comp``: the firmware's delay compensation (``fine.delay_comp``, on by default)."""
     check_gains(kp, ki)
     dp = discretise_plant(float(tick_hz))
     wn = math.pi * dp.tick_hz
@@ -187,7 +188,8 @@ def discrete_margins(kp: float, ki: float, tick_hz: float, method: PiMethod = "t
     w = np.unique(np.concatenate(grids))
     w = w[(w > 0.0) & (w <= wn)]
     pm, gm, wc, wp, n = _margins_on_grid(
-        lambda x: discrete_loop_response(kp, ki, tick_hz, x, method, delay_ticks), w, nyquist_rad_s=wn
+        lambda x: discrete_loop_response(kp, ki, tick_hz, x, method, delay_ticks, delay_comp), w, nyquist_rad_s=wn
     )
-    stable = bool(np.max(np.abs(discrete_closed_loop_poles(kp, ki, tick_hz, method, delay_ticks))) < 1.0)
+    poles = discrete_closed_loop_poles(kp, ki, tick_hz, method, delay_ticks, delay_comp)
+    stable = bool(np.max(np.abs(poles)) < 1.0)
     return Margins(pm, gm, wc, wp, stable, float(tick_hz), n)

@@ -57,9 +57,10 @@ def fine_config(
     two_dof: bool = False,
     rate_v_per_s: float | None = _DEFAULTS.rate_limit_v_per_s,
     v_limit_v: float = _DEFAULTS.voltage_limit_v,
+    delay_comp: bool = _DEFAULTS.delay_comp,
 ) -> FineConfig:
     """The firmware's fine-loop settings for these gains (``rate_v_per_s=None``: limiter
-    disabled); everything else at the firmware's defaults."""
+    disabled; ``delay_comp``: ``fine.delay_comp``); everything else at the firmware's defaults."""
     return FineConfig(
         kp_v_per_m=kp,
         ki_per_s=ki,
@@ -67,6 +68,7 @@ def fine_config(
         rate_limit_enabled=rate_v_per_s is not None,
         voltage_limit_v=v_limit_v,
         controller=FineController.TWO_DOF if two_dof else FineController.PI,
+        delay_comp=delay_comp,
     )
 
 
@@ -117,6 +119,7 @@ def simulate_step(
     quantise: bool = False,
     substeps: int = 8,
     delay_ticks: int = 0,
+    delay_comp: bool = _DEFAULTS.delay_comp,
 ) -> StepResult:
     """A step of ``step_m`` (m) from rest: the firmware's ``FineLoop`` (PI, or 2-DOF with
     ``feedforward=True``) on the virtual board (module docstring), for ``duration_s``.
@@ -125,13 +128,14 @@ def simulate_step(
     counts (1.24 nm) as on the wire; ``rate_v_per_s=None`` disables the firmware's rate
     limiter (bare jumps at the amplifier's slew: they slip beyond ~35 V). ``delay_ticks``: the
     board receives each command that many ticks after it was computed (the wall-clock loop's
-    extra delay)."""
+    extra delay); ``delay_comp``: the firmware's ``fine.delay_comp`` (on by default, as there)."""
     check_gains(kp, ki)
     check_tick(tick_hz)
     if not (substeps >= 1 and duration_s > 0.0 and math.isfinite(step_m)):
         raise ValueError("simulate_step needs substeps >= 1, duration_s > 0 and a finite step")
     t = 1.0 / float(tick_hz)
-    loop = FineLoop(fine_config(kp, ki, two_dof=feedforward, rate_v_per_s=rate_v_per_s, v_limit_v=v_limit_v), t)
+    loop = FineLoop(fine_config(kp, ki, two_dof=feedforward, rate_v_per_s=rate_v_per_s, v_limit_v=v_limit_v,
+                                delay_comp=delay_comp), t)
     board = VirtualBoard(BoardConfig(noise_rms_m=0.0))
     count = board.config.count_m
     check_delay(delay_ticks)

@@ -56,7 +56,7 @@ def _table(r: dict[str, Any]) -> list[tuple[str, str]]:
     tick = f"{r['tick_hz']:g} Hz"
     rows = [
         ("tick", f"{tick} (PI {r['pi_discretisation']}; DAC {r['reconstruction']}; loop delay {r['loop_delay_ticks']} "
-                 "tick(s) more)"),
+                 f"tick(s) more, delay compensation {'on' if r['delay_comp'] else 'off'})"),
         ("chapter gains", f"Kp {ch['kp_v_per_m']:.6g} V/m, Ki {ch['ki_per_s']:.6g} 1/s"),
         ("  claimed", f"PM {ch['claimed']['phase_margin_deg']:.0f} deg  GM {ch['claimed']['gain_margin_db']:.0f} dB"),
         ("  continuous", _margin_row(ch["continuous"])),
@@ -90,7 +90,8 @@ def _cmd_design(args: argparse.Namespace) -> int:
     if not TICK_MIN_HZ <= tick <= TICK_MAX_HZ:
         raise _cli_error(f"--tick-hz: {args.tick_hz!r} outside [{TICK_MIN_HZ:g} Hz, {TICK_MAX_HZ / 1e3:g} kHz]")
     try:
-        report = design.design_report(tick, method=args.pi, delay_ticks=args.delay_ticks)
+        report = design.design_report(tick, method=args.pi, delay_ticks=args.delay_ticks,
+                                      delay_comp=not args.no_delay_comp)
     except ValueError as exc:
         raise _cli_error(str(exc)) from None
     if args.json:
@@ -113,5 +114,8 @@ def register(sub: Any) -> None:
     p.add_argument("--delay-ticks", type=int, default=0, metavar="D",
                    help="whole ticks of loop delay beyond the one-tick ramp (0..8; the wall-clock firmware "
                         "on streamed samples: 1 at 2 kHz, 2 at 5 kHz, 3 at 10 kHz)")
+    p.add_argument("--no-delay-comp", action="store_true",
+                   help="design for the plain PI (fine.delay_comp 0); by default the firmware's delay "
+                        "compensation is in the loop (it matters for --delay-ticks >= 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_design)

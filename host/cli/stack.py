@@ -127,15 +127,16 @@ def firmware_gains(tick_hz: float, delay_ticks: int | None = None) -> dict[str, 
 #: ``propose_fine_gains(tick_hz, delay_ticks=D)`` for the wall-clock rates the firmware is
 #: measured at, with their :func:`wall_delay_ticks` (streamed samples), and with D = 0 (the
 #: round trip of ``--board-io advance`` and the in-process links of a wall-clock CanStack):
-#: (Kp V/m, Ki 1/s). Computing one takes 2-10 s, which every firmware start would pay;
+#: (Kp V/m, Ki 1/s), with the firmware's delay compensation (``fine.delay_comp``, on). Computing
+#: one takes 2-5 s, which every firmware start would pay;
 #: tests/test_timing.py recomputes every entry
 DESIGNED_GAINS: dict[tuple[float, int], tuple[float, float]] = {
     (1_000.0, 0): (371660868.15023386, 1668.080843529587),
     (2_000.0, 0): (372931354.674489, 2850.2812477267244),
     (5_000.0, 0): (522514153.22816736, 4134.084900093231),
-    (2_000.0, 1): (261095553.7830096, 2306.5422945057817),
-    (5_000.0, 2): (260941309.3002611, 3441.7580549431814),
-    (10_000.0, 3): (361799515.36595213, 3306.148985837407),
+    (2_000.0, 1): (192814595.59712362, 3106.3723619080997),
+    (5_000.0, 2): (70713301.43651338, 13081.723855633965),
+    (10_000.0, 3): (102959222.39619987, 12665.69039122709),
 }
 
 
