@@ -201,17 +201,19 @@ def test_a_cli_move_on_a_lockstep_stack_times_out_in_the_firmware_s_time(tmp_pat
     counted wall time, and cross-process lock-step runs slower than real time."""
     with Stack(lockstep=True) as stack:
         env = stack.client_env() | {"STICKSLIP_STATE": str(tmp_path / "none.json")}
-        # 1.5 s: nearly 3 x the 0.57 s this move takes in the firmware's time, and about half the
-        # wall time cross-process lock-step needs for it here (it runs at ~0.2 x real time)
-        r = subprocess.run([sys.executable, "-m", "host.cli", "move", "1mm", "--json", "--timeout", "1.5s"],
+        # 0.5 s: nearly 3 x the 0.17 s this move takes in the firmware's time, and about half the
+        # wall time cross-process lock-step needs for it (it runs at ~0.2 x real time, slower on
+        # a loaded machine: the test holds there all the more)
+        r = subprocess.run([sys.executable, "-m", "host.cli", "move", "0.3mm", "--json", "--timeout", "0.5s"],
                            env=env, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         data = json.loads(r.stdout)
         assert data["result"] == "on-target" and abs(data["error_m"]) < 5e-9
         with TruthClient(stack.truth_url) as truth:  # and the stage is there on truth (SPEC §6)
             samples = truth.poll(2.0)
-            assert samples and abs(samples[-1].position_m - 1e-3) <= DEFAULT_WINDOW_M
-        # and a timeout still works: 50 ms of firmware time is not enough for 1 mm back
-        r = subprocess.run([sys.executable, "-m", "host.cli", "move", "0mm", "--timeout", "50ms"], env=env,
+            assert samples and abs(samples[-1].position_m - 0.3e-3) <= DEFAULT_WINDOW_M
+        # and a timeout still works: 50 ms of firmware time is not enough for 0.6 mm (0.34 s; the
+        # client's firmware clock advances with the 10 Hz HEARTBEAT, so the move must outlast two)
+        r = subprocess.run([sys.executable, "-m", "host.cli", "move", "-0.3mm", "--timeout", "50ms"], env=env,
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 1 and "not done within 0.05 s" in r.stderr, r.stderr
