@@ -336,12 +336,14 @@ def test_a_controller_references_two_can_axes_at_once() -> None:
     from host.controller import Controller
     from host.stack.can_stack import CanStack
 
-    with CanStack(f"virtual:ref-{os.getpid()}", axes=2, lockstep=True, seed=2) as stack, \
+    # seeds 118 and 119 power up 57 and 103 um before the mark (short searches: lock-step on a
+    # CAN bus of threads runs far slower than real time)
+    with CanStack(f"virtual:ref-{os.getpid()}", axes=2, lockstep=True, seed=118) as stack, \
             Controller([stack.positioner(0), stack.positioner(1)]) as xy:
         assert not xy.axes[0].referenced and not xy.axes[1].referenced
-        xy.axes[0].reference("forward", timeout=30)  # seed 2 powered up 222 um before the mark
+        xy.axes[0].reference("forward", timeout=30)  # seed 118: 57 um before the mark
         assert xy.axes[0].referenced and not xy.axes[1].referenced
-        searches = xy.reference([1], direction="forward")  # seed 3: 264 um before it
+        searches = xy.reference([1], direction="forward")  # seed 119: 103 um before it
         assert set(searches) == {1}
         xy.wait_all(timeout=30)
         assert xy.axes[1].referenced
