@@ -34,25 +34,29 @@ decide tick by tick. Clamped, the loop resumes at its designed rate after any ga
 limiter grants at most 2 R T, the integrator adds at most two ticks' worth, and both use
 the same dt_k, so P, I and the limiter stay on one time base (anti-windup as below).
 
-Loop delay (``fine.delay_comp``, PI only, on by default). The PI above is designed for a
-sample taken when last tick's command has just been reached. On the wall clock a sample is
-older than the tick and a drive reaches the board later (a pty, a late process): extra
-delay D. With D = 2-3 ticks at 2 kHz the designed PI overshoots a 100 nm step by 25-42 nm,
-and from D = 5 it never settles (``simulate_step``). The board reports its output v_k at
-each sample, so the firmware knows how much of its own last command u_{k-1} the sample
-cannot show yet; the PI is fed
+Loop delay (``fine.delay_comp``, on by default, both controllers). The loop above is
+designed for a sample taken when last tick's command has just been reached. On the wall
+clock a sample is older than the tick and a drive reaches the board later (a pty, a late
+process): extra delay D. With D = 2-3 ticks at 2 kHz the designed PI overshoots a 100 nm
+step by 25-42 nm, and from D = 5 it never settles (``simulate_step``). The board reports its
+output v_k at each sample, so the firmware knows how much of its own last command u_{k-1}
+the sample cannot show yet, d_k = u_{k-1} - v_k. The loop is fed
 
-    y_hat_k = y_k + g (u_{k-1} - v_k)        (g = ``fine.model_gain``, 0.947 nm/V)
+    y_hat_k = y_k + z_k,    z' = p (g d(t) - z)
 
-the position once the board has applied u_{k-1} in the static model (a Smith predictor on
-the plant's DC gain: its dominant pole, 195 us, is shorter than a tick at <= 5 kHz). In
-lock-step, and whenever the board has reached the last command, v_k = u_{k-1} (to the
-wire's 5 mV: ``DELAY_COMP_DEADBAND_V``) and nothing changes; a change bigger than R T,
-ramped over more than a tick, is still under way at the next sample and is predicted too. The loop gain becomes C(z) [z^-D P(z) + g z^-1 (1 - z^-D)]
-(:func:`host.analysis.loop_models.discrete_loop_response`): for any D the command's
-effect is seen one tick later, and only the model error is delayed. The 2-DOF controller
-tracks its model's dynamic response, which this static prediction would contradict; it
-runs without it. ``error_m`` is the error the PI sees.
+z being the first-order model's response (g = ``fine.model_gain``, 0.947 nm/V; p =
+``fine.model_pole``, 5,132 rad/s: the feedforward's model) to d, ramped linearly from
+d_{k-1} to d_k over the real interval: the position the stage would have now had the board
+applied every command at once (a Smith predictor). In lock-step, and whenever the board has
+reached the last command, d_k = 0 (to the wire's 5 mV: ``DELAY_COMP_DEADBAND_V``), z stays 0
+and nothing changes; with jittered ticks (a sample before the ramp's end) or a change
+bigger than R T (ramped over more than a tick) it acts too. The loop then sees its command
+as a delay-free loop would, and only the model error (the plant's faster modes, a gain
+mismatch) is delayed: the step is the delay-free one shifted by the delay (100 nm at 2 kHz:
+PI 5.1 ms + 0.5 ms per tick of delay, 2-DOF 0.8 ms + 0.5 ms, overshoot < 0.5 nm up to 7
+ticks). In the z-domain (:func:`host.analysis.loop_models.discrete_loop_response`) the loop
+gain becomes C(z) [z^-D P(z) + M(z) z^-1 (1 - z^-D)], M the model sampled with the ramp.
+``error_m`` is the error the loop sees (with z).
 
 Anti-windup: conditional integration (clamping). Whenever the applied output differs
 from the unlimited command (clamp *or* rate limiter active) and the tick's integrator
@@ -202,6 +206,10 @@ class FineLoop:
         self._ff_cmd = 0.0  # feedforward voltage being ramped to
         self._profile: list[float] = []
         self._offset_m = 0.0  # unreachable remainder left to the feedback (fallback profile)
+        # delay compensation: the model's response to the voltage still pending (m), and the
+        # pending voltage at the last sample (V)
+        self._pred_m = 0.0
+        self._pred_v = 0.0
 
     def configure(self, config: FineConfig) -> None:
         """Take new gains/limits; a changed controller kind takes effect at the next start."""
@@ -235,6 +243,7 @@ class FineLoop:
         self._last_volts = board_v
         self._profile = []
         self._offset_m = 0.0
+        self._pred_m = self._pred_v = 0.0
         if self.kind is _TWO_DOF:
             # model at rest at the present voltage, anchored so that r = hold_m now
             self._m = self._model.gain_m_per_v * board_v
@@ -295,12 +304,19 @@ class FineLoop:
             ref = self._x0 + self._m + self._offset_m  # reference_m
         else:
             ref = self.target_m
-            if cfg.delay_comp:
-                # Delay compensation (module: "Loop delay"): the position once the board has
-                # applied the last command, in the static model; none when it has (lock-step)
-                pending_v = self._last_volts - board_v
-                if pending_v > DELAY_COMP_DEADBAND_V or pending_v < -DELAY_COMP_DEADBAND_V:
-                    position_m += cfg.model_gain_m_per_v * pending_v
+        if cfg.delay_comp:
+            # Delay compensation (module: "Loop delay"): the model's response to the part of
+            # the last command the board has not applied yet, ramped linearly between two
+            # samples over the real dt; zero when the board has reached it (lock-step)
+            pending_v = self._last_volts - board_v
+            if -DELAY_COMP_DEADBAND_V <= pending_v <= DELAY_COMP_DEADBAND_V:
+                pending_v = 0.0
+            z = self._pred_m
+            if pending_v != 0.0 or z != 0.0 or self._pred_v != 0.0:
+                z = self._model.advance(z, self._pred_v, pending_v, dt, dt)[0]
+                self._pred_m = z
+                position_m += z
+            self._pred_v = pending_v
         # the interval the integrator and the limiter use: real, clamped (module: "Why dt_k
         # is clamped"); max(0, min(dt, MAX_DT_TICKS T)), written out
         dt_max = MAX_DT_TICKS * tick_s

@@ -20,11 +20,17 @@ from firmware_py.board_link import StreamBoardPort
 from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC
 from firmware_py.clocks import VirtualClock
 from firmware_py.executive import Executive
+from firmware_py.feedforward import SubStepModel
 from firmware_py.fine import FineConfig
 from firmware_py.firmware import Firmware
 from firmware_py.runtime import FirmwareRuntime
 from firmware_py.timing import VALUE_MAX, MissedTickWatch, timing_rows
-from host.analysis.loop_models import discrete_closed_loop_poles, discrete_loop_response, discretise_plant
+from host.analysis.loop_models import (
+    delay_comp_model,
+    discrete_closed_loop_poles,
+    discrete_loop_response,
+    discretise_plant,
+)
 from host.analysis.margins import discrete_margins
 from host.analysis.step_sim import ON_TARGET_M, simulate_step
 from host.sim.axis import SimulatedAxis
@@ -268,24 +274,34 @@ def test_loop_delay_in_the_model() -> None:
     late = discrete_loop_response(kp, ki, hz, w, delay_ticks=2, delay_comp=False)
     assert np.allclose(np.abs(late), np.abs(base))  # a pure delay: same gain
     assert np.allclose(np.angle(late / base), np.angle(np.exp(-2j * w / hz)))  # phase -2 w T
-    assert len(discrete_closed_loop_poles(kp, ki, hz, delay_ticks=2)) == 8
+    assert len(discrete_closed_loop_poles(kp, ki, hz, delay_ticks=2, delay_comp=False)) == 8
+    assert len(discrete_closed_loop_poles(kp, ki, hz, delay_ticks=2)) == 10  # + the model state, its input
     assert np.allclose(np.sort_complex(discrete_closed_loop_poles(kp, ki, hz)),
                        np.sort_complex(discrete_closed_loop_poles(kp, ki, hz, delay_ticks=0)))
     m0, m2 = discrete_margins(kp, ki, hz), discrete_margins(kp, ki, hz, delay_ticks=2, delay_comp=False)
     assert m2.phase_margin_deg < m0.phase_margin_deg and m2.stable
-    # with the firmware's delay compensation the PI sees y + g (u[k-1] - u[k-1-D]):
-    # L = C(z) [z^-D P(z) + g z^-1 (1 - z^-D)], the same loop for D = 0
+    # with the firmware's delay compensation the PI sees y + z, z the first-order model M
+    # driven by u[k-1] - u[k-1-D]: L = C(z) [z^-D P(z) + M(z) z^-1 (1 - z^-D)], the same loop
+    # for D = 0; M(1) is the model's gain, and M is what FineLoop's model does with a ramp
     z = np.exp(1j * w / hz)
     c_z = base / discretise_plant(hz).response(w)
     comp = discrete_loop_response(kp, ki, hz, w, delay_ticks=2)
-    g = FineConfig().model_gain_m_per_v
-    assert np.allclose(comp, c_z * (late / c_z + g * (1.0 - z**-2.0) / z))
+    a, b0, b1 = delay_comp_model(hz)
+    cfg = FineConfig()
+    assert (b0 + b1) / (1.0 - a) == pytest.approx(cfg.model_gain_m_per_v, rel=1e-12)
+    model = SubStepModel(cfg.model_gain_m_per_v, cfg.model_pole_rad_s)
+    m1, _ = model.advance(0.3e-9, 2.0, 5.0, 1.0 / hz, 1.0 / hz)
+    assert m1 == pytest.approx(a * 0.3e-9 + b0 * 2.0 + b1 * 5.0, rel=1e-12)
+    assert np.allclose(comp, c_z * (late / c_z + (b1 + b0 / z) / (1.0 - a / z) * (1.0 - z**-2.0) / z))
     assert np.allclose(discrete_loop_response(kp, ki, hz, w, delay_ticks=0, delay_comp=False), base)
     # the state-space poles and the frequency response describe one loop: the compensated
     # loop loses stability where its gain margin says (the test of tests/test_design.py)
     mc = discrete_margins(kp, ki, hz, delay_ticks=2)
     k = 10.0 ** (mc.gain_margin_db / 20.0)
-    assert mc.stable and mc.phase_margin_deg > m2.phase_margin_deg + 20.0
+    # (and the predictor gives the delayed loop back the delay-free one's margins, to 1 deg
+    # and 1 dB: 84.7 deg / 21.3 dB at D = 2 against 84.7 / 21.0 at D = 0, 65.3 / 10.1 plain)
+    assert mc.stable and abs(mc.phase_margin_deg - m0.phase_margin_deg) < 1.0
+    assert abs(mc.gain_margin_db - m0.gain_margin_db) < 1.0 and m2.gain_margin_db < m0.gain_margin_db - 5.0
     assert np.max(np.abs(discrete_closed_loop_poles(kp * k * 0.98, ki, hz, delay_ticks=2))) < 1.0
     assert np.max(np.abs(discrete_closed_loop_poles(kp * k * 1.02, ki, hz, delay_ticks=2))) > 1.0
     for bad in (-1, 9, 1.5, True):
@@ -321,36 +337,50 @@ def test_the_wall_firmware_runs_the_stored_design_and_it_settles_across_its_dela
     assert firmware_gains(WALL_TICK_HZ, d) == {"fine.kp": kp, "fine.ki": ki}
     # the modelled 100 nm step over the delay range the design scores (D - 1 ... D + 2: a
     # loaded machine runs the streamed loop later), compensated: within the on-target window
-    # all the way, settled in <= 6 ms at 2 kHz (5.1-5.9 ms) and <= 3.5 ms at 5 kHz (3.0-3.2)
-    for hz, bound in ((WALL_TICK_HZ, 6e-3), (5_000.0, 3.5e-3)):
+    # all the way; at the idle machine's delay D settled in <= 3 ms (the acceptance's bound,
+    # modelled: 2.56 ms at 2 kHz, 1.45 ms at 5 kHz), and in <= 3.7 / 2 ms at D + 2
+    for hz, bound_d, bound_all in ((WALL_TICK_HZ, 3e-3, 3.7e-3), (5_000.0, 3e-3, 2e-3)):
         dd = wall_delay_ticks(hz)
         kp2, ki2 = DESIGNED_GAINS[(hz, dd)]
         for delay in range(dd - 1, dd + 3):
             st = simulate_step(kp2, ki2, hz, duration_s=0.05, delay_ticks=delay)
-            assert st.settle_time_s is not None and st.settle_time_s <= bound, (hz, delay, st.summary())
+            assert st.settle_time_s is not None and st.settle_time_s <= bound_all, (hz, delay, st.summary())
             assert st.overshoot_m <= ON_TARGET_M and st.slip_events == 0
+            if delay == dd:
+                assert st.settle_time_s <= bound_d
 
 
 def test_delay_compensation_keeps_a_late_loop_from_ringing() -> None:
     """Lock-step 100 nm steps with the drive reaching the board D whole ticks late (2 kHz,
-    the stored wall-clock gains): the compensated PI (the default) overshoots by <= 2.4 nm and
-    settles within 8.2 ms up to 7 ticks late; the plain PI overshoots by 28-42 nm from D = 2
-    and has not settled after 50 ms from D = 4 (never from D = 5: the slow-host failures of
-    the process tests)."""
+    the stored wall-clock gains): compensated (the default), the step is the on-time one
+    shifted by the delay, to one substep, and overshoots by <= 0.35 nm up to 7 ticks late;
+    the plain PI overshoots by ~42 nm from D = 2 and has not settled after 50 ms from D = 3
+    (the slow-host failures of the process tests)."""
     from host.cli.stack import DESIGNED_GAINS, WALL_TICK_HZ, wall_delay_ticks
 
     kp, ki = DESIGNED_GAINS[(WALL_TICK_HZ, wall_delay_ticks(WALL_TICK_HZ))]
+    t = 1.0 / WALL_TICK_HZ
+    on_time = simulate_step(kp, ki, WALL_TICK_HZ, duration_s=0.05)
+    assert on_time.settle_time_s is not None
     for late in range(2, 8):
         comp = simulate_step(kp, ki, WALL_TICK_HZ, duration_s=0.05, delay_ticks=late)
         plain = simulate_step(kp, ki, WALL_TICK_HZ, duration_s=0.05, delay_ticks=late, delay_comp=False)
-        assert comp.overshoot_m <= 2.5e-9 and comp.settle_time_s is not None, (late, comp.summary())
-        assert comp.settle_time_s <= 8.5e-3 and comp.slip_events == 0, (late, comp.summary())
-        assert plain.overshoot_m >= 25e-9, (late, plain.summary())
-        assert (plain.settle_time_s is None) == (late >= 4), (late, plain.summary())  # in 50 ms
+        assert comp.overshoot_m <= 0.35e-9 and comp.settle_time_s is not None, (late, comp.summary())
+        shift = comp.settle_time_s - on_time.settle_time_s
+        assert abs(shift - late * t) <= t / 8 + 1e-12 and comp.slip_events == 0, (late, shift)
+        assert plain.overshoot_m >= 40e-9, (late, plain.summary())
+        assert (plain.settle_time_s is None) == (late >= 3), (late, plain.summary())  # in 50 ms
     # on time (D = 0) the two are the same loop, bit for bit
     a = simulate_step(kp, ki, WALL_TICK_HZ, duration_s=0.01)
     b = simulate_step(kp, ki, WALL_TICK_HZ, duration_s=0.01, delay_comp=False)
     assert np.array_equal(a.x_m, b.x_m) and np.array_equal(a.u_v, b.u_v)
+    # the 2-DOF controller is compensated too: 0.8 ms on time, + 0.5 ms a tick of delay
+    ff0 = simulate_step(kp, ki, WALL_TICK_HZ, duration_s=0.05, feedforward=True)
+    ff5 = simulate_step(kp, ki, WALL_TICK_HZ, duration_s=0.05, feedforward=True, delay_ticks=5)
+    plain5 = simulate_step(kp, ki, WALL_TICK_HZ, duration_s=0.05, feedforward=True, delay_ticks=5, delay_comp=False)
+    assert ff0.settle_time_s is not None and ff5.settle_time_s is not None and ff5.overshoot_m <= 0.5e-9
+    assert abs(ff5.settle_time_s - ff0.settle_time_s - 5 * t) <= t / 8 + 1e-12
+    assert plain5.settle_time_s is None and plain5.overshoot_m >= 40e-9
 
 
 class _LateDrivePort(BoardPort):
@@ -378,9 +408,10 @@ class _LateDrivePort(BoardPort):
 def test_firmware_fine_step_with_late_drives_judged_on_truth(comp: int) -> None:
     """The firmware itself (parameter ``fine.delay_comp``), 2 kHz, the stored wall-clock
     gains, each drive 4 ticks late: a 100 nm fine step judged on the board's true position.
-    Compensated it settles as :func:`simulate_step` says (1.3 nm, 6.5 ms; the model 1.1 nm,
-    6.4 ms: the firmware starts from a hold and its counts are quantised); plain it rings
-    (42 nm, 66.5 ms: the same numbers as the model's)."""
+    Compensated it settles as :func:`simulate_step` says (0.4 nm, 4.5 ms; the model 0.2 nm,
+    4.1 ms: the firmware starts from a hold and its counts are quantised); plain it rings
+    (42 nm, not settled in 100 ms, as the model)
+    """
     from host.cli.stack import DESIGNED_GAINS, WALL_TICK_HZ, wall_delay_ticks
 
     board = VirtualBoard(BoardConfig(noise_rms_m=0.0), seed=3)
@@ -405,9 +436,9 @@ def test_firmware_fine_step_with_late_drives_judged_on_truth(comp: int) -> None:
     overshoot_nm = max(0.0, float(np.max(err))) * 1e9
     assert board.contact.slip_events == 0
     if comp:
-        assert overshoot_nm <= 2.5 and settled_ms <= 10.0 and outside[-1] < len(xs) - 1, (overshoot_nm, settled_ms)
+        assert overshoot_nm <= 1.0 and settled_ms <= 5.0 and outside[-1] < len(xs) - 1, (overshoot_nm, settled_ms)
     else:
-        assert overshoot_nm >= 25.0 and settled_ms > 50.0, (overshoot_nm, settled_ms)  # 42 nm, 66.5 ms
+        assert overshoot_nm >= 40.0 and outside[-1] == len(xs) - 1, (overshoot_nm, settled_ms)  # still out
 
 
 # ---------------------------------------------------------------------- boundaries

@@ -140,23 +140,30 @@ def propose_fine_gains(
         best = max(cands, key=lambda c: c.margins.crossover_rad_s)
         return best.kp, best.ki, best.margins
     duration = max(0.02, 100.0 / tick_hz)
-    delays = list(range(max(0, delay_ticks - 1), delay_ticks + (1 + _LOADED_TICKS if delay_ticks else 1)))
+    base = list(range(max(0, delay_ticks - 1), delay_ticks + 1))
+    loaded = list(range(delay_ticks + 1, delay_ticks + 1 + _LOADED_TICKS)) if delay_ticks else []
 
     def feasible(m: Margins) -> bool:
         return m.stable and m.n_gain_crossovers == 1 and m.phase_margin_deg >= pm_min_deg and m.gain_margin_db >= gm_min_db
 
-    def score(c: _Candidate) -> tuple[int, float, float]:
-        # a streamed sample's delay of D whole ticks is an idle machine's upper bound (the wall
-        # clock's is fractional) and a loaded one adds late ticks: the step is scored at the
-        # worst of D - 1 ... D + _LOADED_TICKS, so that the pick settles fast across them all
-        worst_over, worst_settle = 0.0, 0.0
+    def worst(c: _Candidate, delays: list[int]) -> tuple[float, float]:
+        over, settle = 0.0, 0.0
         for dd in delays:
             st = simulate_step(c.kp, c.ki, tick_hz, duration_s=duration, delay_ticks=dd, delay_comp=delay_comp)
-            worst_over = max(worst_over, st.overshoot_m)
-            worst_settle = max(worst_settle, math.inf if st.settle_time_s is None else st.settle_time_s)
-        return (0 if worst_over <= ON_TARGET_M else 1, worst_settle, -c.margins.crossover_rad_s)
+            over = max(over, st.overshoot_m)
+            settle = max(settle, math.inf if st.settle_time_s is None else st.settle_time_s)
+        return over, settle
 
-    scored: list[tuple[tuple[int, float, float], _Candidate]] = []
+    def score(c: _Candidate, over: float, settle: float) -> tuple[int, float, float]:
+        return (0 if over <= ON_TARGET_M else 1, settle, -c.margins.crossover_rad_s)
+
+    # a streamed sample's delay of D whole ticks is an idle machine's upper bound (the wall
+    # clock's is fractional) and a loaded one adds late ticks: the step is scored at the worst
+    # of D - 1 ... D + _LOADED_TICKS, so that the pick settles fast across them all. The
+    # loaded delays only make a score worse, so they are simulated in the order of the score
+    # at D - 1 and D, until that alone is no better than the best whole score (the same pick
+    # as simulating every candidate at every delay, in about half the time)
+    partial: list[tuple[tuple[int, float, float], float, float, _Candidate]] = []
     for top in cands:
         ladder = [top]
         for j in range(1, _DETUNE_STEPS + 1):
@@ -164,6 +171,18 @@ def propose_fine_gains(
                                               delay_ticks, delay_comp)
             if feasible(m):
                 ladder.append(_Candidate(top.ratio, kp, ki, m))
-        scored += [(score(c), c) for c in ladder]
-    best = min(scored, key=lambda sc: sc[0])[1]
+        for c in ladder:
+            over, settle = worst(c, base)
+            partial.append((score(c, over, settle), over, settle, c))
+    partial.sort(key=lambda row: row[0])
+    best_score, best = partial[0][0], partial[0][3]
+    if loaded:
+        best_score = (2, math.inf, 0.0)
+        for sc, over, settle, c in partial:
+            if sc >= best_score:
+                break
+            o2, s2 = worst(c, loaded)
+            full = score(c, max(over, o2), max(settle, s2))
+            if full < best_score:
+                best_score, best = full, c
     return best.kp, best.ki, best.margins

@@ -59,7 +59,7 @@ __all__ = [
     "DiscretePlant",
     "discretise_plant",
     "discrete_pi",
-    "delay_comp_gain",
+    "delay_comp_model",
     "discrete_loop_response",
     "discrete_closed_loop_poles",
 ]
@@ -238,28 +238,40 @@ def check_delay(delay_ticks: int) -> None:
         raise ValueError(f"delay_ticks {delay_ticks!r} must be an integer in [0, 8]")
 
 
-def delay_comp_gain(delay_comp: bool) -> float:
-    """The static gain g (m/V) the firmware's delay compensation predicts with
-    (``fine.model_gain`` at its default, the plant's DC gain), 0 without it."""
-    return FineConfig().model_gain_m_per_v if delay_comp else 0.0
+def delay_comp_model(tick_hz: float, delay_comp: bool = True) -> tuple[float, float, float]:
+    """The firmware's delay compensation (:mod:`firmware_py.fine`, "Loop delay") sampled at
+    ``tick_hz``: (a, b0, b1) of z_k = a z_{k-1} + b0 d_{k-1} + b1 d_k, the first-order model
+    (``fine.model_gain`` g, ``fine.model_pole`` p at their defaults) driven by d ramped
+    linearly over the tick; all zero without it. M(z) = (b1 + b0 z^-1) / (1 - a z^-1),
+    M(1) = g."""
+    if not delay_comp:
+        return 0.0, 0.0, 0.0
+    cfg = FineConfig()
+    g, p = cfg.model_gain_m_per_v, cfg.model_pole_rad_s
+    pt = p / float(tick_hz)
+    a = math.exp(-pt)
+    b1 = g * (1.0 - (1.0 - a) / pt)
+    return a, g * (1.0 - a) - b1, b1
 
 
 def discrete_loop_response(
     kp: float, ki: float, tick_hz: float, w_rad_s: np.ndarray, method: PiMethod = "tustin", delay_ticks: int = 0,
     delay_comp: bool = True,
 ) -> np.ndarray:
-    """Sampled loop gain L(e^{jwT}) = C(z) [z^-D P(z) + g z^-1 (1 - z^-D)] at ``w_rad_s``
+    """Sampled loop gain L(e^{jwT}) = C(z) [z^-D P(z) + M(z) z^-1 (1 - z^-D)] at ``w_rad_s``
     (rad/s, 0 < w <= pi T^-1); ``delay_ticks`` D: the wall-clock loop's extra delay (a sample
     that is older than the tick, a drive that reaches the board later), in whole ticks;
     ``delay_comp``: the firmware's ``fine.delay_comp`` (:mod:`firmware_py.fine`, "Loop
-    delay"), which feeds the PI y_k + g (u_{k-1} - u_{k-1-D}); g = 0 without it, and for
-    D = 0 the two are the same loop."""
+    delay"), which feeds the PI y_k + z_k, z the model M (:func:`delay_comp_model`) driven by
+    d_k = u_{k-1} - u_{k-1-D}; M = 0 without it, and for D = 0 the two are the same loop."""
     check_delay(delay_ticks)
     dp = discretise_plant(float(tick_hz))
     num, den = discrete_pi(kp, ki, tick_hz, method)
     z = np.exp(1j * np.asarray(w_rad_s, dtype=float) * dp.period_s)
     d = int(delay_ticks)
-    seen = dp.response(w_rad_s) * z ** (-d) + delay_comp_gain(delay_comp) * (1.0 - z ** (-d)) / z
+    a, b0, b1 = delay_comp_model(tick_hz, delay_comp)
+    model = (b1 + b0 / z) / (1.0 - a / z)
+    seen = dp.response(w_rad_s) * z ** (-d) + model * (1.0 - z ** (-d)) / z
     return np.polyval(num, z) / np.polyval(den, z) * seen
 
 
@@ -267,7 +279,8 @@ def discrete_closed_loop_poles(kp: float, ki: float, tick_hz: float, method: PiM
                                delay_ticks: int = 0, delay_comp: bool = True) -> np.ndarray:
     """Poles (z-plane) of the sampled loop: the 5-state plant, the PI's state, and
     ``delay_ticks`` D shift states of the command (the plant runs u_{k-D}); with
-    ``delay_comp`` the PI sees y_k + g (u_{k-1} - u_{k-1-D}) (:func:`discrete_loop_response`)."""
+    ``delay_comp`` (and D >= 1) two more, the compensation's model state and its last input:
+    the PI sees y_k + z_k (:func:`discrete_loop_response`)."""
     check_delay(delay_ticks)
     dp = discretise_plant(float(tick_hz))
     num, _ = discrete_pi(kp, ki, tick_hz, method)
@@ -275,15 +288,25 @@ def discrete_closed_loop_poles(kp: float, ki: float, tick_hz: float, method: PiM
     d, r = float(num[0]), float(num[0] + num[1])
     f, g, h = dp.augmented()
     n_d = int(delay_ticks)
-    n = 6 + n_d
+    comp = bool(delay_comp) and n_d > 0
+    n = 6 + n_d + (2 if comp else 0)
     y_row = np.zeros(n)  # what the PI sees, as a row over the state
     y_row[:5] = h
-    if n_d:
-        # + g (u_{k-1} - u_{k-1-D}): q1 holds u_{k-1}, the plant's held input u_{k-1-D}
-        gc = delay_comp_gain(delay_comp)
-        y_row[6] += gc
-        y_row[4] -= gc
     acl = np.zeros((n, n))
+    if comp:
+        # + z_k = a w_k + b0 p_k + b1 d_k, with d_k = u_{k-1} - u_{k-1-D} (q1 holds u_{k-1},
+        # the plant's held input u_{k-1-D}), w_k = z_{k-1} and p_k = d_{k-1} two more states
+        a, b0, b1 = delay_comp_model(tick_hz)
+        iw, ip = 6 + n_d, 7 + n_d
+        d_row = np.zeros(n)
+        d_row[6] += 1.0
+        d_row[4] -= 1.0
+        z_row = b1 * d_row
+        z_row[iw] += a
+        z_row[ip] += b0
+        y_row += z_row
+        acl[iw, :] = z_row  # w_{k+1} = z_k
+        acl[ip, :] = d_row  # p_{k+1} = d_k
     acl[:5, :5] = f
     acl[5, :] = -y_row  # s_{k+1} = s_k - y_k
     acl[5, 5] += 1.0
