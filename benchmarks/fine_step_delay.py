@@ -3,12 +3,11 @@
 
 Each run starts a stack (board and firmware processes over a pty, 2 kHz, streamed samples),
 writes the variant's parameters, sets AUTO and judges ``--steps`` setpoint changes with
-:func:`host.sim.truth.judge_move`. Variants (``--variants``, comma-separated):
-
-- ``comp-new``: the defaults (``fine.delay_comp`` 1, the stored 2 kHz gains);
-- ``plain-old``: ``fine.delay_comp`` 0 and the gains stored before the compensation
-  (2.611e8 V/m, 2307 1/s): the firmware as it was on 2026-12-21 before it;
-- ``plain-new`` / ``comp-old``: the other two combinations.
+:func:`host.sim.truth.judge_move`. A variant (``--variants``, comma-separated) is
+``COMP-GAINS[-2dof]``: COMP ``comp`` (``fine.delay_comp`` 1, the default) or ``plain`` (0);
+GAINS ``new`` (the stored 2 kHz gains), ``old`` (2.611e8 V/m, 2307 1/s: those stored before
+the compensation) or ``static`` (1.928e8 V/m, 3106 1/s: those of its first, static version); ``-2dof`` selects the 2-DOF controller. ``plain-old`` is the firmware as
+it was on 2026-12-21 before the compensation, ``comp-new`` the defaults.
 
 ``--burners N`` runs N busy loops (``python3 -c 'while 1: pass'``) for the whole run and
 kills them at the end. One JSON line per run; a summary per variant at the end.
@@ -29,18 +28,21 @@ from typing import Any
 from host.sim.truth import TruthClient, judge_move
 from host.stack.processes import Stack
 
-#: the 2 kHz gains stored (host.cli.stack.DESIGNED_GAINS) before the compensation
-OLD_GAINS = (261095553.7830096, 2306.5422945057817)
+#: 2 kHz gains (Kp V/m, Ki 1/s) other than the stored ones: ``old``, stored before the
+#: compensation; ``static``, stored with its first (static-gain) version
+GAINS = {"old": (261095553.7830096, 2306.5422945057817), "static": (192814595.59712362, 3106.3723619080997)}
 
 
 def run(variant: str, steps: int, step_m: float) -> dict[str, Any]:
-    comp, gains = variant.split("-")
+    comp, gains, *controller = variant.split("-")
     results = []
     with Stack() as s, s.positioner() as p, TruthClient(s.truth_url) as truth:
         p.set_param("fine.delay_comp", 1 if comp == "comp" else 0)
-        if gains == "old":
-            p.set_param("fine.kp", OLD_GAINS[0])
-            p.set_param("fine.ki", OLD_GAINS[1])
+        if gains in GAINS:
+            p.set_param("fine.kp", GAINS[gains][0])
+            p.set_param("fine.ki", GAINS[gains][1])
+        if controller == ["2dof"]:
+            p.set_param("fine.controller", "2dof")
         p.set_mode("auto")
         p.status()
         for k in range(steps):

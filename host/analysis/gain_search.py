@@ -33,6 +33,12 @@ _DETUNE_STEPS = 4
 #: the model does at D = 3-4 at 2 kHz)
 _LOADED_TICKS = 2
 
+#: the stage gain, relative to the model, that a streamed loop's step is also scored on: on
+#: the process stack the gains that a perfect prediction allows (2 kHz: 3.739e8 / 2853)
+#: overshot > 20 nm in 6 of 60 steps where detuned ones overshot in none (BENCHMARKS.md); in
+#: the model they overshoot 14-29 nm with a stage 30 % stronger
+_STAGE_GAIN_OFF = 1.3
+
 Objective = Literal["settle", "crossover"]
 
 
@@ -140,17 +146,20 @@ def propose_fine_gains(
         best = max(cands, key=lambda c: c.margins.crossover_rad_s)
         return best.kp, best.ki, best.margins
     duration = max(0.02, 100.0 / tick_hz)
-    base = list(range(max(0, delay_ticks - 1), delay_ticks + 1))
-    loaded = list(range(delay_ticks + 1, delay_ticks + 1 + _LOADED_TICKS)) if delay_ticks else []
+    base = [(d, 1.0) for d in range(max(0, delay_ticks - 1), delay_ticks + 1)]
+    loaded = ([(d, 1.0) for d in range(delay_ticks + 1, delay_ticks + 1 + _LOADED_TICKS)]
+              + [(d, _STAGE_GAIN_OFF) for d in (delay_ticks, delay_ticks + _LOADED_TICKS)]) if delay_ticks else []
 
     def feasible(m: Margins) -> bool:
         return m.stable and m.n_gain_crossovers == 1 and m.phase_margin_deg >= pm_min_deg and m.gain_margin_db >= gm_min_db
 
-    def worst(c: _Candidate, delays: list[int]) -> tuple[float, float]:
+    def worst(c: _Candidate, cases: list[tuple[int, float]]) -> tuple[float, float]:
         over, settle = 0.0, 0.0
-        for dd in delays:
-            st = simulate_step(c.kp, c.ki, tick_hz, duration_s=duration, delay_ticks=dd, delay_comp=delay_comp)
-            over = max(over, st.overshoot_m)
+        for dd, gain in cases:
+            st = simulate_step(c.kp, c.ki, tick_hz, duration_s=duration, delay_ticks=dd, delay_comp=delay_comp,
+                               plant_gain_scale=gain)
+            if gain == 1.0:  # on the mismatched stage only its settle time counts
+                over = max(over, st.overshoot_m)
             settle = max(settle, math.inf if st.settle_time_s is None else st.settle_time_s)
         return over, settle
 
@@ -159,10 +168,12 @@ def propose_fine_gains(
 
     # a streamed sample's delay of D whole ticks is an idle machine's upper bound (the wall
     # clock's is fractional) and a loaded one adds late ticks: the step is scored at the worst
-    # of D - 1 ... D + _LOADED_TICKS, so that the pick settles fast across them all. The
-    # loaded delays only make a score worse, so they are simulated in the order of the score
-    # at D - 1 and D, until that alone is no better than the best whole score (the same pick
-    # as simulating every candidate at every delay, in about half the time)
+    # of D - 1 ... D + _LOADED_TICKS, and at D and D + _LOADED_TICKS on a stage whose gain is
+    # _STAGE_GAIN_OFF x the model's (the delay compensation predicts with the model: a loop
+    # that relies on a perfect prediction overshoots on a real stage), so that the pick
+    # settles fast across them all. Those cases only make a score worse, so they are
+    # simulated in the order of the score at D - 1 and D, until that alone is no better than
+    # the best whole score (the same pick as simulating every candidate in every case, faster)
     partial: list[tuple[tuple[int, float, float], float, float, _Candidate]] = []
     for top in cands:
         ladder = [top]

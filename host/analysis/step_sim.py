@@ -120,6 +120,7 @@ def simulate_step(
     substeps: int = 8,
     delay_ticks: int = 0,
     delay_comp: bool = _DEFAULTS.delay_comp,
+    plant_gain_scale: float = 1.0,
 ) -> StepResult:
     """A step of ``step_m`` (m) from rest: the firmware's ``FineLoop`` (PI, or 2-DOF with
     ``feedforward=True``) on the virtual board (module docstring), for ``duration_s``.
@@ -128,7 +129,9 @@ def simulate_step(
     counts (1.24 nm) as on the wire; ``rate_v_per_s=None`` disables the firmware's rate
     limiter (bare jumps at the amplifier's slew: they slip beyond ~35 V). ``delay_ticks``: the
     board receives each command that many ticks after it was computed (the wall-clock loop's
-    extra delay); ``delay_comp``: the firmware's ``fine.delay_comp`` (on by default, as there)."""
+    extra delay); ``delay_comp``: the firmware's ``fine.delay_comp`` (on by default, as there);
+    ``plant_gain_scale``: the board's stage gain relative to the model the firmware's gains and
+    its delay compensation assume (``BoardConfig.plant_gain_scale``, 0.1-10)."""
     check_gains(kp, ki)
     check_tick(tick_hz)
     if not (substeps >= 1 and duration_s > 0.0 and math.isfinite(step_m)):
@@ -136,7 +139,7 @@ def simulate_step(
     t = 1.0 / float(tick_hz)
     loop = FineLoop(fine_config(kp, ki, two_dof=feedforward, rate_v_per_s=rate_v_per_s, v_limit_v=v_limit_v,
                                 delay_comp=delay_comp), t)
-    board = VirtualBoard(BoardConfig(noise_rms_m=0.0))
+    board = VirtualBoard(BoardConfig(noise_rms_m=0.0, plant_gain_scale=plant_gain_scale))
     count = board.config.count_m
     check_delay(delay_ticks)
     pending: deque[tuple[float, float]] = deque()
