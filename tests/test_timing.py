@@ -34,6 +34,7 @@ from host.analysis.loop_models import (
 from host.analysis.margins import discrete_margins
 from host.analysis.step_sim import ON_TARGET_M, simulate_step
 from host.sim.axis import SimulatedAxis
+from host.sim.lockstep import DirectBoardPort
 from protocol.enums import ErrorCode, Mode, TimingItem, TimingTask
 from protocol.links import open_link
 from protocol.links.pty import open_pty
@@ -386,25 +387,17 @@ def test_delay_compensation_keeps_a_late_loop_from_ringing() -> None:
     assert plain5.settle_time_s is None and plain5.overshoot_m >= 40e-9
 
 
-class _LateDrivePort(BoardPort):
+class _LateDrivePort(DirectBoardPort):
     """The virtual board called directly, each drive reaching it ``late`` ticks after the
     firmware sent it (a streamed loop on a slow machine); samples are fresh."""
 
     def __init__(self, board: VirtualBoard, late: int) -> None:
-        self.board = board
+        super().__init__(board)
         self.queue: list[Drive | None] = [None] * late
 
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         self.queue.append(drive)
-        d = self.queue.pop(0)
-        if isinstance(d, DriveDC):
-            self.board.drive_dc(d.volts, d.ramp_s)
-        self.board.advance_to(t_s)
-        b = self.board
-        return BoardSample(t_s, *b.read(), b.contact.slip_events, b.index.crossings & 1)
-
-    def clear_faults(self) -> None:
-        self.board.clear_faults()
+        return super().exchange(t_s, self.queue.pop(0))
 
 
 @pytest.mark.parametrize("comp", [1, 0])

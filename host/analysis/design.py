@@ -169,7 +169,9 @@ def design_report(
             "ki_per_s": pki,
             "rule": "per PI-zero ratio Ki/wc: largest wc with PM >= 60 deg, GM >= 10 dB, one crossover, "
             "stable (sampled loop), plus 4 detuned; pick the fastest-settling 100 nm step with "
-            "overshoot <= 2.48 nm (the firmware's loop on the virtual board: rate limit, clamp)",
+            "overshoot <= 2.48 nm (the firmware's loop on the virtual board: rate limit, clamp; "
+            "with loop delay D >= 1 the worst of D-1..D+2, and its settle also on a stage 30 % "
+            "stronger than the model)",
             "discrete": pm.as_dict() | {"max_pole_radius": float(np.max(np.abs(ppoles)))},
             "continuous": continuous_margins(pkp, pki).as_dict(),
             "step_100nm": simulate_step(pkp, pki, tick_hz, duration_s=dur, delay_ticks=d, delay_comp=comp).summary(),

@@ -52,6 +52,11 @@ def _margins_at_crossover(
     return kp, ki, discrete_margins(kp, ki, tick_hz, method, delay_ticks, delay_comp)
 
 
+def _feasible(m: Margins, pm_min_deg: float, gm_min_db: float) -> bool:
+    """The proposal's targets: stable, one gain crossover, both margins met."""
+    return m.stable and m.n_gain_crossovers == 1 and m.phase_margin_deg >= pm_min_deg and m.gain_margin_db >= gm_min_db
+
+
 @dataclass(frozen=True)
 class _Candidate:
     ratio: float
@@ -67,12 +72,7 @@ def _max_crossover(
     """Largest feasible crossover for one zero ratio (log bisection), or None."""
 
     def feasible(m: Margins) -> bool:
-        return (
-            m.stable
-            and m.n_gain_crossovers == 1
-            and m.phase_margin_deg >= pm_min_deg
-            and m.gain_margin_db >= gm_min_db
-        )
+        return _feasible(m, pm_min_deg, gm_min_db)
 
     w_top = min(0.6 * math.pi * tick_hz, 2.0e5)
     lo, hi = math.log(w_top) - math.log(1e4), math.log(w_top)
@@ -118,7 +118,10 @@ def propose_fine_gains(
        first; ``objective="crossover"`` picks the largest ``w_c``. The step is the
        firmware's ``FineLoop`` on the virtual board (:func:`simulate_step`: rate limiter,
        +-150 V clamp, anti-windup, noise-free), i.e. always the firmware's Tustin PI,
-       whatever ``method`` the margins were computed with.
+       whatever ``method`` the margins were computed with. For a streamed loop
+       (``delay_ticks`` D >= 1) "overshoots" and "settles" are the worst of the step at
+       D - 1 ... D + 2 on the nominal stage, and "settles" also the worst at D and D + 2 on
+       a stage 30 % stronger than the model (docs/design.md §8).
 
     A zero below the crossover (``rho < 1``) is the classical PI of the chapter, right for
     fast ticks; at slow ticks the one-tick ramp delay dominates and the search moves to
@@ -126,8 +129,7 @@ def propose_fine_gains(
     near Nyquist. Maximising ``w_c`` alone drives ``rho`` to the edge of the grid (a slow
     integral tail at fast ticks, overshoot at slow ticks), hence the settle objective.
     ``delay_ticks``: whole ticks of loop delay beyond the one-tick ramp (the wall-clock
-    firmware on streamed samples), in the margins and the poles; the step is scored at the
-    worse of ``delay_ticks - 1`` and ``delay_ticks`` (the real delay lies between).
+    firmware on streamed samples), in the margins and the poles, and in the steps as in 2.
     ``delay_comp``: the firmware's delay compensation (``fine.delay_comp``, on by default as
     there) in the margins, the poles and the steps; it changes nothing for D = 0.
     Valid from ~500 Hz to 50 kHz (the search caps ``w_c`` at 0.6 pi/T and 2e5 rad/s). The
@@ -149,9 +151,6 @@ def propose_fine_gains(
     base = [(d, 1.0) for d in range(max(0, delay_ticks - 1), delay_ticks + 1)]
     loaded = ([(d, 1.0) for d in range(delay_ticks + 1, delay_ticks + 1 + _LOADED_TICKS)]
               + [(d, _STAGE_GAIN_OFF) for d in (delay_ticks, delay_ticks + _LOADED_TICKS)]) if delay_ticks else []
-
-    def feasible(m: Margins) -> bool:
-        return m.stable and m.n_gain_crossovers == 1 and m.phase_margin_deg >= pm_min_deg and m.gain_margin_db >= gm_min_db
 
     def worst(c: _Candidate, cases: list[tuple[int, float]]) -> tuple[float, float]:
         over, settle = 0.0, 0.0
@@ -180,7 +179,7 @@ def propose_fine_gains(
         for j in range(1, _DETUNE_STEPS + 1):
             kp, ki, m = _margins_at_crossover(top.margins.crossover_rad_s * _DETUNE**j, top.ratio, tick_hz, method,
                                               delay_ticks, delay_comp)
-            if feasible(m):
+            if _feasible(m, pm_min_deg, gm_min_db):
                 ladder.append(_Candidate(top.ratio, kp, ki, m))
         for c in ladder:
             over, settle = worst(c, base)
