@@ -387,17 +387,21 @@ def test_delay_compensation_keeps_a_late_loop_from_ringing() -> None:
     assert plain5.settle_time_s is None and plain5.overshoot_m >= 40e-9
 
 
-class _LateDrivePort(DirectBoardPort):
-    """The virtual board called directly, each drive reaching it ``late`` ticks after the
-    firmware sent it (a streamed loop on a slow machine); samples are fresh."""
+class _LateDrivePort(BoardPort):
+    """The virtual board called directly (:class:`DirectBoardPort`, held: it may be compiled,
+    and a Python class cannot inherit from a compiled one), each drive reaching it ``late``
+    ticks after the firmware sent it (a streamed loop on a slow machine); samples are fresh."""
 
     def __init__(self, board: VirtualBoard, late: int) -> None:
-        super().__init__(board)
+        self.direct = DirectBoardPort(board)
         self.queue: list[Drive | None] = [None] * late
 
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         self.queue.append(drive)
-        return super().exchange(t_s, self.queue.pop(0))
+        return self.direct.exchange(t_s, self.queue.pop(0))
+
+    def clear_faults(self) -> None:
+        self.direct.clear_faults()
 
 
 @pytest.mark.parametrize("comp", [1, 0])
