@@ -94,10 +94,6 @@ def plan_profile(
     """
     if not (tick_s > 0.0 and rate_v_per_s > 0.0 and v_max >= 0.0 and max_ticks >= 1):
         raise ValueError("plan_profile: tick, rate and max_ticks must be > 0, v_max >= 0")
-    # numpy here, not at the top: only a 2-DOF move plans a profile, and a firmware process
-    # that never does starts ~0.1 s sooner without it
-    import numpy as np
-
     g, p = model.gain_m_per_v, model.pole_rad_s
     u_ss = target_m / g
     step_v = rate_v_per_s * tick_s
@@ -107,31 +103,38 @@ def plan_profile(
     y0 = m0_m - g * u0_v
     if abs(y0) < 1e-15 and abs(u_ss - u0_v) < 1e-9:
         return (), True
+    # Plain floats, not numpy: this runs in the firmware's tick at every 2-DOF setpoint, where
+    # numpy's first import stalled the loop ~0.25 s and its per-array overhead cost 130-1070 us
+    # a plan (BENCHMARKS.md "The 2-DOF planner"). The search is the same: the smallest N, then
+    # the (n1, nh) of least |U_h - U_ss|, the first such in n1-major order on a tie.
+    v_lim = v_max + tol
+    fall_b: list[float] = [0.0]  # b(n3) = (1 - e^{-p n3 T}) / (n3 T), by n3
     best: tuple[float, int, int, int] | None = None
     for n in range(2, max_ticks + 1):
-        n1 = np.arange(1, n, dtype=np.int64)[:, None]  # rise ticks
-        nh = np.arange(0, n - 1, dtype=np.int64)[None, :]  # hold ticks
-        n3 = n - n1 - nh  # fall ticks, must be >= 1
-        ok = n3 >= 1
         t_n = n * tick_s
-        t1 = n1 * tick_s
-        t3 = np.where(ok, n3, 1) * tick_s
-        a = (np.exp(-p * (t_n - t1)) - math.exp(-p * t_n)) / t1
-        b = (1.0 - np.exp(-p * t3)) / t3
-        den = a - b
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u_hold = (p * y0 * math.exp(-p * t_n) / g + u0_v * a - u_ss * b) / den
-        feasible = (
-            ok
-            & np.isfinite(u_hold)
-            & (np.abs(u_hold - u0_v) <= rate_v_per_s * t1 + tol)
-            & (np.abs(u_ss - u_hold) <= rate_v_per_s * t3 + tol)
-            & (np.abs(u_hold) <= v_max + tol)
-        )
-        if feasible.any():
-            cost = np.where(feasible, np.abs(u_hold - u_ss), np.inf)
-            i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
-            best = (float(u_hold[i, j]), int(n1[i, 0]), int(nh[0, j]), int(n3[i, j]))
+        e_n = math.exp(-p * t_n)
+        c = p * y0 * e_n / g
+        while len(fall_b) < n:
+            t3 = len(fall_b) * tick_s
+            fall_b.append((1.0 - math.exp(-p * t3)) / t3)
+        best_cost = math.inf
+        for k1 in range(1, n):
+            t1 = k1 * tick_s
+            a = (math.exp(-p * (t_n - t1)) - e_n) / t1
+            rise_room = rate_v_per_s * t1 + tol
+            base = c + u0_v * a
+            for k3 in range(n - k1, 0, -1):  # hold kh = n - k1 - k3 from 0 up
+                b = fall_b[k3]
+                den = a - b
+                if den == 0.0:
+                    continue
+                u_h = (base - u_ss * b) / den
+                cost = abs(u_h - u_ss)
+                if (cost < best_cost and abs(u_h - u0_v) <= rise_room
+                        and cost <= rate_v_per_s * (k3 * tick_s) + tol and abs(u_h) <= v_lim):
+                    best_cost = cost
+                    best = (u_h, k1, n - k1 - k3, k3)
+        if best is not None:
             break
     if best is None:
         return _fallback(u0_v, u_ss, step_v), False

@@ -337,6 +337,34 @@ def test_profile_lands_the_real_plant(u0: float, target: float, rate: float) -> 
         assert prev == pytest.approx(math.copysign(min(abs(u_ss), 145.0), u_ss))
 
 
+def test_a_two_dof_setpoint_plans_without_numpy_in_the_tick() -> None:
+    """The planner runs in the firmware's tick at every 2-DOF setpoint. It once imported
+    numpy there: the first 2-DOF move of a firmware process (which never loads numpy) stalled
+    its loop ~0.25 s, and each plan cost 130-240 us of a 500 us tick at 2 kHz. In a fresh
+    interpreter: a 2 kHz 2-DOF loop plans 100 nm, steps through it, and numpy is still not
+    loaded; the plan is the rise-hold-fall of the module docstring, landing on the model."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from firmware_py.fine import FineConfig, FineLoop\n"
+        "from protocol.enums import FineController\n"
+        "loop = FineLoop(FineConfig(controller=FineController.TWO_DOF), 5e-4)\n"
+        "loop.start(0.0, 0.0, 0.0, 0.0)\n"
+        "loop.set_target(100e-9)\n"
+        "n = len(loop._profile)\n"
+        "v = [loop.step(k * 5e-4, 0.0, 0.0) for k in range(1, 6)]\n"
+        "print(n, 'numpy' in sys.modules, loop._ff_cmd)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    n, numpy_loaded, ff_final = r.stdout.split()
+    assert numpy_loaded == "False"
+    assert int(n) == 2  # 100 nm at 2 kHz: rise, then fall to the static voltage, 1 ms
+    assert float(ff_final) == pytest.approx(100e-9 / 0.947e-9, abs=1e-9)
+
+
 def test_substep_model_is_exact_for_ramps() -> None:
     model = SubStepModel(0.947e-9, 5_132.0)
     m, _ = model.advance(0.0, 0.0, 100.0, 100e-6, 300e-6)
