@@ -78,6 +78,9 @@ __all__ = [
 #: such as 0.0010001046000000001
 _POSITION_DIGITS = 10
 
+#: the modes a motion command is accepted in (a move is pipelined behind its status there)
+_CLOSED_LOOP_MODES = frozenset({Mode.FINE, Mode.COARSE, Mode.AUTO})
+
 #: what a refusal means, for the message of :class:`CommandRefused`
 _REFUSAL_HINTS = {
     ErrorCode.TOKEN_REQUIRED: "this stack needs its token: token=, $STICKSLIP_TOKEN or the state file of `up`",
@@ -586,8 +589,12 @@ class Positioner:
         self.close()
 
     def _command(self, name: str, **values: Any) -> None:
+        self._answered(name, lambda: self._peer.command(name, timeout=self.timeout, **values))
+
+    def _answered(self, name: str, wait: Callable[[], Any]) -> None:
+        """Run ``wait()`` (it waits for command ``name``'s ACK) and turn its errors into ours."""
         try:
-            self._peer.command(name, timeout=self.timeout, **values)
+            wait()
         except NackError as exc:
             reason = ""
             if exc.code is ErrorCode.FAULT_ACTIVE:  # say which fault (the flags keep it)
@@ -600,10 +607,10 @@ class Positioner:
         except (LinkTimeout, LinkError, OSError) as exc:
             raise ConnectionFailed(f"{name}: {exc}") from exc
 
-    def _request(self, name: str, **values: Any) -> list[Any]:
+    def _request(self, name: str, after_send: Callable[[], None] | None = None, **values: Any) -> list[Any]:
         try:
             return self._peer.request(name, timeout=min(0.25, self.timeout),
-                                      retries=max(1, int(self.timeout / 0.25)), **values)
+                                      retries=max(1, int(self.timeout / 0.25)), after_send=after_send, **values)
         except NackError as exc:
             why = f" ({_REFUSAL_HINTS[exc.code]})" if exc.code in _REFUSAL_HINTS else ""
             raise CommandRefused(f"{name} refused: {exc.code.name}{why}", exc.code) from exc
@@ -614,7 +621,10 @@ class Positioner:
     def status(self, *, timing: bool = False) -> Status:
         """Read STATUS, STATUS_TARGET and STATUS_COUNTERS; ``timing=True`` also reads the
         executive's live timing into ``Status.timing`` (:meth:`timing`)."""
-        s, t, c = self._request("GET_STATUS")
+        return self._status(timing=timing)
+
+    def _status(self, *, timing: bool = False, after_send: Callable[[], None] | None = None) -> Status:
+        s, t, c = self._request("GET_STATUS", after_send)
         st = Status(
             position_m=round(s["position"], _POSITION_DIGITS), target_m=round(t["target"], _POSITION_DIGITS), mode=Mode(s["mode"]), flags=StatusFlag(s["flags"]),
             last_error=ErrorCode(s["last_error"]), voltage_v=t["voltage"], frequency_hz=float(t["frequency"]),
@@ -655,23 +665,49 @@ class Positioner:
             st = self.status()
         return st
 
+    def _status_then(self, name: str, **values: Any) -> Status:
+        """Send the motion command ``name`` and return the status from just before it.
+
+        When the last status this client read shows a closed-loop mode (FINE, COARSE, AUTO),
+        the command is pipelined behind GET_STATUS: the firmware serves its host link in
+        order, so the status is still the state before the command, and the two round trips
+        overlap. That saves one round trip per move, ~1 ms on a process stack (BENCHMARKS.md,
+        "One round trip per move"). Otherwise (no status read yet, or IDLE or OPEN_LOOP last
+        time) it reads the status first, switches IDLE to AUTO, then sends the command. A
+        stale guess costs a round trip, nothing else: a firmware found in IDLE has NACKed the
+        command BAD_MODE (its ``last_error`` says so), and the slow way sends it again."""
+        last = self.last_status
+        if last is None or last.mode not in _CLOSED_LOOP_MODES:
+            st = self._ensure_closed_loop()
+            self._command(name, **values)
+            return st
+        sent: list[int] = []
+        st = self._status(after_send=lambda: sent.append(self._peer.command_nowait(name, **values)))
+        try:
+            self._answered(name, lambda: self._peer.wait_answer(sent[0], name, timeout=self.timeout))
+        except CommandRefused as exc:
+            if exc.code is not ErrorCode.BAD_MODE or st.mode != Mode.IDLE:
+                raise
+            return self._status_then(name, **values)  # last_status is IDLE now: the slow way
+        return st
+
     def move_to(self, target: float | str) -> MoveStatus:
-        """Start an absolute move; returns at once (call ``.wait()``)."""
+        """Start an absolute move; returns at once (call ``.wait()``). In IDLE the firmware
+        is switched to AUTO first."""
         t = _length(target, "target")
         if not math.isfinite(t) or abs(t) > 0.2:
             raise InvalidArgument(f"target {target!r} outside +-200 mm")
-        st = self._ensure_closed_loop()
-        self._command("MOVE_ABS", position=t)
+        st = self._status_then("MOVE_ABS", position=t)
         return MoveStatus(self, t, t - st.position_m, st.moves_done)
 
     def move_by(self, distance: float | str) -> MoveStatus:
-        """Start a move relative to the present target; returns at once."""
+        """Start a move relative to the present target; returns at once. In IDLE the
+        firmware is switched to AUTO first (the move is then from the present position)."""
         d = _length(distance, "distance")
         if not math.isfinite(d) or abs(d) > 0.2:
             raise InvalidArgument(f"distance {distance!r} outside +-200 mm")
-        st = self._ensure_closed_loop()
+        st = self._status_then("MOVE_REL", distance=d)
         base = st.target_m if st.mode != Mode.IDLE else st.position_m
-        self._command("MOVE_REL", distance=d)
         return MoveStatus(self, base + d, d, st.moves_done)
 
     # ------------------------------------------------------------------ referencing

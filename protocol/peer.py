@@ -147,7 +147,12 @@ class Peer:
     def command(self, name: str, /, *, timeout: float = 2.0, **values: Any) -> Message:
         """Send a COMMAND and wait for its ACK (returned). Retransmits on the RTO; raises
         :class:`NackError` on a NACK and :class:`LinkTimeout` when out of retries or time."""
-        seq = self.command_nowait(name, **values)
+        return self.wait_answer(self.command_nowait(name, **values), name, timeout=timeout)
+
+    def wait_answer(self, seq: int, name: str, /, *, timeout: float = 2.0) -> Message:
+        """Wait for the ACK of command ``seq`` (sent by :meth:`command_nowait` as ``name``)
+        and return it, retransmitting on the RTO meanwhile. Raises :class:`NackError` on a
+        NACK and :class:`LinkTimeout` when out of retries or ``timeout`` s."""
         deadline = self.clock() + timeout
         while True:
             answer = self._answers.pop(seq, None)
@@ -189,17 +194,23 @@ class Peer:
             log.info("%s: retransmitting %s seq %d", self.link.name, msg.name, msg.seq)
             self.link.send(msg)
 
-    def request(self, name: str, /, *, timeout: float = 0.25, retries: int = 3, **values: Any) -> list[Message]:
+    def request(self, name: str, /, *, timeout: float = 0.25, retries: int = 3,
+                after_send: Callable[[], None] | None = None, **values: Any) -> list[Message]:
         """Send a REQUEST and return its replies (in the table's order). The request is
         repeated up to ``retries`` times when a reply is missing after ``timeout`` seconds.
-        Raises :class:`NackError` or :class:`LinkTimeout`."""
+        ``after_send()`` runs once, right after the first send and before the wait: a
+        caller pipelines a command behind the request there (:meth:`command_nowait`), so
+        the peer, which serves its link in order, answers the request from the state before
+        the command, and both round trips overlap. Raises :class:`NackError` or
+        :class:`LinkTimeout`."""
         s = _BY_NAME.get(name) or spec(name)
         if s.reliability is not _REQUEST:
             raise ProtocolError(f"{name} is not a request")
-        return self.request_encoded(s, values, s.encode(values), timeout=timeout, retries=retries)
+        return self.request_encoded(s, values, s.encode(values), timeout=timeout, retries=retries,
+                                    after_send=after_send)
 
     def request_encoded(self, s: MessageSpec, values: Mapping[str, Any], payload: bytes, *, timeout: float = 0.25,
-                        retries: int = 3) -> list[Message]:
+                        retries: int = 3, after_send: Callable[[], None] | None = None) -> list[Message]:
         """:meth:`request` for a caller that holds the request's spec and has encoded its
         ``values`` already (``payload``, e.g. with the spec's generated ``pack``): a
         per-tick request skips the name lookup and the encoding from a mapping."""
@@ -213,6 +224,9 @@ class Peer:
             self._replies = replies
             try:
                 self.link.send_encoded(s, values, seq, node, payload)
+                if after_send is not None:
+                    after_send()
+                    after_send = None
                 if len(replies) >= wanted:  # answered synchronously (in-process)
                     return replies
                 deadline = self.clock() + timeout

@@ -70,3 +70,57 @@ def test_step_runs_exactly_count_periods_then_0v(count: int, frequency: str) -> 
             axis.step(0)
         with pytest.raises(InvalidArgument):
             axis.step(5, "200V")
+
+
+def test_a_move_is_pipelined_behind_its_status_and_a_stale_mode_costs_one_round_trip() -> None:
+    """``move_to``/``move_by`` send the command right behind GET_STATUS once a status has
+    shown a closed-loop mode (one round trip per move instead of two); from IDLE, or when
+    the firmware has left the mode behind the client's back, the status comes first and IDLE
+    is switched to AUTO. Every move judged on the board's true position."""
+    from protocol.enums import ErrorCode, Mode
+
+    with SimulatedAxis(seed=4) as sim:
+        axis = sim.axis
+        peer = axis._peer
+        events: list[str] = []
+        # every frame this client sends goes through send_encoded (send() too, in process)
+        send_encoded, dispatch = peer.link.send_encoded, peer._dispatch
+
+        def rec_send_encoded(s, *a):  # type: ignore[no-untyped-def]
+            events.append("tx " + s.name)
+            return send_encoded(s, *a)
+
+        def rec_dispatch(msg):  # type: ignore[no-untyped-def]
+            events.append("rx " + msg.name)
+            return dispatch(msg)
+
+        peer.link.send_encoded, peer._dispatch = rec_send_encoded, rec_dispatch
+
+        def moved(start) -> list[str]:  # type: ignore[no-untyped-def]
+            """The traffic of one move_* call, its status replies folded into STATUS."""
+            del events[:]
+            start().wait(timeout=2)
+            first = events.index("rx ACK") + 1
+            return [e for e in events[:first] if e not in ("rx STATUS_TARGET", "rx STATUS_COUNTERS")]
+
+        assert axis.status().mode == Mode.IDLE
+        del events[:]
+        axis.move_to("100nm").wait(timeout=2)  # from IDLE: the status first, then AUTO, then the move
+        assert events[:2] == ["tx GET_STATUS", "rx STATUS"]
+        assert events.index("tx SET_MODE") < events.index("tx MOVE_ABS") and events.count("tx MOVE_ABS") == 1
+        assert abs(sim.true_position_m - 100e-9) <= WINDOW_M
+        assert moved(lambda: axis.move_to("-250nm")) == ["tx GET_STATUS", "tx MOVE_ABS", "rx STATUS", "rx ACK"]
+        assert abs(sim.true_position_m + 250e-9) <= WINDOW_M
+        assert moved(lambda: axis.move_by("40nm")) == ["tx GET_STATUS", "tx MOVE_REL", "rx STATUS", "rx ACK"]
+        assert abs(sim.true_position_m + 210e-9) <= WINDOW_M  # from the target the pipelined status had
+        assert axis.status().last_error == ErrorCode.OK
+
+        sim.stack.firmware.set_mode(Mode.IDLE)  # behind the client's back
+        del events[:]
+        axis.move_to("300nm").wait(timeout=2)
+        assert [e for e in events if e.startswith("tx")][:5] == [
+            "tx GET_STATUS", "tx MOVE_ABS", "tx GET_STATUS", "tx SET_MODE", "tx GET_STATUS"]
+        assert events.count("tx MOVE_ABS") == 2 and "rx NACK" in events
+        assert abs(sim.true_position_m - 300e-9) <= WINDOW_M
+        st = axis.status()
+        assert st.mode == Mode.AUTO and st.last_error == ErrorCode.BAD_MODE  # the stale guess, and nothing else
