@@ -6,8 +6,10 @@ writes the variant's parameters, sets AUTO and judges ``--steps`` setpoint chang
 :func:`host.sim.truth.judge_move`. A variant (``--variants``, comma-separated) is
 ``COMP-GAINS[-2dof]``: COMP ``comp`` (``fine.delay_comp`` 1, the default) or ``plain`` (0);
 GAINS ``new`` (the stored 2 kHz gains), ``old`` (2.611e8 V/m, 2307 1/s: those stored before
-the compensation) or ``static`` (1.928e8 V/m, 3106 1/s: those of its first, static version); ``-2dof`` selects the 2-DOF controller. ``plain-old`` is the firmware as
-it was on 2026-12-21 before the compensation, ``comp-new`` the defaults.
+the compensation) or ``static`` (1.928e8 V/m, 3106 1/s: those of its first, static version); ``-2dof`` selects the 2-DOF controller; ``-seq`` makes the client read the status
+and wait for it before each move, as it did before it pipelined the move behind the status
+(its ``last_status`` is forgotten before each move). ``plain-old`` is the firmware as it
+was on 2026-12-21 before the compensation, ``comp-new`` the defaults.
 
 ``--burners N`` runs N busy loops (``python3 -c 'while 1: pass'``) for the whole run and
 kills them at the end. One JSON line per run; a summary per variant at the end.
@@ -34,19 +36,21 @@ GAINS = {"old": (261095553.7830096, 2306.5422945057817), "static": (192814595.59
 
 
 def run(variant: str, steps: int, step_m: float) -> dict[str, Any]:
-    comp, gains, *controller = variant.split("-")
+    comp, gains, *options = variant.split("-")
     results = []
     with Stack() as s, s.positioner() as p, TruthClient(s.truth_url) as truth:
         p.set_param("fine.delay_comp", 1 if comp == "comp" else 0)
         if gains in GAINS:
             p.set_param("fine.kp", GAINS[gains][0])
             p.set_param("fine.ki", GAINS[gains][1])
-        if controller == ["2dof"]:
+        if "2dof" in options:
             p.set_param("fine.controller", "2dof")
         p.set_mode("auto")
         p.status()
         for k in range(steps):
             target = step_m if k % 2 == 0 else 0.0
+            if "seq" in options:
+                p.last_status = None  # the client's slow way: status, then the move
             results.append(judge_move(truth, lambda t=target: p.move_to(t), target))
             time.sleep(0.05)
         timing = p.timing()

@@ -406,8 +406,9 @@ class Peer:
                                    ErrorCode.INTERNAL if result is ErrorCode.OK else result))
             return
         replies = [result] if isinstance(result, Message) else list(result or ())
-        for r in replies:
-            self._reply(r.with_seq(msg.seq))
+        with self.link.batch():  # one write for all of them on a byte stream
+            for r in replies:
+                self._reply(r.with_seq(msg.seq))
 
     def _execute(self, msg: Message) -> Message:
         s = BY_NAME[msg.name]

@@ -15,11 +15,12 @@ supported (as for a serial port).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Generic, TypeVar
@@ -92,6 +93,14 @@ class Link(ABC, Generic[U]):
         self.stats.tx_messages += 1
         if log.isEnabledFor(logging.DEBUG):
             log.debug("%s tx seq=%d %s", self.name, msg.seq, msg)
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """Send the frames sent inside this block together, in one write where the
+        transport is a byte stream (:class:`~protocol.links.stream.StreamLink`): a request's
+        replies reach the reader as one wakeup, not one per frame. Elsewhere (CAN: a frame
+        is a frame; in-process) frames go out as they are sent."""
+        yield
 
     def send_encoded(self, s: MessageSpec, values: Mapping[str, Any], seq: int, node: int,
                      payload: bytes | None) -> None:

@@ -17,6 +17,7 @@ import termios
 import time
 import tty
 from abc import abstractmethod
+from collections.abc import Iterator
 from typing import Any
 
 from protocol.errors import DecodeError, LinkClosed, LinkError
@@ -72,6 +73,30 @@ class StreamLink(Link[Any]):
         # checks and decodes each frame in one step: messages come out, and a Frame only
         # for an intact frame that did not decode (answered with a NACK)
         self.deframer: Deframer[Message | Frame] = Deframer(decode_frame)
+        self._batched: list[bytes] | None = None  # frames held by batch(), None outside one
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """:meth:`Link.batch`: the frames sent inside go out in one write when the
+        (outermost) block ends, also when it ends in an error (as they would have one by
+        one). A pty or socket write can hand the CPU to the woken reader: 3 replies written
+        one by one woke the client 3 times inside the firmware's host task."""
+        if self._batched is not None:  # nested: the outer block writes
+            yield
+            return
+        held: list[bytes] = []
+        self._batched = held
+        try:
+            yield
+        finally:
+            self._batched = None
+            if held and not self._closed:
+                try:
+                    self._write(b"".join(held))
+                except LinkError:
+                    raise
+                except (OSError, ValueError) as exc:
+                    raise LinkError(f"{self.name}: send failed: {exc}") from exc
 
     def _encode(self, msg: Message) -> bytes:
         return frame_message(msg)
@@ -86,7 +111,11 @@ class StreamLink(Link[Any]):
             return InvalidFrame(unit.seq, unit.msg_id, 0, exc)
 
     def _send_internal(self, unit: bytes) -> None:
-        self._write(unit)
+        held = self._batched
+        if held is None:
+            self._write(unit)
+        else:
+            held.append(unit)
         self.stats.tx_bytes += len(unit)
 
     def _recv_internal(self, timeout: float | None) -> list[Message | Frame]:
