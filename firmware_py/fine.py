@@ -215,7 +215,11 @@ class FineLoop:
         self._pred_v = 0.0
 
     def configure(self, config: FineConfig) -> None:
-        """Take new gains/limits; a changed controller kind takes effect at the next start."""
+        """Take new gains/limits; a changed controller kind takes effect at the next start.
+        Switching the delay compensation on or off drops its prediction (it is not kept up
+        while off: switched on again, it starts from the board's output, not a stale z)."""
+        if config.delay_comp != self.config.delay_comp:
+            self._pred_m = self._pred_v = 0.0
         self.config = config
         self.pi.kp, self.pi.ki = config.kp_v_per_m, config.ki_per_s
         self.pi.integrator_limit_v = config.voltage_limit_v

@@ -365,6 +365,27 @@ def test_a_two_dof_setpoint_plans_without_numpy_in_the_tick() -> None:
     assert float(ff_final) == pytest.approx(100e-9 / 0.947e-9, abs=1e-9)
 
 
+def test_switching_the_delay_compensation_drops_its_prediction() -> None:
+    """The prediction z is not kept up while ``fine.delay_comp`` is 0; switched on again it
+    once started from the z of before (a stale bump). Now it starts from 0: with the board
+    at the last command, the loop sees the measured position, as a fresh loop does."""
+    cfg = FineConfig(kp_v_per_m=5e8, ki_per_s=2000.0)
+    loop = FineLoop(cfg, 5e-4)
+    loop.start(0.0, 0.0, 0.0, 0.0)
+    loop.set_target(100e-9)
+    t = 0.0
+    for _ in range(3):  # the board never follows: 3 ticks of pending voltage build z up
+        t += 5e-4
+        loop.step(t, 0.0, 0.0)
+    assert loop._pred_m > 10e-9
+    loop.configure(replace(cfg, delay_comp=False))
+    loop.configure(cfg)
+    assert loop._pred_m == 0.0 and loop._pred_v == 0.0
+    t += 5e-4
+    out = loop.update(t, 20e-9, loop.last_volts)  # the board has reached the last command
+    assert out.error_m == 100e-9 - 20e-9  # no z: the measured position itself
+
+
 def test_substep_model_is_exact_for_ramps() -> None:
     model = SubStepModel(0.947e-9, 5_132.0)
     m, _ = model.advance(0.0, 0.0, 100.0, 100e-6, 300e-6)
