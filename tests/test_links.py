@@ -21,7 +21,7 @@ from protocol.links import InProcessLink, Link, open_link, parse_can_url
 from protocol.links.pty import PtyPair, open_pty
 from protocol.links.stream import SerialLink, StreamLink
 from protocol.links.tcp import TcpServer
-from protocol.messages import MESSAGES, SCHEMA_HASH, Message, Role, decode, make, spec
+from protocol.messages import MESSAGES, SCHEMA_HASH, Message, Role, decode, frame_message, make, spec
 from protocol.peer import Peer
 from protocol.reliable import RetransmitPolicy
 from protocol.samples import example_message
@@ -478,3 +478,70 @@ def test_open_link_refuses_bad_urls_and_options() -> None:
         open_link("/dev/does-not-exist-stickslip")
     with pytest.raises(LinkError, match="cannot open"):
         open_link("can:no_such_interface_xyz:0")
+
+
+@pytest.mark.parametrize("kind", ["pty", "tcp"])
+def test_a_request_s_replies_leave_in_one_write_and_a_command_pipelines_behind_it(kind: str) -> None:
+    """On a byte stream the device writes a request's replies at once (``Link.batch``): a
+    pty or socket write can hand the CPU to the woken reader, once per write. And a
+    command sent right behind a request (``after_send``) is answered after it, so the
+    replies are the state before the command; ``wait_answer`` then collects its ACK."""
+    state = {"moves": 3}
+
+    def handler(m: Message) -> object:
+        if m.name == "GET_STATUS":
+            return [
+                make("STATUS", position=1e-6, mode=4, flags=1, last_error=0),
+                make("STATUS_TARGET", target=1e-6, voltage=1.0, frequency=0),
+                make("STATUS_COUNTERS", slip_events=0, faults=0, tick_overruns=0, moves_done=state["moves"]),
+            ]
+        if m.name == "MOVE_ABS":
+            state["moves"] += 1
+        return None
+
+    with link_pair(kind) as (a, b):
+        assert isinstance(b, StreamLink)
+        writes: list[bytes] = []
+        write = b._write
+
+        def counted(data: bytes) -> None:
+            writes.append(bytes(data))
+            write(data)
+
+        b._write = counted  # type: ignore[method-assign]
+        host = Peer(a, role=Role.HOST, node_id=5)
+        device = Peer(b, role=Role.FIRMWARE, node_id=5, handler=handler)
+        with serving(device):
+            host.handshake(expected_role=Role.FIRMWARE)
+            del writes[:]
+            replies = host.request("GET_STATUS")
+            assert [m.name for m in replies] == ["STATUS", "STATUS_TARGET", "STATUS_COUNTERS"]
+            assert len(writes) == 1
+            assert writes[0] == b"".join(frame_message(r) for r in replies)  # the three frames, once
+            sent: list[int] = []
+            replies = host.request("GET_STATUS", after_send=lambda: sent.append(host.command_nowait("MOVE_ABS", position=2e-6)))
+            assert replies[2]["moves_done"] == 3  # the state before the pipelined command
+            assert host.wait_answer(sent[0], "MOVE_ABS").name == "ACK"
+            assert host.request("GET_STATUS")[2]["moves_done"] == 4
+
+
+def test_batch_writes_once_at_the_end_and_also_after_an_error() -> None:
+    with link_pair("tcp") as (a, b):
+        assert isinstance(b, StreamLink)
+        writes: list[int] = []
+        write = b._write
+        b._write = lambda data: (writes.append(len(data)), write(data))[1]  # type: ignore[method-assign]
+        msgs = [make("STATUS", position=k * 1e-6, mode=1, flags=1, last_error=0) for k in range(3)]
+        with b.batch():
+            b.send(msgs[0])
+            with b.batch():  # nested: the outer block writes
+                b.send(msgs[1])
+            assert writes == []
+        assert writes == [len(frame_message(msgs[0])) + len(frame_message(msgs[1]))]
+        with pytest.raises(RuntimeError), b.batch():
+            b.send(msgs[2])
+            raise RuntimeError("a handler failed after its first reply")
+        assert len(writes) == 2  # what was sent before the error still went out
+        got = [_recv(a) for _ in range(3)]
+        assert [m["position"] for m in got] == pytest.approx([0.0, 1e-6, 2e-6])
+        assert b.stats.tx_messages == 3
