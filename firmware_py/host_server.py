@@ -224,9 +224,12 @@ class FirmwareServer:
         share = max(2, HOST_MESSAGES_PER_TICK // len(self.sessions))
         for s in list(self.sessions):
             try:
-                for _ in range(share):  # a budget: a flooder cannot starve control
-                    if not s.peer.pump(max_messages=1) or s.doomed:
-                        break  # (one at a time: nothing after a wrong token is read)
+                # every answer of this pass in one write on a byte stream (a pipelined
+                # GET_STATUS + MOVE_ABS: one wakeup of the client, not two)
+                with s.peer.link.batch():
+                    for _ in range(share):  # a budget: a flooder cannot starve control
+                        if not s.peer.pump(max_messages=1) or s.doomed:
+                            break  # (one at a time: nothing after a wrong token is read)
             except (LinkClosed, LinkError) as exc:
                 self._close(s, f"link closed: {exc}")
                 continue

@@ -239,3 +239,85 @@ def test_safety_parameters_need_the_engineering_level() -> None:
         assert not b.status().flags & StatusFlag.SAFETY_UNLOCKED
         # an observer cannot unlock while another client controls
         _refused(ErrorCode.CONTROL_HELD, b.unlock)
+
+
+def test_a_pipelined_status_and_move_are_answered_in_one_write_on_tcp() -> None:
+    """The host task answers everything it takes from one connection in one pass as one
+    write on a byte stream: a client that sends MOVE_ABS right behind GET_STATUS (the Python
+    client does) is woken once, for the three status replies and the ACK together. The
+    firmware is ticked by hand, so both frames are in before the pass."""
+    import socket
+    import threading
+    import time
+
+    from protocol.framing import Deframer
+    from protocol.links import open_link
+    from protocol.links.tcp import TcpServer
+    from protocol.messages import decode_frame, frame_message, make
+
+    stack = build_lockstep(seed=2, tick_hz=TICK_HZ)
+    server = FirmwareServer(stack.firmware, token=TOKEN)
+    stack.executive.add_task("host", server.tick, period_ticks=1, priority=10)
+    stop = threading.Event()
+
+    def ticking() -> None:
+        while not stop.is_set():
+            stack.executive.run(1)
+            time.sleep(0.0002)
+
+    with TcpServer() as tcp:
+        host_link = open_link(tcp.url)
+        fw_link = tcp.accept(timeout=5)
+        server.attach(fw_link)
+        ticker = threading.Thread(target=ticking, name="firmware")
+        ticker.start()
+        try:
+            p = Positioner(link=host_link, token=TOKEN, timeout=2.0)
+            p.set_mode("auto")
+            p.status()
+        finally:
+            stop.set()
+            ticker.join(timeout=5)
+        try:
+            writes: list[bytes] = []
+            write = fw_link._write
+
+            def counted(data: bytes) -> None:
+                writes.append(bytes(data))
+                write(data)
+
+            fw_link._write = counted  # type: ignore[method-assign]
+            answers: dict[str, object] = {}
+
+            def client() -> None:  # sends GET_STATUS then MOVE_ABS, then waits for both
+                sent: list[int] = []
+                answers["status"] = p._peer.request("GET_STATUS", timeout=2.0, retries=0, after_send=lambda: sent.append(
+                    p._peer.command_nowait("MOVE_ABS", position=100e-9)))
+                answers["ack"] = p._peer.wait_answer(sent[0], "MOVE_ABS", timeout=2.0)
+
+            c = threading.Thread(target=client, name="client")
+            c.start()
+            deadline = time.monotonic() + 5
+            def arrived() -> int:
+                try:
+                    return len(fw_link.sock.recv(4096, socket.MSG_PEEK))
+                except BlockingIOError:
+                    return 0
+
+            both = len(frame_message(make("GET_STATUS"))) + len(frame_message(make("MOVE_ABS", position=100e-9)))
+            while arrived() < both and time.monotonic() < deadline:
+                time.sleep(0.005)  # both frames are in the firmware's socket before its pass
+            stack.executive.run(1)  # one tick: control, then the host task's pass
+            c.join(timeout=5)
+            assert not c.is_alive()
+            assert [m.name for m in answers["status"]] == ["STATUS", "STATUS_TARGET", "STATUS_COUNTERS"]  # type: ignore[attr-defined]
+            assert answers["ack"].name == "ACK"  # type: ignore[attr-defined]
+            names = []
+            for w in writes:  # (a heartbeat may share the tick: it is written after the pass)
+                got = Deframer(decode_frame).feed(w)
+                names.append([m.name for m in got])
+            assert ["STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "ACK"] in names  # four frames, one write
+        finally:
+            p.close()
+            server.detach()
+            stack.close()

@@ -152,16 +152,22 @@ def simulate_step(
     s = board.sample()
     xs[0] = s.position_m
     for k in range(n):
-        out = loop.update(k * t, s.counts * count if quantise else s.position_m, s.voltage_v)
-        pending.append((out.volts, out.ramp_s))
+        u = loop.step(k * t, s.counts * count if quantise else s.position_m, s.voltage_v)  # update() without its FineOutput
+        pending.append((u, loop.ramp_s))
         if len(pending) > delay_ticks:
             volts, ramp = pending.popleft()
             board.drive_dc(volts, ramp)
-        us[k] = out.volts
-        for j in range(1, substeps + 1):
-            board.advance_to((k * substeps + j) * h)
-            s = board.sample()
-            xs[k * substeps + j] = s.position_m
+        us[k] = u
+        # between ticks only the true position is judged: read it as sample() does (w +
+        # x_sub) without the reading sample() also takes (a third of a design's time); the
+        # tick's own instant takes the whole sample the loop is fed
+        base = k * substeps
+        for j in range(1, substeps):
+            board.advance_to((base + j) * h)
+            xs[base + j] = board.contact.w + board.plant.x_sub()
+        board.advance_to((base + substeps) * h)
+        s = board.sample()
+        xs[base + substeps] = s.position_m
     status = board.status()
     return _step_result(xs, us, h, step_m, window_m, board.amplifier.take_max_rate(), status.max_abs_voltage_v,
                         status.slip_events)
