@@ -17,7 +17,12 @@ seeded, in simulated time, and judges each step on the board's true position (SP
   firmware computed it (plus ``--compute-us`` of the control task), applied from that
   instant (a later drive cuts the ramp of an earlier one short);
 * ``jitter``: each tick starts late by an exponential lateness of mean ``--lateness-us``,
-  with a ``--spike-rate`` share of ticks late by up to one more period.
+  with a ``--spike-rate`` share of ticks late by up to one more period;
+* ``sync``: a synchronous DAC: a drive that has arrived acts from the board's next sample
+  instant (latest wins), so every ramp starts where a sample is taken (not the board's
+  model: a design question it answers).
+
+``--phase-us`` fixes the board's sampling phase (us after the tick) instead of a random one.
 
 A condition list is cumulative, left to right: ``ideal``, ``phase``, ``phase+slat``, ...
 
@@ -66,6 +71,8 @@ class EmulatedStreamPort(BoardPort):
         self.newest: BoardSample | None = None
         self.last_sent: Drive | None = None
         self.stale = 0
+        self.sync = False
+        self.held: Drive | None = None
 
     def _push(self, t: float, kind: str, payload: Any) -> None:
         self.order += 1
@@ -84,22 +91,30 @@ class EmulatedStreamPort(BoardPort):
                 b.advance_to(tc)
                 s = BoardSample(tc + BOARD_EPOCH_S, *b.read(), b.contact.slip_events, b.index.crossings & 1)
                 self._push(tc + self.sample_latency(), "sample", s)
+                if self.held is not None:  # a synchronous DAC: the drive acts from this sample instant
+                    self._apply(self.held)
+                    self.held = None
                 continue
             ta, _, kind, payload = heapq.heappop(self.events)
             if kind == "sample":
                 self.newest = payload
+            elif self.sync:
+                self.held = payload  # latest wins
             else:
                 b.advance_to(ta)
-                try:
-                    if isinstance(payload, DriveSawtooth):
-                        b.drive_sawtooth(payload.amplitude_v, payload.frequency_hz, payload.rise_fraction,
-                                         payload.lease_end)
-                    elif isinstance(payload, DriveDC):
-                        b.drive_dc(payload.volts, payload.ramp_s)
-                    elif isinstance(payload, DriveStop):
-                        b.drive_stop(payload.ramp_rate_v_per_s)
-                except DriveRefused:
-                    pass
+                self._apply(payload)
+
+    def _apply(self, payload: Drive) -> None:
+        b = self.board
+        try:
+            if isinstance(payload, DriveSawtooth):
+                b.drive_sawtooth(payload.amplitude_v, payload.frequency_hz, payload.rise_fraction, payload.lease_end)
+            elif isinstance(payload, DriveDC):
+                b.drive_dc(payload.volts, payload.ramp_s)
+            elif isinstance(payload, DriveStop):
+                b.drive_stop(payload.ramp_rate_v_per_s)
+        except DriveRefused:
+            pass
 
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         self.run_until(t_s)
@@ -127,9 +142,11 @@ def run(conditions: set[str], controller: str, seed: int, steps: int, args: argp
         slat_min = slat_max = T * 0.999
     dlat_max = args.drive_latency_us * 1e-6 if "dlat" in conditions else 0.0
     port = EmulatedStreamPort(
-        board, sample_period_s=T, phase_s=rng.uniform(0.0, T) if "phase" in conditions else 0.0,
+        board, sample_period_s=T,
+        phase_s=(rng.uniform(0.0, T) if args.phase_us is None else args.phase_us * 1e-6) if "phase" in conditions else 0.0,
         sample_latency=lambda: rng.uniform(slat_min, slat_max), drive_latency=lambda: rng.uniform(0.0, dlat_max),
         compute_s=args.compute_us * 1e-6 if "dlat" in conditions else 0.0)
+    port.sync = "sync" in conditions
     fw = Firmware(port, tick_hz=WALL_TICK_HZ)
     kp, ki = DESIGNED_GAINS[(WALL_TICK_HZ, wall_delay_ticks(WALL_TICK_HZ))]
     for name, value in (("fine.kp", kp), ("fine.ki", ki), ("fine.controller", 1 if controller == "2dof" else 0)):
@@ -187,6 +204,7 @@ def main() -> None:
     ap.add_argument("--compute-us", type=float, default=80.0)
     ap.add_argument("--lateness-us", type=float, default=30.0)
     ap.add_argument("--spike-rate", type=float, default=0.02)
+    ap.add_argument("--phase-us", type=float, default=None, help="phase: this one (us after the tick), not a random one")
     args = ap.parse_args()
     for controller in args.controllers.split(","):
         for cond in args.conditions.split(","):
