@@ -682,7 +682,12 @@ class Positioner:
             self._command(name, **values)
             return st
         sent: list[int] = []
-        st = self._status(after_send=lambda: sent.append(self._peer.command_nowait(name, **values)))
+        try:
+            st = self._status(after_send=lambda: sent.append(self._peer.command_nowait(name, **values)))
+        except PositionerError:
+            if sent:  # the command is out, unanswered: never let a later wait retransmit it
+                self._peer.sender.reset()
+            raise
         try:
             self._answered(name, lambda: self._peer.wait_answer(sent[0], name, timeout=self.timeout))
         except CommandRefused as exc:
