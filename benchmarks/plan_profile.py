@@ -12,7 +12,6 @@ give the same plans bit for bit on random moves.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import random
 import statistics
@@ -23,18 +22,11 @@ import time
 from pathlib import Path
 from types import ModuleType
 
+from git_baseline import REPO, file_at, load
+
 CASES = (  # (tick s, max_ticks as the firmware sets it, target m): from rest at 0 V
     (5e-4, 10, 100e-9), (5e-4, 10, 130e-9), (2e-4, 25, 100e-9), (5e-5, 100, 100e-9), (5e-5, 100, 1e-9))
 RATE = 0.9 * 1e6 * 0.999  # fine.ff_rate_fraction x fine.rate_limit x RATE_MARGIN, V/s
-
-
-def load(path: Path, name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def per_plan_us(mod: ModuleType, tick: float, max_ticks: int, target: float, n: int = 200) -> float:
@@ -81,12 +73,9 @@ def main() -> None:
     ap.add_argument("--old", default="bb58e72~1", help="git commit of the baseline planner")
     ap.add_argument("--draws", type=int, default=20000)
     args = ap.parse_args()
-    repo = Path(__file__).resolve().parent.parent
     with tempfile.TemporaryDirectory() as tmp:
-        old_path = Path(tmp) / "feedforward_old.py"
-        old_path.write_text(subprocess.run(["git", "show", f"{args.old}:firmware_py/feedforward.py"], cwd=repo,
-                                           capture_output=True, text=True, check=True).stdout)
-        new_path = repo / "firmware_py" / "feedforward.py"
+        old_path = file_at(args.old, "firmware_py/feedforward.py", Path(tmp))
+        new_path = REPO / "firmware_py" / "feedforward.py"
         old, new = load(old_path, "ff_old"), load(new_path, "ff_new")
         print(f"first plan in a fresh interpreter: old {first_plan_ms(old_path):.1f} ms, "
               f"new {first_plan_ms(new_path):.1f} ms")

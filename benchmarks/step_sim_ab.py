@@ -11,15 +11,13 @@ quantised, uncompensated, D = 2), each version timed over all four, 5 interleave
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from git_baseline import file_at, load
 
 from host.analysis import step_sim as new
 
@@ -36,16 +34,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old", default="171ea35~1", help="git commit of the baseline step_sim.py")
     args = ap.parse_args()
-    repo = Path(__file__).resolve().parent.parent
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "step_sim_old.py"
-        path.write_text(subprocess.run(["git", "show", f"{args.old}:host/analysis/step_sim.py"], cwd=repo,
-                                       capture_output=True, text=True, check=True).stdout)
-        spec = importlib.util.spec_from_file_location("step_sim_old", path)
-        assert spec is not None and spec.loader is not None
-        old = importlib.util.module_from_spec(spec)
-        sys.modules["step_sim_old"] = old
-        spec.loader.exec_module(old)
+        old = load(file_at(args.old, "host/analysis/step_sim.py", Path(tmp)), "step_sim_old")
         for c in CASES:
             a, b = old.simulate_step(**c), new.simulate_step(**c)
             same = (np.array_equal(a.x_m, b.x_m) and np.array_equal(a.u_v, b.u_v)

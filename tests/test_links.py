@@ -98,6 +98,20 @@ def serving(peer: Peer) -> Iterator[Peer]:
         raise errors[0]
 
 
+def record_writes(link: Link[Any]) -> list[bytes]:
+    """Every write ``link`` (a byte stream) makes from now on, as the bytes written."""
+    assert isinstance(link, StreamLink)
+    writes: list[bytes] = []
+    write = link._write
+
+    def recorded(data: bytes) -> None:
+        writes.append(bytes(data))
+        write(data)
+
+    link._write = recorded  # type: ignore[method-assign]
+    return writes
+
+
 def _recv(link: Link[Any], timeout: float = 2.0) -> Message:
     m = link.recv(timeout)
     assert m is not None, f"{link}: nothing received within {timeout} s"
@@ -500,15 +514,7 @@ def test_a_request_s_replies_leave_in_one_write_and_a_command_pipelines_behind_i
         return None
 
     with link_pair(kind) as (a, b):
-        assert isinstance(b, StreamLink)
-        writes: list[bytes] = []
-        write = b._write
-
-        def counted(data: bytes) -> None:
-            writes.append(bytes(data))
-            write(data)
-
-        b._write = counted  # type: ignore[method-assign]
+        writes = record_writes(b)
         host = Peer(a, role=Role.HOST, node_id=5)
         device = Peer(b, role=Role.FIRMWARE, node_id=5, handler=handler)
         with serving(device):
@@ -527,17 +533,14 @@ def test_a_request_s_replies_leave_in_one_write_and_a_command_pipelines_behind_i
 
 def test_batch_writes_once_at_the_end_and_also_after_an_error() -> None:
     with link_pair("tcp") as (a, b):
-        assert isinstance(b, StreamLink)
-        writes: list[int] = []
-        write = b._write
-        b._write = lambda data: (writes.append(len(data)), write(data))[1]  # type: ignore[method-assign]
+        writes = record_writes(b)
         msgs = [make("STATUS", position=k * 1e-6, mode=1, flags=1, last_error=0) for k in range(3)]
         with b.batch():
             b.send(msgs[0])
             with b.batch():  # nested: the outer block writes
                 b.send(msgs[1])
             assert writes == []
-        assert writes == [len(frame_message(msgs[0])) + len(frame_message(msgs[1]))]
+        assert writes == [frame_message(msgs[0]) + frame_message(msgs[1])]
         with pytest.raises(RuntimeError), b.batch():
             b.send(msgs[2])
             raise RuntimeError("a handler failed after its first reply")

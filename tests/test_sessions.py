@@ -250,6 +250,8 @@ def test_a_pipelined_status_and_move_are_answered_in_one_write_on_tcp() -> None:
     import threading
     import time
 
+    from test_links import record_writes
+
     from protocol.framing import Deframer
     from protocol.links import open_link
     from protocol.links.tcp import TcpServer
@@ -279,14 +281,7 @@ def test_a_pipelined_status_and_move_are_answered_in_one_write_on_tcp() -> None:
             stop.set()
             ticker.join(timeout=5)
         try:
-            writes: list[bytes] = []
-            write = fw_link._write
-
-            def counted(data: bytes) -> None:
-                writes.append(bytes(data))
-                write(data)
-
-            fw_link._write = counted  # type: ignore[method-assign]
+            writes = record_writes(fw_link)
             answers: dict[str, object] = {}
 
             def client() -> None:  # sends GET_STATUS then MOVE_ABS, then waits for both
