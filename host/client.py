@@ -673,14 +673,19 @@ class Positioner:
         order, so the status is still the state before the command, and the two round trips
         overlap. That saves one round trip per move, ~1 ms on a process stack (BENCHMARKS.md,
         "One round trip per move"). Otherwise (no status read yet, or IDLE or OPEN_LOOP last
-        time) it reads the status first, switches IDLE to AUTO, then sends the command. A
-        stale guess costs a round trip, nothing else: a firmware found in IDLE has NACKed the
-        command BAD_MODE (its ``last_error`` says so), and the slow way sends it again."""
+        time) it reads the status first: in a closed-loop mode (or OPEN_LOOP, which refuses
+        the command BAD_MODE) it sends the command; in IDLE it switches to AUTO, and then the
+        status and the command go pipelined. A stale guess costs a round trip, nothing else: a
+        firmware found in IDLE has NACKed the command BAD_MODE (its ``last_error`` says so),
+        and it is sent again the slow way."""
         last = self.last_status
-        if last is None or last.mode not in _CLOSED_LOOP_MODES:
-            st = self._ensure_closed_loop()
-            self._command(name, **values)
-            return st
+        guessed = last is not None and last.mode in _CLOSED_LOOP_MODES
+        if not guessed:
+            st = self.status()
+            if st.mode != Mode.IDLE:
+                self._command(name, **values)
+                return st
+            self.set_mode(Mode.AUTO)
         sent: list[int] = []
         try:
             st = self._status(after_send=lambda: sent.append(self._peer.command_nowait(name, **values)))
@@ -691,7 +696,7 @@ class Positioner:
         try:
             self._answered(name, lambda: self._peer.wait_answer(sent[0], name, timeout=self.timeout))
         except CommandRefused as exc:
-            if exc.code is not ErrorCode.BAD_MODE or st.mode != Mode.IDLE:
+            if exc.code is not ErrorCode.BAD_MODE or st.mode != Mode.IDLE or not guessed:
                 raise
             return self._status_then(name, **values)  # last_status is IDLE now: the slow way
         return st

@@ -75,8 +75,9 @@ def test_step_runs_exactly_count_periods_then_0v(count: int, frequency: str) -> 
 def test_a_move_is_pipelined_behind_its_status_and_a_stale_mode_costs_one_round_trip() -> None:
     """``move_to``/``move_by`` send the command right behind GET_STATUS once a status has
     shown a closed-loop mode (one round trip per move instead of two); from IDLE, or when
-    the firmware has left the mode behind the client's back, the status comes first and IDLE
-    is switched to AUTO. Every move judged on the board's true position."""
+    the firmware has left the mode behind the client's back, the status comes first, IDLE is
+    switched to AUTO, and then the status and the move go pipelined. Every move judged on the
+    board's true position."""
     from protocol.enums import ErrorCode, Mode
 
     with SimulatedAxis(seed=4) as sim:
@@ -107,7 +108,9 @@ def test_a_move_is_pipelined_behind_its_status_and_a_stale_mode_costs_one_round_
         del events[:]
         axis.move_to("100nm").wait(timeout=2)  # from IDLE: the status first, then AUTO, then the move
         assert events[:2] == ["tx GET_STATUS", "rx STATUS"]
-        assert events.index("tx SET_MODE") < events.index("tx MOVE_ABS") and events.count("tx MOVE_ABS") == 1
+        move = events.index("tx MOVE_ABS")
+        assert events.count("tx MOVE_ABS") == 1 and events.index("tx SET_MODE") < move - 1
+        assert events[move - 1] == "tx GET_STATUS"  # after AUTO: the status and the move pipelined
         assert abs(sim.true_position_m - 100e-9) <= WINDOW_M
         assert moved(lambda: axis.move_to("-250nm")) == ["tx GET_STATUS", "tx MOVE_ABS", "rx STATUS", "rx ACK"]
         assert abs(sim.true_position_m + 250e-9) <= WINDOW_M
@@ -118,8 +121,8 @@ def test_a_move_is_pipelined_behind_its_status_and_a_stale_mode_costs_one_round_
         sim.stack.firmware.set_mode(Mode.IDLE)  # behind the client's back
         del events[:]
         axis.move_to("300nm").wait(timeout=2)
-        assert [e for e in events if e.startswith("tx")][:5] == [
-            "tx GET_STATUS", "tx MOVE_ABS", "tx GET_STATUS", "tx SET_MODE", "tx GET_STATUS"]
+        assert [e for e in events if e.startswith("tx")][:6] == [  # (then the wait's polls)
+            "tx GET_STATUS", "tx MOVE_ABS", "tx GET_STATUS", "tx SET_MODE", "tx GET_STATUS", "tx MOVE_ABS"]
         assert events.count("tx MOVE_ABS") == 2 and "rx NACK" in events
         assert abs(sim.true_position_m - 300e-9) <= WINDOW_M
         st = axis.status()
