@@ -104,9 +104,10 @@ def plan_profile(
     if abs(y0) < 1e-15 and abs(u_ss - u0_v) < 1e-9:
         return (), True
     # Plain floats, not numpy: this runs in the firmware's tick at every 2-DOF setpoint, where
-    # numpy's first import stalled the loop ~0.25 s and its per-array overhead cost 130-1070 us
-    # a plan (BENCHMARKS.md "The 2-DOF planner"). The search is the same: the smallest N, then
-    # the (n1, nh) of least |U_h - U_ss|, the first such in n1-major order on a tie.
+    # numpy's first import stalled the loop ~0.2 s and its per-array overhead cost 165-300 us
+    # a plan at 2-5 kHz (BENCHMARKS.md, "One round trip per move, ..., the planner without
+    # numpy"). The search is the same: the smallest N, then the (n1, nh) of least
+    # |U_h - U_ss|, the first such in n1-major order on a tie.
     v_lim = v_max + tol
     fall_b: list[float] = [0.0]  # b(n3) = (1 - e^{-p n3 T}) / (n3 T), by n3
     best: tuple[float, int, int, int] | None = None

@@ -267,39 +267,41 @@ def test_a_pipelined_status_and_move_are_answered_in_one_write_on_tcp() -> None:
             stack.executive.run(1)
             time.sleep(0.0002)
 
+    both = len(frame_message(make("GET_STATUS"))) + len(frame_message(make("MOVE_ABS", position=100e-9)))
     with TcpServer() as tcp:
         host_link = open_link(tcp.url)
         fw_link = tcp.accept(timeout=5)
         server.attach(fw_link)
-        ticker = threading.Thread(target=ticking, name="firmware")
-        ticker.start()
+        p: Positioner | None = None
         try:
-            p = Positioner(link=host_link, token=TOKEN, timeout=2.0)
-            p.set_mode("auto")
-            p.status()
-        finally:
-            stop.set()
-            ticker.join(timeout=5)
-        try:
+            ticker = threading.Thread(target=ticking, name="firmware")
+            ticker.start()
+            try:
+                p = Positioner(link=host_link, token=TOKEN, timeout=2.0)
+                p.set_mode("auto")
+                p.status()
+            finally:
+                stop.set()
+                ticker.join(timeout=5)
+            client_peer = p._peer
             writes = record_writes(fw_link)
             answers: dict[str, object] = {}
 
             def client() -> None:  # sends GET_STATUS then MOVE_ABS, then waits for both
                 sent: list[int] = []
-                answers["status"] = p._peer.request("GET_STATUS", timeout=2.0, retries=0, after_send=lambda: sent.append(
-                    p._peer.command_nowait("MOVE_ABS", position=100e-9)))
-                answers["ack"] = p._peer.wait_answer(sent[0], "MOVE_ABS", timeout=2.0)
+                answers["status"] = client_peer.request("GET_STATUS", timeout=2.0, retries=0, after_send=lambda: sent.append(
+                    client_peer.command_nowait("MOVE_ABS", position=100e-9)))
+                answers["ack"] = client_peer.wait_answer(sent[0], "MOVE_ABS", timeout=2.0)
 
-            c = threading.Thread(target=client, name="client")
-            c.start()
-            deadline = time.monotonic() + 5
             def arrived() -> int:
                 try:
                     return len(fw_link.sock.recv(4096, socket.MSG_PEEK))
                 except BlockingIOError:
                     return 0
 
-            both = len(frame_message(make("GET_STATUS"))) + len(frame_message(make("MOVE_ABS", position=100e-9)))
+            c = threading.Thread(target=client, name="client")
+            c.start()
+            deadline = time.monotonic() + 5
             while arrived() < both and time.monotonic() < deadline:
                 time.sleep(0.005)  # both frames are in the firmware's socket before its pass
             stack.executive.run(1)  # one tick: control, then the host task's pass
@@ -313,6 +315,8 @@ def test_a_pipelined_status_and_move_are_answered_in_one_write_on_tcp() -> None:
                 names.append([m.name for m in got])
             assert ["STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "ACK"] in names  # four frames, one write
         finally:
-            p.close()
+            if p is not None:
+                p.close()
+            host_link.close()
             server.detach()
             stack.close()
