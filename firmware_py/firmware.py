@@ -837,7 +837,13 @@ class Firmware:
             elif periods != periods_prev and self._saw_sent is not None:
                 self._saw_running = self._saw_sent  # the next one, with what was sent last
             if periods_prev is not None and periods != periods_prev:
-                self._on_periods(periods - periods_prev, completed)
+                # periods that completed although the last sample showed none in progress began
+                # after it, with the parameters latched at their start: those sent last. A
+                # firmware that ticks less often than a lease lasts (a starved one) sees the
+                # board parked at every sample while the leased periods step the stage between
+                # them; before, none of them counted and the stall guard failed the moving
+                # stage with MOVE_NO_STEPS after coarse.stall_periods / f_min (0.2 s)
+                self._on_periods(periods - periods_prev, completed if completed is not None else self._saw_sent)
             self._estimator.update(t_s, volts)
             if active:
                 saw = self._saw_sent

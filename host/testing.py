@@ -25,12 +25,14 @@ A test::
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
-from host.client import Positioner
-from host.sim.axis import SimulatedAxis
+if TYPE_CHECKING:  # imported by the fixtures that use them: a pytest run that uses none of them
+    # (any pytest run on a machine where stickslip is installed) does not load the stack
+    from host.client import Positioner
+    from host.sim.axis import SimulatedAxis
 
 __all__ = ["stickslip_sim", "stickslip_axis", "stickslip_stack", "pytest_configure"]
 
@@ -52,6 +54,8 @@ def _options(request: pytest.FixtureRequest) -> dict[str, Any]:
 @pytest.fixture
 def stickslip_sim(request: pytest.FixtureRequest) -> Iterator[SimulatedAxis]:
     """A lock-step simulated axis (closed after the test)."""
+    from host.sim.axis import SimulatedAxis
+
     with SimulatedAxis(**_options(request)) as sim:
         yield sim
 

@@ -124,6 +124,50 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
     for line in _burner_report:
         terminalreporter.write_line(line)
 
+
+#: the one module of an entry-point plugin distribution whose asserts are still rewritten: our
+#: own plugin (``stickslip_*`` fixtures)
+_REWRITTEN_PLUGIN = "host.testing"
+
+
+def _rewrite_tests_not_plugin_packages() -> list[str]:
+    """Stop pytest rewriting the asserts of whole plugin *distributions*; returns the names
+    unmarked.
+
+    pytest marks for assertion rewriting every top-level package of every installed
+    distribution that has a ``pytest11`` entry point. That is ours (``host.testing``, so
+    ``protocol``, ``firmware_py``, ``host`` and ``virtual_board`` entire), hypothesis,
+    xdist and any other plugin on the machine: ~180 modules, each parsed and rewritten
+    again by every pytest process (the controller, both workers, the pytest runs the tests
+    start), since under ``PYTHONDONTWRITEBYTECODE`` (CI) pytest caches none of it: 8.3 CPU-s a
+    process measured, most of the 10.8 s before a session's first test. Rewriting only
+    improves the message of a failing ``assert`` *in* those modules; the tests' own asserts
+    (test files, conftest) and our plugin's are rewritten as before. Runs at this conftest's
+    import, which pytest does after loading the plugins and before importing any test
+    module. Uses pytest's private ``_must_rewrite`` set; without it, nothing changes."""
+    import importlib.metadata
+
+    hook = next((f for f in sys.meta_path if type(f).__name__ == "AssertionRewritingHook"), None)
+    must = getattr(hook, "_must_rewrite", None)
+    if not isinstance(must, set):
+        return []
+    try:
+        from _pytest.config import _iter_rewritable_modules
+
+        names = set(_iter_rewritable_modules(
+            str(file) for dist in importlib.metadata.distributions()
+            if any(ep.group == "pytest11" for ep in dist.entry_points) for file in dist.files or []))
+    except (ImportError, OSError, ValueError):
+        return []
+    dropped = sorted(must & names)
+    must.difference_update(names)
+    if _REWRITTEN_PLUGIN.split(".")[0] in dropped:
+        must.add(_REWRITTEN_PLUGIN)
+    return dropped
+
+
+_UNMARKED_FOR_REWRITE = _rewrite_tests_not_plugin_packages()
+
 try:
     from hypothesis import HealthCheck, settings
 

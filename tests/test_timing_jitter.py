@@ -147,6 +147,29 @@ def test_a_fault_only_for_a_stall_longer_than_the_board_watchdog(stall_s: float,
     assert row["overshoot_nm"] <= (FINE_OVERSHOOT_NM if kind == "fine" else STEP_M * 1e9), row
 
 
+def test_a_starved_firmware_still_finishes_a_coarse_move_on_its_leases() -> None:
+    """A 2 kHz firmware gets 0.5 ms of CPU in every 5.5 ms (a 5 ms stall each time, longer than
+    the 4 ms lease horizon, far shorter than the board's watchdog), all through a 1 mm move:
+    at every tick it sees the board parked at the end of a lease, and the leased periods
+    step the stage between two ticks. Before, no such period counted (the sample before
+    showed none in progress), and the stall guard failed the moving stage with MOVE_NO_STEPS
+    0.2 s in, 267 um along; two CPU burners on a shared host did the same to a process
+    stack. Now the move completes, judged on truth, with no fault and no overshoot beyond a
+    step (the leases park the sawtooth short of the target)."""
+    stalls = [(1e-3 + k * 5.5e-3, 5e-3) for k in range(1000)]
+    report, _ = run_moves([1e-3], tick_hz=2_000.0, seed=15, stalls=stalls)
+    (row,) = report["targets"]
+    # _check's bounds, but the fine slew's: the last coarse step lands inside the window
+    # here, and the fine loop, handed a settled stage, need not move the output at all
+    assert row["reached"] and row["failed"] == "", row
+    assert abs(row["final_error_nm"]) <= WINDOW_NM and row["overshoot_nm"] <= STEP_M * 1e9, row
+    assert report["faults"] == 0 and report["fault_reason"] == "", report
+    assert report["fine_slip_events"] == 0 and report["max_fine_slew_v_per_s"] <= LIMITER_V_PER_S
+    assert report["board_clamp_count"] == 0 and report["max_abs_voltage_v"] <= 150.0
+    assert report["missed_ticks"] >= 0.8 * row["settle_time_ms"] * 1e-3 * 2_000.0  # mostly stalled
+    assert report["board_lease_pauses"] >= 100  # and the board parked at a lease's end, again and again
+
+
 def test_virtual_clock_stalls_are_deterministic_and_validated() -> None:
     """A stall delays the first tick due at or after its start to its end, once; the jitter
     and missed-tick draws are unchanged by it."""
