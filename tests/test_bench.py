@@ -43,7 +43,26 @@ def _common(part: dict[str, Any]) -> None:
     assert part["repeats"] == REPEATS and part["order"] == "interleaved"
     assert part["enough_repeats"] is False and "fewer than the 5" in part["note"]
     assert len(part["loadavg_start"]) == 3 and len(part["loadavg_end"]) == 3
+    _shares(part["cpu_shares"])
     assert part["elapsed_s"] > 0
+
+
+def _shares(shares: dict[str, float]) -> None:
+    """A part's (or the run's) CPU time by kind: every kind of /proc/stat, shares of one whole."""
+    assert tuple(shares) == bench.CPU_KINDS
+    assert all(0.0 <= v <= 1.0 for v in shares.values())
+    assert sum(shares.values()) == pytest.approx(1.0, abs=1e-3)  # (each rounded to 1e-4)
+    assert shares["user"] + shares["system"] > 0.0  # the part itself ran
+
+
+def test_cpu_shares_of_two_readings() -> None:
+    start = [100, 0, 20, 500, 0, 0, 0, 30]
+    end = [160, 0, 30, 510, 0, 0, 0, 50]  # 100 ticks: 60 user, 10 system, 10 idle, 20 steal
+    assert bench.cpu_shares(start, end) == {"user": 0.6, "nice": 0.0, "system": 0.1, "idle": 0.1, "iowait": 0.0,
+                                            "irq": 0.0, "softirq": 0.0, "steal": 0.2}
+    assert bench.cpu_shares(start, start) == {} and bench.cpu_shares([], end) == {}
+    now = bench.cpu_ticks()
+    assert len(now) == len(bench.CPU_KINDS) and all(v >= 0 for v in now)
 
 
 def test_run_metadata(data: dict[str, Any]) -> None:
@@ -51,6 +70,8 @@ def test_run_metadata(data: dict[str, Any]) -> None:
     assert data["quick"] is True and data["repeats_override"] == REPEATS and data["command"] == "test"
     assert data["cpu_count"] >= 1 and data["python"].count(".") == 2 and data["date_utc"].endswith("+00:00")
     assert len(data["loadavg_start"]) == 3 and len(data["loadavg_end"]) == 3
+    _shares(data["cpu_shares"])
+    assert f"CPU steal {data['cpu_shares']['steal'] * 100:.0f} %" in _rows(data)[0][1]
     assert all("num_threads" in lib for lib in data["blas_default"])
 
 

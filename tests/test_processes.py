@@ -110,6 +110,34 @@ def test_cross_process_lockstep_stack_moves() -> None:
     assert all(_gone(p) for p in stack.pids) if stack.pids else True
 
 
+def test_a_lockstep_firmware_waits_for_a_board_that_gets_no_cpu() -> None:
+    """In lock-step the board's time is the firmware's, so a board process that gets no CPU
+    for a while (SIGSTOP for 0.4 s mid-move: a starved process on a loaded host) delays the
+    firmware's next tick and nothing else: no exchange times out, no tick goes without its
+    sample, nothing faults. Before, each of three 50 ms tries timed out and the firmware
+    ticked on without the board (a loaded machine: a 0.3 mm move 121 um short after 0.5 s of
+    firmware time)."""
+    with Stack(lockstep=True) as stack, stack.positioner() as axis, \
+            TruthClient(stack.truth_url) as truth:
+        board_pid = stack.pids[0]
+
+        def move_with_the_board_stopped() -> None:
+            axis.move_to("20um")
+            os.kill(board_pid, signal.SIGSTOP)
+            try:
+                time.sleep(0.4)
+            finally:
+                os.kill(board_pid, signal.SIGCONT)
+
+        coarse = judge_move(truth, move_with_the_board_stopped, 20e-6)
+        assert coarse.reached and abs(coarse.final_error_nm) <= DEFAULT_WINDOW_M * 1e9, coarse
+        st = axis.status()
+        assert st.faults == 0 and st.state == "on-target", st.as_dict()
+    # the firmware's own count, from its statistics line at exit
+    line = [ln for ln in stack.logs["firmware"].splitlines() if ln.startswith("firmware: ")][-1]
+    assert line.endswith(", 0 board timeouts"), line
+
+
 def test_demo_json_reaches_every_target_within_60_s() -> None:
     """Nominal stage: every target reached on truth (SPEC §6), exit 0."""
     t0 = time.monotonic()

@@ -26,7 +26,9 @@ Method (every part): the candidate and its baselines run interleaved, A B A B ..
 A A A B B B, ``repeats`` times (5 by default, 3 for the wall clock to stay under ~40 s,
 fewer with ``quick``, any number with ``repeats=``); each figure is reported as the
 median, min, max and the samples, and each ratio as the median (min, max) of the
-per-repeat ratios. The load average is recorded at the start and end of each part.
+per-repeat ratios. The load average is recorded at the start and end of each part, and the
+machine's CPU time by kind over it (``cpu_shares``: on a virtual machine ``steal``, the share the
+hypervisor gave to others, is what a load average does not show).
 
 (Longer than ~400 lines on purpose: one harness, interleaving and statistics, shared by
 the four parts that follow it; splitting them would scatter what one reader checks.)
@@ -148,6 +150,38 @@ def _loadavg() -> list[float]:
         return [round(x, 2) for x in os.getloadavg()]
     except OSError:  # pragma: no cover - not on Linux
         return []
+
+
+#: the kinds of CPU time of /proc/stat's first line, in its order
+CPU_KINDS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+
+
+def cpu_ticks() -> list[int]:
+    """The machine's CPU time so far by kind (:data:`CPU_KINDS`, clock ticks, all CPUs; [] where
+    /proc/stat is not there)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:  # pragma: no cover - not on Linux
+        return []
+    if len(fields) <= len(CPU_KINDS) or fields[0] != "cpu":
+        return []
+    return [int(x) for x in fields[1:1 + len(CPU_KINDS)]]
+
+
+def cpu_shares(start: list[int], end: list[int]) -> dict[str, float]:
+    """Each kind's share (0..1) of the machine's CPU time between two :func:`cpu_ticks`
+    readings ({} when either is missing or no time passed). ``steal`` is the share in which a
+    virtual machine's CPUs had work but the hypervisor ran someone else's: a wall-clock figure
+    taken at a steal of 40 % was taken on a machine with ~60 % of its CPUs, whatever the load
+    average says (seen here on 2026-12-21: 15-52 % with two busy loops, ~0 % idle)."""
+    if len(start) != len(CPU_KINDS) or len(end) != len(CPU_KINDS):
+        return {}
+    delta = [b - a for a, b in zip(start, end, strict=True)]
+    total = sum(delta)
+    if total <= 0:
+        return {}
+    return {kind: round(d / total, 4) for kind, d in zip(CPU_KINDS, delta, strict=True)}
 
 
 def blas_info() -> list[dict[str, Any]]:
@@ -547,10 +581,12 @@ def run_bench(*, quick: bool = False, parts: Sequence[str] = PARTS, repeats: int
         "quick": quick, "repeats_override": repeats, "parts": [p for p in PARTS if p in parts],
         "blas_default": blas_info(), "loadavg_start": _loadavg(),
     }
+    run_ticks = cpu_ticks()
     t0 = time.perf_counter()
     for name in out["parts"]:
         n = repeats if repeats is not None else wl.repeats[name]
         rec = _part_start(n, quick, repeats is not None)
+        part_ticks = cpu_ticks()
         t_part = time.perf_counter()
         if name == "codec":
             rec.update(codec_part(n, wl.sample_s))
@@ -561,8 +597,10 @@ def run_bench(*, quick: bool = False, parts: Sequence[str] = PARTS, repeats: int
         else:
             rec.update(wallclock_part(n, wl.wallclock_s, rates, extra_firmware))
         rec["loadavg_end"] = _loadavg()
+        rec["cpu_shares"] = cpu_shares(part_ticks, cpu_ticks())
         rec["elapsed_s"] = round(time.perf_counter() - t_part, 3)
         out[name] = rec
     out["loadavg_end"] = _loadavg()
+    out["cpu_shares"] = cpu_shares(run_ticks, cpu_ticks())
     out["elapsed_s"] = round(time.perf_counter() - t0, 3)
     return out

@@ -34,10 +34,16 @@ def _load(avg: list[float]) -> str:
     return f"{avg[0]:g}" if avg else "?"
 
 
+def _steal(shares: dict[str, float]) -> str:
+    """``, CPU steal 12 %`` (the hypervisor's share over the run), or nothing where unknown."""
+    return f", CPU steal {shares['steal'] * 100:.0f} %" if "steal" in shares else ""
+
+
 def _rows(data: dict[str, Any]) -> list[tuple[str, str]]:
     rows: list[tuple[str, str]] = [
         ("run", f"{data['date_utc']}, python {data['python']}, {data['cpu_count']} CPUs, load "
                 f"{_load(data['loadavg_start'])} -> {_load(data['loadavg_end'])} (1-min)"
+                f"{_steal(data.get('cpu_shares', {}))}"
                 f"{', QUICK' if data['quick'] else ''}; medians [min-max] of interleaved repeats")]
     if "codec" in data:
         c, p = data["codec"], data["codec"]["paths"]

@@ -347,6 +347,11 @@ def _board_url_from_stdin(timeout_s: float) -> str:
     return url
 
 
+#: how long a lock-step firmware waits for each try of its board's answer (s of wall time; a
+#: board that never answers is lost after three tries, one that closed the link at once)
+_LOCKSTEP_BOARD_WAIT_S = 2.0
+
+
 def _connect_board(url: str, timeout_s: float, stream: bool = False, lockstep: bool = True) -> Any:
     from firmware_py.board_link import LinkBoardPort, StreamBoardPort
     from protocol.errors import LinkError, ProtocolError, SchemaMismatch
@@ -365,7 +370,13 @@ def _connect_board(url: str, timeout_s: float, stream: bool = False, lockstep: b
             continue
         # on CAN, firmware<->board frames carry the board's node id (the device's)
         kind = StreamBoardPort if stream else LinkBoardPort
-        port = kind(Peer(link, role=Role.FIRMWARE, node_id=getattr(link, "node", 0)), timeout_s=0.05, retries=2)
+        # the board's answer: on the wall clock within 50 ms (three tries: then the tick has no
+        # sample, and the board watchdog counts that time). In lock-step the board's time is the
+        # firmware's, which waits for it: a late answer (a starved board process on a loaded
+        # host) costs wall time only, where 50 ms once cost the tick its sample, and the move
+        # its determinism (a 0.3 mm move 121 um short after 0.5 s of firmware time, measured)
+        wait_s = _LOCKSTEP_BOARD_WAIT_S if lockstep else 0.05
+        port = kind(Peer(link, role=Role.FIRMWARE, node_id=getattr(link, "node", 0)), timeout_s=wait_s, retries=2)
         try:
             port.handshake(timeout_s=0.3)
             if not isinstance(port, StreamBoardPort) and not lockstep:
@@ -506,7 +517,8 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
         runtime.shutdown()
     print(f"firmware: {stats.ticks_run} ticks, {stats.missed_ticks} missed, {stats.overruns} overruns, "
           f"lateness p50 {stats.lateness_p50_ns / 1e3:.1f} us p99 {stats.lateness_p99_ns / 1e3:.1f} us "
-          f"max {stats.lateness_max_ns / 1e3:.1f} us", file=sys.stderr)
+          f"max {stats.lateness_max_ns / 1e3:.1f} us, "
+          f"{runtime.firmware.status().counters.board_timeouts} board timeouts", file=sys.stderr)
     return 0
 
 
