@@ -77,6 +77,7 @@ commands act from the next tick.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Mapping
 from typing import ClassVar
@@ -114,6 +115,9 @@ from firmware_py.supervisor import (
 from protocol.enums import BoardFault, CoarseLaw, ErrorCode, FineController, Mode, StatusFlag
 from protocol.messages import spec
 from protocol.params import PARAMS, param
+
+#: the firmware's log (warnings only from the tick: a failed move's evidence)
+log = logging.getLogger("firmware_py.firmware")
 
 __all__ = ["Firmware", "Phase", "MAX_SAWTOOTH_HZ", "MAX_RAMP_S"]
 
@@ -1132,6 +1136,12 @@ class Firmware:
         stall = self._stall
         # stall.check(t_s, rest): its guard tested here, so most coarse ticks make no call
         if (stall.due or t_s - stall.t_s > stall.max_idle_s) and stall.check(t_s, rest):
+            # what the guard saw, for whoever reads the firmware's log: a real stage that
+            # cannot step, or bookkeeping that missed the periods that ran
+            log.warning("MOVE_NO_STEPS at %.1f um (target %.1f um): %d periods counted since %.3f s ago "
+                        "(%.0f nm of steps expected), the stage moved %.0f nm since; board generator %d",
+                        rest * 1e6, target * 1e6, stall.periods, t_s - stall.t_s, stall.expected_m * 1e9,
+                        (rest - stall.rest_m) * 1e9, self._generator)
             self._fail_move(ErrorCode.MOVE_NO_STEPS)
             return stop
         cmd = self._coarse_law(e_pred, cfg)

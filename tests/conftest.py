@@ -16,6 +16,10 @@ its parent is gone, so a killed session leaves no burner behind. The header name
 the summary reports the CPU time they took. ``.ci/run`` runs the end-to-end process tests
 once in this mode; wall-clock bounds there must hold on a loaded machine.
 
+The summary ends with the machine's CPU time by kind over the session, steal included (the
+share a shared virtual machine's hypervisor took back: wall-clock tests that fail at a high
+steal ran on that much less CPU; BENCHMARKS.md "Test suite").
+
 Bytecode: under ``PYTHONDONTWRITEBYTECODE`` the session compiles the package, the codecs
 and the test files' rewritten asserts once for every process it starts, and removes that
 bytecode at the end (:func:`_share_bytecode`).
@@ -79,8 +83,7 @@ def _cpu_seconds(pid: int) -> float:
         return 0.0
 
 
-@pytest.hookimpl(tryfirst=True)
-def pytest_sessionstart(session: pytest.Session) -> None:
+def _start_burners(session: pytest.Session) -> None:
     config = session.config
     n = _burner_count(config)
     if n == 0 or _is_xdist_worker(config):
@@ -120,9 +123,33 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
+#: the machine's CPU time by kind when the session started (host.analysis.cpu_time.cpu_ticks)
+_session_cpu: list[int] = []
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionstart(session: pytest.Session) -> None:
+    _start_burners(session)
+    if not _is_xdist_worker(session.config):
+        from host.analysis.cpu_time import cpu_ticks
+
+        _session_cpu[:] = cpu_ticks()
+
+
 def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
     for line in _burner_report:
         terminalreporter.write_line(line)
+    if _session_cpu:
+        from host.analysis.cpu_time import cpu_shares, cpu_ticks
+
+        shares = cpu_shares(_session_cpu, cpu_ticks())
+        if shares:
+            # a shared virtual machine's hypervisor may take a share of its CPUs back: wall-clock
+            # tests that fail at a high steal ran on a machine with that much less CPU
+            terminalreporter.write_line(
+                f"machine CPU over the session: {100 * (shares['user'] + shares['nice']):.0f} % user, "
+                f"{100 * shares['system']:.0f} % system, {100 * shares['idle']:.0f} % idle, "
+                f"{100 * shares['steal']:.0f} % steal (taken by the hypervisor)")
 
 
 #: the one module of an entry-point plugin distribution whose asserts are still rewritten: our

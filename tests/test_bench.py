@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from host.analysis import bench
+from host.analysis import bench, cpu_time
 from host.analysis.bench_codec import framed_roundtrip
 from host.cli import main
 from host.cli.bench import _rows
@@ -49,7 +49,7 @@ def _common(part: dict[str, Any]) -> None:
 
 def _shares(shares: dict[str, float]) -> None:
     """A part's (or the run's) CPU time by kind: every kind of /proc/stat, shares of one whole."""
-    assert tuple(shares) == bench.CPU_KINDS
+    assert tuple(shares) == cpu_time.CPU_KINDS
     assert all(0.0 <= v <= 1.0 for v in shares.values())
     assert sum(shares.values()) == pytest.approx(1.0, abs=1e-3)  # (each rounded to 1e-4)
     assert shares["user"] + shares["system"] > 0.0  # the part itself ran
@@ -58,11 +58,11 @@ def _shares(shares: dict[str, float]) -> None:
 def test_cpu_shares_of_two_readings() -> None:
     start = [100, 0, 20, 500, 0, 0, 0, 30]
     end = [160, 0, 30, 510, 0, 0, 0, 50]  # 100 ticks: 60 user, 10 system, 10 idle, 20 steal
-    assert bench.cpu_shares(start, end) == {"user": 0.6, "nice": 0.0, "system": 0.1, "idle": 0.1, "iowait": 0.0,
+    assert cpu_time.cpu_shares(start, end) == {"user": 0.6, "nice": 0.0, "system": 0.1, "idle": 0.1, "iowait": 0.0,
                                             "irq": 0.0, "softirq": 0.0, "steal": 0.2}
-    assert bench.cpu_shares(start, start) == {} and bench.cpu_shares([], end) == {}
-    now = bench.cpu_ticks()
-    assert len(now) == len(bench.CPU_KINDS) and all(v >= 0 for v in now)
+    assert cpu_time.cpu_shares(start, start) == {} and cpu_time.cpu_shares([], end) == {}
+    now = cpu_time.cpu_ticks()
+    assert len(now) == len(cpu_time.CPU_KINDS) and all(v >= 0 for v in now)
 
 
 def test_run_metadata(data: dict[str, Any]) -> None:

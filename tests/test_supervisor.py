@@ -4,12 +4,15 @@ step, the hunting guard and the stall guard."""
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import test_firmware_fakes as fakes
 from test_firmware_fakes import FakeBoard
 
 from firmware_py.board_port import DriveSawtooth
 from firmware_py.clocks import VirtualClock
+from firmware_py.coarse import CoarseConfig
 from firmware_py.firmware import Firmware
 from firmware_py.supervisor import (
     TRANSITIONS,
@@ -141,11 +144,13 @@ def test_a_move_that_would_hunt_fails_with_a_reason(monkeypatch: pytest.MonkeyPa
     assert not fw.status().flags & StatusFlag.MOVE_FAILED
 
 
-def test_a_stage_that_does_not_step_fails_the_move_with_a_reason(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_stage_that_does_not_step_fails_the_move_with_a_reason(monkeypatch: pytest.MonkeyPatch,
+                                                                  caplog: pytest.LogCaptureFixture) -> None:
     monkeypatch.setattr(fakes, "ALPHA", 0.0)  # the fake's contact never slips forward
     fw, board, clock = _auto()
     assert fw.move_abs(10e-6) == ErrorCode.OK
-    ticks = _run(fw, clock, lambda: fw.status().flags & StatusFlag.MOVE_FAILED, 100_000)
+    with caplog.at_level("WARNING", logger="firmware_py.firmware"):
+        ticks = _run(fw, clock, lambda: fw.status().flags & StatusFlag.MOVE_FAILED, 100_000)
     assert ticks >= 0
     st = fw.status()
     assert st.last_error is ErrorCode.MOVE_NO_STEPS
@@ -153,6 +158,17 @@ def test_a_stage_that_does_not_step_fails_the_move_with_a_reason(monkeypatch: py
     limit = 40  # coarse.stall_periods
     assert limit <= periods <= limit + 2  # the failure comes with the 40th period, + the one finishing
     assert abs(board.w) == 0.0
+    # and the firmware's log says what the guard saw: the periods it counted, the steps they
+    # should have made (40 x alpha (150 V - U0) = 7,199 nm with the firmware's alpha), and how
+    # far the stage went: less than half of that (42 nm: its sub-step swing, no step)
+    (record,) = [r for r in caplog.records if r.name == "firmware_py.firmware"]
+    m = re.search(r"MOVE_NO_STEPS at \S+ um \(target 10.0 um\): (\d+) periods counted since \S+ s ago "
+                  r"\((\d+) nm of steps expected\), the stage moved (-?\d+) nm since", record.getMessage())
+    assert m is not None, record.getMessage()
+    counted, expected_nm, moved_nm = (int(g) for g in m.groups())
+    cfg = CoarseConfig()  # what the firmware believes of the stage
+    assert counted == limit and expected_nm == round(limit * cfg.alpha_m_per_v * (150.0 - cfg.u0_v) * 1e9)
+    assert abs(moved_nm) < 0.5 * expected_nm
 
 
 # ------------------------------------------------------------------ the wire tells the truth

@@ -48,6 +48,8 @@ from typing import Any
 
 import numpy as np
 
+from host.analysis.cpu_time import cpu_shares, cpu_ticks
+
 __all__ = [
     "PARTS", "MIN_REPEATS", "Workload", "Timing", "run_bench", "interleave", "summary", "ratio_summary",
     "calibrate", "blas_info", "codec_part", "plant_part", "lockstep_part", "wallclock_part",
@@ -150,38 +152,6 @@ def _loadavg() -> list[float]:
         return [round(x, 2) for x in os.getloadavg()]
     except OSError:  # pragma: no cover - not on Linux
         return []
-
-
-#: the kinds of CPU time of /proc/stat's first line, in its order
-CPU_KINDS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
-
-
-def cpu_ticks() -> list[int]:
-    """The machine's CPU time so far by kind (:data:`CPU_KINDS`, clock ticks, all CPUs; [] where
-    /proc/stat is not there)."""
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-    except OSError:  # pragma: no cover - not on Linux
-        return []
-    if len(fields) <= len(CPU_KINDS) or fields[0] != "cpu":
-        return []
-    return [int(x) for x in fields[1:1 + len(CPU_KINDS)]]
-
-
-def cpu_shares(start: list[int], end: list[int]) -> dict[str, float]:
-    """Each kind's share (0..1) of the machine's CPU time between two :func:`cpu_ticks`
-    readings ({} when either is missing or no time passed). ``steal`` is the share in which a
-    virtual machine's CPUs had work but the hypervisor ran someone else's: a wall-clock figure
-    taken at a steal of 40 % was taken on a machine with ~60 % of its CPUs, whatever the load
-    average says (seen here on 2026-12-21: 15-52 % with two busy loops, ~0 % idle)."""
-    if len(start) != len(CPU_KINDS) or len(end) != len(CPU_KINDS):
-        return {}
-    delta = [b - a for a, b in zip(start, end, strict=True)]
-    total = sum(delta)
-    if total <= 0:
-        return {}
-    return {kind: round(d / total, 4) for kind, d in zip(CPU_KINDS, delta, strict=True)}
 
 
 def blas_info() -> list[dict[str, Any]]:
