@@ -373,8 +373,8 @@ def _connect_board(url: str, timeout_s: float, stream: bool = False, lockstep: b
         # the board's answer: on the wall clock within 50 ms (three tries: then the tick has no
         # sample, and the board watchdog counts that time). In lock-step the board's time is the
         # firmware's, which waits for it: a late answer (a starved board process on a loaded
-        # host) costs wall time only, where 50 ms once cost the tick its sample, and the move
-        # its determinism (a 0.3 mm move 121 um short after 0.5 s of firmware time, measured)
+        # host) costs wall time only, where 50 ms a try once cost the tick its sample
+        # (tests/test_processes.py: a board stopped 0.4 s, 1 timeout before, 0 now)
         wait_s = _LOCKSTEP_BOARD_WAIT_S if lockstep else 0.05
         port = kind(Peer(link, role=Role.FIRMWARE, node_id=getattr(link, "node", 0)), timeout_s=wait_s, retries=2)
         try:
