@@ -115,8 +115,7 @@ def test_a_lockstep_firmware_waits_for_a_board_that_gets_no_cpu() -> None:
     for a while (SIGSTOP for 0.4 s mid-move: a starved process on a loaded host) delays the
     firmware's next tick and nothing else: no exchange times out, no tick goes without its
     sample, nothing faults. Before, each of three 50 ms tries timed out and the firmware
-    ticked on without the board (a loaded machine: a 0.3 mm move 121 um short after 0.5 s of
-    firmware time)."""
+    ticked on without the board (1 board timeout in this test)."""
     with Stack(lockstep=True) as stack, stack.positioner() as axis, \
             TruthClient(stack.truth_url) as truth:
         board_pid = stack.pids[0]

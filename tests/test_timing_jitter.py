@@ -153,8 +153,8 @@ def test_a_starved_firmware_still_finishes_a_coarse_move_on_its_leases() -> None
     at every tick it sees the board parked at the end of a lease, and the leased periods
     step the stage between two ticks. Before, no such period counted (the sample before
     showed none in progress), and the stall guard failed the moving stage with MOVE_NO_STEPS
-    0.2 s in, 267 um along; two CPU burners on a shared host did the same to a process
-    stack. Now the move completes, judged on truth, with no fault and no overshoot beyond a
+    0.2 s in, 267 um along; four CPU burners on a shared host did the same to a process
+    stack (1 move in 8). Now the move completes, judged on truth, with no fault and no overshoot beyond a
     step (the leases park the sawtooth short of the target)."""
     stalls = [(1e-3 + k * 5.5e-3, 5e-3) for k in range(1000)]
     report, _ = run_moves([1e-3], tick_hz=2_000.0, seed=15, stalls=stalls)
