@@ -24,10 +24,15 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from firmware_py.board_port import GEN_FINISHING, GEN_IDLE, GEN_RUNNING, DriveSawtooth
 from protocol.enums import CoarseLaw
 
 __all__ = ["SawtoothCommand", "CoarseConfig", "uf_law", "bc_law", "coarse_command", "law_function", "step_prediction",
-           "planned_last_step", "full_step_m"]
+           "planned_last_step", "full_step_m", "leased_sawtooth", "MAX_LEASE"]
+
+#: the longest lease a drive states (periods): the board reads DRIVE_SAWTOOTH's 7-bit
+#: lease_end within +-64 of its count, less one for the period in progress
+MAX_LEASE = 62
 
 
 @dataclass(slots=True)  # not frozen: built every coarse tick (frozen costs 5x); treat as immutable
@@ -118,3 +123,32 @@ def full_step_m(cfg: CoarseConfig) -> float:
     """The longest step of the model, alpha (U_max - U0) (m; 180 nm by default): within it
     :func:`planned_last_step` plans the last period."""
     return cfg.alpha_m_per_v * max(0.0, cfg.u_max_v - cfg.u0_v)
+
+
+def leased_sawtooth(prev: object, amplitude_v: float, frequency_hz: float, rise_fraction: float,
+                    periods_needed: float, horizon_s: float, periods: int, generator: int) -> DriveSawtooth:
+    """A sawtooth drive with a lease of its own (PROTOCOL.md "Drive lease, per drive"): as
+    many periods as run in ``horizon_s`` (s) at ``frequency_hz``, never more than
+    ``periods_needed`` (the distance still to go over the step: the board cannot run a
+    stalled firmware's drive past it), at least 1 and at most :data:`MAX_LEASE`. The end is
+    absolute, counted from ``periods`` (the completed-period count of the sample the plan is
+    made from; +1 while ``generator`` is RUNNING or FINISHING: the period in progress
+    completes whatever is sent now), so the periods that run while the drive travels to the
+    board count against it, and a drive planned from a stale sample cannot extend stepping.
+
+    Returns ``prev`` itself when it is such a drive with the same parameters whose end still
+    lies within this plan with at least half of it left, and the generator is not parked
+    (IDLE) at a lease's end: drives are never modified once built, and the board port
+    refreshes an unchanged object every 1 ms, so far from the target most ticks build
+    nothing; a new object is sent at once."""
+    n = periods_needed
+    horizon = frequency_hz * horizon_s
+    if horizon < n:
+        n = horizon
+    n_lease = 1 if n < 1.0 else (MAX_LEASE if n >= MAX_LEASE else int(n))
+    base = periods + 1 if generator in (GEN_RUNNING, GEN_FINISHING) else periods
+    if (type(prev) is DriveSawtooth and prev.amplitude_v == amplitude_v and prev.frequency_hz == frequency_hz
+            and prev.rise_fraction == rise_fraction and generator != GEN_IDLE and prev.lease_end is not None
+            and base + (n_lease + 1) // 2 <= prev.lease_end <= base + n_lease):
+        return prev
+    return DriveSawtooth(amplitude_v, frequency_hz, rise_fraction, base + n_lease)

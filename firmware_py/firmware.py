@@ -95,7 +95,14 @@ from firmware_py.board_port import (
     DriveStop,
 )
 from firmware_py.clocks import TickSource
-from firmware_py.coarse import CoarseConfig, SawtoothCommand, full_step_m, law_function, planned_last_step
+from firmware_py.coarse import (
+    CoarseConfig,
+    SawtoothCommand,
+    full_step_m,
+    law_function,
+    leased_sawtooth,
+    planned_last_step,
+)
 from firmware_py.executive import Executive, ExecutiveStats, OverrunEvent
 from firmware_py.feedforward import SubStepModel
 from firmware_py.fine import FineConfig, FineLoop
@@ -174,9 +181,6 @@ _TICK_TRAVEL_FRACTION = 0.25
 _LEASE_HORIZON_S = 4e-3
 #: ... and at least this many ticks (slow wall-clock ticks: one late tick must not pause)
 _LEASE_HORIZON_TICKS = 4
-#: the longest lease a coarse drive states (periods): the board reads DRIVE_SAWTOOTH's 7-bit
-#: lease_end within +-64 of its count, less one for the period in progress
-_MAX_LEASE = 62
 
 
 class _Phase:
@@ -607,7 +611,7 @@ class Firmware:
             plan_legs(int(direction), range_m or pv["reference.range"]), amplitude_v=amplitude,
             frequency_hz=frequency, rise_fraction=cfg.rise_fraction, step_m=step,
             stall_periods=int(pv["coarse.stall_periods"]), max_idle_s=self._stall.max_idle_s,
-            port=self.board, stop=self._stop_drive)
+            port=self.board, stop=self._stop_drive, lease_horizon_s=self._lease_horizon_s)
         self._target = None
         self._move_pending = False
         self._flags = (self._flags | _Flag.MOVING) & ~(_Flag.ON_TARGET | _Flag.MOVE_FAILED | _Flag.SATURATED
@@ -633,7 +637,7 @@ class Firmware:
         if search is None:  # (cannot happen: REFERENCE is entered with a search)
             self._go(_Phase.OFF, "hold")
             return self._stop_drive
-        drive = search.tick(t_s, x, rest, self._index_bit, self._generator, self._board_v)
+        drive = search.tick(t_s, x, rest, self._index_bit, self._generator, self._board_v, self._periods or 0)
         if drive is not None:
             return drive
         kind, value = search.outcome or ("stopped", None)
@@ -1175,26 +1179,8 @@ class Firmware:
         # to the board count against it). A late or stalled tick then pauses the board at
         # 0 V short of the target instead of stepping past it blind (module docstring,
         # "Lease"). nxt != 0 here (else "arrived" above).
-        n = abs_e / abs(nxt)  # int(max(1, min(n, f H, _MAX_LEASE))), written out
-        horizon = freq * self._lease_horizon_s
-        if horizon < n:
-            n = horizon
-        n_lease = 1 if n < 1.0 else (_MAX_LEASE if n >= _MAX_LEASE else int(n))
-        gen = self._generator
-        base = self._periods or 0
-        if gen in (GEN_RUNNING, GEN_FINISHING):
-            base += 1  # the period in progress completes whatever is sent now
-        # unchanged (far from the target: most coarse ticks)? Send the same object again
-        # while its lease still ends within this plan and at least half of it is left:
-        # drives are never modified once built, and the port refreshes an unchanged one
-        # every 1 ms. Not when the generator is IDLE (parked at a lease's end): a new
-        # object, so that the port sends it now
-        prev = self._drive
-        if (type(prev) is DriveSawtooth and prev.amplitude_v == amp and prev.frequency_hz == freq
-                and prev.rise_fraction == rise and gen != GEN_IDLE and prev.lease_end is not None
-                and base + (n_lease + 1) // 2 <= prev.lease_end <= base + n_lease):
-            return prev
-        return DriveSawtooth(amp, freq, rise, base + n_lease)
+        return leased_sawtooth(self._drive, amp, freq, rise, abs_e / abs(nxt), self._lease_horizon_s,
+                               self._periods or 0, self._generator)
 
     def _on_periods(self, n: int, completed: SawtoothCommand | None) -> None:
         """The board completed ``n`` sawtooth periods since the last sample, running

@@ -11,7 +11,12 @@ latched at the mark. REFERENCE (PI's ``FRF``, SmarAct's find-reference) runs
    ramped to about 0 V below the stick limit, so that stepping starts from 0 V;
 2. ``stepping`` -- one leg after another (``+1``, ``-1``, or ``+1`` then ``-1`` for
    direction 0), each a sawtooth of the full amplitude (``fine.voltage_limit``, 150 V) at
-   ``reference.speed`` / full step (capped by ``coarse.f_max``), until the index bit
+   ``reference.speed`` / full step (capped by ``coarse.f_max``), leased as the coarse
+   loop's drives are (:func:`firmware_py.coarse.leased_sawtooth`: the periods of the lease
+   horizon, at most the leg's remaining distance, counted from the sample planned from;
+   with the board's own 100-period lease instead, a refresh planned from a sample taken
+   before the crossing renewed it after the crossing, and a starved firmware stopped up to
+   twice that past the mark), until the index bit
    toggles, the leg's distance is travelled (then the sawtooth ends its period, and the
    next leg starts or the search fails with REFERENCE_NOT_FOUND), or the stall guard
    (``coarse.stall_periods`` without progress) fails it with MOVE_NO_STEPS;
@@ -35,6 +40,7 @@ from __future__ import annotations
 import math
 
 from firmware_py.board_port import GEN_IDLE, BoardPort, Drive, DriveSawtooth, DriveStop
+from firmware_py.coarse import leased_sawtooth
 from firmware_py.supervisor import StallGuard
 from protocol.enums import ErrorCode
 
@@ -73,11 +79,12 @@ class ReferenceSearch:
     ``rise_fraction`` of the search's sawtooth; ``step_m``: the firmware model's step at that
     amplitude (m, for the stall guard); ``stall_periods``, ``max_idle_s``: the stall guard's
     limits (``coarse.stall_periods``); ``port``: the board port (its BOARD_INDEX);
-    ``stop``: the firmware's stop drive."""
+    ``stop``: the firmware's stop drive; ``lease_horizon_s``: each drive's lease covers this
+    long (s, > 0; the coarse loop's)."""
 
     def __init__(self, legs: tuple[tuple[int, float], ...], *, amplitude_v: float, frequency_hz: float,
                  rise_fraction: float, step_m: float, stall_periods: int, max_idle_s: float, port: BoardPort,
-                 stop: DriveStop) -> None:
+                 stop: DriveStop, lease_horizon_s: float) -> None:
         self.legs = legs
         self._amplitude = amplitude_v
         self._frequency = frequency_hz
@@ -86,6 +93,7 @@ class ReferenceSearch:
         self._stall = StallGuard(stall_periods, max_idle_s)
         self._port = port
         self._stop = stop
+        self._horizon_s = lease_horizon_s
         self.state = "prepare"
         self.leg = 0
         self._drive: DriveSawtooth | None = None
@@ -114,21 +122,30 @@ class ReferenceSearch:
         if self.state == "stepping":
             self._stall.ran(n, self.step_m)
 
-    def _start_leg(self, t_s: float, x_m: float, index_bit: int) -> DriveSawtooth:
-        direction, _ = self.legs[self.leg]
+    def _start_leg(self, t_s: float, x_m: float, index_bit: int, periods: int, generator: int) -> DriveSawtooth:
         self.state = "stepping"
         self._start_x = x_m
         self._bit = index_bit
         self._stall.start(t_s, x_m)
-        self._drive = DriveSawtooth(math.copysign(self._amplitude, direction), self._frequency, self._rise)
-        return self._drive
+        self._drive = None
+        return self._step(self.legs[self.leg][1], periods, generator)
+
+    def _step(self, remaining_m: float, periods: int, generator: int) -> DriveSawtooth:
+        """This tick's stepping drive: leased for the horizon, at most the leg's remaining
+        distance (m) in steps."""
+        direction = self.legs[self.leg][0]
+        self._drive = drive = leased_sawtooth(
+            self._drive, math.copysign(self._amplitude, direction), self._frequency, self._rise,
+            remaining_m / self.step_m, self._horizon_s, periods, generator)
+        return drive
 
     def tick(self, t_s: float, x_m: float, rest_m: float, index_bit: int, generator: int,
-             board_v: float) -> Drive | None:
+             board_v: float, periods: int) -> Drive | None:
         """The drive for this tick, or None once the search has ended (:attr:`outcome`).
         ``x_m``: measured position (m, any fixed frame), ``rest_m``: its rest position (m),
         ``index_bit``: BOARD_SAMPLE.index, ``generator``: its GeneratorState value,
-        ``board_v``: the board's output (V)."""
+        ``board_v``: the board's output (V), ``periods``: its completed-period count (the
+        running count, as :class:`~firmware_py.board_port.BoardSample.periods` accumulated)."""
         state = self.state
         idle = generator == GEN_IDLE
         if (state == "stepping" or state == "turning") and index_bit != self._bit:
@@ -139,24 +156,25 @@ class ReferenceSearch:
             return self._stop
         if state == "stepping":
             direction, distance = self.legs[self.leg]
-            if (x_m - self._start_x) * direction >= distance:
+            travelled = (x_m - self._start_x) * direction
+            if travelled >= distance:
                 self.state = "turning"  # this leg is done: end the period, then the next leg
                 return self._stop
             stall = self._stall
             if (stall.due or t_s - stall.t_s > stall.max_idle_s) and stall.check(t_s, rest_m):
                 self.abort(ErrorCode.MOVE_NO_STEPS)
                 return self._stop
-            return self._drive
+            return self._step(distance - travelled, periods, generator)
         if state == "prepare":
             if idle and abs(board_v) <= SETTLED_V:
-                return self._start_leg(t_s, x_m, index_bit)
+                return self._start_leg(t_s, x_m, index_bit, periods, generator)
             return self._stop
         if state == "turning":
             if not idle:
                 return self._stop
             if self.leg + 1 < len(self.legs):
                 self.leg += 1
-                return self._start_leg(t_s, x_m, index_bit)
+                return self._start_leg(t_s, x_m, index_bit, periods, generator)
             self.outcome = ("failed", ErrorCode.REFERENCE_NOT_FOUND)
             return None
         if state == "latching":

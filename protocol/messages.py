@@ -555,6 +555,15 @@ _TABLE: tuple[MessageSpec, ...] = (
     ), "Simulation only: the virtual board's ground truth, streamed to an observer (a host-side judge) "
        "on its own link after IDENTIFY, at a fixed period of board time. A real board need not implement "
        "it and the firmware never uses it: closed-loop figures are judged on it (SPEC section 6)."),
+    MessageSpec(39, "BOARD_SILENCE", Direction.BOARD_TO_OBSERVER, TLM, (
+        Field("time_us", "u32", "us", doc="board time of the total, wraps every 71.6 min"),
+        Field("silent_us", "u32", "us", doc="board time, summed since the observer port opened, for which "
+                                            "the board heard no command past its silence threshold "
+                                            "(max(2 ms, 4 sample periods)); wraps likewise"),
+    ), "Simulation only, wall clock: how long the firmware's commands were missing (a firmware, or the "
+       "board itself, that got no CPU), sent to the observer before the BOARD_TRUTH of the same instant "
+       "whenever the total has grown. A wall-clock judge extends a segment's timeout by the silent time "
+       "within it, as the lock-step judge adds the stalls it injects (virtual_board/observer.py)."),
     # ---- sessions and access (host <-> firmware; extended CAN ids) ----------------------
     MessageSpec(32, "SESSION", H2F, CMD, (
         Field("token_lo", "u32", doc="the stack's token, low 32 bits (0 where the firmware requires none)"),

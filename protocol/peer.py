@@ -106,6 +106,9 @@ class Peer:
         self._answers: dict[int, Message] = {}  # seq -> ACK/NACK of our in-flight commands
         #: NACKs of stream messages this end sent (e.g. a drive the board refused)
         self.stream_nacks = 0
+        #: replies dropped on a link without sequence numbers as out of their place (late
+        #: ones of an earlier attempt: :meth:`_take_unsequenced`)
+        self.stale_replies = 0
         self._replies: list[Message] = []  # collected for the request in progress
         # (seq, msg id, reply names) of the request in progress
         self._request: tuple[int, int, tuple[str, ...]] | None = None
@@ -301,10 +304,14 @@ class Peer:
         rel = _RELIABILITY[name]
         if rel is _REPLY:
             req = self._request
-            # replies echo the request's seq; CAN carries no seq for replies
-            if req is not None and name in req[2] and (msg.seq == req[0] or not self.link.carries_seq):
-                self._replies.append(msg)
-                return None
+            if req is not None and name in req[2]:
+                if self.link.carries_seq:  # replies echo the request's seq
+                    if msg.seq == req[0]:
+                        self._replies.append(msg)
+                        return None
+                else:
+                    self._take_unsequenced(msg, req[2])
+                    return None
             if name == "ACK" or name == "NACK":
                 self._on_answer(msg)
                 return None
@@ -356,6 +363,23 @@ class Peer:
         return None
 
     handle = _dispatch  # the public name (one call, no wrapper: it is on the lock-step hot path)
+
+    def _take_unsequenced(self, msg: Message, expected: tuple[str, ...]) -> None:
+        """A reply on a link without sequence numbers (CAN). A request's replies come in the
+        table's order, so a late one of an earlier attempt (a retry after a timeout on a busy
+        bus) is told by its place: a reply is kept where it is the next one expected, the
+        first one starts the answer over, and any other is dropped. Without this a late
+        STATUS_TARGET of attempt 1 followed by attempt 2's STATUS and STATUS_TARGET made a
+        "complete" answer with the wrong message in each place."""
+        replies = self._replies
+        name = msg.name
+        if len(replies) < len(expected) and name == expected[len(replies)]:
+            replies.append(msg)
+        elif name == expected[0]:
+            replies.clear()
+            replies.append(msg)
+        else:
+            self.stale_replies += 1
 
     def _on_answer(self, msg: Message) -> None:
         target = BY_ID.get(msg["ref_id"])

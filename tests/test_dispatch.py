@@ -86,7 +86,7 @@ def test_required_sets_follow_the_table() -> None:
                                                "GET_BOARD_STATUS", "CLEAR_BOARD_FAULT"}
     assert required(Direction.BOARD_TO_FW) == {"HEARTBEAT"}
     assert required(Direction.FW_TO_HOST) == {"HEARTBEAT", "TELEMETRY", "TELEMETRY_AUX", "SESSION_STATE"}
-    assert required(Direction.BOARD_TO_OBSERVER) == {"BOARD_TRUTH"}  # simulation only
+    assert required(Direction.BOARD_TO_OBSERVER) == {"BOARD_TRUTH", "BOARD_SILENCE"}  # simulation only
     assert "GET_STATUS" in required(Direction.HOST_TO_FW) and "IDENTIFY" not in required(Direction.HOST_TO_FW)
     assert {"BOARD_SAMPLE", "BOARD_STATUS", "BOARD_COUNTERS", "BOARD_INDEX", "STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "PARAM_VALUE", "TIMING",
             "IDENTIFY", "IDENTIFY_REPLY", "ACK", "NACK"} == peer_handled()

@@ -9,7 +9,10 @@ sockets, ptys), child processes of this test process, the host listening port.
 Moves are judged as SPEC §6 says, on the board's ground truth, not on the firmware's own
 on-target flag nor the interferometer: a judge (host.sim.truth) reads BOARD_TRUTH from the
 board's simulation-only observer port and feeds host.sim.metrics.SegmentTracker. Reached =
-within +-2.48 nm (+-2 counts) for 5 ms before 2 d / v_max + 50 ms of board time.
+within +-2.48 nm (+-2 counts) for 5 ms before 2 d / v_max + 50 ms of board time, plus the
+board time the board heard nothing from a firmware without a CPU (BOARD_SILENCE; a shared or
+virtual machine takes whole milliseconds back; the lock-step judge adds its injected stalls
+the same way).
 
 Wall-clock bounds are loose on purpose (a noisy 2-core machine); what must hold is
 asserted tightly: reached on truth in SPEC §6's window, the state words, refusal codes.
@@ -33,7 +36,7 @@ from pathlib import Path
 import pytest
 
 from host.client import CommandRefused, MoveTimeout, Positioner, Status
-from host.sim.metrics import DEFAULT_WINDOW_M, TargetResult, segment_timeout_s
+from host.sim.metrics import DEFAULT_WINDOW_M, V_MAX_M_PER_S, TargetResult, segment_timeout_s
 from host.sim.truth import TruthClient, TruthSample, judge_move
 from host.stack.processes import Stack
 from protocol.enums import ErrorCode, Mode
@@ -122,16 +125,21 @@ def e2e(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_Fixture]:
         fx.stack.stop()
 
 
-def _judged(truth: TruthClient, p: Positioner, target_m: float) -> TargetResult:
-    """Move to ``target_m`` and judge it on the ground truth (SPEC §6 window, dwell, timeout),
-    from the setpoint change: an IDLE firmware is switched to AUTO before the segment starts."""
+def _judged(truth: TruthClient, p: Positioner, target_m: float) -> tuple[TargetResult, float]:
+    """Move to ``target_m`` and judge it on the ground truth (SPEC §6 window, dwell, timeout
+    plus the silent time), from the setpoint change: an IDLE firmware is switched to AUTO
+    before the segment starts. Returns the result and the segment's silent time (s)."""
     if p.status().mode == Mode.IDLE:
         p.set_mode("auto")
+    truth.poll()
+    silent0 = truth.latest.silent_s if truth.latest is not None else 0.0
     result = judge_move(truth, lambda: p.move_to(target_m), target_m)
+    silent = (truth.latest.silent_s if truth.latest is not None else 0.0) - silent0
     if not result.reached:
         st = p.status()
-        pytest.fail(f"not reached on truth: {result}; firmware: {st.state}, flags {st.flag_names}", pytrace=False)
-    return result
+        pytest.fail(f"not reached on truth: {result}, {silent * 1e3:.1f} ms silent; firmware: {st.state}, "
+                    f"flags {st.flag_names}", pytrace=False)
+    return result, silent
 
 
 def _truth_hold(truth: TruthClient, target_m: float, seconds: float = 0.1) -> tuple[float, list[float]]:
@@ -183,9 +191,10 @@ def test_client_moves_100nm_and_1mm(e2e: _Fixture) -> None:
         assert p.get_param("info.tick_hz") == pytest.approx(2000.0)
         start = p.position
         # 100 nm fine step: settles in ~10 ms (timeout 50.1 ms), overshoot ~15-40 nm at 2 kHz
-        fine = _judged(truth, p, start + 100e-9)
+        fine, silent = _judged(truth, p, start + 100e-9)
         assert abs(fine.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
-        assert fine.settle_time_ms is not None and fine.settle_time_ms < segment_timeout_s(100e-9) * 1e3
+        assert fine.settle_time_ms is not None
+        assert fine.settle_time_ms < (segment_timeout_s(100e-9) + silent) * 1e3
         assert fine.overshoot_nm < 60.0, fine
         err, errors = _truth_hold(truth, start + 100e-9)  # and it holds there, on truth
         assert err <= DEFAULT_WINDOW_M, errors
@@ -194,11 +203,14 @@ def test_client_moves_100nm_and_1mm(e2e: _Fixture) -> None:
 
         # 1 mm coarse move (stepping, then fine): ~0.57 s, timeout 2 d / v_max + 50 ms = 1.16 s
         target = start + 100e-9 + 1e-3
-        coarse = _judged(truth, p, target)
+        coarse, silent = _judged(truth, p, target)
         assert abs(coarse.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
-        assert coarse.settle_time_ms is not None and coarse.settle_time_ms < segment_timeout_s(1e-3) * 1e3
+        assert coarse.settle_time_ms is not None and coarse.move_time_ms is not None
+        assert coarse.settle_time_ms < (segment_timeout_s(1e-3) + silent) * 1e3
         assert coarse.overshoot_nm < 2_000.0, coarse  # the last steps: at most ~10 of <= 180 nm
-        assert coarse.efficiency is not None and coarse.efficiency > 0.4  # d / v_max over the move time
+        # d / v_max over the move time the firmware had (without the silent time: the stage
+        # parks at a lease's end while its firmware gets no CPU)
+        assert (1e-3 / V_MAX_M_PER_S) / (coarse.move_time_ms * 1e-3 - silent) > 0.4, (coarse, silent)
         err, errors = _truth_hold(truth, target)
         assert err <= DEFAULT_WINDOW_M, errors
         st = _read_on_target(p)
@@ -234,7 +246,7 @@ def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
         st = p.status()
         assert st.state == "idle" and not st.fault and st.mode is Mode.IDLE
         # moving again works after clear (the client re-enters AUTO): reached on truth
-        again = _judged(truth, p, st.position_m + 50e-9)
+        again, _ = _judged(truth, p, st.position_m + 50e-9)
         assert abs(again.final_error_nm) <= DEFAULT_WINDOW_M * 1e9
 
 

@@ -480,6 +480,56 @@ def test_can_link_uses_standard_ids_and_filters_other_nodes() -> None:
         assert b.recv(0.05) is None  # node 3's and the extended frame never arrive
 
 
+def test_a_late_reply_of_an_earlier_attempt_never_takes_a_place_in_the_answer_on_can() -> None:
+    """CAN carries no sequence number on replies: the late STATUS_TARGET of a GET_STATUS that
+    timed out, arriving just before the retry's answer, once made a "complete" answer of
+    STATUS_TARGET, STATUS, STATUS_TARGET (a KeyError in the client; seen with two CAN axes
+    referencing under load). A reply is now kept only in its place in the table's order."""
+    import can
+
+    from protocol.can import encode_can, is_extended
+
+    channel = f"stickslip-test-{os.getpid()}-late-replies"
+    names = spec("GET_STATUS").replies
+    assert names == ("STATUS", "STATUS_TARGET", "STATUS_COUNTERS")
+
+    def frame(name: str) -> can.Message:
+        arb, data = encode_can(example_message(spec(name)), node=2)
+        return can.Message(arbitration_id=arb, data=data, is_extended_id=is_extended(spec(name).id))
+
+    with open_link(f"can:virtual:{channel}?node=2") as link, can.Bus(interface="virtual", channel=channel) as raw:
+        host = Peer(link, role=Role.HOST)
+        answered = threading.Event()
+
+        def device() -> None:
+            seen = 0
+            while seen < 2:  # the request, then its retry
+                got = raw.recv(2.0)
+                if got is None:
+                    return
+                seen += 1
+            for name in ("STATUS_TARGET", *names):  # the first attempt's late reply, then the answer
+                raw.send(frame(name))
+            answered.set()
+
+        thread = threading.Thread(target=device, name="late-replies")
+        thread.start()
+        try:
+            replies = host.request("GET_STATUS", timeout=0.2, retries=2)
+        finally:
+            thread.join()
+        assert answered.is_set()
+        assert [m.name for m in replies] == list(names)
+        assert host.stale_replies == 1
+        # and the first reply name starts an answer over: STATUS, STATUS (a retry's), ...
+        host._request = (1, spec("GET_STATUS").id, names)
+        host._replies = []
+        for name in ("STATUS", "STATUS", "STATUS_TARGET"):
+            assert host._dispatch(example_message(spec(name))) is None
+        assert [m.name for m in host._replies] == ["STATUS", "STATUS_TARGET"] and host.stale_replies == 1
+        host._request = None
+
+
 def test_open_link_refuses_bad_urls_and_options() -> None:
     assert parse_can_url("can:virtual:bus0?node=3") == ("virtual", "bus0", {"node": 3})
     with pytest.raises(ValueError, match="unknown option 'bitrat'"):

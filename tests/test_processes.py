@@ -138,7 +138,8 @@ def test_a_lockstep_firmware_waits_for_a_board_that_gets_no_cpu() -> None:
 
 
 def test_demo_json_reaches_every_target_within_60_s() -> None:
-    """Nominal stage: every target reached on truth (SPEC §6), exit 0."""
+    """Nominal stage: every target reached on truth (SPEC §6; the timeout extended by the
+    firmware's silent time, virtual_board/observer.py), exit 0."""
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "host.cli", "demo", "--json"], capture_output=True, text=True,
                           timeout=120)
@@ -151,7 +152,9 @@ def test_demo_json_reaches_every_target_within_60_s() -> None:
     assert targets == pytest.approx([100.0, 1e6, -5e5, 0.0])
     for r in report["targets"]:
         assert r["reached"] and abs(r["final_error_nm"]) <= 2.48, r
-        assert r["settle_time_ms"] < segment_timeout_s(r["distance_nm"] * 1e-9) * 1e3  # 2 d / v_max + 50 ms
+        # 2 d / v_max + 50 ms, plus the board time the firmware was silent (without a CPU)
+        assert r["silent_ms"] >= 0.0
+        assert r["settle_time_ms"] < segment_timeout_s(r["distance_nm"] * 1e-9) * 1e3 + r["silent_ms"]
         assert r["overshoot_nm"] >= 0.0
         assert r["firmware"] == "on-target", r  # its own verdict, asked after the judge's
     # the judge saw the stage densely enough for its verdicts: at least two truth samples per

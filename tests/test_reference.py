@@ -178,6 +178,44 @@ def test_reference_finds_the_mark_from_either_side_and_zeroes_on_it(powerup_m: f
         assert fw.unexpected_transitions == 0
 
 
+def _search_stalled(stalls: list[tuple[float, float]]) -> tuple[float, float, int]:
+    """A forward search from 100 um before the mark, 2 kHz lock-step, the firmware stalled as
+    given: (the board's time at the first crossing s, truth past the mark at the end m, the
+    firmware's lease trips)."""
+    from host.sim.lockstep import build_lockstep
+
+    stack = build_lockstep(tick_hz=2_000, seed=3, board_config=_fixed(-100e-6), stalls=stalls)
+    fw, board = stack.firmware, stack.board
+    stack.executive.run(20)
+    assert fw.set_mode(Mode.AUTO) is ErrorCode.OK and fw.reference(1) is ErrorCode.OK
+    t_cross = math.nan
+    for _ in range(2_000):  # 1 s
+        stack.executive.run(1)
+        if math.isnan(t_cross) and board.index.crossings:
+            t_cross = board.t_s
+        if fw.referenced:
+            break
+    assert fw.referenced and abs(fw.reference_offset_m - board.index.mark_m) <= ZERO_TOL_M
+    return t_cross, board.true_position("mark"), fw.status().counters.lease_trips
+
+
+def test_a_search_stalled_as_it_crosses_the_mark_stops_within_its_lease() -> None:
+    """The search's drives carry a lease of their own, counted from the sample they were
+    planned from (firmware_py/referencing.py): a firmware that gets no CPU for 30 ms while
+    the stage crosses the mark leaves the board at most the lease horizon's periods of blind
+    steps (5.5 kHz x 4 ms = 22 steps, 4 um), judged on truth. With the board's own 100-period
+    lease instead (before this), the same stalls ran it 12-18 um past with a LEASE trip."""
+    t_cross, past, trips = _search_stalled([])
+    assert 0.0 < past < 1e-6 and trips == 0  # unstalled: within a step or so (test above)
+    lease_m = 22 * 180e-9 + 180e-9  # the lease's periods, and the period in progress
+    worst = 0.0
+    for lead_ms in (-5.0, -3.0, -1.5, -0.5, 0.0):  # the stall begins this long before the crossing
+        _, past, trips = _search_stalled([(t_cross + lead_ms * 1e-3, 30e-3)])
+        assert trips == 0, lead_ms
+        worst = max(worst, past)
+    assert 2e-6 < worst < lease_m  # (2.56 um at -1.5 ms .. 0 ms: the stall did strike mid-lease)
+
+
 def test_different_seeds_power_up_in_different_places_and_reference_to_the_same_mark() -> None:
     """Seeds 6 and 8 power up 99 um and 40 um before the mark (at 0): the raw frames differ,
     the referenced ones agree, judged on truth."""

@@ -502,14 +502,14 @@ def test_a_board_behind_its_sample_clock_still_reads_its_drives() -> None:
 @pytest.mark.parametrize(("args", "needle"), [
     (["board", "--lockstep", "--sample-hz", "5kHz"], "--sample-hz"),
     (["board", "--sample-hz", "50Hz"], "--sample-hz"),
-    (["board", "--fifo", "0"], "--fifo"),
+    (["board", "--fifo", "-1"], "--fifo"),
     (["firmware", "--lockstep", "--board-io", "stream", "--board", "/dev/null"], "--board-io"),
     (["firmware", "--cpu", "99", "--board", "/dev/null"], "--cpu"),
     (["firmware", "--cpu", "x", "--board", "/dev/null"], "--cpu"),
     (["firmware", "--fifo", "100", "--board", "/dev/null"], "--fifo"),
     (["firmware", "--slice-us", "50", "--board", "/dev/null"], "--slice-us"),
     (["firmware", "--slice-us", "nan", "--board", "/dev/null"], "--slice-us"),
-    (["up", "--fifo", "0"], "--fifo"),
+    (["up", "--fifo", "100"], "--fifo"),
     (["up", "--can", "virtual:x", "--fifo", "5"], "--fifo"),
 ])
 def test_cli_refuses_bad_realtime_options(args: list[str], needle: str) -> None:
@@ -696,3 +696,36 @@ def test_set_sched_slice_is_granted_or_refused_loudly() -> None:
         from firmware_py.runtime import set_sched_slice
 
         set_sched_slice(99_999)
+
+
+def _fifo_permitted() -> bool:
+    """Whether this user may switch a process to SCHED_FIFO (tried in a child, which exits)."""
+    code = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60).returncode == 0
+
+
+@pytest.mark.wallclock
+def test_a_wall_clock_stack_runs_sched_fifo_where_permitted_and_lockstep_never_asks() -> None:
+    """The wall clock's board and firmware run SCHED_FIFO at WALL_FIFO_PRIORITY when the OS
+    permits (else SCHED_OTHER, with the refusal on stderr); ``--fifo 0`` asks for nothing;
+    lock-step processes stay SCHED_OTHER. Checked on the processes themselves, not only on
+    what their ready lines say."""
+    from host.cli.stack import WALL_FIFO_PRIORITY
+    from host.stack.processes import Stack
+
+    permitted = _fifo_permitted()
+    want, prio, name = ((os.SCHED_FIFO, WALL_FIFO_PRIORITY, "fifo") if permitted else (os.SCHED_OTHER, 0, "other"))
+    with Stack() as wall:
+        assert [os.sched_getscheduler(pid) for pid in wall.pids] == [want, want]
+        assert [os.sched_getparam(pid).sched_priority for pid in wall.pids] == [prio, prio]
+        assert wall.board is not None and wall.firmware is not None
+        assert (wall.board.ready["sched"], wall.firmware.ready["sched"]) == (name, name)
+    if not permitted:
+        assert "SCHED_FIFO refused" in wall.logs["firmware"] and "SCHED_FIFO refused" in wall.logs["board"]
+    with Stack(extra_board=("--fifo", "0"), extra_firmware=("--fifo", "0")) as other, \
+            Stack(lockstep=True) as lockstep:
+        for stack in (other, lockstep):
+            assert [os.sched_getscheduler(pid) for pid in stack.pids] == [os.SCHED_OTHER] * 2
+            assert stack.board is not None and stack.firmware is not None
+            assert (stack.board.ready["sched"], stack.firmware.ready["sched"]) == ("other", "other")
+    assert "SCHED_FIFO" not in other.logs["firmware"] + other.logs["board"] + lockstep.logs["firmware"]

@@ -17,7 +17,7 @@ from collections.abc import Iterator
 import pytest
 
 from host.sim.metrics import DEFAULT_WINDOW_M
-from host.sim.truth import TruthClient, TruthError, judge_move
+from host.sim.truth import TruthClient, TruthError, TruthSample, judge_move
 from protocol.links.inprocess import InProcessLink
 from protocol.messages import BY_NAME, POSITION_SCALE_M, Direction, Role
 from protocol.peer import Peer
@@ -60,18 +60,18 @@ def observed() -> Iterator[tuple[VirtualBoard, TruthStream, TruthClient]]:
             client.close()
 
 
-def _collect(client: TruthClient, n: int, within_s: float = 5.0) -> list[tuple[float, float]]:
+def _collect(client: TruthClient, n: int, within_s: float = 5.0) -> list[TruthSample]:
     """At least ``n`` samples, or what arrived within ``within_s``."""
-    out: list[tuple[float, float]] = []
+    out: list[TruthSample] = []
     deadline = time.monotonic() + within_s
     while len(out) < n and time.monotonic() < deadline:
         out += client.poll(0.05)
     return out
 
 
-def _drain(client: TruthClient, quiet_s: float = 0.3) -> list[tuple[float, float]]:
+def _drain(client: TruthClient, quiet_s: float = 0.3) -> list[TruthSample]:
     """Everything that arrives until the link has been quiet for ``quiet_s``."""
-    out: list[tuple[float, float]] = []
+    out: list[TruthSample] = []
     while batch := client.poll(quiet_s):
         out += batch
     return out
@@ -81,8 +81,12 @@ def test_the_message_is_simulation_only_and_fits_a_can_frame() -> None:
     spec = BY_NAME["BOARD_TRUTH"]
     assert spec.id == 31 and spec.size == 8
     assert spec.direction is Direction.BOARD_TO_OBSERVER and spec.direction.simulation_only
-    assert not any(m.direction.simulation_only for m in BY_NAME.values() if m.name != "BOARD_TRUTH")
+    silence = BY_NAME["BOARD_SILENCE"]
+    assert silence.size == 8 and silence.direction is Direction.BOARD_TO_OBSERVER
+    assert not any(m.direction.simulation_only for m in BY_NAME.values()
+                   if m.name not in ("BOARD_TRUTH", "BOARD_SILENCE"))
     assert "Simulation only" in spec.doc and "firmware never uses it" in spec.doc
+    assert "Simulation only" in silence.doc
 
 
 def test_stream_position_equals_the_boards_own_sample(observed: tuple[VirtualBoard, TruthStream,
@@ -106,7 +110,7 @@ def test_stream_position_equals_the_boards_own_sample(observed: tuple[VirtualBoa
     got = _collect(client, len(expected))
     assert len(expected) == round(10e-3 / DEFAULT_PERIOD_S) == 20
     assert len(got) == len(expected)
-    for (t_s, x), (gt, gx) in zip(expected, got, strict=True):
+    for (t_s, x), (gt, gx, _) in zip(expected, got, strict=True):
         assert gt == pytest.approx(round(t_s * 1e6) * 1e-6, abs=1e-12)
         assert abs(gx - x) <= HALF_LSB_M, (t_s, gx, x)
     # it really moved: sawtooth steps of ~130 nm, and the stream saw them
@@ -163,7 +167,7 @@ def test_the_board_server_streams_at_its_advance_instants() -> None:
             client.close()
             fw.close()
             server.close()
-    assert [round(t * 1e6) for t, _ in got] == [50 + 500 * i for i in range(6)]
+    assert [round(s.t_s * 1e6) for s in got] == [50 + 500 * i for i in range(6)]
     assert got[-1][1] > 20e-9  # 50 V x 0.947 nm/V on the way up
     assert abs(got[-1][1] - truth_now) < 5e-9  # the last sample is 0.5 ms old
 
@@ -247,3 +251,92 @@ def test_judge_move_on_the_stream_uses_spec_windows(observed: tuple[VirtualBoard
     assert result.distance_nm == pytest.approx(target * 1e9, abs=0.1)  # judged from rest at 0
     assert 0.9 <= result.settle_time_ms <= 3.0  # a 1 ms ramp, then the 817 Hz mode settles
     assert result.overshoot_nm < 2.0  # a ramp of 10x the dominant time constant barely overshoots
+
+
+def test_a_wall_clock_board_counts_the_firmware_s_silence_past_its_threshold() -> None:
+    """Board time between two firmware commands beyond max(2 ms, 4 sample periods) is silent
+    time (virtual_board/observer.py): summed on the observer port, sent in BOARD_SILENCE
+    before the next BOARD_TRUTH, read by the judge's client into each sample. A lock-step
+    board (no clock: its time moves with ADVANCE) counts none."""
+    from virtual_board.server import silence_threshold_s
+
+    assert silence_threshold_s(2_000.0) == pytest.approx(2e-3) == silence_threshold_s(0.0)
+    assert silence_threshold_s(200.0) == pytest.approx(20e-3)  # a 200 Hz firmware sends once a tick
+    now = [0.0]
+    for sample_hz, gaps_ms, silent_ms in (
+        (2_000.0, (0.5, 1.0, 1.5, 2.0, 12.0, 0.5, 3.0), 10.0 + 1.0),
+        (200.0, (5.0, 12.0, 20.0, 30.0), 10.0),
+    ):
+        board = VirtualBoard(seed=1)
+        fw_end, board_end = InProcessLink.pair("board")
+        with TruthStream() as stream:
+            server = BoardServer(board, board_end, clock=lambda: now[0], truth=stream, sample_hz=sample_hz)
+            fw = Peer(fw_end, role=Role.FIRMWARE)
+            board_end.set_handler(server.peer.handle)
+            fw_end.set_handler(fw.handle)
+            client = _connect(stream)
+            try:
+                now[0] = board.t_s + 1e-3
+                fw.send("DRIVE_DC", volts=10.0, ramp_time=0.0)
+                for gap in gaps_ms:
+                    now[0] += gap * 1e-3
+                    fw.send("DRIVE_DC", volts=10.0, ramp_time=0.0)
+                assert stream.silent_s == pytest.approx(silent_ms * 1e-3, abs=1e-9), sample_hz
+                stream.offer(board)
+                (got,) = _collect(client, 1)
+                assert got.silent_s == pytest.approx(silent_ms * 1e-3, abs=1e-6)  # (us on the wire)
+                assert got.t_s == pytest.approx(board.t_s, abs=1e-6)
+            finally:
+                client.close()
+                fw.close()
+                server.close()
+    board = VirtualBoard(seed=1)
+    fw_end, board_end = InProcessLink.pair("board")
+    with TruthStream() as stream:
+        server = BoardServer(board, board_end, truth=stream)  # lock-step
+        fw = Peer(fw_end, role=Role.FIRMWARE)
+        board_end.set_handler(server.peer.handle)
+        fw_end.set_handler(fw.handle)
+        try:
+            fw.handshake(expected_role=Role.BOARD)
+            for k in (1, 2, 400):  # 20 ms between two ADVANCEs: an injected stall, not silence
+                fw.request("ADVANCE", time_ns=k * 50_000)
+            assert stream.silent_s == 0.0
+        finally:
+            fw.close()
+            server.close()
+
+
+@pytest.mark.parametrize("silent_ms", [0.0, 30.0])
+def test_judge_move_extends_the_timeout_by_the_silent_time(observed: tuple[VirtualBoard, TruthStream,
+                                                                          TruthClient], silent_ms: float) -> None:
+    """A 57 nm DC step whose drive the board gets only 60 ms after the setpoint, past the
+    SPEC timeout (2 d / v_max + 50 ms = 50.06 ms): not reached; with 30 ms of silence (the
+    firmware without a CPU) inside the segment the timeout is 80 ms, and it is reached,
+    settle time still counted from the setpoint change."""
+    board, stream, client = observed
+    stream.period_s = TICK_S
+    t = [0.0]
+    target = _held_at(60.0, seed=7)
+
+    def run() -> None:
+        for _ in range(20):
+            t[0] += TICK_S
+            if abs(t[0] - 10e-3 - TICK_S * 5) < TICK_S / 2:
+                stream.silent_s += silent_ms * 1e-3
+            if abs(t[0] - 60e-3 - TICK_S * 5) < TICK_S / 2:
+                board.drive_dc(60.0, 1e-3)
+            board.advance_to(t[0])
+            stream.offer(board)
+
+    for _ in range(5):
+        t[0] += TICK_S
+        board.advance_to(t[0])
+        stream.offer(board)
+    result = judge_move(client, lambda: None, target, on_poll=run, poll_s=0.0)
+    if silent_ms == 0.0:
+        assert not result.reached and result.settle_time_ms is None
+    else:
+        assert result.reached and result.settle_time_ms is not None
+        assert 60.0 < result.settle_time_ms < 80.0
+        assert client.latest is not None and client.latest.silent_s == pytest.approx(30e-3, abs=1e-6)

@@ -8,7 +8,8 @@ TCP port (port 0: an ephemeral one, advertised by the board process), serves one
 at a time (a newer connection replaces the older once it has identified itself: junk or
 silence on a new connection never cuts the judge off), answers its IDENTIFY
 (:class:`~protocol.peer.Peer`) and from then on sends ``BOARD_TRUTH`` (board time us, true
-position at 0.1 nm) every ``period_s`` of board time. The firmware never connects here and a
+position at 0.1 nm) every ``period_s`` of board time, preceded by ``BOARD_SILENCE`` when
+the link's silent time has grown. The firmware never connects here and a
 real board has no such port (PROTOCOL.md marks the message simulation only).
 
 Why it is driven and not threaded: the board is single threaded and not thread safe (the
@@ -23,6 +24,17 @@ Why non-blocking: a judge that stops reading must never stall the board (and wit
 firmware tick). Frames are queued whole, written without blocking, and a frame that does
 not fit under :data:`MAX_PENDING_BYTES` of unsent data is dropped whole (telemetry: latest
 wins), so the byte stream stays framed.
+
+Silent time (``BOARD_SILENCE``): on the wall clock the board server adds to :attr:`TruthStream.silent_s`
+the board time by which a gap between two commands from the firmware exceeded its silence
+threshold (:func:`virtual_board.server.silence_threshold_s`). A firmware on the wall clock sends
+at least one command a tick and refreshes an unchanged drive every 1 ms, so a longer gap means
+that the firmware, or the board itself (its arrivals queue meanwhile), got no CPU: time in
+which the emulated controller was not there to control, which a microcontroller never loses.
+The stage meanwhile does what it was last told, as a real one would: stepping on to the end
+of a lease, then parked, or held at a DC level. A wall-clock judge extends a segment's
+timeout by the silent time within it (:func:`host.sim.truth.judge_move`), as the lock-step
+judge adds the stalls it injects. Lock-step boards send 0: their time moves with ADVANCE.
 """
 
 from __future__ import annotations
@@ -97,6 +109,10 @@ class TruthStream:
         #: the newest connection that has not identified itself yet
         self._candidate: tuple[_ObserverLink, Peer] | None = None
         self._next_t = -1.0  # board time (s) of the next sample; the first offer sends
+        #: board time (s) the link was silent past its threshold since this port opened (the
+        #: board server adds to it; module docstring, "Silent time")
+        self.silent_s = 0.0
+        self._silent_sent = -1.0  # the total last sent in BOARD_SILENCE (-1: none to this observer yet)
         self.sent = 0
         """BOARD_TRUTH frames sent to observers (including the ones a slow observer's
         queue dropped: :attr:`dropped_frames`)."""
@@ -128,7 +144,12 @@ class TruthStream:
             return  # no observer, or it has not identified itself (yet)
         position = board.contact.w + board.plant.x_sub()  # = VirtualBoard.sample().position_m
         try:
-            peer.send("BOARD_TRUTH", time_us=round(t * 1e6) % _US_WRAP, position=position)
+            us = round(t * 1e6) % _US_WRAP
+            silent = self.silent_s
+            if silent != self._silent_sent:
+                peer.send("BOARD_SILENCE", time_us=us, silent_us=round(silent * 1e6) % _US_WRAP)
+                self._silent_sent = silent
+            peer.send("BOARD_TRUTH", time_us=us, position=position)
         except EncodeError:
             return  # beyond the field's +-0.2 m: nothing a stage here can reach
         except LinkError:
@@ -168,6 +189,7 @@ class TruthStream:
                     self._drop()
                     self._link, self._peer = cand
                     self._candidate = None
+                    self._silent_sent = -1.0  # its first BOARD_TRUTH comes with the total so far
                     return
         if link is None:
             return

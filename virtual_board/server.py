@@ -41,7 +41,8 @@ from protocol.peer import Handler, HandlerResult, Peer
 from virtual_board.board import DriveRefused, VirtualBoard
 from virtual_board.observer import TruthStream
 
-__all__ = ["BoardServer", "HEARTBEAT_S", "STREAM_BACKLOG_BYTES", "MAX_SAMPLE_HZ"]
+__all__ = ["BoardServer", "HEARTBEAT_S", "STREAM_BACKLOG_BYTES", "MAX_SAMPLE_HZ", "silence_threshold_s",
+           "SILENCE_MIN_S", "SILENCE_SAMPLE_PERIODS"]
 
 #: the board's HEARTBEAT period (s of board time), as the firmware's default
 HEARTBEAT_S = 0.1
@@ -54,11 +55,25 @@ STREAM_BACKLOG_BYTES = 1024
 _DRAIN_MAX = 8
 #: highest streamed sample rate (Hz): what one Python board process can integrate and send
 MAX_SAMPLE_HZ = 20_000.0
+#: a gap between firmware commands up to this long is not silence (s): twice the 1 ms refresh
+#: of an unchanged drive (PROTOCOL.md "Board link"), so a tick's jitter never counts
+SILENCE_MIN_S = 2e-3
+#: ... nor one up to this many periods of the board's sample clock (a firmware ticking slower
+#: than 1 kHz sends once a tick)
+SILENCE_SAMPLE_PERIODS = 4
 
 
 def _refused(name: str, exc: ValueError) -> NackError:
     """A value the board refuses (e.g. a rise fraction): NACK OUT_OF_RANGE, never half-applied."""
     return NackError(f"{name}: {exc}", ErrorCode.OUT_OF_RANGE, 0)
+
+
+def silence_threshold_s(sample_hz: float) -> float:
+    """The longest gap between two firmware commands that is not silence (s; the observer's
+    ``silent_us``, virtual_board/observer.py): twice the firmware's 1 ms drive refresh, or 4
+    periods of the board's sample clock (the firmware's tick, as ``up`` starts them: a slow
+    tick sends once a tick), whichever is longer. ``sample_hz``: 0 for none."""
+    return max(SILENCE_MIN_S, SILENCE_SAMPLE_PERIODS / sample_hz) if sample_hz > 0.0 else SILENCE_MIN_S
 
 
 class BoardServer:
@@ -92,6 +107,8 @@ class BoardServer:
         self.node_id = node_id
         #: the simulation-only observer port (virtual_board.observer), or None
         self.truth = truth
+        self._silence_s = silence_threshold_s(self.sample_hz)
+        self._heard_t: float | None = None  # board time of the last command (wall clock, with an observer)
         self.messages = 0
         self._pack_sample = BY_NAME["BOARD_SAMPLE"].pack  # positional: the reply of every tick
         #: one handler per firmware->board message (protocol.dispatch checks the coverage)
@@ -120,9 +137,16 @@ class BoardServer:
 
     def _arrived(self) -> VirtualBoard:
         """Every valid message: integrate to now (wall clock) and feed the link watchdog."""
+        board = self.board
         if self.clock is not None:
             self._catch_up()
-        board = self.board
+            truth = self.truth
+            if truth is not None:  # the silent time (virtual_board/observer.py)
+                t = board.t_s
+                last = self._heard_t
+                if last is not None and t - last > self._silence_s:
+                    truth.silent_s += t - last - self._silence_s
+                self._heard_t = t
         board.note_command()
         self.messages += 1
         return board

@@ -12,7 +12,11 @@ the firmware's own on-target flag nor the interferometer: the judge reads the bo
 position from its simulation-only observer port (BOARD_TRUTH every 0.5 ms of board time,
 :mod:`host.sim.truth`) and feeds it to :class:`host.sim.metrics.SegmentTracker`. A target
 is reached when the true position stays within +-2 counts (+-2.48 nm) for a 5 ms dwell
-before the timeout 2 d / v_max + 50 ms (board time); settle time runs from the setpoint
+before the timeout 2 d / v_max + 50 ms (board time), extended by the time the board heard
+nothing from a firmware that got no CPU ("silent", per target; virtual_board/observer.py:
+on a shared or virtual machine whose hypervisor takes back CPU time the stack loses whole
+milliseconds that a microcontroller never does, and the lock-step judge likewise adds the
+stalls it injects); settle time runs from the setpoint
 change to entering the window for the last time; final error is target - true position at
 the end of the segment; overshoot is the largest excursion past the target. Slips are the
 board's slip counter over the move (0 for a fine step; one per sawtooth period in coarse
@@ -127,6 +131,8 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
         for target in DEMO_TARGETS_M:
             before = axis.status()
             fw = _FirmwareVerdict(axis, collect)
+            truth.poll()
+            silent0 = truth.latest.silent_s if truth.latest is not None else 0.0
             try:
                 row = judge_move(truth, partial(fw.command, target), target, on_poll=fw.poll,
                                  stall_s=timeout_s).as_dict()
@@ -137,6 +143,7 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
                 fw.said, fw.reason = "refused", str(exc)
             after = axis.status()
             rows.append(row | {
+                "silent_ms": ((truth.latest.silent_s if truth.latest is not None else 0.0) - silent0) * 1e3,
                 "slip_events": (after.slip_events - before.slip_events) & 0xFFFF,
                 "firmware": fw.said,
                 "reason": fw.reason,
@@ -183,17 +190,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                                             f"firmware tick {st['tick_hz']} Hz)",
                    position_label="position (interferometer, via telemetry)",
                    drive_label="drive as commanded (DC level; sawtooth: its amplitude)")
-    rows = [("target", "reached  settle time   final error   overshoot   slips  firmware")]
+    rows = [("target", "reached  settle time   final error   overshoot   slips   silent  firmware")]
     for r in report["targets"]:
         settle = f"{r['settle_time_ms']:8.1f} ms" if r["settle_time_ms"] is not None else "         --"
         final = f"{r['final_error_nm']:+8.2f} nm" if r["final_error_nm"] is not None else "         --"
         over = f"{r['overshoot_nm']:7.2f} nm" if r["overshoot_nm"] is not None else "        --"
         rows.append((f"{r['target_nm'] / 1e3:10.3f} um",
                      f"{'yes' if r['reached'] else 'NO ':7}  {settle}   {final}  {over}   {r['slip_events']:5d}  "
+                     f"{r['silent_ms']:4.0f} ms  "
                      f"{r['firmware']}" + (f" ({r['reason']})" if r["reason"] else "")))
     judge = report["judge"]
     rows.append(("judge", f"board ground truth, SPEC §6: within +-{judge['window_nm']:.2f} nm for "
-                          f"{judge['dwell_ms']:g} ms before 2 d / v_max + 50 ms"))
+                          f"{judge['dwell_ms']:g} ms before 2 d / v_max + 50 ms + silent"))
     st = report["stack"]
     rows.append(("stack", f"board + firmware processes over a pty, tick {st['tick_hz']} Hz, "
                           f"Kp {st['kp']} V/m, Ki {st['ki']} 1/s"))

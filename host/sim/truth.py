@@ -45,10 +45,14 @@ class TruthError(RuntimeError):
 
 
 class TruthSample(NamedTuple):
-    """One BOARD_TRUTH: board time (s, unwrapped) and true body position (m)."""
+    """One BOARD_TRUTH: board time (s, unwrapped), true body position (m), and the link's
+    silent time so far (s, unwrapped; the newest BOARD_SILENCE: board time the firmware's
+    commands were missing past the board's threshold, virtual_board/observer.py; 0 in
+    lock-step)."""
 
     t_s: float
     position_m: float
+    silent_s: float = 0.0
 
 
 class TruthClient:
@@ -78,13 +82,16 @@ class TruthClient:
         self.received = 0
         self._wrap = 0
         self._last_us = -1
+        self._silent_wrap = 0
+        self._last_silent_us = 0
+        self._silent_s = 0.0  # the newest BOARD_SILENCE total, unwrapped (s)
         if link is None:
             try:
                 link = open_link(self.url)
             except (ProtocolError, ValueError, OSError) as exc:
                 raise TruthError(f"cannot open the board's observer port {url!r}: {exc}") from exc
         #: the observer role's handlers (protocol.dispatch checks the coverage)
-        self.handlers = {"BOARD_TRUTH": self._on_truth}
+        self.handlers = {"BOARD_TRUTH": self._on_truth, "BOARD_SILENCE": self._on_silence}
         self.peer = Peer(link, role=Role.HOST, handlers=self.handlers)
         try:
             # the board answers between its firmware's ticks: allow for a slow start-up
@@ -93,12 +100,19 @@ class TruthClient:
             self.peer.close()
             raise TruthError(f"no board identified itself on {self.url!r}: {exc}") from exc
 
+    def _on_silence(self, msg: Message) -> None:
+        silent = msg.values["silent_us"]
+        if silent < self._last_silent_us:  # u32 microseconds wrapped
+            self._silent_wrap += _US_WRAP
+        self._last_silent_us = silent
+        self._silent_s = (silent + self._silent_wrap) * 1e-6
+
     def _on_truth(self, msg: Message) -> None:
         us = msg.values["time_us"]
         if us < self._last_us:  # u32 microseconds wrapped (every 71.6 min)
             self._wrap += _US_WRAP
         self._last_us = us
-        sample = TruthSample((us + self._wrap) * 1e-6, msg.values["position"])
+        sample = TruthSample((us + self._wrap) * 1e-6, msg.values["position"], self._silent_s)
         self._pending.append(sample)
         self.latest = sample
         self.received += 1
@@ -153,7 +167,11 @@ def judge_move(
     calls ``command()`` (which sends the setpoint; an exception it raises propagates, and
     nothing is judged), then feeds every sample to a :class:`SegmentTracker` until the
     segment ends: settled within ``window_m`` (m) for ``dwell_s`` (s), or its timeout
-    2 d / v_max + 50 ms of board time. ``on_poll()`` runs between polls (every ``poll_s``
+    2 d / v_max + 50 ms of board time, extended by the link's silent time since the segment
+    began (``TruthSample.silent_s``: board time in which the firmware's commands were missing,
+    the firmware or the board without a CPU; virtual_board/observer.py), as the lock-step
+    judge adds the stalls it injects. What the extension was is ``truth.latest.silent_s``
+    minus the start sample's. ``on_poll()`` runs between polls (every ``poll_s``
     s of wall time: telemetry, the firmware's status). Raises :class:`TruthError` if no
     sample arrives for ``stall_s`` s of wall time (a stopped board or firmware: board time
     stands still, so the segment would never time out). ``frame``: the frame ``target_m`` is
@@ -169,6 +187,7 @@ def judge_move(
             raise TruthError(f"no ground truth from {truth.url!r} within {stall_s:g} s")
         start = first[-1]
     tracker = SegmentTracker(start.t_s, start.position_m - offset, target_m, window_m=window_m, dwell_s=dwell_s)
+    timeout, silent0 = tracker.timeout, start.silent_s
     command()
     heard = time.monotonic()
     while True:
@@ -177,6 +196,7 @@ def judge_move(
         if samples:
             heard = now
             for s in samples:
+                tracker.timeout = timeout + (s.silent_s - silent0)
                 if tracker.update(s.t_s, s.position_m - offset):
                     return tracker.result()
         elif now - heard > stall_s:
