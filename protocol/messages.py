@@ -557,9 +557,9 @@ _TABLE: tuple[MessageSpec, ...] = (
        "it and the firmware never uses it: closed-loop figures are judged on it (SPEC section 6)."),
     MessageSpec(39, "BOARD_SILENCE", Direction.BOARD_TO_OBSERVER, TLM, (
         Field("time_us", "u32", "us", doc="board time of the total, wraps every 71.6 min"),
-        Field("silent_us", "u32", "us", doc="board time, summed since the observer port opened, for which "
-                                            "the board heard no command past its silence threshold "
-                                            "(max(2 ms, 4 sample periods)); wraps likewise"),
+        Field("silent_us", "u32", "us", doc="board time, summed since the observer port opened, of the gaps "
+                                            "between commands longer than the board's silence threshold "
+                                            "T = max(2 ms, 4 sample periods), each less T / 2; wraps likewise"),
     ), "Simulation only, wall clock: how long the firmware's commands were missing (a firmware, or the "
        "board itself, that got no CPU), sent to the observer before the BOARD_TRUTH of the same instant "
        "whenever the total has grown. A wall-clock judge extends a segment's timeout by the silent time "

@@ -254,8 +254,8 @@ def test_judge_move_on_the_stream_uses_spec_windows(observed: tuple[VirtualBoard
 
 
 def test_a_wall_clock_board_counts_the_firmware_s_silence_past_its_threshold() -> None:
-    """Board time between two firmware commands beyond max(2 ms, 4 sample periods) is silent
-    time (virtual_board/observer.py): summed on the observer port, sent in BOARD_SILENCE
+    """A gap between two firmware commands longer than T = max(2 ms, 4 sample periods) is
+    silent time, less T / 2 (virtual_board/observer.py): summed on the observer port, sent in BOARD_SILENCE
     before the next BOARD_TRUTH, read by the judge's client into each sample. A lock-step
     board (no clock: its time moves with ADVANCE) counts none."""
     from virtual_board.server import silence_threshold_s
@@ -264,8 +264,8 @@ def test_a_wall_clock_board_counts_the_firmware_s_silence_past_its_threshold() -
     assert silence_threshold_s(200.0) == pytest.approx(20e-3)  # a 200 Hz firmware sends once a tick
     now = [0.0]
     for sample_hz, gaps_ms, silent_ms in (
-        (2_000.0, (0.5, 1.0, 1.5, 2.0, 12.0, 0.5, 3.0), 10.0 + 1.0),
-        (200.0, (5.0, 12.0, 20.0, 30.0), 10.0),
+        (2_000.0, (0.5, 1.0, 1.5, 2.0, 12.0, 0.5, 3.0), 11.0 + 2.0),  # each gap past 2 ms, less 1 ms
+        (200.0, (5.0, 12.0, 19.5, 30.0), 20.0),  # T = 4 periods = 20 ms: 30 ms less 10 ms
     ):
         board = VirtualBoard(seed=1)
         fw_end, board_end = InProcessLink.pair("board")

@@ -69,10 +69,11 @@ def _refused(name: str, exc: ValueError) -> NackError:
 
 
 def silence_threshold_s(sample_hz: float) -> float:
-    """The longest gap between two firmware commands that is not silence (s; the observer's
-    ``silent_us``, virtual_board/observer.py): twice the firmware's 1 ms drive refresh, or 4
-    periods of the board's sample clock (the firmware's tick, as ``up`` starts them: a slow
-    tick sends once a tick), whichever is longer. ``sample_hz``: 0 for none."""
+    """The longest gap between two firmware commands that is not silence (s; BOARD_SILENCE,
+    virtual_board/observer.py): twice the firmware's 1 ms drive refresh, or 4 periods of the
+    board's sample clock (the firmware's tick, as ``up`` starts them: a slow tick sends once
+    a tick), whichever is longer. A longer gap counts as silent but for half this (the
+    interval the firmware keeps). ``sample_hz``: 0 for none."""
     return max(SILENCE_MIN_S, SILENCE_SAMPLE_PERIODS / sample_hz) if sample_hz > 0.0 else SILENCE_MIN_S
 
 
@@ -145,7 +146,9 @@ class BoardServer:
                 t = board.t_s
                 last = self._heard_t
                 if last is not None and t - last > self._silence_s:
-                    truth.silent_s += t - last - self._silence_s
+                    # the whole gap but the interval the firmware keeps (half the threshold:
+                    # its 1 ms refresh, or two periods of a slow tick)
+                    truth.silent_s += t - last - 0.5 * self._silence_s
                 self._heard_t = t
         board.note_command()
         self.messages += 1
