@@ -918,21 +918,29 @@ class Positioner:
     def firmware_clock(self) -> Callable[[], float]:
         """A clock for :meth:`MoveStatus.wait` in the firmware's time (s since this call,
         from :meth:`firmware_time`), so that a timeout means the same on a lock-step stack
-        as on the wall clock. Without a HEARTBEAT within 5 s of the positioner's clock
-        (heartbeats switched off: ``telemetry.heartbeat_hz`` 0) it is that clock. (A
-        lock-step firmware's 10 Hz heartbeat can come a wall second apart while it steps.)"""
+        as on the wall clock. It is the positioner's clock only where the firmware sends no
+        HEARTBEAT: none within 5 s of that clock, and ``telemetry.heartbeat_hz`` reads 0
+        (switched off), or still none after 60 s. (A lock-step firmware's 10 Hz heartbeat
+        comes a wall second apart while it steps, and several seconds apart on a machine
+        whose CPUs are busy or taken by its hypervisor: falling back to wall time after 5 s
+        of silence made a 0.5 s timeout of firmware time a 0.5 s one of wall time.)"""
         wall0 = self.clock()
         first: float | None = None  # the first heartbeat uptime seen
         use_wall = False
+        asked = False  # telemetry.heartbeat_hz read (it was not 0)
 
         def clock() -> float:
-            nonlocal first, use_wall
+            nonlocal first, use_wall, asked
             if not use_wall:
                 t = self.firmware_time()
                 if t is not None:
                     first = t if first is None else first
                     return (t - first) % 4294967.296  # HEARTBEAT uptime wraps at 2^32 ms
-                use_wall = self.clock() - wall0 > 5.0
+                quiet = self.clock() - wall0
+                if quiet > 5.0 and not asked:
+                    asked = True
+                    use_wall = self.get_param("telemetry.heartbeat_hz") == 0.0
+                use_wall = use_wall or quiet > 60.0
                 if not use_wall:
                     return 0.0
             return self.clock() - wall0

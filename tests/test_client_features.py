@@ -127,3 +127,39 @@ def test_a_move_is_pipelined_behind_its_status_and_a_stale_mode_costs_one_round_
         assert abs(sim.true_position_m - 300e-9) <= WINDOW_M
         st = axis.status()
         assert st.mode == Mode.AUTO and st.last_error == ErrorCode.BAD_MODE  # the stale guess, and nothing else
+
+
+def test_the_firmware_clock_waits_for_a_slow_heartbeat_and_falls_back_only_when_there_is_none() -> None:
+    """A lock-step firmware's HEARTBEAT can come seconds of wall time apart on a busy host:
+    the firmware clock keeps waiting for it while ``telemetry.heartbeat_hz`` says heartbeats
+    are on (it once fell back to wall time after 5 s, so a 0.5 s timeout of firmware time
+    ended 0.5 s of wall time into a lock-step move, 148 um short of 300). Heartbeats off: the
+    positioner's own clock after 5 s; on but silent: after 60 s."""
+    from host.sim.axis import SimulatedAxis
+
+    with SimulatedAxis(seed=1) as sim:
+        p = sim.positioner()
+        now = [0.0]
+        p.clock = lambda: now[0]
+        heard: list[float | None] = [None]
+        p.firmware_time = lambda: heard[0]  # type: ignore[method-assign]
+        clock = p.firmware_clock()
+        for t, want in ((1.0, 0.0), (6.0, 0.0), (30.0, 0.0)):
+            now[0] = t
+            assert clock() == want, t
+        heard[0] = 12.5
+        assert clock() == 0.0  # the first heartbeat: the firmware's time starts here
+        heard[0] = 12.9
+        assert clock() == pytest.approx(0.4)
+        heard[0] = None
+        silent = p.firmware_clock()  # (at 30 s)
+        now[0] = 80.0
+        assert silent() == 0.0
+        now[0] = 91.0
+        assert silent() == pytest.approx(61.0)  # on, but nothing in 60 s: the positioner's clock
+        p.set_param("telemetry.heartbeat_hz", 0.0)
+        off = p.firmware_clock()
+        now[0] = 94.0
+        assert off() == 0.0
+        now[0] = 96.5
+        assert off() == pytest.approx(5.5)  # off: the positioner's clock after 5 s

@@ -705,27 +705,25 @@ def _fifo_permitted() -> bool:
 
 
 @pytest.mark.wallclock
-def test_a_wall_clock_stack_runs_sched_fifo_where_permitted_and_lockstep_never_asks() -> None:
-    """The wall clock's board and firmware run SCHED_FIFO at WALL_FIFO_PRIORITY when the OS
-    permits (else SCHED_OTHER, with the refusal on stderr); ``--fifo 0`` asks for nothing;
-    lock-step processes stay SCHED_OTHER. Checked on the processes themselves, not only on
-    what their ready lines say."""
-    from host.cli.stack import WALL_FIFO_PRIORITY
+def test_a_stack_runs_sched_fifo_only_when_asked_and_where_permitted() -> None:
+    """Board and firmware stay SCHED_OTHER unless ``--fifo PRIO`` asks (``--fifo 0``: none);
+    asked, they run SCHED_FIFO at PRIO where the OS permits, else SCHED_OTHER with the
+    refusal on stderr. Checked on the processes themselves, not only on their ready lines."""
     from host.stack.processes import Stack
 
     permitted = _fifo_permitted()
-    want, prio, name = ((os.SCHED_FIFO, WALL_FIFO_PRIORITY, "fifo") if permitted else (os.SCHED_OTHER, 0, "other"))
-    with Stack() as wall:
-        assert [os.sched_getscheduler(pid) for pid in wall.pids] == [want, want]
-        assert [os.sched_getparam(pid).sched_priority for pid in wall.pids] == [prio, prio]
-        assert wall.board is not None and wall.firmware is not None
-        assert (wall.board.ready["sched"], wall.firmware.ready["sched"]) == (name, name)
+    asked = ("--fifo", "10")
+    want, prio, name = ((os.SCHED_FIFO, 10, "fifo") if permitted else (os.SCHED_OTHER, 0, "other"))
+    with Stack(extra_board=asked, extra_firmware=asked) as fifo, Stack() as default:
+        assert [os.sched_getscheduler(pid) for pid in fifo.pids] == [want, want]
+        assert [os.sched_getparam(pid).sched_priority for pid in fifo.pids] == [prio, prio]
+        assert fifo.board is not None and fifo.firmware is not None
+        assert (fifo.board.ready["sched"], fifo.firmware.ready["sched"]) == (name, name)
+        assert [os.sched_getscheduler(pid) for pid in default.pids] == [os.SCHED_OTHER] * 2
+        assert default.board is not None and default.firmware is not None
+        assert (default.board.ready["sched"], default.firmware.ready["sched"]) == ("other", "other")
     if not permitted:
-        assert "SCHED_FIFO refused" in wall.logs["firmware"] and "SCHED_FIFO refused" in wall.logs["board"]
-    with Stack(extra_board=("--fifo", "0"), extra_firmware=("--fifo", "0")) as other, \
-            Stack(lockstep=True) as lockstep:
-        for stack in (other, lockstep):
-            assert [os.sched_getscheduler(pid) for pid in stack.pids] == [os.SCHED_OTHER] * 2
-            assert stack.board is not None and stack.firmware is not None
-            assert (stack.board.ready["sched"], stack.firmware.ready["sched"]) == ("other", "other")
-    assert "SCHED_FIFO" not in other.logs["firmware"] + other.logs["board"] + lockstep.logs["firmware"]
+        assert "SCHED_FIFO refused" in fifo.logs["firmware"] and "SCHED_FIFO refused" in fifo.logs["board"]
+    assert "SCHED_FIFO" not in default.logs["firmware"] + default.logs["board"]
+    with Stack(extra_board=("--fifo", "0"), extra_firmware=("--fifo", "0")) as none:
+        assert [os.sched_getscheduler(pid) for pid in none.pids] == [os.SCHED_OTHER] * 2

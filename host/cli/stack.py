@@ -56,15 +56,15 @@ WALL_SPIN_NS = 30_000
 #: load 3-5, where the other load owns the CPUs (and no harm seen: no coarse move failed, fine
 #: steps missed 4 of 5,924 against 5 of 4,432 without it)
 WALL_SLICE_US = 100.0
-#: the wall-clock board and firmware ask for SCHED_FIFO at this priority (``--fifo PRIO``; 0:
-#: SCHED_OTHER, asking for nothing; lock-step processes never ask: they wait on each other and
-#: would only take the CPUs from everything else). A refusal (no CAP_SYS_NICE, no RLIMIT_RTPRIO)
-#: is one warning line and SCHED_OTHER. Why the default: on a machine shared with other load
-#: the two processes of the stack get a CPU when their timers fire instead of waiting behind
-#: it (BENCHMARKS.md "Real-time firmware": under load, p99 lateness 0.03 x the naive loop's
-#: against 0.33 SCHED_OTHER; the demo under two CPU burners, "SCHED_FIFO by default").
-#: Priority 10 stays below the kernel's own real-time threads (50 and up).
-WALL_FIFO_PRIORITY = 10
+# ``--fifo PRIO`` asks for SCHED_FIFO at PRIO (board, firmware, up; 0 or none: SCHED_OTHER).
+# Not the default. It cut the missed ticks under two CPU burners on a host that kept its
+# CPUs (BENCHMARKS.md "Real-time firmware": p99 lateness 0.03 x the naive loop's), but on a
+# virtual machine whose hypervisor takes back 15-40 % of the CPU time it changed nothing
+# measurable, and as the default (CI, 2026-12-22: two stacks of the parallel suite, four
+# SCHED_FIFO processes on two vCPUs) it starved everything else: two CLI runs that refuse
+# their arguments took 27 s, and a firmware flooded by a client lost its board (BOARD_LOST;
+# two SCHED_FIFO processes of one priority never time-slice). BENCHMARKS.md "SCHED_FIFO by
+# default".
 #: the board's streamed sample rate on the wall clock (``board --sample-hz``)
 DEFAULT_SAMPLE_HZ = 10_000.0
 #: one-way latency of a frame across the pty between the processes (s; measured, BENCHMARKS.md)
@@ -265,7 +265,7 @@ def _cmd_board(args: argparse.Namespace) -> int:
         except (ValueError, OSError) as exc:
             _close_links(fixed, tcp)
             raise CliError(f"--truth: cannot listen on {args.truth!r}: {exc}") from None
-    sched = _board_fifo(_fifo_priority(args.fifo, args.lockstep))
+    sched = _board_fifo(_fifo_priority(args.fifo))
     # the power-up position and the mark (stage frame, m): a judge's named frames (virtual_board/index.py)
     _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)} sample_hz={sample_hz:g} sched={sched}"
            + (f" truth={truth.url}" if truth is not None else "")
@@ -303,11 +303,11 @@ def _cmd_board(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fifo_priority(given: int | None, lockstep: bool) -> int | None:
-    """The SCHED_FIFO priority a board or firmware process asks for: ``--fifo`` as given (0:
-    none), else :data:`WALL_FIFO_PRIORITY` on the wall clock and none in lock-step."""
+def _fifo_priority(given: int | None) -> int | None:
+    """The SCHED_FIFO priority a board or firmware process asks for: ``--fifo`` as given;
+    None or 0: none (SCHED_OTHER)."""
     if given is None:
-        return None if lockstep else WALL_FIFO_PRIORITY
+        return None
     if not 0 <= given <= 99:
         raise CliError(f"--fifo: priority {given} outside [0, 99] (0: SCHED_OTHER)")
     return given or None
@@ -465,7 +465,7 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
     if args.lockstep and board_io == "stream":
         raise CliError("--board-io stream: in lock-step the firmware's ADVANCE drives the board's time")
     cpus = _cpu_list(args.cpu) if args.cpu else None
-    fifo = _fifo_priority(args.fifo, args.lockstep)
+    fifo = _fifo_priority(args.fifo)
     slice_us = args.slice_us if args.slice_us is not None else (0.0 if args.lockstep else WALL_SLICE_US)
     if slice_us != 0.0 and not (math.isfinite(slice_us) and SLICE_MIN_NS <= slice_us * 1e3 <= SLICE_MAX_NS):
         raise CliError(f"--slice-us: {args.slice_us:g} outside [{SLICE_MIN_NS / 1e3:g}, {SLICE_MAX_NS / 1e3:g}] us "
@@ -565,7 +565,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         args.host_port = _config_port(cfg.host_port) if cfg.host_port else DEFAULT_HOST_PORT
     if not 0 <= args.host_port <= 65535:
         raise CliError(f"--host-port: {args.host_port} outside [0, 65535]")
-    _fifo_priority(args.fifo, args.lockstep)  # a bad --fifo is bad input before any process starts
+    _fifo_priority(args.fifo)  # a bad --fifo is bad input before any process starts
     if args.can and args.fifo:
         raise CliError("--fifo: not with --can (the CAN stack runs as threads of this process)")
     running = running_stack()
@@ -666,7 +666,7 @@ def register(sub: Any) -> None:
     p.add_argument("--lockstep", action="store_true", help="board time moves only with ADVANCE")
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="run SCHED_FIFO at this priority (1-99) if the OS permits, 0: SCHED_OTHER; a refusal "
-                        f"is one warning line (default: {WALL_FIFO_PRIORITY} on the wall clock, 0 in lock-step)")
+                        "is one warning line (default: SCHED_OTHER)")
     p.add_argument("--sample-hz", default=None,
                    help="wall clock: stream interferometer samples at this rate of the board's own clock "
                         f"(default {DEFAULT_SAMPLE_HZ:g} Hz; 0 = only on ADVANCE)")
@@ -692,7 +692,7 @@ def register(sub: Any) -> None:
     p.add_argument("--cpu", default=None, metavar="N[,M...]", help="pin the firmware to these CPUs (default: any)")
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="run SCHED_FIFO at this priority (1-99) if the OS permits, 0: SCHED_OTHER; refused: "
-                        f"reported, SCHED_OTHER (default: {WALL_FIFO_PRIORITY} on the wall clock, 0 in lock-step)")
+                        "reported, SCHED_OTHER (default: SCHED_OTHER)")
     p.add_argument("--slice-us", type=float, default=None, metavar="US",
                    help="SCHED_OTHER time slice to ask for, 100-100000 us, 0: the kernel's default "
                         f"(default {WALL_SLICE_US:g} on the wall clock, 0 in lock-step; Linux >= 6.12)")
@@ -713,7 +713,6 @@ def register(sub: Any) -> None:
     p.add_argument("--axes", type=int, default=1, help="with --can: number of axes on the bus (default 1)")
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="run board and firmware SCHED_FIFO at this priority (1-99) if the OS permits, 0: "
-                        f"SCHED_OTHER; a refusal is logged (default: {WALL_FIFO_PRIORITY} on the wall clock, "
-                        "0 in lock-step; not with --can)")
+                        "SCHED_OTHER; a refusal is logged (default: SCHED_OTHER; not with --can)")
     p.add_argument("--config", help="TOML config file")
     p.set_defaults(func=_cmd_up)
