@@ -45,7 +45,7 @@ def idle(args: argparse.Namespace) -> None:
             with Stack(extra_board=("--fifo", fifo), extra_firmware=("--fifo", fifo)) as stack:
                 time.sleep(args.seconds)
             line = [ln for ln in stack.logs["firmware"].splitlines() if ln.startswith("firmware: ")][-1]
-            ticks, missed = (int(w) for w in line.split()[1:5:3])
+            ticks, missed = (int(w) for w in line.split()[1:4:2])
             print(json.dumps({"what": "idle", "fifo": int(fifo), "ticks_run": ticks, "missed": missed,
                               "missed_share": round(missed / (ticks + missed), 3), "stats": line,
                               "cpu": _shares(before)}), flush=True)
