@@ -340,3 +340,34 @@ def test_judge_move_extends_the_timeout_by_the_silent_time(observed: tuple[Virtu
         assert result.reached and result.settle_time_ms is not None
         assert 60.0 < result.settle_time_ms < 80.0
         assert client.latest is not None and client.latest.silent_s == pytest.approx(30e-3, abs=1e-6)
+
+
+def test_the_silence_in_progress_reaches_the_judge_and_a_gone_firmware_counts_at_most_the_watchdog() -> None:
+    """The gap in progress is reported as it grows (a judge's deadline may fall inside it),
+    and a gap counts at most the board's watchdog timeout (300 ms): a firmware silent longer
+    is gone, not starved, and no judge waits for it forever."""
+    board = VirtualBoard(seed=1)
+    now = [0.0]
+    fw_end, board_end = InProcessLink.pair("board")
+    with TruthStream() as stream:
+        server = BoardServer(board, board_end, clock=lambda: now[0], truth=stream, sample_hz=2_000.0)
+        fw = Peer(fw_end, role=Role.FIRMWARE)
+        board_end.set_handler(server.peer.handle)
+        fw_end.set_handler(fw.handle)
+        client = _connect(stream)
+        try:
+            heard = now[0] = board.t_s + 1e-3
+            fw.send("DRIVE_DC", volts=10.0, ramp_time=0.0)
+            for gap_ms, silent_ms in ((1.5, 0.0), (12.0, 11.0), (40.0, 39.0)):  # no command since
+                now[0] = heard + gap_ms * 1e-3
+                server.housekeeping()  # integrates to now and offers the truth
+                got = _collect(client, 1)[-1]
+                assert got.silent_s == pytest.approx(silent_ms * 1e-3, abs=2e-6), gap_ms
+            assert stream.silent_s == 0.0  # nothing has ended yet
+            now[0] += 2.0  # 2 s more without a command: the watchdog's 300 ms at most
+            fw.send("DRIVE_DC", volts=0.0, ramp_time=0.0)
+            assert stream.silent_s == pytest.approx(0.300 - 1e-3, abs=1e-9)
+        finally:
+            client.close()
+            fw.close()
+            server.close()

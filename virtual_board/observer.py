@@ -128,9 +128,10 @@ class TruthStream:
         """An observer is connected and has identified itself."""
         return self._peer is not None and self._peer.peer_identity is not None
 
-    def offer(self, board: VirtualBoard) -> None:
+    def offer(self, board: VirtualBoard, silent_s: float | None = None) -> None:
         """Called at each instant the board was integrated to (each ADVANCE): when a period
-        of board time has passed, service the port and send one sample."""
+        of board time has passed, service the port and send one sample. ``silent_s``: the
+        silent time to report (s; None: :attr:`silent_s`, the gaps that have ended)."""
         t = board.t_s
         due = self._next_t
         if t < due - _EARLY_S:
@@ -146,7 +147,7 @@ class TruthStream:
         position = board.contact.w + board.plant.x_sub()  # = VirtualBoard.sample().position_m
         try:
             us = round(t * 1e6) % _US_WRAP
-            silent = self.silent_s
+            silent = self.silent_s if silent_s is None else silent_s
             if silent != self._silent_sent:
                 peer.send("BOARD_SILENCE", time_us=us, silent_us=round(silent * 1e6) % _US_WRAP)
                 self._silent_sent = silent

@@ -143,13 +143,8 @@ class BoardServer:
             self._catch_up()
             truth = self.truth
             if truth is not None:  # the silent time (virtual_board/observer.py)
-                t = board.t_s
-                last = self._heard_t
-                if last is not None and t - last > self._silence_s:
-                    # the whole gap but the interval the firmware keeps (half the threshold:
-                    # its 1 ms refresh, or two periods of a slow tick)
-                    truth.silent_s += t - last - 0.5 * self._silence_s
-                self._heard_t = t
+                truth.silent_s += self._silent_gap()
+                self._heard_t = board.t_s
         board.note_command()
         self.messages += 1
         return board
@@ -234,6 +229,28 @@ class BoardServer:
         crossings, latched = board.index_state()
         return make("BOARD_INDEX", crossings=crossings & 0xFFFFFFFF, latched=latched)
 
+    def _silent_gap(self) -> float:
+        """The silent time of the gap since the last command, up to now (s): the whole gap
+        but the interval the firmware keeps (half the threshold: its 1 ms refresh, or two
+        periods of a slow tick) once it is longer than the threshold, and never more than
+        the board's watchdog timeout (1 s with the watchdog off): a firmware silent that
+        long is gone, not starved, and a judge must not wait for it forever."""
+        last = self._heard_t
+        if last is None:
+            return 0.0
+        gap = self.board.t_s - last
+        if gap <= self._silence_s:
+            return 0.0
+        cap = self.board.config.watchdog_timeout_s or 1.0
+        return (gap if gap < cap else cap) - 0.5 * self._silence_s
+
+    def _offer_truth(self) -> None:
+        """Offer the ground truth at the board's present instant, with the silent time so far
+        (the gap in progress included: a judge's deadline may fall inside it)."""
+        truth = self.truth
+        if truth is not None:
+            truth.offer(self.board, truth.silent_s + self._silent_gap() if self.clock is not None else None)
+
     def _advance_observed(self, msg: Message) -> HandlerResult:
         """ADVANCE with an observer port: the sample, then the ground truth offered at the
         same board instant (the instants the firmware samples the board; no noise draw)."""
@@ -247,8 +264,8 @@ class BoardServer:
         and keeps the ground truth flowing to an observer while no ADVANCE comes (a dead or
         stopped firmware: what the stage does alone is what a fault test judges)."""
         self._catch_up()
-        if self.truth is not None and self.clock is not None:
-            self.truth.offer(self.board)
+        if self.clock is not None:
+            self._offer_truth()
         if self.board.t_s >= self._next_heartbeat:
             self._heartbeat()
 
@@ -302,8 +319,7 @@ class BoardServer:
             if nxt > k + 1:
                 self.samples_skipped += nxt - k - 1
             k = max(k + 1, nxt)
-            if self.truth is not None:
-                self.truth.offer(self.board)
+            self._offer_truth()
             if now >= self._next_heartbeat:
                 self._heartbeat()
 
