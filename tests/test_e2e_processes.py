@@ -326,10 +326,17 @@ def test_cli_record_writes_a_csv_of_a_step_response(e2e: _Fixture) -> None:
     assert len(rows) == summary["samples"]
     assert t[0] == 0.0 and all(b > a for a, b in zip(t, t[1:], strict=False))  # unwrapped, monotonic
     assert 0.85 <= t[-1] <= 1.25  # firmware time over ~1 s of wall clock
-    # the rate asked for: 500 Hz; telemetry is unreliable (latest wins) and a loaded 2-core
-    # machine drops ticks, so only a floor is asserted
-    assert 0.5 * 500 <= len(rows) <= 1.05 * 500
-    intervals = sorted(b - a for a, b in zip(t, t[1:], strict=False))
+    # the rate asked for: 500 Hz, never more; telemetry is unreliable (latest wins), and a
+    # firmware that gets no CPU sends nothing meanwhile and resumes without a burst. So the
+    # floor is over the time it ran: the recording less its holes (gaps over 3 periods, as
+    # its own time stamps show them; 10-20 ms each on a host whose hypervisor takes back
+    # CPU time), at least 80 % of the samples that time holds
+    assert len(rows) <= 1.05 * 500
+    gaps = [b - a for a, b in zip(t, t[1:], strict=False)]
+    ran_s = t[-1] - sum(g for g in gaps if g > 6e-3)
+    assert ran_s > 0.3, (ran_s, t[-1])
+    assert len(rows) >= 0.8 * ran_s * 500, (len(rows), ran_s)
+    intervals = sorted(gaps)
     assert intervals[len(intervals) // 2] == pytest.approx(2e-3, abs=0.3e-3)  # median period
     # before the move: the old target; after: old + 100 nm, reached and held
     assert abs(target[0] - base) < 1e-12
