@@ -77,7 +77,7 @@ def fine(args: argparse.Namespace) -> None:
         for k in range(args.steps):
             target = home + (100e-9 if k % 2 == 0 else 0.0)
             truth.poll()
-            silent0 = truth.latest.silent_s if truth.latest is not None else 0.0
+            silent0 = truth.silent_s
             took: list[float] = []
 
             def command(target: float = target, took: list[float] = took) -> None:
@@ -86,7 +86,7 @@ def fine(args: argparse.Namespace) -> None:
                 took.append(time.monotonic() - t)
 
             r = judge_move(truth, command, target)
-            silent = (truth.latest.silent_s if truth.latest is not None else 0.0) - silent0
+            silent = truth.silent_s - silent0
             print(json.dumps({"what": "fine", "reached": r.reached,
                               "settle_ms": None if r.settle_time_ms is None else round(r.settle_time_ms, 1),
                               "silent_ms": round(silent * 1e3, 1), "move_to_ms": round(took[0] * 1e3, 1)}),

@@ -132,9 +132,9 @@ def _judged(truth: TruthClient, p: Positioner, target_m: float) -> tuple[TargetR
     if p.status().mode == Mode.IDLE:
         p.set_mode("auto")
     truth.poll()
-    silent0 = truth.latest.silent_s if truth.latest is not None else 0.0
+    silent0 = truth.silent_s
     result = judge_move(truth, lambda: p.move_to(target_m), target_m)
-    silent = (truth.latest.silent_s if truth.latest is not None else 0.0) - silent0
+    silent = truth.silent_s - silent0
     if not result.reached:
         st = p.status()
         pytest.fail(f"not reached on truth: {result}, {silent * 1e3:.1f} ms silent; firmware: {st.state}, "

@@ -28,8 +28,10 @@ wins), so the byte stream stays framed.
 Silent time (``BOARD_SILENCE``): on the wall clock the board server adds to :attr:`TruthStream.silent_s`
 each gap between two commands from the firmware longer than its silence threshold
 (:func:`virtual_board.server.silence_threshold_s`, 2 ms at ticks of 500 Hz and faster), less
-the 1 ms the firmware keeps between commands (half the threshold). A firmware on the wall clock sends
-at least one command a tick and refreshes an unchanged drive every 1 ms, so a longer gap means
+the 1 ms the firmware keeps between commands (half the threshold), and at most the board's
+watchdog timeout (a firmware silent longer is gone, not starved); the gap in progress counts
+too, so that a judge whose deadline falls inside a long gap knows it. A firmware on the wall
+clock sends at least one command a tick and refreshes an unchanged drive every 1 ms, so a longer gap means
 that the firmware, or the board itself (its arrivals queue meanwhile), got no CPU: time in
 which the emulated controller was not there to control, which a microcontroller never loses.
 The stage meanwhile does what it was last told, as a real one would: stepping on to the end

@@ -245,11 +245,11 @@ class BoardServer:
         return (gap if gap < cap else cap) - 0.5 * self._silence_s
 
     def _offer_truth(self) -> None:
-        """Offer the ground truth at the board's present instant, with the silent time so far
-        (the gap in progress included: a judge's deadline may fall inside it)."""
+        """Offer the ground truth at the board's present instant on the wall clock, with the
+        silent time so far (the gap in progress included: a judge's deadline may fall inside it)."""
         truth = self.truth
         if truth is not None:
-            truth.offer(self.board, truth.silent_s + self._silent_gap() if self.clock is not None else None)
+            truth.offer(self.board, truth.silent_s + self._silent_gap())
 
     def _advance_observed(self, msg: Message) -> HandlerResult:
         """ADVANCE with an observer port: the sample, then the ground truth offered at the

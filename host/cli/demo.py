@@ -132,7 +132,7 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
             before = axis.status()
             fw = _FirmwareVerdict(axis, collect)
             truth.poll()
-            silent0 = truth.latest.silent_s if truth.latest is not None else 0.0
+            silent0 = truth.silent_s
             try:
                 row = judge_move(truth, partial(fw.command, target), target, on_poll=fw.poll,
                                  stall_s=timeout_s).as_dict()
@@ -143,7 +143,7 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
                 fw.said, fw.reason = "refused", str(exc)
             after = axis.status()
             rows.append(row | {
-                "silent_ms": ((truth.latest.silent_s if truth.latest is not None else 0.0) - silent0) * 1e3,
+                "silent_ms": (truth.silent_s - silent0) * 1e3,
                 "slip_events": (after.slip_events - before.slip_events) & 0xFFFF,
                 "firmware": fw.said,
                 "reason": fw.reason,

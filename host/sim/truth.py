@@ -130,6 +130,12 @@ class TruthClient:
         out, self._pending = self._pending, []
         return out
 
+    @property
+    def silent_s(self) -> float:
+        """The link's silent time up to the newest sample (s; 0 before the first): what a
+        judge extended its timeouts by is this after a segment less this before it."""
+        return self.latest.silent_s if self.latest is not None else 0.0
+
     def origin(self, frame: str) -> float:
         """The origin of ``frame`` in the power-up frame (m): a position in ``frame`` is the
         sample's minus this. Raises ValueError for a frame this client was not given."""
@@ -170,8 +176,8 @@ def judge_move(
     2 d / v_max + 50 ms of board time, extended by the link's silent time since the segment
     began (``TruthSample.silent_s``: board time in which the firmware's commands were missing,
     the firmware or the board without a CPU; virtual_board/observer.py), as the lock-step
-    judge adds the stalls it injects. What the extension was is ``truth.latest.silent_s``
-    minus the start sample's. ``on_poll()`` runs between polls (every ``poll_s``
+    judge adds the stalls it injects. What the extension was is :attr:`TruthClient.silent_s`
+    after the call less before it. ``on_poll()`` runs between polls (every ``poll_s``
     s of wall time: telemetry, the firmware's status). Raises :class:`TruthError` if no
     sample arrives for ``stall_s`` s of wall time (a stopped board or firmware: board time
     stands still, so the segment would never time out). ``frame``: the frame ``target_m`` is
