@@ -183,12 +183,17 @@ def test_two_axes_on_one_bus_move_independently() -> None:
         assert stack.firmware(0).status().counters.nacks == 0
         assert stack.firmware(1).status().counters.nacks == 0
         assert stack.errors() == []
+        ticks = [stack.stats(i).ticks_run for i in (0, 1)]
         per_node = Counter(f.arbitration_id >> (8 if f.is_extended_id else 5) for f in _drain(observer))
         pairs = {n: [link for link in (*stack.links(0), *stack.links(1), a._link, b._link) if link.node == n]
                  for n in (1, 2, 33, 34)}
     # both axes' traffic was on the one bus (the observer saw all four nodes busy) ...
     assert set(per_node) == {1, 2, 33, 34} and min(per_node.values()) > 20, per_node
-    assert min(per_node[33], per_node[34]) > 1000
+    # every lock-step tick of each axis was an ADVANCE and its BOARD_SAMPLE on its board's
+    # node (how many ticks a free-running axis got is the threads' scheduling: 930 frames on
+    # one board node under two CPU burners, against a fixed "> 1000")
+    assert per_node[33] >= 2 * ticks[0] - 4 and per_node[34] >= 2 * ticks[1] - 4, (per_node, ticks)
+    assert min(ticks) > 100, ticks
     # ... yet every link was handed frames of its own node only, and each end received what
     # the other end on its node sent (a few frames may still be in flight at shutdown)
     for node, ends in pairs.items():
