@@ -194,6 +194,29 @@ def test_sim_move_cli_json_and_plot(tmp_path, capsys: pytest.CaptureFixture[str]
     assert "outside" in capsys.readouterr().err
 
 
+def test_a_lockstep_stack_below_10_khz_runs_the_gains_designed_for_its_rate() -> None:
+    """One tick rate, one controller: the in-process lock-step stack (and ``sim move``) gets
+    the gains ``stickslip up --lockstep --tick-hz`` gives its firmware. With the chapter's
+    20 kHz gains a 100 nm step at 2 kHz overshot by 31 nm and settled in 10 ms."""
+    from host.analysis.gains import DESIGNED_GAINS
+    from protocol.params import param
+
+    kp, ki = DESIGNED_GAINS[(2_000.0, 0)]
+    with build_lockstep(tick_hz=2_000.0) as stack:
+        assert (stack.firmware.params["fine.kp"], stack.firmware.params["fine.ki"]) == (kp, ki)
+    with build_lockstep(tick_hz=2_000.0, params={param("fine.kp").id: 2e8}) as stack:  # by id: the caller's wins
+        assert (stack.firmware.params["fine.kp"], stack.firmware.params["fine.ki"]) == (2e8, ki)
+    with build_lockstep(tick_hz=20_000.0) as stack:
+        chapter = {"fine.kp": stack.firmware.params["fine.kp"], "fine.ki": stack.firmware.params["fine.ki"]}
+    assert chapter["fine.kp"] != kp
+    for seed in range(3):
+        report, _ = run_moves([100e-9], tick_hz=2_000.0, seed=seed)
+        (r,) = report["targets"]
+        assert r["reached"] and r["overshoot_nm"] < 5.0 and r["settle_time_ms"] <= 4.0, r
+        chapter_run, _ = run_moves([100e-9], tick_hz=2_000.0, seed=seed, params=chapter)
+        assert chapter_run["targets"][0]["overshoot_nm"] > 20.0  # what the rule is for
+
+
 @pytest.mark.parametrize("tick_hz", [2_000.0, 1_000.0])
 def test_wall_clock_tick_rates_in_lockstep_reach_every_target(tick_hz: float) -> None:
     """The firmware process runs at 1-2 kHz with gains designed for that rate; at such

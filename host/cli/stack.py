@@ -30,11 +30,12 @@ import sys
 import time
 from typing import Any
 
+from host.analysis.gains import DESIGNED_GAINS, firmware_gains
 from host.cli.common import CliError, seed_type
 from host.units import parse_quantity
 from protocol.links.base import Link
 
-__all__ = ["register", "WALL_TICK_HZ", "LOCKSTEP_TICK_HZ", "firmware_gains"]
+__all__ = ["register", "WALL_TICK_HZ", "LOCKSTEP_TICK_HZ", "DESIGNED_GAINS", "firmware_gains"]
 
 #: default firmware tick on the wall clock: the highest of 2, 5 and 10 kHz this 2-core machine
 #: held with <= 2 % missed ticks in `stickslip bench --only wallclock` (its proposed_default_hz;
@@ -42,8 +43,6 @@ __all__ = ["register", "WALL_TICK_HZ", "LOCKSTEP_TICK_HZ", "firmware_gains"]
 WALL_TICK_HZ = 2_000.0
 #: default firmware tick in lock-step (SPEC §3.1)
 LOCKSTEP_TICK_HZ = 20_000.0
-#: below this tick rate the chapter's gains are replaced by gains designed for the rate
-_CHAPTER_GAINS_MIN_HZ = 10_000.0
 #: the wall-clock tick source spins this last stretch before a deadline (ns). With the timer
 #: slack at 1 us a sleep ends ~10-60 us late, and a short spin leaves the CPU to the board
 #: process and the rest of a shared machine (measured: BENCHMARKS.md "Real-time firmware")
@@ -115,38 +114,6 @@ def _load_config(args: argparse.Namespace) -> Any:
         return load_config(args.config)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
-
-
-def firmware_gains(tick_hz: float, delay_ticks: int | None = None) -> dict[str, float]:
-    """Fine-loop gains for a tick rate: the chapter's at >= 10 kHz in lock-step, else designed
-    ones (``stickslip design --tick-hz N [--delay-ticks D]``; the chapter's go unstable at
-    1 kHz with the loop's delays). ``delay_ticks``: the wall-clock loop's extra delay on
-    streamed samples (:func:`wall_delay_ticks`), None in lock-step."""
-    if tick_hz >= _CHAPTER_GAINS_MIN_HZ and not delay_ticks:
-        return {}
-    known = DESIGNED_GAINS.get((float(tick_hz), delay_ticks or 0))
-    if known is not None:  # the design's answer, stored: it takes seconds (tests compare them)
-        return {"fine.kp": known[0], "fine.ki": known[1]}
-    from host.analysis.design import propose_fine_gains
-
-    kp, ki, _ = propose_fine_gains(tick_hz, delay_ticks=delay_ticks or 0)
-    return {"fine.kp": kp, "fine.ki": ki}
-
-
-#: ``propose_fine_gains(tick_hz, delay_ticks=D)`` for the wall-clock rates the firmware is
-#: measured at, with their :func:`wall_delay_ticks` (streamed samples), and with D = 0 (the
-#: round trip of ``--board-io advance`` and the in-process links of a wall-clock CanStack):
-#: (Kp V/m, Ki 1/s), with the firmware's delay compensation (``fine.delay_comp``, on). Computing
-#: one takes 2-5 s, which every firmware start would pay;
-#: tests/test_timing.py recomputes every entry
-DESIGNED_GAINS: dict[tuple[float, int], tuple[float, float]] = {
-    (1_000.0, 0): (371660868.15023386, 1668.080843529587),
-    (2_000.0, 0): (372931354.674489, 2850.2812477267244),
-    (5_000.0, 0): (522514153.22816736, 4134.084900093231),
-    (2_000.0, 1): (496408363.8955892, 1864.039670999219),
-    (5_000.0, 2): (507649910.08034664, 3333.3993550986775),
-    (10_000.0, 3): (709483783.0520697, 3951.28197874887),
-}
 
 
 def wall_tick_source(tick_hz: float) -> Any:

@@ -26,7 +26,7 @@ as the CAN exchanges allow (it blocks on every BOARD_SAMPLE, which hands the GIL
 board, the other axis and the host), paced to at most ``pace`` x real time. Results do not
 depend on thread scheduling, only the wall time does. ``lockstep=False``: the firmware
 runs on the wall clock at :data:`WALL_TICK_HZ` = 500 Hz with the fine gains
-:func:`host.cli.stack.firmware_gains` designs for that rate, the boards integrate to wall
+:func:`host.analysis.gains.firmware_gains` designs for that rate, the boards integrate to wall
 time, and the clock sleeps rather than spins (a spinning thread holds the GIL for the
 interpreter's whole 5 ms switch interval). 500 Hz because every axis' board and firmware
 share one GIL here; as separate processes on a real bus (:func:`command_lines`) the
@@ -303,7 +303,7 @@ class CanStack:
         pace: float | None = LOCKSTEP_PACE,
         board_config: BoardConfig | None = None,
     ) -> None:
-        from host.cli.stack import firmware_gains
+        from host.analysis.gains import firmware_gains
 
         self.interface_channel = interface_channel
         if nodes is not None:
