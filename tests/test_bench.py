@@ -190,3 +190,48 @@ def test_repeats_must_be_a_positive_integer(bad: str, capsys: pytest.CaptureFixt
     assert "--repeats" in capsys.readouterr().err
     with pytest.raises(ValueError, match="repeats"):
         bench.run_bench(parts=("codec",), repeats=0)
+
+
+def test_the_wall_clock_part_compares_every_rate_with_its_own_baselines(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each rate's missed ticks and p99 are divided by an empty task's and a naive loop's at
+    that same rate (issue 11: "same tick source, same run"), repeat by repeat; before, every
+    rate was divided by the 2 kHz baselines, so ``--rates 5kHz`` compared 5 kHz with 2 kHz."""
+    from host.analysis import bench_realtime as br
+
+    fw = {2_000.0: (4, 40.0, 5.5), 10_000.0: (12, 60.0, 2.0)}  # missed ticks, p99 us, settle ms
+    base = {2_000.0: (2, 100.0), 10_000.0: (3, 400.0)}  # empty's missed ticks, naive's p99 us
+    rec = {"sched": "SCHED_OTHER", "fine_steps": 10, "fine_reached": 10, "control_mean_us": 11.0,
+           "stale_fraction": 0.01, "settle_ms_max": 7.0}
+
+    def firmware_run(r: float, seconds: float, extra: tuple[str, ...] = ()) -> dict[str, Any]:
+        m, p99, settle = fw[r]
+        return {"ticks": 1000, "missed_ticks": m, "missed_fraction": m / (1000 + m), "p99_us": p99,
+                "settle_ms_median": settle, **rec}
+
+    def empty_task_run(r: float, seconds: float) -> dict[str, float]:
+        m = base[r][0]
+        return {"ticks": 1000, "missed_ticks": m, "missed_fraction": m / (1000 + m), "p99_us": 1.0}
+
+    monkeypatch.setattr(br, "firmware_run", firmware_run)
+    monkeypatch.setattr(br, "empty_task_run", empty_task_run)
+    monkeypatch.setattr(br, "naive_sleep_loop", lambda r, s: {"ticks": 1000, "p99_us": base[r][1]})
+    w = bench.wallclock_part(2, 0.01, (2_000.0, 10_000.0))
+    assert set(w["paths"]) == {"firmware@2000", "empty@2000", "naive@2000",
+                               "firmware@10000", "empty@10000", "naive@10000"}
+    b2, b10 = w["by_rate"]["2000"], w["by_rate"]["10000"]
+    assert b2["missed_over_empty"]["median"] == pytest.approx(2.0)
+    assert b10["missed_over_empty"]["median"] == pytest.approx(4.0)
+    assert b2["p99_over_naive"]["median"] == pytest.approx(0.40)
+    assert b10["p99_over_naive"]["median"] == pytest.approx(0.15)
+    assert b2["meets"] == {"missed_over_empty": True, "p99_over_naive": False, "settle_ms": False,
+                           "missed_fraction": True}
+    assert b10["meets"] == {"missed_over_empty": False, "p99_over_naive": True, "settle_ms": True,
+                            "missed_fraction": True}
+    assert w["ratios_at_hz"] == 2_000.0 and w["p99_over_naive"] == b2["p99_over_naive"]
+    assert w["proposed_default_hz"] == 10_000.0
+    w5 = bench.wallclock_part(1, 0.01, (10_000.0,))  # the default not measured: the first rate's
+    assert w5["ratios_at_hz"] == 10_000.0 and w5["missed_over_empty"]["median"] == pytest.approx(4.0)
+    rows = dict(_rows({"parts": ["wallclock"], "date_utc": "now", "python": "3.11", "cpu_count": 2,
+                       "loadavg_start": [0.1], "loadavg_end": [0.2], "quick": False, "wallclock": {**w, "repeats": 2, "enough_repeats": True,
+                                                             "loadavg_start": [0.1], "loadavg_end": [0.2]}}))
+    assert "p99 / naive x0.15" in rows["baselines 10 kHz"] and "settle_ms met" in rows["baselines 10 kHz"]

@@ -9,16 +9,18 @@ Per repeat, interleaved (A B C ... A B C ...), never grouped:
   on the board's ground truth (SPEC §6: settle time into +-2.48 nm, held 5 ms). The tick
   figures are the firmware's live timing (GET_TIMING) over the moves: missed fraction =
   missed / (run + missed), lateness p50 / p99 / max of the executed ticks.
-* ``empty``: the firmware's own tick source (:func:`host.cli.stack.wall_tick_source`) running
-  an empty task in this process for ``seconds`` at the default rate: what the machine
-  allows any task on that source.
-* ``naive``: a naive ``time.sleep`` loop at the default rate for ``seconds``: lateness of each
-  wake-up against its schedule (it never skips, so a stall shows as lateness, not misses).
+* ``empty@R``: the firmware's own tick source (:func:`host.cli.stack.wall_tick_source`) running
+  an empty task in this process for ``seconds`` at R: what the machine allows any task on
+  that source.
+* ``naive@R``: a naive ``time.sleep`` loop at R for ``seconds``: lateness of each wake-up
+  against its schedule (it never skips, so a stall shows as lateness, not misses).
 
-Ratios per repeat (median, min, max over repeats): missed(firmware@default) / missed(empty)
-(with a floor of one missed tick per run on the empty side, so that a perfect baseline does
-not divide by zero), and p99(firmware@default) / p99(naive). ``default_rate`` proposes the
-highest rate whose median missed fraction is at most 2 %.
+Ratios per repeat (median, min, max over repeats), at every rate against that rate's own
+baselines (``by_rate``, with whether each of issue 11's lines is met; :func:`rate_ratios`):
+missed(firmware@R) / missed(empty@R) (with a floor of one missed tick per run on the empty
+side, so that a perfect baseline does not divide by zero), and p99(firmware@R) /
+p99(naive@R). The top-level ratios are those at the default rate (``ratios_at_hz``).
+``default_rate`` proposes the highest rate whose median missed fraction is at most 2 %.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from functools import partial
 from typing import Any
 
 __all__ = ["wallclock_part", "naive_sleep_loop", "empty_task_run", "firmware_run", "default_rate",
-           "MISSED_LIMIT"]
+           "rate_ratios", "MISSED_LIMIT", "TARGETS"]
 
 #: the default rate is the highest that misses at most this fraction of its ticks (issue 11)
 MISSED_LIMIT = 0.02
@@ -153,29 +155,61 @@ def wallclock_part(repeats: int, seconds: float, rates: Sequence[float], default
             return float(rec.get("ticks", 0))
         return name, run
 
-    paths = [path(f"firmware@{r:g}", partial(firmware_run, r, seconds, extra_firmware)) for r in rates]
-    paths += [path("empty", lambda: empty_task_run(default_hz, seconds)),
-              path("naive", lambda: naive_sleep_loop(default_hz, seconds))]
+    paths = []
+    for r in rates:  # each rate with its own baselines, side by side in every repeat
+        paths += [path(f"firmware@{r:g}", partial(firmware_run, r, seconds, extra_firmware)),
+                  path(f"empty@{r:g}", partial(empty_task_run, r, seconds)),
+                  path(f"naive@{r:g}", partial(naive_sleep_loop, r, seconds))]
     interleave(paths, repeats)
     out_paths = {name: {k: summary([r[k] for r in rs]) for k in rs[0] if isinstance(rs[0][k], int | float)}
                  for name, rs in runs.items()}
-    fw = runs[f"firmware@{default_hz:g}"] if f"firmware@{default_hz:g}" in runs else runs[f"firmware@{rates[0]:g}"]
-    empty, naive = runs["empty"], runs["naive"]
-    missed_by_rate = {r: statistics.median(x["missed_fraction"] for x in runs[f"firmware@{r:g}"]) for r in rates}
+    by_rate = {f"{r:g}": rate_ratios(runs, r, ratio_summary) for r in rates}
+    # the headline ratios: at the default rate when it was measured, else at the first rate
+    at = default_hz if default_hz in rates else rates[0]
+    headline = by_rate[f"{at:g}"]
+    missed_by_rate = {r: by_rate[f"{r:g}"]["missed_fraction"] for r in rates}
     return {
-        "default_hz": default_hz, "rates": list(rates), "seconds": seconds,
+        "default_hz": default_hz, "rates": list(rates), "seconds": seconds, "ratios_at_hz": at,
         "sched": sorted({x["sched"] for r in rates for x in runs[f"firmware@{r:g}"]}),
         "what": "firmware@R: process stack (board streams samples over a pty) at tick R, a 0.5 mm move out and "
-                "back then 100 nm fine steps judged on truth, timing from GET_TIMING over the moves; empty: "
-                "the firmware's tick source with an empty task; naive: a time.sleep loop; both at the default "
-                "rate, interleaved with the firmware runs",
+                "back then 100 nm fine steps judged on truth, timing from GET_TIMING over the moves; empty@R: "
+                "the firmware's tick source with an empty task; naive@R: a time.sleep loop; both at R, "
+                "interleaved with the firmware runs",
         "paths": out_paths,
-        "missed_over_empty": ratio_summary([f["missed_ticks"] for f in fw],
-                                           [max(1, e["missed_ticks"]) for e in empty]),
-        "missed_fraction_over_empty": ratio_summary(
-            [f["missed_fraction"] for f in fw],
-            [max(e["missed_fraction"], 1.0 / max(1, e["ticks"] + e["missed_ticks"])) for e in empty]),
-        "p99_over_naive": ratio_summary([f["p99_us"] for f in fw], [max(n["p99_us"], 1e-3) for n in naive]),
+        "missed_over_empty": headline["missed_over_empty"],
+        "missed_fraction_over_empty": headline["missed_fraction_over_empty"],
+        "p99_over_naive": headline["p99_over_naive"],
+        "by_rate": by_rate,
         "missed_fraction_by_rate": {f"{r:g}": m for r, m in missed_by_rate.items()},
         "proposed_default_hz": default_rate(missed_by_rate),
+    }
+
+
+#: issue 11's acceptance lines, per rate: missed <= 2 x the empty task's, p99 lateness <=
+#: 0.25 x the naive loop's, the 100 nm settle <= 3 ms (on an idle machine), missed <= 2 %
+TARGETS = {"missed_over_empty": 2.0, "p99_over_naive": 0.25, "settle_ms": 3.0, "missed_fraction": MISSED_LIMIT}
+
+
+def rate_ratios(runs: dict[str, list[dict[str, Any]]], rate: float,
+                ratio_summary: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+    """One rate's figures against its own baselines, repeat by repeat (``runs``: the records
+    of ``firmware@R``, ``empty@R`` and ``naive@R`` in repeat order), and whether each of
+    :data:`TARGETS` is met by the median."""
+    fw, empty, naive = runs[f"firmware@{rate:g}"], runs[f"empty@{rate:g}"], runs[f"naive@{rate:g}"]
+    missed_over_empty = ratio_summary([f["missed_ticks"] for f in fw], [max(1, e["missed_ticks"]) for e in empty])
+    fraction_over_empty = ratio_summary(
+        [f["missed_fraction"] for f in fw],
+        [max(e["missed_fraction"], 1.0 / max(1, e["ticks"] + e["missed_ticks"])) for e in empty])
+    p99_over_naive = ratio_summary([f["p99_us"] for f in fw], [max(n["p99_us"], 1e-3) for n in naive])
+    missed = statistics.median(f["missed_fraction"] for f in fw)
+    settles = [f["settle_ms_median"] for f in fw if f["settle_ms_median"] == f["settle_ms_median"]]  # not NaN
+    settle = statistics.median(settles) if settles else float("nan")
+    return {
+        "missed_fraction": missed, "settle_ms_median": settle,
+        "missed_over_empty": missed_over_empty, "missed_fraction_over_empty": fraction_over_empty,
+        "p99_over_naive": p99_over_naive,
+        "meets": {"missed_over_empty": fraction_over_empty["median"] <= TARGETS["missed_over_empty"],
+                  "p99_over_naive": p99_over_naive["median"] <= TARGETS["p99_over_naive"],
+                  "settle_ms": settle <= TARGETS["settle_ms"],
+                  "missed_fraction": missed <= TARGETS["missed_fraction"]},
     }

@@ -88,11 +88,16 @@ def _rows(data: dict[str, Any]) -> list[tuple[str, str]]:
                          f"lateness p99 {_m(f['p99_us'], '.0f')} us, control {f['control_mean_us']['median']:.0f} us "
                          f"mean, stale {100 * f['stale_fraction']['median']:.0f} %, 100 nm settle "
                          f"{f['settle_ms_median']['median']:.2f} ms median (worst run {f['settle_ms_max']['max']:.2f})"))
-        e, n = p["empty"], p["naive"]
-        rows.append(("baselines", f"at {w['default_hz'] / 1e3:g} kHz: empty task missed "
-                                  f"{100 * e['missed_fraction']['median']:.2f} %, p99 {e['p99_us']['median']:.0f} us; "
-                                  f"naive sleep loop p99 {n['p99_us']['median']:.0f} us"))
-        rows.append(("ratios", f"missed / empty x{_m(w['missed_fraction_over_empty'], '.2f')} (target <= 2); "
+        for r in w["rates"]:
+            e, n, b = p[f"empty@{r:g}"], p[f"naive@{r:g}"], w["by_rate"][f"{r:g}"]
+            met = ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in b["meets"].items())
+            rows.append((f"baselines {r / 1e3:g} kHz",
+                         f"empty task missed {100 * e['missed_fraction']['median']:.2f} %, p99 "
+                         f"{e['p99_us']['median']:.0f} us; naive sleep loop p99 {n['p99_us']['median']:.0f} us; "
+                         f"missed / empty x{_m(b['missed_fraction_over_empty'], '.2f')} (target <= 2), p99 / naive "
+                         f"x{_m(b['p99_over_naive'], '.2f')} (target <= 0.25); {met}"))
+        rows.append(("ratios", f"at {w['ratios_at_hz'] / 1e3:g} kHz (the default {w['default_hz'] / 1e3:g} kHz): "
+                               f"missed / empty x{_m(w['missed_fraction_over_empty'], '.2f')} (target <= 2); "
                                f"p99 / naive x{_m(w['p99_over_naive'], '.2f')} (target <= 0.25); proposed default "
                                f"{w['proposed_default_hz']} Hz; n={w['repeats']}, load "
                                f"{_load(w['loadavg_start'])}->{_load(w['loadavg_end'])}, sched {','.join(w['sched'])}"))
