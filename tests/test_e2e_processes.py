@@ -304,6 +304,10 @@ def test_cli_move_status_param_against_the_stack(e2e: _Fixture) -> None:
 def test_cli_record_writes_a_csv_of_a_step_response(e2e: _Fixture) -> None:
     out = e2e.tmp / "step.csv"
     with e2e.stack.positioner() as p:
+        # run alone, the stack is fresh and IDLE, where a relative move starts from the noisy
+        # present position, not from the status's target (0): hold first, then the base is exact
+        if p.status().mode == Mode.IDLE:
+            p.set_mode("auto")
         base = p.status().target_m
     r = e2e.cli("record", "--seconds", "1s", "--rate", "500Hz", "--move", "100nm", "--rel", str(out),
                 "--port", e2e.url, "--json")
