@@ -220,6 +220,8 @@ def test_client_moves_100nm_and_1mm(e2e: _Fixture) -> None:
 
 def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
     with e2e.stack.positioner() as p:
+        if p.status().mode == Mode.IDLE:  # run alone, the stack is fresh: a stop then stays IDLE
+            p.set_mode("auto")
         here = p.position
         p.stop()
         st = p.status()
