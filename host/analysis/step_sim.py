@@ -131,7 +131,12 @@ def simulate_step(
     board receives each command that many ticks after it was computed (the wall-clock loop's
     extra delay); ``delay_comp``: the firmware's ``fine.delay_comp`` (on by default, as there);
     ``plant_gain_scale``: the board's stage gain relative to the model the firmware's gains and
-    its delay compensation assume (``BoardConfig.plant_gain_scale``, 0.1-10)."""
+    its delay compensation assume (``BoardConfig.plant_gain_scale``, 0.1-10).
+
+    The loop never leaves fine mode here: a step beyond the fine reach from 0 V (about
+    +-142 nm at the +-150 V clamp on the nominal stage: the stage's static gain times 150 V)
+    ends clamped short of the target, and ``settle_time_s`` is None. In the firmware such a
+    target is a coarse move."""
     check_gains(kp, ki)
     check_tick(tick_hz)
     if not (substeps >= 1 and duration_s > 0.0 and math.isfinite(step_m)):
