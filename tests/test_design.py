@@ -302,3 +302,15 @@ def test_cli_design_without_the_delay_compensation(capsys: pytest.CaptureFixture
     pk, pi = r["proposed"]["kp_v_per_m"], r["proposed"]["ki_per_s"]
     step = d.simulate_step(pk, pi, 2000.0, duration_s=0.05, delay_ticks=1, delay_comp=False)
     assert r["proposed"]["step_100nm"]["overshoot_nm"] == pytest.approx(step.overshoot_m * 1e9, abs=1e-9)
+
+
+def test_a_step_beyond_the_fine_reach_ends_clamped_and_is_not_settled() -> None:
+    """The fine reach from 0 V is the stage's static gain times the 150 V clamp, ~142 nm:
+    140 nm settles, 150 nm stops at the reach with the output on the clamp (in the firmware
+    such a target is a coarse move)."""
+    inside = d.simulate_step(KP, KI, 20e3, step_m=140e-9)
+    assert inside.settle_time_s is not None and inside.settle_time_s < 1.5e-3
+    beyond = d.simulate_step(KP, KI, 20e3, step_m=150e-9)
+    assert beyond.settle_time_s is None and beyond.max_abs_voltage_v == pytest.approx(150.0)
+    assert beyond.x_m[-1] == pytest.approx(142.05e-9, abs=0.1e-9)
+    assert beyond.slip_events == 0
