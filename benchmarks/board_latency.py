@@ -25,7 +25,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from host.cli.stack import _connect_board, wall_tick_source  # noqa: E402
+from host.cli.firmware_server import _connect_board  # noqa: E402
+from host.cli.stack import wall_tick_source  # noqa: E402
 from host.stack.processes import Stack  # noqa: E402
 
 
