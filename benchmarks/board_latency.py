@@ -17,6 +17,7 @@ Both runs are interleaved ``--repeats`` times; the load average is printed with 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -57,10 +58,8 @@ def advance(tick_hz: float, seconds: float) -> dict[str, float]:
         k = 0
         while time.monotonic() < end:
             t0 = time.perf_counter()
-            try:
+            with contextlib.suppress(TimeoutError):
                 port.exchange(k * period, None)
-            except TimeoutError:
-                pass
             rtt.append(time.perf_counter() - t0)
             k += 1
             time.sleep(max(0.0, period - rtt[-1]))
@@ -82,10 +81,8 @@ def stream(tick_hz: float, seconds: float) -> dict[str, float]:
 
     def tick(t_s: float) -> None:
         c0 = time.thread_time_ns()
-        try:
+        with contextlib.suppress(TimeoutError):
             port.exchange(t_s, None)
-        except TimeoutError:
-            pass
         cpu[0] += time.thread_time_ns() - c0
 
     try:
