@@ -11,6 +11,8 @@ them from :func:`firmware_gains`, so one tick rate means one controller everywhe
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 __all__ = ["CHAPTER_GAINS_MIN_HZ", "DESIGNED_GAINS", "firmware_gains"]
 
 #: at and above this tick rate (Hz), with no extra loop delay, the chapter's gains are kept
@@ -43,7 +45,14 @@ def firmware_gains(tick_hz: float, delay_ticks: int | None = None) -> dict[str, 
     known = DESIGNED_GAINS.get((float(tick_hz), delay_ticks or 0))
     if known is not None:  # the design's answer, stored: it takes seconds (tests compare them)
         return {"fine.kp": known[0], "fine.ki": known[1]}
+    return dict(_proposed(float(tick_hz), delay_ticks or 0))
+
+
+@lru_cache(maxsize=64)
+def _proposed(tick_hz: float, delay_ticks: int) -> tuple[tuple[str, float], ...]:
+    """The design's proposal for a rate not stored, once per process (a sweep over rates
+    builds many stacks at each)."""
     from host.analysis.design import propose_fine_gains
 
-    kp, ki, _ = propose_fine_gains(tick_hz, delay_ticks=delay_ticks or 0)
-    return {"fine.kp": kp, "fine.ki": ki}
+    kp, ki, _ = propose_fine_gains(tick_hz, delay_ticks=delay_ticks)
+    return (("fine.kp", float(kp)), ("fine.ki", float(ki)))
