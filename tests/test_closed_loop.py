@@ -222,10 +222,7 @@ def test_wall_clock_tick_rates_in_lockstep_reach_every_target(tick_hz: float) ->
     """The firmware process runs at 1-2 kHz with gains designed for that rate; at such
     ticks a 1-10 kHz sawtooth runs several periods per sample, so the coarse loop caps its
     travel per tick and estimates x_sub from the periodic response (no aliasing)."""
-    from host.cli.stack import firmware_gains
-
-    report, _ = run_moves([100e-9, 1e-3, 0.5e-3, 0.0, -2e-3, 10e-6], tick_hz=tick_hz,
-                          params=firmware_gains(tick_hz), seed=1)
+    report, _ = run_moves([100e-9, 1e-3, 0.5e-3, 0.0, -2e-3, 10e-6], tick_hz=tick_hz, seed=1)  # designed gains
     assert len(report["targets"]) == 6
     _check_arrivals(report, coarse=True)
     assert report["handovers_to_fine"] == 5 and report["handovers_to_coarse"] == 0

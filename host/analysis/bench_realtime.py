@@ -25,6 +25,7 @@ p99(naive@R). The top-level ratios are those at the default rate (``ratios_at_hz
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -202,7 +203,7 @@ def rate_ratios(runs: dict[str, list[dict[str, Any]]], rate: float,
         [max(e["missed_fraction"], 1.0 / max(1, e["ticks"] + e["missed_ticks"])) for e in empty])
     p99_over_naive = ratio_summary([f["p99_us"] for f in fw], [max(n["p99_us"], 1e-3) for n in naive])
     missed = statistics.median(f["missed_fraction"] for f in fw)
-    settles = [f["settle_ms_median"] for f in fw if f["settle_ms_median"] == f["settle_ms_median"]]  # not NaN
+    settles = [f["settle_ms_median"] for f in fw if not math.isnan(f["settle_ms_median"])]
     settle = statistics.median(settles) if settles else float("nan")
     return {
         "missed_fraction": missed, "settle_ms_median": settle,

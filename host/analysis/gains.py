@@ -11,9 +11,10 @@ them from :func:`firmware_gains`, so one tick rate means one controller everywhe
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from functools import lru_cache
 
-__all__ = ["CHAPTER_GAINS_MIN_HZ", "DESIGNED_GAINS", "firmware_gains"]
+__all__ = ["CHAPTER_GAINS_MIN_HZ", "DESIGNED_GAINS", "firmware_gains", "with_designed_gains"]
 
 #: at and above this tick rate (Hz), with no extra loop delay, the chapter's gains are kept
 CHAPTER_GAINS_MIN_HZ = 10_000.0
@@ -46,6 +47,20 @@ def firmware_gains(tick_hz: float, delay_ticks: int | None = None) -> dict[str, 
     if known is not None:  # the design's answer, stored: it takes seconds (tests compare them)
         return {"fine.kp": known[0], "fine.ki": known[1]}
     return dict(_proposed(float(tick_hz), delay_ticks or 0))
+
+
+def with_designed_gains(tick_hz: float, params: Mapping[str | int, float] | None,
+                        delay_ticks: int | None = None) -> dict[str | int, float]:
+    """``params`` (parameter overrides by name or id) over :func:`firmware_gains` for
+    ``tick_hz`` (Hz) and ``delay_ticks``: a gain the caller names, by either key, wins, and
+    no parameter ends up under two keys."""
+    from protocol.params import param
+
+    given = {param(k).name for k in (params or {})}
+    merged: dict[str | int, float] = {k: v for k, v in firmware_gains(tick_hz, delay_ticks).items()
+                                      if k not in given}
+    merged.update(params or {})
+    return merged
 
 
 @lru_cache(maxsize=64)

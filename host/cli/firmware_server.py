@@ -23,7 +23,7 @@ import sys
 import time
 from typing import Any
 
-from host.analysis.gains import firmware_gains
+from host.analysis.gains import with_designed_gains
 from host.cli.common import CliError
 from host.cli.stack import (
     LOCKSTEP_TICK_HZ,
@@ -183,9 +183,7 @@ def cmd_firmware(args: argparse.Namespace) -> int:
         raise CliError("--board URL is required (the board's pty path, socket:// or can: URL)")
     listen = args.listen or cfg.firmware_listen or "socket://127.0.0.1:0"
     node_given = args.node_id if args.node_id is not None else cfg.firmware_node_id
-    params: dict[str | int, float] = {}
-    params.update(firmware_gains(tick, wall_delay_ticks(tick) if board_io == "stream" else None))
-    params.update(cfg.firmware_params)
+    params = with_designed_gains(tick, cfg.firmware_params, wall_delay_ticks(tick) if board_io == "stream" else None)
     logging.basicConfig(level=logging.WARNING, format="firmware: %(message)s", stream=sys.stderr)
     token = _firmware_token(args.token_file)
     # host side first, so a bad --listen fails before the board is touched

@@ -24,12 +24,11 @@ from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, Drive
 from firmware_py.clocks import VirtualClock
 from firmware_py.executive import Executive
 from firmware_py.firmware import Firmware, Phase
-from host.analysis.gains import firmware_gains
+from host.analysis.gains import with_designed_gains
 from host.sim.metrics import DEFAULT_DWELL_S, SegmentTracker, v_max_m_per_s
 from protocol.enums import ErrorCode, Mode
 from protocol.links.inprocess import InProcessLink
 from protocol.messages import Role
-from protocol.params import param as protocol_param
 from protocol.peer import Peer
 from virtual_board import BoardConfig, VirtualBoard
 from virtual_board.board import DriveRefused
@@ -105,15 +104,6 @@ def connect_board(board: VirtualBoard) -> tuple[Peer, BoardServer]:
     return fw_peer, server
 
 
-def with_designed_gains(tick_hz: float, params: Mapping[str | int, float] | None) -> dict[str | int, float]:
-    """``params`` (by name or id) over the gains designed for ``tick_hz`` (Hz): a gain the
-    caller names, by either key, wins."""
-    given = {protocol_param(k).name for k in (params or {})}
-    merged: dict[str | int, float] = {k: v for k, v in firmware_gains(tick_hz).items() if k not in given}
-    merged.update(params or {})
-    return merged
-
-
 def build_lockstep(
     *,
     tick_hz: float = 20_000.0,
@@ -131,7 +121,7 @@ def build_lockstep(
     ``drive_refresh_s``: how often the board port re-sends an unchanged drive (s, 0 = every tick);
     ``jitter``, ``missed_tick_rate`` and ``stalls`` ((t_s, duration_s) pairs, s) go to the
     :class:`~firmware_py.clocks.VirtualClock`. Below 10 kHz the firmware gets the fine gains
-    designed for ``tick_hz`` (:func:`host.analysis.gains.firmware_gains`, as ``stickslip up
+    designed for ``tick_hz`` (:func:`host.analysis.gains.with_designed_gains`, as ``stickslip up
     --lockstep --tick-hz`` gives it) unless ``params`` names them."""
     params = with_designed_gains(tick_hz, params)
     cfg = replace(board_config or BoardConfig(), noise_rms_m=noise_m)

@@ -303,7 +303,7 @@ class CanStack:
         pace: float | None = LOCKSTEP_PACE,
         board_config: BoardConfig | None = None,
     ) -> None:
-        from host.analysis.gains import firmware_gains
+        from host.analysis.gains import with_designed_gains
 
         self.interface_channel = interface_channel
         if nodes is not None:
@@ -320,8 +320,7 @@ class CanStack:
         self.tick_hz = float(tick_hz) if tick_hz is not None else (LOCKSTEP_TICK_HZ if lockstep else WALL_TICK_HZ)
         self.seed = seed
         self.pace = pace
-        self._params: dict[str | int, float] = {k: float(v) for k, v in firmware_gains(self.tick_hz).items()}
-        self._params.update(params or {})
+        self._params = with_designed_gains(self.tick_hz, params)
         cfg = board_config or BoardConfig()
         if noise_m is not None:
             cfg = replace(cfg, noise_rms_m=noise_m)
