@@ -57,12 +57,19 @@ from protocol.messages import Message, Role, make
 from protocol.params import PARAMS, SAFETY_PARAMS, outside_safe_range, validate_value
 from protocol.peer import Handler, HandlerResult, Peer
 
-__all__ = ["FirmwareServer", "HostSession", "HOST_MESSAGES_PER_TICK", "MAX_HOST_CLIENTS", "TOKEN_BITS"]
+__all__ = ["FirmwareServer", "HostSession", "HOST_MESSAGES_PER_TICK", "HOST_MESSAGES_BEFORE_CONTROL", "MAX_HOST_CLIENTS",
+           "TOKEN_BITS"]
 
 #: host messages processed per tick at most, over all connections (each gets an equal
 #: share, at least 2); the rest waits for the next tick. At 2 kHz that is 16,000 a
 #: second, far above any client's need, and bounded work per tick.
 HOST_MESSAGES_PER_TICK = 8
+#: of those, read before the control tick at most (each connection up to 2, in turn):
+#: :meth:`FirmwareServer.tick_before_control`. Two take a pipelined GET_STATUS + MOVE_ABS,
+#: so a setpoint acts in the tick it arrived before; read after control it waited a whole
+#: tick more (0.5 ms at 2 kHz, BENCHMARKS.md "Real-time firmware"). Few, so a flooding
+#: client delays the control tick by two messages' handling at most
+HOST_MESSAGES_BEFORE_CONTROL = 4
 #: host connections served at once; one more is closed at once (and logged)
 MAX_HOST_CLIENTS = 8
 #: a stack token is this many random bits (SESSION token_hi:token_lo)
@@ -148,6 +155,8 @@ class FirmwareServer:
         self._next_telemetry = 0.0
         self._next_heartbeat = 0.0
         self._count = 0
+        #: messages :meth:`tick_before_control` read in this tick (counted against the budget)
+        self._read_in = 0
         #: connections closed (lost, refused or closed by the client)
         self.disconnects = 0
         #: connections refused because :data:`MAX_HOST_CLIENTS` were served
@@ -217,26 +226,48 @@ class FirmwareServer:
         return self._controller
 
     # ------------------------------------------------------------------ task
+    def tick_before_control(self, t_s: float) -> None:
+        """Read the first host messages of this tick before the control tick runs (an
+        executive task ahead of control): up to 2 a connection, at most
+        :data:`HOST_MESSAGES_BEFORE_CONTROL` in all. A setpoint that arrived since the last
+        tick acts in this one. :meth:`tick` reads the rest of the tick's budget after control."""
+        self._read_in = self._pump(2, HOST_MESSAGES_BEFORE_CONTROL)
+
     def tick(self, t_s: float) -> None:
-        """Process arrived host messages and send due telemetry (an executive task)."""
+        """Process arrived host messages and send due telemetry (an executive task, after
+        control): the tick's budget of :data:`HOST_MESSAGES_PER_TICK` less what
+        :meth:`tick_before_control` read, each connection an equal share (at least 2)."""
         if not self.sessions:
+            self._read_in = 0
             return
-        share = max(2, HOST_MESSAGES_PER_TICK // len(self.sessions))
+        left = max(0, HOST_MESSAGES_PER_TICK - self._read_in)
+        self._read_in = 0
+        if left:
+            self._pump(max(2, HOST_MESSAGES_PER_TICK // len(self.sessions)), left)
+        if self.sessions:
+            self._stream(t_s)
+
+    def _pump(self, share: int, total: int) -> int:
+        """Dispatch up to ``share`` messages of each connection in turn, ``total`` in all;
+        return how many were read."""
+        read = 0
         for s in list(self.sessions):
+            if read >= total:
+                break
             try:
                 # every answer of this pass in one write on a byte stream (a pipelined
                 # GET_STATUS + MOVE_ABS: one wakeup of the client, not two)
                 with s.peer.link.batch():
-                    for _ in range(share):  # a budget: a flooder cannot starve control
+                    for _ in range(min(share, total - read)):  # a budget: a flooder cannot starve control
                         if not s.peer.pump(max_messages=1) or s.doomed:
                             break  # (one at a time: nothing after a wrong token is read)
+                        read += 1
             except (LinkClosed, LinkError) as exc:
                 self._close(s, f"link closed: {exc}")
                 continue
             if s.doomed:
                 self._close(s, "wrong token")
-        if self.sessions:
-            self._stream(t_s)
+        return read
 
     def _close(self, s: HostSession, why: str, *, stop_orphan: bool = True) -> None:
         log.warning("%s closed: %s", s.name, why)

@@ -178,6 +178,8 @@ class FirmwareRuntime:
         self.server = FirmwareServer(firmware, node_id=node_id, token=token if listener.tcp is not None else None)
         self.executive = Executive(clock)
         firmware.use_executive(self.executive)
+        # a setpoint that arrived since the last tick is read first and acts in this one
+        self.executive.add_task("host_in", self.server.tick_before_control, period_ticks=1, priority=-10)
         self.executive.add_task("control", firmware.tick, period_ticks=1, priority=0)
         post = getattr(firmware.board, "post", None)
         if post is not None:  # a streaming port: the drive leaves as soon as it is computed

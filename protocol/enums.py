@@ -164,5 +164,6 @@ class TimingTask(IntEnum):
     HOST = 2  #: host messages in, status and telemetry out (budgeted per tick)
     ACCEPT = 3  #: new host connections
     HOUSEKEEPING = 4  #: garbage collection out of the tick, the missed-tick watch
+    HOST_IN = 5  #: the tick's first host messages, read before control (a setpoint acts in that tick)
     OTHER = 254  #: a task without a name of its own here
     EXECUTIVE = 255  #: the row is about the executive as a whole, not one task

@@ -87,14 +87,15 @@ def test_live_timing_is_consistent_and_a_fine_step_is_reached_on_truth(stack: St
     period_s = 1.0 / RATE
     for tm in (t0, t1):
         names = [t.name for t in tm.tasks]
-        assert names == ["control", "board_out", "host", "accept", "housekeeping"]
-        control, out, host = tm.task("control"), tm.task("board_out"), tm.task("host")
-        assert control is not None and out is not None and host is not None
-        # one snapshot, taken inside a slot's host task: the tasks of period 1 ran in every
-        # executed slot, those before the host task in this one too (not yet counted a tick)
-        assert host.calls == tm.ticks
-        for task in (control, out):
-            assert task.calls == tm.ticks + 1
+        assert names == ["host_in", "control", "board_out", "host", "accept", "housekeeping"]
+        host_in, control, out, host = (tm.task(n) for n in ("host_in", "control", "board_out", "host"))
+        assert host_in is not None and control is not None and out is not None and host is not None
+        # one snapshot, taken inside the host task that read the request (host_in before
+        # control, or host after it; its own call is not yet counted): the tasks of period 1
+        # ran in every executed slot, and those before the answering one in this slot too
+        # (not yet counted a tick)
+        calls = [t.calls - tm.ticks for t in (host_in, control, out, host)]
+        assert calls in ([0, 0, 0, 0], [1, 1, 1, 0]), calls
         assert 0.0 <= tm.lateness_p50_s <= tm.lateness_p99_s <= tm.lateness_max_s < period_s
         assert 0 <= tm.stale_ticks <= control.calls
         assert 0.0 < control.mean_s <= control.max_s

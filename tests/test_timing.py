@@ -116,7 +116,7 @@ def test_client_timing_agrees_with_the_executive() -> None:
         assert tm is not None
         # the request itself runs in a host task of a slot: at most that slot apart
         assert abs(tm.ticks - ex.ticks_run) <= 1 and tm.missed_ticks == 0 and tm.overruns == 0
-        assert [t.name for t in tm.tasks] == ["control", "host"]
+        assert [t.name for t in tm.tasks] == ["host_in", "control", "host"]
         control = tm.task("control")
         assert control is not None and abs(control.calls - tm.ticks) <= 1
         assert 0.0 < control.mean_s <= control.max_s
