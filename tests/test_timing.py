@@ -727,3 +727,46 @@ def test_a_stack_runs_sched_fifo_only_when_asked_and_where_permitted() -> None:
     assert "SCHED_FIFO" not in default.logs["firmware"] + default.logs["board"]
     with Stack(extra_board=("--fifo", "0"), extra_firmware=("--fifo", "0")) as none:
         assert [os.sched_getscheduler(pid) for pid in none.pids] == [os.SCHED_OTHER] * 2
+
+
+@pytest.mark.parametrize("read_before_control", [True, False])
+def test_a_setpoint_read_before_control_acts_in_the_tick_it_arrived_before(read_before_control: bool) -> None:
+    """The runtime's host_in task (firmware_py/runtime.py) reads a MOVE_ABS that arrived
+    since the last tick before the control tick runs, so that tick's drive already steers to
+    it; read only after control (the order before), the drive of that tick is still the hold's."""
+    from firmware_py.host_server import FirmwareServer
+    from host.sim.lockstep import build_lockstep
+    from protocol.links.inprocess import InProcessLink
+
+    hz = 2_000.0
+    stack = build_lockstep(seed=4, tick_hz=hz)
+    server = FirmwareServer(stack.firmware)
+    ex = stack.executive
+    if read_before_control:
+        ex.add_task("host_in", server.tick_before_control, period_ticks=1, priority=-10)
+    ex.add_task("host", server.tick, period_ticks=1, priority=10)
+    host_end, fw_end = InProcessLink.pair("t")  # queued: a frame waits for a host task to read it
+    server.attach(fw_end)
+    host = Peer(host_end, role=Role.HOST)
+    try:
+        host.command_nowait("SET_MODE", mode=Mode.AUTO)
+        ex.run(40)  # holding where it is
+        fw = stack.firmware
+        hold = fw.drive
+        assert isinstance(hold, DriveDC) and fw.status().mode == Mode.AUTO
+        host.command_nowait("MOVE_ABS", position=fw.status().target_m + 100e-9)
+        ex.run(1)
+        drive = fw.drive
+        assert isinstance(drive, DriveDC)
+        # the step's first drive: ~Kp x 100 nm, which the limiter (R T = 500 V) leaves alone
+        if read_before_control:
+            assert drive.volts - hold.volts > 20.0, (hold, drive)
+        else:
+            assert abs(drive.volts - hold.volts) < 1.0, (hold, drive)
+            ex.run(1)
+            later = fw.drive
+            assert isinstance(later, DriveDC) and later.volts - hold.volts > 20.0  # one tick later
+    finally:
+        host.close()
+        server.detach()
+        stack.close()
