@@ -6,7 +6,9 @@ writes the variant's parameters, sets AUTO and judges ``--steps`` setpoint chang
 :func:`host.sim.truth.judge_move`. A variant (``--variants``, comma-separated) is
 ``COMP-GAINS[-2dof]``: COMP ``comp`` (``fine.delay_comp`` 1, the default) or ``plain`` (0);
 GAINS ``new`` (the stored 2 kHz gains), ``old`` (2.611e8 V/m, 2307 1/s: those stored before
-the compensation) or ``static`` (1.928e8 V/m, 3106 1/s: those of its first, static version); ``-2dof`` selects the 2-DOF controller; ``-seq`` makes the client read the status
+the compensation), ``static`` (1.928e8 V/m, 3106 1/s: those of its first, static version),
+``d0`` (3.729e8, 2850: the design's for no extra delay) or ``s115`` (6.744e8, 1926: scored
+on a stage 15 % rather than 30 % stronger than the model); ``-2dof`` selects the 2-DOF controller; ``-seq`` makes the client read the status
 and wait for it before each move, as it did before it pipelined the move behind the status
 (its ``last_status`` is forgotten before each move). ``plain-old`` is the firmware as it
 was on 2026-12-21 before the compensation, ``comp-new`` the defaults.
@@ -32,7 +34,10 @@ from host.stack.processes import Stack
 
 #: 2 kHz gains (Kp V/m, Ki 1/s) other than the stored ones: ``old``, stored before the
 #: compensation; ``static``, stored with its first (static-gain) version
-GAINS = {"old": (261095553.7830096, 2306.5422945057817), "static": (192814595.59712362, 3106.3723619080997)}
+GAINS = {"old": (261095553.7830096, 2306.5422945057817), "static": (192814595.59712362, 3106.3723619080997),
+         # the design's pick for no extra delay (lock-step's), and the pick scored on a stage
+         # 15 % (not 30 %) stronger than the model: 2026-12-24's comparison (BENCHMARKS.md)
+         "d0": (372931354.674489, 2850.2812477267244), "s115": (674428471.9392116, 1926.2697071135085)}
 
 
 def run(variant: str, steps: int, step_m: float) -> dict[str, Any]:

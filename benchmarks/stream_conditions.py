@@ -148,7 +148,7 @@ def run(conditions: set[str], controller: str, seed: int, steps: int, args: argp
         compute_s=args.compute_us * 1e-6 if "dlat" in conditions else 0.0)
     port.sync = "sync" in conditions
     fw = Firmware(port, tick_hz=WALL_TICK_HZ)
-    kp, ki = DESIGNED_GAINS[(WALL_TICK_HZ, wall_delay_ticks(WALL_TICK_HZ))]
+    kp, ki = args.gains if args.gains else DESIGNED_GAINS[(WALL_TICK_HZ, wall_delay_ticks(WALL_TICK_HZ))]
     for name, value in (("fine.kp", kp), ("fine.ki", ki), ("fine.controller", 1 if controller == "2dof" else 0)):
         assert fw.set_param(param(name).id, value) is ErrorCode.OK, name
     assert fw.set_mode(Mode.FINE) is ErrorCode.OK
@@ -205,6 +205,8 @@ def main() -> None:
     ap.add_argument("--lateness-us", type=float, default=30.0)
     ap.add_argument("--spike-rate", type=float, default=0.02)
     ap.add_argument("--phase-us", type=float, default=None, help="phase: this one (us after the tick), not a random one")
+    ap.add_argument("--gains", type=lambda t: tuple(float(x) for x in t.split(",")), default=None, metavar="KP,KI",
+                    help="fine.kp (V/m), fine.ki (1/s) (default: the stored 2 kHz wall-clock gains)")
     args = ap.parse_args()
     for controller in args.controllers.split(","):
         for cond in args.conditions.split(","):

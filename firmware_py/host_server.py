@@ -155,8 +155,10 @@ class FirmwareServer:
         self._next_telemetry = 0.0
         self._next_heartbeat = 0.0
         self._count = 0
-        #: messages :meth:`tick_before_control` read in this tick (counted against the budget)
+        #: messages :meth:`tick_before_control` read in this tick (counted against the budget),
+        #: and whether it left every connection empty (then :meth:`tick` reads nothing more)
         self._read_in = 0
+        self._drained = False
         #: connections closed (lost, refused or closed by the client)
         self.disconnects = 0
         #: connections refused because :data:`MAX_HOST_CLIENTS` were served
@@ -230,29 +232,36 @@ class FirmwareServer:
         """Read the first host messages of this tick before the control tick runs (an
         executive task ahead of control): up to 2 a connection, at most
         :data:`HOST_MESSAGES_BEFORE_CONTROL` in all. A setpoint that arrived since the last
-        tick acts in this one. :meth:`tick` reads the rest of the tick's budget after control."""
-        self._read_in = self._pump(2, HOST_MESSAGES_BEFORE_CONTROL)
+        tick acts in this one. :meth:`tick` reads the rest of the tick's budget after control,
+        if this left any connection unread or undrained (so an idle link costs one read a
+        tick, not two: a read is ~4 us of the tick)."""
+        self._read_in, more = self._pump(2, HOST_MESSAGES_BEFORE_CONTROL)
+        self._drained = not more
 
     def tick(self, t_s: float) -> None:
         """Process arrived host messages and send due telemetry (an executive task, after
         control): the tick's budget of :data:`HOST_MESSAGES_PER_TICK` less what
-        :meth:`tick_before_control` read, each connection an equal share (at least 2)."""
+        :meth:`tick_before_control` read, each connection an equal share (at least 2);
+        nothing to read when that drained every connection."""
+        read_in, drained = self._read_in, self._drained
+        self._read_in, self._drained = 0, False
         if not self.sessions:
-            self._read_in = 0
             return
-        left = max(0, HOST_MESSAGES_PER_TICK - self._read_in)
-        self._read_in = 0
-        if left:
+        left = max(0, HOST_MESSAGES_PER_TICK - read_in)
+        if left and not drained:
             self._pump(max(2, HOST_MESSAGES_PER_TICK // len(self.sessions)), left)
         if self.sessions:
             self._stream(t_s)
 
-    def _pump(self, share: int, total: int) -> int:
+    def _pump(self, share: int, total: int) -> tuple[int, bool]:
         """Dispatch up to ``share`` messages of each connection in turn, ``total`` in all;
-        return how many were read."""
+        return how many were read, and whether a connection may hold more (its share or the
+        total ran out before its link was empty, or it was not reached)."""
         read = 0
+        more = False
         for s in list(self.sessions):
             if read >= total:
+                more = True
                 break
             try:
                 # every answer of this pass in one write on a byte stream (a pipelined
@@ -262,12 +271,14 @@ class FirmwareServer:
                         if not s.peer.pump(max_messages=1) or s.doomed:
                             break  # (one at a time: nothing after a wrong token is read)
                         read += 1
+                    else:
+                        more = True  # the budget ended, not the link's messages
             except (LinkClosed, LinkError) as exc:
                 self._close(s, f"link closed: {exc}")
                 continue
             if s.doomed:
                 self._close(s, "wrong token")
-        return read
+        return read, more
 
     def _close(self, s: HostSession, why: str, *, stop_orphan: bool = True) -> None:
         log.warning("%s closed: %s", s.name, why)
