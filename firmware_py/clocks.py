@@ -13,10 +13,8 @@ started; the difference is the tick's lateness (SPEC §6).
   descheduled, as a loaded machine or a debugger does) make the next tick come later.
   Bit-for-bit deterministic for a given seed.
 * :class:`WallClock` -- real time on ``time.perf_counter_ns``: sleeps until shortly before
-  the deadline, then spins, so lateness is the machine's true scheduling jitter. How long
-  before is fixed, or learnt (``max_spin_ns``): the 99th percentile of this machine's own
-  sleep overshoot (:class:`OvershootQuantile`), which is 5-150 us depending on the host.
-  Hold 1-2 kHz on a laptop; 20 kHz is a lock-step rate.
+  the deadline, then spins, so lateness is the machine's true scheduling jitter. Hold
+  1-2 kHz on a laptop; 20 kHz is a lock-step rate.
 """
 
 from __future__ import annotations
@@ -27,7 +25,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterable
 
-__all__ = ["TickSource", "VirtualClock", "WallClock", "OvershootQuantile"]
+__all__ = ["TickSource", "VirtualClock", "WallClock"]
 
 
 def _period_ns(tick_hz: float) -> int:
@@ -147,90 +145,33 @@ def _set_timer_slack(ns: int) -> bool:
         return False
 
 
-class OvershootQuantile:
-    """A running estimate of a high quantile of a sleep's overshoot (ns): how much later than
-    asked a ``time.sleep`` returns on this machine (timer slack, a hypervisor's timer, a
-    wake-up that waits for a busy CPU).
-
-    Stochastic approximation: each observation above the estimate raises it by ``step_ns *
-    q``, each at or below lowers it by ``step_ns * (1 - q)``, so it settles where a fraction
-    ``q`` of the observations lie below it, and follows a machine whose load changes (one
-    outlier moves it by ``step_ns`` at most). Bounded to ``[low_ns, high_ns]``. No clock, no
-    randomness: the same observations give the same estimate."""
-
-    def __init__(self, q: float = 0.99, step_ns: float = 2_000.0, low_ns: float = 0.0,
-                 high_ns: float = 1e9, start_ns: float | None = None) -> None:
-        if not 0.5 <= q < 1.0:
-            raise ValueError(f"quantile {q!r} outside [0.5, 1)")
-        if not (step_ns > 0.0 and 0.0 <= low_ns <= high_ns):
-            raise ValueError("need step_ns > 0 and 0 <= low_ns <= high_ns")
-        self.q = float(q)
-        self._up = float(step_ns) * self.q
-        self._down = float(step_ns) * (1.0 - self.q)
-        self.low_ns = float(low_ns)
-        self.high_ns = float(high_ns)
-        self.value_ns = min(self.high_ns, max(self.low_ns, self.low_ns if start_ns is None else float(start_ns)))
-        self.count = 0
-
-    def observe(self, overshoot_ns: float) -> float:
-        """Take one overshoot (ns) and return the new estimate (ns)."""
-        v = self.value_ns + self._up if overshoot_ns > self.value_ns else self.value_ns - self._down
-        self.value_ns = v = min(self.high_ns, max(self.low_ns, v))
-        self.count += 1
-        return v
-
-
 class WallClock(TickSource):
     """Real time: hybrid sleep + spin on ``time.perf_counter_ns``.
 
     ``spin_ns``: the final stretch before a deadline is spun rather than slept (OS sleep
-    granularity is ~50-100 us on Linux); default 200 us. ``max_spin_ns`` (> ``spin_ns``): the
-    stretch is learnt instead, between the two: the 99th percentile of this clock's own
-    sleep overshoots (:class:`OvershootQuantile`, ``spin`` says what it is now), plus 5 us, so
-    that ~99 % of the wake-ups come before the deadline whatever this host's timers do; the
-    price is the CPU the spin takes. ``timer_slack_ns``: the thread's timer slack is set to
-    this (Linux ``PR_SET_TIMERSLACK``; None: left at the OS default, 50 us), so that a sleep
-    ends closer to when it was asked to (``slack_set`` says whether it took).
+    granularity is ~50-100 us on Linux); default 200 us. ``timer_slack_ns``: the thread's
+    timer slack is set to this (Linux ``PR_SET_TIMERSLACK``; None: left at the OS default,
+    50 us), so that a sleep ends closer to when it was asked to (``slack_set`` says whether
+    it took).
     """
 
-    #: the learnt spin covers the overshoot's estimate plus this (ns)
-    SPIN_GUARD_NS = 5_000
-
-    def __init__(self, tick_hz: float = 1_000.0, spin_ns: int = 200_000, timer_slack_ns: int | None = None,
-                 max_spin_ns: int | None = None) -> None:
+    def __init__(self, tick_hz: float = 1_000.0, spin_ns: int = 200_000, timer_slack_ns: int | None = None) -> None:
         super().__init__(tick_hz)
         if spin_ns < 0:
             raise ValueError("spin_ns must be >= 0")
         if timer_slack_ns is not None and timer_slack_ns < 1:
             raise ValueError("timer_slack_ns must be >= 1 ns")
-        if max_spin_ns is not None and not spin_ns < max_spin_ns < self.period_ns:
-            raise ValueError(f"max_spin_ns {max_spin_ns!r} must lie between spin_ns and the period")
         self.spin_ns = int(spin_ns)
-        self.max_spin_ns = None if max_spin_ns is None else int(max_spin_ns)
-        self._overshoot = None if max_spin_ns is None else OvershootQuantile(
-            low_ns=max(0, spin_ns - self.SPIN_GUARD_NS), high_ns=max_spin_ns - self.SPIN_GUARD_NS)
         self.slack_set = _set_timer_slack(timer_slack_ns) if timer_slack_ns is not None else False
         self._origin = time.perf_counter_ns()
-
-    @property
-    def spin(self) -> int:
-        """The stretch before a deadline spun now (ns): ``spin_ns``, or the learnt one."""
-        o = self._overshoot
-        return self.spin_ns if o is None else int(o.value_ns) + self.SPIN_GUARD_NS
 
     def now_ns(self) -> int:
         return time.perf_counter_ns() - self._origin
 
     def wait_until(self, deadline_ns: int) -> int:
-        o = self._overshoot
-        spin = self.spin_ns if o is None else int(o.value_ns) + self.SPIN_GUARD_NS
         remaining = deadline_ns - self.now_ns()
-        if remaining > spin:
-            wake = deadline_ns - spin
-            time.sleep((remaining - spin) * 1e-9)
-            now = self.now_ns()
-            if o is not None:
-                o.observe(now - wake)
+        if remaining > self.spin_ns:
+            time.sleep((remaining - self.spin_ns) * 1e-9)
         now = self.now_ns()
         while now < deadline_ns:
             now = self.now_ns()

@@ -5,10 +5,9 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
-import numpy as np
 import pytest
 
-from firmware_py.clocks import OvershootQuantile, VirtualClock, WallClock
+from firmware_py.clocks import VirtualClock, WallClock
 from firmware_py.executive import Executive, ExecutiveStats, LatenessStats, OverrunEvent, TaskError
 
 P_NS = 50_000  # 20 kHz
@@ -163,53 +162,6 @@ def test_wall_clock_holds_1khz_roughly() -> None:
     assert stats.slots == 100 and stats.ticks_run + stats.missed_ticks == 100
     assert seen[-1] >= 0.09 - 1e-9
     assert stats.lateness_p50_ns < 1_000_000  # tolerant: half a period would already be bad
-
-
-def test_the_overshoot_quantile_settles_on_the_99th_percentile_and_stays_in_bounds() -> None:
-    rng = np.random.default_rng(7)
-    draws = rng.exponential(40_000.0, 40_000)  # ns: a host whose sleeps end 40 us late on average
-    q = OvershootQuantile(step_ns=2_000.0, low_ns=25_000.0, high_ns=1e6)
-    for x in draws:
-        q.observe(float(x))
-    true_p99 = float(np.quantile(draws, 0.99))  # 184 us
-    assert abs(q.value_ns - true_p99) < 0.1 * true_p99, (q.value_ns, true_p99)
-    assert q.count == draws.size
-    # a lighter machine: it follows down, never below its floor; one outlier moves it by one step
-    for _ in range(200_000):
-        q.observe(1_000.0)
-    assert q.value_ns == 25_000.0
-    assert q.observe(1e9) == pytest.approx(25_000.0 + 0.99 * 2_000.0)
-    capped = OvershootQuantile(low_ns=0.0, high_ns=50_000.0)
-    for _ in range(10_000):
-        capped.observe(1e6)
-    assert capped.value_ns == 50_000.0
-    for bad in ({"q": 0.3}, {"q": 1.0}, {"step_ns": 0.0}, {"low_ns": 5.0, "high_ns": 1.0}):
-        with pytest.raises(ValueError):
-            OvershootQuantile(**bad)
-
-
-@pytest.mark.wallclock
-def test_a_wall_clock_learns_a_spin_that_covers_its_sleeps_overshoot(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Sleeps that end 80 us late (on top of what the machine adds) teach the clock to spin at
-    least that long, within its bounds; a fixed clock keeps its spin."""
-    import firmware_py.clocks as clocks
-
-    real_sleep = clocks.time.sleep
-    monkeypatch.setattr(clocks.time, "sleep", lambda s: real_sleep(s + 80e-6))
-    learnt = WallClock(1_000.0, spin_ns=30_000, timer_slack_ns=1_000, max_spin_ns=300_000)
-    fixed = WallClock(1_000.0, spin_ns=30_000)
-    assert learnt.spin == 30_000 and fixed.spin == 30_000
-    for clock in (learnt, fixed):
-        ex = Executive(clock)
-        ex.add_task("t", lambda t: None)
-        stats = ex.run(300)
-        assert stats.ticks_run + stats.missed_ticks == 300
-    assert 80_000 + WallClock.SPIN_GUARD_NS <= learnt.spin <= 300_000, learnt.spin
-    assert fixed.spin == 30_000
-    with pytest.raises(ValueError):
-        WallClock(1_000.0, spin_ns=30_000, max_spin_ns=20_000)
-    with pytest.raises(ValueError):
-        WallClock(1_000.0, spin_ns=30_000, max_spin_ns=1_000_000)
 
 
 def test_period_one_tasks_count_missed_releases_and_join_mid_run() -> None:

@@ -48,11 +48,6 @@ LOCKSTEP_TICK_HZ = 20_000.0
 #: slack at 1 us a sleep ends ~10-60 us late, and a short spin leaves the CPU to the board
 #: process and the rest of a shared machine (measured: BENCHMARKS.md "Real-time firmware")
 WALL_SPIN_NS = 30_000
-#: ... at least. Where this host's sleeps end later (2026-12-24's evening host: 50 us late at
-#: the median, 150 us at p99, timer slack 1 us), the source learns the stretch from its own
-#: overshoots (``WallClock(max_spin_ns=...)``), up to this or 30 % of the period, whichever is
-#: less (a spin is CPU the board process and the client do not get)
-WALL_MAX_SPIN_NS = 150_000
 #: the wall-clock firmware asks for this SCHED_OTHER time slice (us; ``firmware --slice-us``):
 #: on Linux >= 6.12 (EEVDF) a short slice lets its wake-ups take a CPU from the board process
 #: and the client (default slices 0.7-3 ms) sooner; it needs no privilege, unlike SCHED_FIFO.
@@ -124,13 +119,10 @@ def _load_config(args: argparse.Namespace) -> Any:
 
 def wall_tick_source(tick_hz: float) -> Any:
     """The wall-clock firmware's tick source: sleep with a 1 us timer slack, spin the last
-    :data:`WALL_SPIN_NS` or, learnt, up to :data:`WALL_MAX_SPIN_NS` or 30 % of the period
-    (fixed where that is no longer; the benchmark's empty task uses the same source)."""
+    :data:`WALL_SPIN_NS` (the benchmark's empty task and naive loop use the same one)."""
     from firmware_py.clocks import WallClock
 
-    cap = min(WALL_MAX_SPIN_NS, int(0.3e9 / tick_hz))
-    return WallClock(tick_hz, spin_ns=WALL_SPIN_NS, timer_slack_ns=1_000,
-                     max_spin_ns=cap if cap > WALL_SPIN_NS else None)
+    return WallClock(tick_hz, spin_ns=WALL_SPIN_NS, timer_slack_ns=1_000)
 
 
 def wall_delay_ticks(tick_hz: float) -> int:
