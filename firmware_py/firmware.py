@@ -135,6 +135,7 @@ MIN_SAWTOOTH_HZ = next(f.scale for f in spec("DRIVE_SAWTOOTH").fields if f.name 
 #: longest open-loop DC ramp accepted, s
 MAX_RAMP_S = 10.0
 
+
 class _Flag:
     """:class:`StatusFlag` bits as plain ints: the status word is an int inside the tick
     (IntFlag arithmetic costs about 1 us per operation) and a StatusFlag at the edges."""
@@ -814,9 +815,9 @@ class Firmware:
         except TimeoutError:
             sample = None
             c["board_timeouts"] += 1
-        # a streaming port with nothing new returns the sample it gave last time: hold the
-        # output, never run the loops twice on one sample (its delay would grow unmodelled);
-        # the board watchdog still counts the time without a fresh sample
+        # a streaming port with nothing new returns the sample it gave last time: none of it
+        # is taken in twice, and the output holds (the fine loop with its delay compensation
+        # excepted: below); the board watchdog still counts the time without a fresh sample
         stale = sample is not None and sample is self._held
         if stale:
             sample = None
@@ -914,6 +915,18 @@ class Firmware:
             self._drive = self._safe_ramp_drive()
             return
         position = self._position
+        if stale and self._phase is _Phase.FINE and position is not None and self._fine.config.delay_comp \
+                and not self._move_pending:  # (a new target is decided on a fresh sample)
+            # a fine tick without a fresh sample runs its loop on the held one: the delay
+            # compensation predicts what that sample cannot show yet (the commands since its
+            # voltage), so the loop keeps its designed rate. Holding instead made the stack's
+            # loop skip ticks at random (a sample 0-1 period old, the pty's latency): with the
+            # undetuned gains 51 of 320 steps overshot > 20 nm, 1 of 320 with this
+            # (BENCHMARKS.md "Fine ticks on a held sample"). Without the compensation the
+            # held sample would read as a longer delay: it holds, as every other phase does
+            self._drive = self._supervise(t_s, position)
+            self._update_on_target(t_s)
+            return
         if not valid or position is None:
             self._flags &= ~_Flag.SATURATED
             if self._drive is None:

@@ -242,13 +242,20 @@ class _RepeatingPort(BoardPort):
         pass
 
 
-def test_firmware_holds_its_output_on_a_repeated_sample() -> None:
+@pytest.mark.parametrize("delay_comp", [False, True])
+def test_a_repeated_sample_holds_the_output_or_runs_the_fine_loop_on_its_prediction(delay_comp: bool) -> None:
+    """A tick without a fresh sample (a streaming port repeats the object) takes nothing in
+    twice. Without the delay compensation the output holds; with it (the default) the fine
+    loop runs on the held sample, whose prediction counts the commands sent since: the error
+    the loop sees shrinks tick by tick although the sample does not change, and no such
+    tick is a bad sample or a board timeout."""
     def sample(k: int) -> BoardSample:
         return BoardSample(k * 1e-4, 0, True, 0.0, 0, 0)
 
     fresh = [sample(k) for k in range(40)]
     port = _RepeatingPort(list(fresh))
     fw = Firmware(port, tick_hz=10_000.0)
+    assert fw.set_param(param("fine.delay_comp").id, 1.0 if delay_comp else 0.0) is ErrorCode.OK
     assert fw.set_mode(Mode.FINE).name == "OK"
     for k in range(20):
         fw.tick(k * 1e-4)
@@ -256,11 +263,23 @@ def test_firmware_holds_its_output_on_a_repeated_sample() -> None:
     fw.tick(20 * 1e-4)
     fw.tick(21 * 1e-4)
     before = fw.drive
+    assert isinstance(before, DriveDC) and before.volts > 10.0  # stepping towards 100 nm
     port.samples = [None, None, None]  # three ticks with nothing new
+    volts, errors = [before.volts], [fw._fine.last_output().error_m]
     for k in range(22, 25):
         fw.tick(k * 1e-4)
-        assert fw.drive is before  # held: the fine loop did not run on the old sample again
+        drive = fw.drive
+        assert isinstance(drive, DriveDC)
+        if delay_comp:
+            assert drive is not before and 0.0 < drive.volts <= 150.0
+            errors.append(fw._fine.last_output().error_m)
+        else:
+            assert drive is before  # held: the fine loop did not run on the old sample again
+        volts.append(drive.volts)
         assert not fw.status().flags & 512  # SENSOR_INVALID: a repeat is not a bad sample
+    if delay_comp:  # the prediction: the same sample, a smaller error each tick
+        assert errors[0] > errors[1] > errors[2] > errors[3] > 0.0, errors
+        assert errors[3] < 0.8 * errors[0], errors
     port.samples = [sample(25)]
     fw.tick(25 * 1e-4)
     assert fw.drive is not before  # the next fresh sample runs the loop again

@@ -33,10 +33,12 @@ _DETUNE_STEPS = 4
 #: the model does at D = 3-4 at 2 kHz)
 _LOADED_TICKS = 2
 
-#: the stage gain, relative to the model, that a streamed loop's step is also scored on: on
-#: the process stack the gains that a perfect prediction allows (2 kHz: 3.739e8 / 2853)
-#: overshot > 20 nm in 6 of 60 steps where detuned ones overshot in none (BENCHMARKS.md); in
-#: the model they overshoot 14-29 nm with a stage 30 % stronger
+#: the stage gain, relative to the model, that a streamed loop's step is also scored on, at
+#: the nominal delay D (a mismatched stage and a loaded machine are scored apart, not
+#: compounded: until 2026-12-24 this was also scored at D + _LOADED_TICKS, which detuned the
+#: 2 kHz gains to 4.964e8 / 1864 and cost ~1 ms of settle; the large overshoots on the stack
+#: that looked like a stage 30 % stronger came from ticks that held on a repeated sample,
+#: which the firmware now runs on its prediction: BENCHMARKS.md "Fine ticks on a held sample")
 _STAGE_GAIN_OFF = 1.3
 
 Objective = Literal["settle", "crossover"]
@@ -120,8 +122,8 @@ def propose_fine_gains(
        +-150 V clamp, anti-windup, noise-free), i.e. always the firmware's Tustin PI,
        whatever ``method`` the margins were computed with. For a streamed loop
        (``delay_ticks`` D >= 1) "overshoots" and "settles" are the worst of the step at
-       D - 1 ... D + 2 on the nominal stage, and "settles" also the worst at D and D + 2 on
-       a stage 30 % stronger than the model (docs/design.md §8).
+       D - 1 ... D + 2 on the nominal stage, and "settles" also the one at D on a stage 30 %
+       stronger than the model (docs/design.md §8).
 
     A zero below the crossover (``rho < 1``) is the classical PI of the chapter, right for
     fast ticks; at slow ticks the one-tick ramp delay dominates and the search moves to
@@ -150,7 +152,7 @@ def propose_fine_gains(
     duration = max(0.02, 100.0 / tick_hz)
     base = [(d, 1.0) for d in range(max(0, delay_ticks - 1), delay_ticks + 1)]
     loaded = ([(d, 1.0) for d in range(delay_ticks + 1, delay_ticks + 1 + _LOADED_TICKS)]
-              + [(d, _STAGE_GAIN_OFF) for d in (delay_ticks, delay_ticks + _LOADED_TICKS)]) if delay_ticks else []
+              + [(delay_ticks, _STAGE_GAIN_OFF)]) if delay_ticks else []
 
     def worst(c: _Candidate, cases: list[tuple[int, float]]) -> tuple[float, float]:
         over, settle = 0.0, 0.0
@@ -167,8 +169,8 @@ def propose_fine_gains(
 
     # a streamed sample's delay of D whole ticks is an idle machine's upper bound (the wall
     # clock's is fractional) and a loaded one adds late ticks: the step is scored at the worst
-    # of D - 1 ... D + _LOADED_TICKS, and at D and D + _LOADED_TICKS on a stage whose gain is
-    # _STAGE_GAIN_OFF x the model's (the delay compensation predicts with the model: a loop
+    # of D - 1 ... D + _LOADED_TICKS, and at D on a stage whose gain is _STAGE_GAIN_OFF x the
+    # model's (the delay compensation predicts with the model: a loop
     # that relies on a perfect prediction overshoots on a real stage), so that the pick
     # settles fast across them all. Those cases only make a score worse, so they are
     # simulated in the order of the score at D - 1 and D, until that alone is no better than
