@@ -224,8 +224,9 @@ class StreamBoardPort(LinkBoardPort):
     link's latency old) is part of ``stickslip design``'s model (``--delay-ticks``).
 
     When nothing new has arrived, :meth:`exchange` returns the same sample object as last
-    time (counted in ``stale_ticks``): the firmware then holds its output for that tick and
-    never runs its loops twice on one sample; its board watchdog counts the time without a
+    time (counted in ``stale_ticks``): the firmware takes none of it in twice and holds its
+    output for that tick, except that a fine loop with its delay compensation runs on the
+    held sample's prediction (firmware_py/firmware.py); its board watchdog counts the time without a
     fresh one. Before the first sample it raises ``TimeoutError``. ``max_drain``: messages
     taken in per exchange at most (a backlog after a stall is worked off over a few ticks,
     never in one burst).

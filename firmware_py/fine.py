@@ -53,11 +53,11 @@ and nothing changes; with jittered ticks (a sample before the ramp's end) or a c
 bigger than R T (ramped over more than a tick) it acts too. The loop then sees its command
 as a delay-free loop would, and only the model error (the plant's faster modes, a gain
 mismatch) is delayed: the step is the delay-free one shifted by the delay (100 nm at 2 kHz
-with the stored wall-clock gains: PI 3.7 ms + 0.5 ms per tick of delay, 2-DOF 0.8 ms +
+with the stored wall-clock gains: PI 2.1 ms + 0.5 ms per tick of delay, 2-DOF 0.8 ms +
 0.5 ms, overshoot < 0.6 nm up to 7 ticks). In the z-domain the loop gain becomes
 C(z) [z^-D P(z) + M(z) z^-1 (1 - z^-D)], M the model sampled with the ramp
 (:func:`host.analysis.loop_models.discrete_loop_response`). A prediction is as good as its
-model: on a stage 30 % stronger the same gains overshoot by 3-28 nm, which the design
+model: on a stage 30 % stronger the same gains overshoot by 4-30 nm, which the design
 scores (docs/design.md §8).
 ``error_m`` is the error the loop sees (with z).
 

@@ -1,6 +1,6 @@
 """The real-time firmware's pieces that run without the wall clock (deterministic, seeded):
 per-task budgets, the GET_TIMING wire form, the missed-tick watch, the streaming board
-port's bookkeeping, the firmware holding on a repeated sample, the design's loop delay and
+port's bookkeeping, the firmware on a repeated sample (held, or the fine loop on its prediction), the design's loop delay and
 the CLI's refusals. The wall-clock side is tests/test_realtime.py."""
 
 from __future__ import annotations
