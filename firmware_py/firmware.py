@@ -915,14 +915,15 @@ class Firmware:
             self._drive = self._safe_ramp_drive()
             return
         position = self._position
-        if stale and self._phase is _Phase.FINE and position is not None and self._fine.config.delay_comp \
-                and not self._move_pending:  # (a new target is decided on a fresh sample)
+        held = self._held
+        if stale and self._phase is _Phase.FINE and position is not None and held is not None and held.valid \
+                and self._fine.config.delay_comp and not self._move_pending:  # (a new target: a fresh sample)
             # a fine tick without a fresh sample runs its loop on the held one: the delay
             # compensation predicts what that sample cannot show yet (the commands since its
             # voltage), so the loop keeps its designed rate. Holding instead made the stack's
             # loop skip ticks at random (a sample 0-1 period old, the pty's latency): with the
-            # undetuned gains 51 of 320 steps overshot > 20 nm, 1 of 320 with this
-            # (BENCHMARKS.md "Fine ticks on a held sample"). Without the compensation the
+            # undetuned gains 79 of 250 steps overshot > 20 nm, 2 of 250 with this
+            # (BENCHMARKS.md "The setpoint in its tick"). Without the compensation the
             # held sample would read as a longer delay: it holds, as every other phase does
             self._drive = self._supervise(t_s, position)
             self._update_on_target(t_s)

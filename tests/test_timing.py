@@ -286,6 +286,29 @@ def test_a_repeated_sample_holds_the_output_or_runs_the_fine_loop_on_its_predict
     assert fw.status().counters.board_timeouts == 0
 
 
+def test_a_repeated_invalid_sample_holds_the_fine_loop() -> None:
+    """The fine loop runs on a held sample only when that sample was valid: repeated, an
+    invalid one holds the output (and the sensor flag stays set)."""
+    def sample(k: int, valid: bool = True) -> BoardSample:
+        return BoardSample(k * 1e-4, 0, valid, 0.0, 0, 0)
+
+    port = _RepeatingPort([sample(k) for k in range(22)])
+    fw = Firmware(port, tick_hz=10_000.0)
+    assert fw.set_mode(Mode.FINE).name == "OK"
+    for k in range(20):
+        fw.tick(k * 1e-4)
+    assert fw.move_abs(100e-9).name == "OK"
+    fw.tick(20 * 1e-4)
+    fw.tick(21 * 1e-4)
+    port.samples = [sample(22, valid=False), None, None]
+    fw.tick(22 * 1e-4)
+    held = fw.drive
+    for k in (23, 24):
+        fw.tick(k * 1e-4)
+        assert fw.drive is held
+        assert fw.status().flags & 512  # SENSOR_INVALID, from the invalid sample
+
+
 # ---------------------------------------------------------------------- the design's delay
 def test_loop_delay_in_the_model() -> None:
     kp, ki, hz = 2.6e8, 3400.0, 5_000.0
