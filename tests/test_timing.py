@@ -242,18 +242,14 @@ class _RepeatingPort(BoardPort):
         pass
 
 
-@pytest.mark.parametrize("delay_comp", [False, True])
-def test_a_repeated_sample_holds_the_output_or_runs_the_fine_loop_on_its_prediction(delay_comp: bool) -> None:
-    """A tick without a fresh sample (a streaming port repeats the object) takes nothing in
-    twice. Without the delay compensation the output holds; with it (the default) the fine
-    loop runs on the held sample, whose prediction counts the commands sent since: the error
-    the loop sees shrinks tick by tick although the sample does not change, and no such
-    tick is a bad sample or a board timeout."""
-    def sample(k: int) -> BoardSample:
-        return BoardSample(k * 1e-4, 0, True, 0.0, 0, 0)
+def _held_sample(k: int, valid: bool = True) -> BoardSample:
+    """The scripted sample of tick k at 10 kHz: at rest at 0, 0 V."""
+    return BoardSample(k * 1e-4, 0, valid, 0.0, 0, 0)
 
-    fresh = [sample(k) for k in range(40)]
-    port = _RepeatingPort(list(fresh))
+
+def _stepping_towards_100nm(delay_comp: bool = True) -> tuple[Firmware, _RepeatingPort]:
+    """A 10 kHz firmware in fine mode on scripted samples, two ticks into a 100 nm step."""
+    port = _RepeatingPort([_held_sample(k) for k in range(22)])
     fw = Firmware(port, tick_hz=10_000.0)
     assert fw.set_param(param("fine.delay_comp").id, 1.0 if delay_comp else 0.0) is ErrorCode.OK
     assert fw.set_mode(Mode.FINE).name == "OK"
@@ -262,25 +258,39 @@ def test_a_repeated_sample_holds_the_output_or_runs_the_fine_loop_on_its_predict
     assert fw.move_abs(100e-9).name == "OK"
     fw.tick(20 * 1e-4)
     fw.tick(21 * 1e-4)
+    return fw, port
+
+
+@pytest.mark.parametrize("delay_comp", [False, True])
+def test_a_repeated_sample_holds_the_output_or_runs_the_fine_loop_on_its_prediction(delay_comp: bool) -> None:
+    """A tick without a fresh sample (a streaming port repeats the object) takes nothing in
+    twice. Without the delay compensation the output holds; with it (the default) the fine
+    loop runs on the held sample, whose prediction counts the commands sent since: the error
+    the loop sees shrinks tick by tick although the sample does not change, and no such
+    tick is a bad sample or a board timeout."""
+    fw, port = _stepping_towards_100nm(delay_comp)
     before = fw.drive
     assert isinstance(before, DriveDC) and before.volts > 10.0  # stepping towards 100 nm
     port.samples = [None, None, None]  # three ticks with nothing new
-    volts, errors = [before.volts], [fw._fine.last_output().error_m]
+    out = fw._fine.last_output()
+    assert out is not None
+    errors = [out.error_m]
     for k in range(22, 25):
         fw.tick(k * 1e-4)
         drive = fw.drive
         assert isinstance(drive, DriveDC)
         if delay_comp:
             assert drive is not before and 0.0 < drive.volts <= 150.0
-            errors.append(fw._fine.last_output().error_m)
+            out = fw._fine.last_output()
+            assert out is not None
+            errors.append(out.error_m)
         else:
             assert drive is before  # held: the fine loop did not run on the old sample again
-        volts.append(drive.volts)
         assert not fw.status().flags & 512  # SENSOR_INVALID: a repeat is not a bad sample
     if delay_comp:  # the prediction: the same sample, a smaller error each tick
         assert errors[0] > errors[1] > errors[2] > errors[3] > 0.0, errors
         assert errors[3] < 0.8 * errors[0], errors
-    port.samples = [sample(25)]
+    port.samples = [_held_sample(25)]
     fw.tick(25 * 1e-4)
     assert fw.drive is not before  # the next fresh sample runs the loop again
     assert fw.status().counters.board_timeouts == 0
@@ -289,18 +299,8 @@ def test_a_repeated_sample_holds_the_output_or_runs_the_fine_loop_on_its_predict
 def test_a_repeated_invalid_sample_holds_the_fine_loop() -> None:
     """The fine loop runs on a held sample only when that sample was valid: repeated, an
     invalid one holds the output (and the sensor flag stays set)."""
-    def sample(k: int, valid: bool = True) -> BoardSample:
-        return BoardSample(k * 1e-4, 0, valid, 0.0, 0, 0)
-
-    port = _RepeatingPort([sample(k) for k in range(22)])
-    fw = Firmware(port, tick_hz=10_000.0)
-    assert fw.set_mode(Mode.FINE).name == "OK"
-    for k in range(20):
-        fw.tick(k * 1e-4)
-    assert fw.move_abs(100e-9).name == "OK"
-    fw.tick(20 * 1e-4)
-    fw.tick(21 * 1e-4)
-    port.samples = [sample(22, valid=False), None, None]
+    fw, port = _stepping_towards_100nm()
+    port.samples = [_held_sample(22, valid=False), None, None]
     fw.tick(22 * 1e-4)
     held = fw.drive
     for k in (23, 24):
