@@ -67,8 +67,8 @@ HOST_MESSAGES_PER_TICK = 8
 #: of those, read before the control tick at most (each connection up to 2, in turn):
 #: :meth:`FirmwareServer.tick_before_control`. Two take a pipelined GET_STATUS + MOVE_ABS,
 #: so a setpoint acts in the tick it arrived before; read after control it waited a whole
-#: tick more (0.5 ms at 2 kHz, BENCHMARKS.md "Real-time firmware"). Few, so a flooding
-#: client delays the control tick by two messages' handling at most
+#: tick more (0.5 ms at 2 kHz, BENCHMARKS.md "Real-time firmware"). Few, so flooding
+#: clients delay the control tick by four messages' handling at most (~0.1 ms each)
 HOST_MESSAGES_BEFORE_CONTROL = 4
 #: host connections served at once; one more is closed at once (and logged)
 MAX_HOST_CLIENTS = 8

@@ -38,7 +38,8 @@ _LOADED_TICKS = 2
 #: compounded: until 2026-12-24 this was also scored at D + _LOADED_TICKS, which detuned the
 #: 2 kHz gains to 4.964e8 / 1864 and cost ~1 ms of settle; the large overshoots on the stack
 #: that looked like a stage 30 % stronger came from ticks that held on a repeated sample,
-#: which the firmware now runs on its prediction: BENCHMARKS.md "The setpoint in its tick, fine ticks on a held sample")
+#: which the firmware now runs on its prediction (BENCHMARKS.md "The setpoint in its tick,
+#: fine ticks on a held sample")
 _STAGE_GAIN_OFF = 1.3
 
 Objective = Literal["settle", "crossover"]
