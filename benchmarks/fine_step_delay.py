@@ -8,7 +8,8 @@ writes the variant's parameters, sets AUTO and judges ``--steps`` setpoint chang
 GAINS ``new`` (the stored 2 kHz gains), ``old`` (2.611e8 V/m, 2307 1/s: those stored before
 the compensation), ``static`` (1.928e8 V/m, 3106 1/s: those of its first, static version),
 ``d0`` (3.729e8, 2850: the design's for no extra delay) or ``s115`` (6.744e8, 1926: scored
-on a stage 15 % rather than 30 % stronger than the model); ``-2dof`` selects the 2-DOF controller; ``-seq`` makes the client read the status
+on a stage 15 % rather than 30 % stronger than the model); ``-2dof`` selects the 2-DOF
+controller; ``-seq`` makes the client read the status
 and wait for it before each move, as it did before it pipelined the move behind the status
 (its ``last_status`` is forgotten before each move). ``plain-old`` is the firmware as it
 was on 2026-12-21 before the compensation, ``comp-new`` the defaults.

@@ -135,7 +135,6 @@ MIN_SAWTOOTH_HZ = next(f.scale for f in spec("DRIVE_SAWTOOTH").fields if f.name 
 #: longest open-loop DC ramp accepted, s
 MAX_RAMP_S = 10.0
 
-
 class _Flag:
     """:class:`StatusFlag` bits as plain ints: the status word is an int inside the tick
     (IntFlag arithmetic costs about 1 us per operation) and a StatusFlag at the edges."""

@@ -46,7 +46,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from firmware_py.executive import ExecutiveStats
+from firmware_py.executive import Executive, ExecutiveStats
 from firmware_py.firmware import Firmware
 from firmware_py.supervisor import Phase
 from firmware_py.timing import timing_rows
@@ -155,10 +155,9 @@ class FirmwareServer:
         self._next_telemetry = 0.0
         self._next_heartbeat = 0.0
         self._count = 0
-        #: messages :meth:`tick_before_control` read in this tick (counted against the budget),
-        #: and whether it left every connection empty (then :meth:`tick` reads nothing more)
-        self._read_in = 0
-        self._drained = False
+        #: what :meth:`tick` may still read this tick: the budget less what
+        #: :meth:`tick_before_control` read, 0 when that left every connection empty
+        self._budget_after = HOST_MESSAGES_PER_TICK
         #: connections closed (lost, refused or closed by the client)
         self.disconnects = 0
         #: connections refused because :data:`MAX_HOST_CLIENTS` were served
@@ -228,6 +227,12 @@ class FirmwareServer:
         return self._controller
 
     # ------------------------------------------------------------------ task
+    def add_tasks(self, executive: Executive) -> None:
+        """Register the server's executive tasks: ``host_in`` (:meth:`tick_before_control`)
+        ahead of a control task at priority 0, ``host`` (:meth:`tick`) after it."""
+        executive.add_task("host_in", self.tick_before_control, period_ticks=1, priority=-10)
+        executive.add_task("host", self.tick, period_ticks=1, priority=10)
+
     def tick_before_control(self, t_s: float) -> None:
         """Read the first host messages of this tick before the control tick runs (an
         executive task ahead of control): up to 2 a connection, at most
@@ -235,20 +240,18 @@ class FirmwareServer:
         tick acts in this one. :meth:`tick` reads the rest of the tick's budget after control,
         if this left any connection unread or undrained (so an idle link costs one read a
         tick, not two: a read is ~4 us of the tick)."""
-        self._read_in, more = self._pump(2, HOST_MESSAGES_BEFORE_CONTROL)
-        self._drained = not more
+        read, more = self._pump(2, HOST_MESSAGES_BEFORE_CONTROL)
+        self._budget_after = HOST_MESSAGES_PER_TICK - read if more else 0
 
     def tick(self, t_s: float) -> None:
         """Process arrived host messages and send due telemetry (an executive task, after
         control): the tick's budget of :data:`HOST_MESSAGES_PER_TICK` less what
         :meth:`tick_before_control` read, each connection an equal share (at least 2);
         nothing to read when that drained every connection."""
-        read_in, drained = self._read_in, self._drained
-        self._read_in, self._drained = 0, False
+        left, self._budget_after = self._budget_after, HOST_MESSAGES_PER_TICK
         if not self.sessions:
             return
-        left = max(0, HOST_MESSAGES_PER_TICK - read_in)
-        if left and not drained:
+        if left:
             self._pump(max(2, HOST_MESSAGES_PER_TICK // len(self.sessions)), left)
         if self.sessions:
             self._stream(t_s)

@@ -178,8 +178,9 @@ class FirmwareRuntime:
         self.server = FirmwareServer(firmware, node_id=node_id, token=token if listener.tcp is not None else None)
         self.executive = Executive(clock)
         firmware.use_executive(self.executive)
-        # a setpoint that arrived since the last tick is read first and acts in this one
-        self.executive.add_task("host_in", self.server.tick_before_control, period_ticks=1, priority=-10)
+        # host_in before control (a setpoint that arrived since the last tick acts in this
+        # one), host after board_out
+        self.server.add_tasks(self.executive)
         self.executive.add_task("control", firmware.tick, period_ticks=1, priority=0)
         post = getattr(firmware.board, "post", None)
         if post is not None:  # a streaming port: the drive leaves as soon as it is computed
@@ -187,7 +188,6 @@ class FirmwareRuntime:
                 post(t_s, firmware.drive)
 
             self.executive.add_task("board_out", board_out, period_ticks=1, priority=1)
-        self.executive.add_task("host", self.server.tick, period_ticks=1, priority=10)
         accept_every = max(1, round(0.02 / clock.period_s))
         self.executive.add_task("accept", self._accept, period_ticks=accept_every, priority=20)
         #: called with the missed fraction of a 1 s window above 5 % (``stickslip up`` warns)

@@ -1,7 +1,7 @@
 """The real-time firmware's pieces that run without the wall clock (deterministic, seeded):
 per-task budgets, the GET_TIMING wire form, the missed-tick watch, the streaming board
-port's bookkeeping, the firmware on a repeated sample (held, or the fine loop on its prediction), the design's loop delay and
-the CLI's refusals. The wall-clock side is tests/test_realtime.py."""
+port's bookkeeping, the firmware on a repeated sample (held, or the fine loop on its
+prediction), the design's loop delay and the CLI's refusals. The wall-clock side is tests/test_realtime.py."""
 
 from __future__ import annotations
 
@@ -785,8 +785,9 @@ def test_a_setpoint_read_before_control_acts_in_the_tick_it_arrived_before(read_
     server = FirmwareServer(stack.firmware)
     ex = stack.executive
     if read_before_control:
-        ex.add_task("host_in", server.tick_before_control, period_ticks=1, priority=-10)
-    ex.add_task("host", server.tick, period_ticks=1, priority=10)
+        server.add_tasks(ex)  # host_in and host, as the firmware process
+    else:
+        ex.add_task("host", server.tick, period_ticks=1, priority=10)
     host_end, fw_end = InProcessLink.pair("t")  # queued: a frame waits for a host task to read it
     server.attach(fw_end)
     host = Peer(host_end, role=Role.HOST)

@@ -44,9 +44,7 @@ class SimulatedAxis:
         self.stack: LockstepStack = build_lockstep(seed=seed, tick_hz=tick_hz, noise_m=noise_m, params=params,
                                                    board_config=board_config)
         self.server = FirmwareServer(self.stack.firmware)
-        # as the firmware process (firmware_py/runtime.py): a setpoint is read before control
-        self.stack.executive.add_task("host_in", self.server.tick_before_control, period_ticks=1, priority=-10)
-        self.stack.executive.add_task("host", self.server.tick, period_ticks=1, priority=10)
+        self.server.add_tasks(self.stack.executive)  # as the firmware process (firmware_py/runtime.py)
         self._clients: list[Positioner] = []
         self._axis: Positioner | None = None
         self.advance(1e-3)  # powered up: the firmware has its first samples before a client speaks
