@@ -30,7 +30,7 @@ import sys
 import time
 from typing import Any
 
-from host.sim.truth import TruthClient, judge_move
+from host.sim.truth import judge_move
 from host.stack.processes import Stack
 
 #: 2 kHz gains (Kp V/m, Ki 1/s) other than the stored ones: ``old``, stored before the
@@ -44,7 +44,7 @@ GAINS = {"old": (261095553.7830096, 2306.5422945057817), "static": (192814595.59
 def run(variant: str, steps: int, step_m: float) -> dict[str, Any]:
     comp, gains, *options = variant.split("-")
     results = []
-    with Stack() as s, s.positioner() as p, TruthClient(s.truth_url) as truth:
+    with Stack() as s, s.positioner() as p, s.truth_client() as truth:
         p.set_param("fine.delay_comp", 1 if comp == "comp" else 0)
         if gains in GAINS:
             p.set_param("fine.kp", GAINS[gains][0])

@@ -17,7 +17,7 @@ import time
 from functools import partial
 
 from host.client import Positioner
-from host.sim.truth import TruthClient, judge_move
+from host.sim.truth import judge_move
 from host.stack.processes import Stack
 
 
@@ -39,7 +39,7 @@ def main() -> None:
     settles: list[float] = []
     misses = 0
     for rep in range(args.repeats):
-        with Stack() as stack, stack.positioner() as p, TruthClient(stack.truth_url) as truth:
+        with Stack() as stack, stack.positioner() as p, stack.truth_client() as truth:
             stack.info()
             p.set_param("telemetry.rate_hz", 1000.0)
             if not args.no_auto:

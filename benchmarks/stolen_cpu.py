@@ -67,11 +67,11 @@ def demo(args: argparse.Namespace) -> None:
 
 
 def fine(args: argparse.Namespace) -> None:
-    from host.sim.truth import TruthClient, judge_move
+    from host.sim.truth import judge_move
     from host.stack.processes import Stack
 
     before = cpu_ticks()
-    with Stack() as stack, stack.positioner() as p, TruthClient(stack.truth_url) as truth:
+    with Stack() as stack, stack.positioner() as p, stack.truth_client() as truth:
         p.set_mode("auto")
         home = p.position
         for k in range(args.steps):

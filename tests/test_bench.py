@@ -206,7 +206,7 @@ def test_the_wall_clock_part_compares_every_rate_with_its_own_baselines(monkeypa
     def firmware_run(r: float, seconds: float, extra: tuple[str, ...] = ()) -> dict[str, Any]:
         m, p99, settle = fw[r]
         return {"ticks": 1000, "missed_ticks": m, "missed_fraction": m / (1000 + m), "p99_us": p99,
-                "settle_ms_median": settle, **rec}
+                "settle_ms_median": settle, "settle_from_sample_ms_median": settle + 0.5, **rec}
 
     def empty_task_run(r: float, seconds: float) -> dict[str, float]:
         m = base[r][0]
@@ -227,6 +227,9 @@ def test_the_wall_clock_part_compares_every_rate_with_its_own_baselines(monkeypa
                            "missed_fraction": True}
     assert b10["meets"] == {"missed_over_empty": False, "p99_over_naive": True, "settle_ms": True,
                             "missed_fraction": True}
+    # the settle from the newest truth sample before the command is reported beside, never judged
+    assert b2["settle_from_sample_ms_median"] == pytest.approx(6.0)
+    assert b10["settle_from_sample_ms_median"] == pytest.approx(2.5)
     assert w["ratios_at_hz"] == 2_000.0 and w["p99_over_naive"] == b2["p99_over_naive"]
     assert w["proposed_default_hz"] == 10_000.0
     w5 = bench.wallclock_part(1, 0.01, (10_000.0,))  # the default not measured: the first rate's
@@ -235,3 +238,4 @@ def test_the_wall_clock_part_compares_every_rate_with_its_own_baselines(monkeypa
                        "loadavg_start": [0.1], "loadavg_end": [0.2], "quick": False, "wallclock": {**w, "repeats": 2, "enough_repeats": True,
                                                              "loadavg_start": [0.1], "loadavg_end": [0.2]}}))
     assert "p99 / naive x0.15" in rows["baselines 10 kHz"] and "settle_ms met" in rows["baselines 10 kHz"]
+    assert "settle 2.00 ms median (worst run 7.00; 2.50 from the newest truth sample" in rows["firmware 10 kHz"]

@@ -187,7 +187,7 @@ def test_stack_starts_as_two_processes(e2e: _Fixture) -> None:
 def test_client_moves_100nm_and_1mm(e2e: _Fixture) -> None:
     """Both moves reached on the ground truth within SPEC §6's window before its timeout,
     and held there; the firmware's own state words agree."""
-    with e2e.stack.positioner() as p, TruthClient(e2e.stack.truth_url) as truth:
+    with e2e.stack.positioner() as p, e2e.stack.truth_client() as truth:
         assert p.get_param("info.tick_hz") == pytest.approx(2000.0)
         start = p.position
         # 100 nm fine step: settles in ~10 ms (timeout 50.1 ms), overshoot ~15-40 nm at 2 kHz
@@ -243,7 +243,7 @@ def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
     r = e2e.cli("status", "--port", e2e.url, "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["state"] == "estop"
 
-    with e2e.stack.positioner() as p, TruthClient(e2e.stack.truth_url) as truth:
+    with e2e.stack.positioner() as p, e2e.stack.truth_client() as truth:
         p.clear()
         st = p.status()
         assert st.state == "idle" and not st.fault and st.mode is Mode.IDLE
@@ -263,7 +263,7 @@ def test_cli_move_status_param_against_the_stack(e2e: _Fixture) -> None:
     assert abs(data["requested_target_m"] - target) < 1e-12
     assert abs(data["error_m"]) <= TOL_M
     assert data["elapsed_s"] < 1.0
-    with TruthClient(e2e.stack.truth_url) as truth:  # the CLI's "on-target" is true on the truth too
+    with e2e.stack.truth_client() as truth:  # the CLI's "on-target" is true on the truth too
         err, errors = _truth_hold(truth, target, 0.05)
         assert err <= DEFAULT_WINDOW_M, errors
 
@@ -476,7 +476,7 @@ def test_ctrl_c_or_sigterm_during_a_cli_move_stops_the_axis(e2e: _Fixture, sig: 
 def test_move_status_updates_itself_and_a_wait_timeout_stops_the_axis(e2e: _Fixture) -> None:
     """Issue 12: `while not mv.done` once spun forever (done changed only in poll()); a
     `wait` timeout left the axis moving. Judged on truth."""
-    with e2e.stack.positioner() as p, TruthClient(e2e.stack.truth_url) as truth:
+    with e2e.stack.positioner() as p, e2e.stack.truth_client() as truth:
         start = p.status().target_m
         mv = p.move_to(start + 1e-3)
         deadline = time.monotonic() + 15.0

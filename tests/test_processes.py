@@ -99,7 +99,7 @@ def test_cross_process_lockstep_stack_moves() -> None:
     """Lock-step across processes, judged on truth in board time (the firmware's virtual
     clock): the chapter's gains at 20 kHz settle a 100 nm step in a few ms."""
     with Stack(lockstep=True) as stack, stack.positioner() as axis, \
-            TruthClient(stack.truth_url) as truth:
+            stack.truth_client() as truth:
         assert stack.info()["tick_hz"] == "20000" and stack.info()["lockstep"] == "1"
         fine = judge_move(truth, lambda: axis.move_to("100nm"), 100e-9)
         assert fine.reached and fine.settle_time_ms is not None, fine
@@ -117,7 +117,7 @@ def test_a_lockstep_firmware_waits_for_a_board_that_gets_no_cpu() -> None:
     sample, nothing faults. Before, each of three 50 ms tries timed out and the firmware
     ticked on without the board (1 board timeout in this test)."""
     with Stack(lockstep=True) as stack, stack.positioner() as axis, \
-            TruthClient(stack.truth_url) as truth:
+            stack.truth_client() as truth:
         board_pid = stack.pids[0]
 
         def move_with_the_board_stopped() -> None:
@@ -239,7 +239,7 @@ def test_a_cli_move_on_a_lockstep_stack_times_out_in_the_firmware_s_time(tmp_pat
         assert r.returncode == 0, r.stderr
         data = json.loads(r.stdout)
         assert data["result"] == "on-target" and abs(data["error_m"]) < 5e-9
-        with TruthClient(stack.truth_url) as truth:  # and the stage is there on truth (SPEC §6)
+        with stack.truth_client() as truth:  # and the stage is there on truth (SPEC §6)
             samples = truth.poll(2.0)
             assert samples and abs(samples[-1].position_m - 0.3e-3) <= DEFAULT_WINDOW_M
         # and a timeout still works: 50 ms of firmware time is not enough for 0.6 mm (0.34 s; the

@@ -135,6 +135,12 @@ def test_the_judge_picks_its_frame_explicitly() -> None:
         def origin(self, frame: str) -> float:
             return {"powerup": 0.0, **origins}[frame]
 
+        def clock(self) -> float:
+            return 0.0
+
+        def board_time(self, t_s: float) -> float | None:
+            return None  # a lock-step stream: the segment starts at the newest sample
+
         def poll(self, timeout_s: float = 0.0) -> list[TruthSample]:
             self.t += 1e-3
             self.latest = TruthSample(self.t, origins["mark"] + 20e-6)

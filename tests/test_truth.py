@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -30,7 +31,7 @@ HALF_LSB_M = 0.5 * POSITION_SCALE_M + 1e-15
 TICK_S = 50e-6  # a 20 kHz firmware's ADVANCE spacing
 
 
-def _connect(stream: TruthStream) -> TruthClient:
+def _connect(stream: TruthStream, **kwargs: Any) -> TruthClient:
     """A TruthClient on ``stream``: the board side is serviced from a thread only for the
     handshake (TruthClient blocks until the board answers), then the test drives it."""
     done = threading.Event()
@@ -43,7 +44,7 @@ def _connect(stream: TruthStream) -> TruthClient:
     thread = threading.Thread(target=service, name="truth-handshake")
     thread.start()
     try:
-        return TruthClient(stream.url)
+        return TruthClient(stream.url, **kwargs)
     finally:
         done.set()
         thread.join()
@@ -251,6 +252,118 @@ def test_judge_move_on_the_stream_uses_spec_windows(observed: tuple[VirtualBoard
     assert result.distance_nm == pytest.approx(target * 1e9, abs=0.1)  # judged from rest at 0
     assert 0.9 <= result.settle_time_ms <= 3.0  # a 1 ms ramp, then the 817 Hz mode settles
     assert result.overshoot_nm < 2.0  # a ramp of 10x the dominant time constant barely overshoots
+
+
+#: the host clock of the wall-clock judge tests: board time + this (s), as two processes'
+#: CLOCK_MONOTONIC readings differ by the board's start instant
+_HOST_OFFSET_S = 1234.5
+
+
+def _judged_dc_step(wall_clock: bool) -> tuple[float, float, float, float]:
+    """A 60 V DC step commanded 0.85 ms after the newest truth sample (0.5 ms period, first
+    at 50 us), judged by a client whose clock is board time + :data:`_HOST_OFFSET_S` + 50 us
+    of latency: (settle ms, start_lead_s, board_time of the command's instant or nan, the
+    newest sample's board time)."""
+    board = VirtualBoard(seed=7)
+    with TruthStream(period_s=0.5e-3) as stream:
+        client = _connect(stream, wall_clock=wall_clock, clock=lambda: board.t_s + _HOST_OFFSET_S + 50e-6)
+        try:
+            t = 0.0
+            for _ in range(20):  # 1 ms of samples, each drained at once: the least lag is seen
+                t += TICK_S
+                board.advance_to(t)
+                stream.offer(board)
+                client.poll()
+            board.advance_to(t + 0.4e-3)  # no sample is due before 1.55 ms
+            mapped = client.board_time(client.clock())
+            assert client.latest is not None
+            newest = client.latest.t_s
+            target = _held_at(60.0, seed=7)
+
+            def run(ticks: int = 20) -> None:
+                nonlocal t
+                for _ in range(ticks):
+                    t = max(t, board.t_s) + TICK_S
+                    board.advance_to(t)
+                    stream.offer(board)
+
+            result = judge_move(client, lambda: board.drive_dc(60.0, 1e-3), target, on_poll=run, poll_s=0.0)
+            assert result.reached and result.settle_time_ms is not None
+            return (result.settle_time_ms, client.start_lead_s, float("nan") if mapped is None else mapped,
+                    newest)
+        finally:
+            client.close()
+
+
+def test_a_wall_clock_judge_starts_at_the_command_mapped_onto_board_time() -> None:
+    """SPEC §6 counts a settle from the setpoint change. On the wall clock the client maps
+    the instant the command began onto board time by the smallest (arrival - board time) it
+    saw, which is early by the least latency (here 50 us), never late; a lock-step client
+    (no such mapping) starts at the newest sample, 0.85 ms before the command here. The same
+    physics judged both ways differs by exactly that lead."""
+    settle_wall, lead_wall, mapped, newest = _judged_dc_step(True)
+    settle_lock, lead_lock, unmapped, newest_lock = _judged_dc_step(False)
+    assert newest == newest_lock == pytest.approx(0.55e-3, abs=1e-9)  # 50 us, then every 0.5 ms
+    assert mapped == pytest.approx(1.4e-3, abs=1e-9)  # the board's instant: offset and latency both cancel
+    assert lead_wall == pytest.approx(0.85e-3, abs=1e-9)
+    assert lead_lock == 0.0 and unmapped != unmapped  # nan: no mapping without wall_clock
+    assert settle_lock - settle_wall == pytest.approx(0.85, abs=1e-6)  # ms
+    assert 0.9 <= settle_wall <= 3.0  # the ramp of 1 ms, then the 817 Hz mode (as above)
+
+
+def test_the_mapping_is_the_least_lag_and_never_late() -> None:
+    """board_time(t) = t - min(arrival - board time): samples that arrive late (a busy
+    judge) never move the mapping later, and a client without wall_clock maps nothing."""
+    board = VirtualBoard(seed=3)
+    host = [0.0]
+    with TruthStream(period_s=0.5e-3) as stream:
+        client = _connect(stream, wall_clock=True, clock=lambda: host[0])
+        try:
+            assert client.board_time(5.0) is None  # no sample yet
+            for k, lag in enumerate((300e-6, 80e-6, 900e-6, 120e-6)):
+                board.advance_to((k + 1) * 0.5e-3)
+                stream.offer(board)
+                host[0] = board.t_s + _HOST_OFFSET_S + lag
+                assert len(client.poll()) == 1
+            assert client.board_time(_HOST_OFFSET_S + 10.0) == pytest.approx(10.0 - 80e-6, abs=1e-9)
+        finally:
+            client.close()
+
+
+def test_samples_before_the_segment_s_start_are_not_judged() -> None:
+    """A sample taken before the mapped start (in flight when the command began) is not
+    part of the segment: a stage that was already in the window when it was taken does not
+    give a settle time before the setpoint change."""
+
+    class Stream:  # what judge_move uses of a TruthClient, scripted
+        url = "fake"
+        start_lead_s = 0.0
+
+        def __init__(self) -> None:
+            self.latest: TruthSample | None = None
+            self.batches = [[TruthSample(1.0e-3, 0.0)],
+                            [TruthSample(1.2e-3, 50e-9)],  # in flight: taken before the command
+                            [TruthSample(1.5e-3 + k * 0.5e-3, 50e-9) for k in range(20)]]
+
+        def origin(self, frame: str) -> float:
+            return 0.0
+
+        def clock(self) -> float:
+            return 0.0
+
+        def board_time(self, t_s: float) -> float:
+            return 1.4e-3  # the command's instant on the board
+
+        def poll(self, timeout_s: float = 0.0) -> list[TruthSample]:
+            out = self.batches.pop(0) if self.batches else []
+            if out:
+                self.latest = out[-1]
+            return out
+
+    stream = Stream()
+    result = judge_move(stream, lambda: None, 50e-9, poll_s=0.0)  # type: ignore[arg-type]
+    assert result.reached and result.settle_time_ms == pytest.approx(0.1, abs=1e-9)  # 1.5 - 1.4 ms
+    assert stream.start_lead_s == pytest.approx(0.4e-3, abs=1e-12)
 
 
 def test_a_wall_clock_board_counts_the_firmware_s_silence_past_its_threshold() -> None:

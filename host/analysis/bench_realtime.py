@@ -6,7 +6,10 @@ Per repeat, interleaved (A B C ... A B C ...), never grouped:
 * ``firmware@R`` for every rate R in ``rates``: a fresh process stack (board and firmware over
   a pty, streamed samples) at tick R, the client moving: one 0.5 mm coarse move out and back,
   then 100 nm fine steps up and down until ``seconds`` have passed. Each fine step is judged
-  on the board's ground truth (SPEC §6: settle time into +-2.48 nm, held 5 ms). The tick
+  on the board's ground truth (SPEC §6: settle time into +-2.48 nm, held 5 ms, from the
+  command's instant mapped onto board time, early by the link's least latency:
+  :mod:`host.sim.truth`; ``settle_from_sample_ms_median`` is the same settle counted from the
+  newest truth sample before the command instead, the judge's start until 2026-12-24). The tick
   figures are the firmware's live timing (GET_TIMING) over the moves: missed fraction =
   missed / (run + missed), lateness p50 / p99 / max of the executed ticks.
 * ``empty@R``: the firmware's own tick source (:func:`host.cli.stack.wall_tick_source`) running
@@ -89,15 +92,16 @@ def _clear_if_faulted(axis: Any) -> None:
 def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...] = ()) -> dict[str, Any]:
     """A process stack at ``tick_hz`` moving for about ``seconds`` (module docstring)."""
     from host.client import MoveFailed, PositionerError
-    from host.sim.truth import TruthClient, judge_move
+    from host.sim.truth import judge_move
     from host.stack.processes import Stack
 
     settles: list[float] = []
+    from_sample: list[float] = []  # the same settles from the newest truth sample before the command
     reached = steps = coarse_failed = 0
     # the board is the simulation's hardware: it runs at the firmware's scheduling class
     extra_board = tuple(a for i, a in enumerate(extra_firmware) if a == "--fifo" or (i and extra_firmware[i - 1] == "--fifo"))
     with Stack(tick_hz=tick_hz, extra_firmware=extra_firmware, extra_board=extra_board) as stack, stack.positioner() as axis, \
-            TruthClient(stack.truth_url) as truth:
+            stack.truth_client() as truth:
         t0 = axis.timing()
         end = time.monotonic() + seconds
         for target in (0.5e-3, 0.0):
@@ -119,6 +123,7 @@ def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...]
             if r.reached and r.settle_time_ms is not None:
                 reached += 1
                 settles.append(r.settle_time_ms)
+                from_sample.append(r.settle_time_ms + truth.start_lead_s * 1e3)
         t1 = axis.timing()
         info = stack.info()
     ticks, missed = t1.ticks - t0.ticks, t1.missed_ticks - t0.missed_ticks
@@ -131,6 +136,7 @@ def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...]
         "fine_steps": steps, "fine_reached": reached, "coarse_failed": coarse_failed,
         "settle_ms_median": statistics.median(settles) if settles else float("nan"),
         "settle_ms_max": max(settles) if settles else float("nan"),
+        "settle_from_sample_ms_median": statistics.median(from_sample) if from_sample else float("nan"),
         "sched": info.get("sched", "?"),
     }
 
@@ -205,8 +211,11 @@ def rate_ratios(runs: dict[str, list[dict[str, Any]]], rate: float,
     missed = statistics.median(f["missed_fraction"] for f in fw)
     settles = [f["settle_ms_median"] for f in fw if not math.isnan(f["settle_ms_median"])]
     settle = statistics.median(settles) if settles else float("nan")
+    older = [f.get("settle_from_sample_ms_median", math.nan) for f in fw]
+    older = [x for x in older if not math.isnan(x)]
     return {
         "missed_fraction": missed, "settle_ms_median": settle,
+        "settle_from_sample_ms_median": statistics.median(older) if older else float("nan"),
         "missed_over_empty": missed_over_empty, "missed_fraction_over_empty": fraction_over_empty,
         "p99_over_naive": p99_over_naive,
         "meets": {"missed_over_empty": fraction_over_empty["median"] <= TARGETS["missed_over_empty"],

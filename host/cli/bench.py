@@ -87,7 +87,9 @@ def _rows(data: dict[str, Any]) -> list[tuple[str, str]]:
                          f"missed {100 * f['missed_fraction']['median']:.2f} % ({_m(f['missed_fraction'], '.3f')}), "
                          f"lateness p99 {_m(f['p99_us'], '.0f')} us, control {f['control_mean_us']['median']:.0f} us "
                          f"mean, stale {100 * f['stale_fraction']['median']:.0f} %, 100 nm settle "
-                         f"{f['settle_ms_median']['median']:.2f} ms median (worst run {f['settle_ms_max']['max']:.2f})"))
+                         f"{f['settle_ms_median']['median']:.2f} ms median (worst run {f['settle_ms_max']['max']:.2f}; "
+                         f"{w['by_rate'][f'{r:g}']['settle_from_sample_ms_median']:.2f} from the newest truth sample "
+                         f"before the command)"))
         for r in w["rates"]:
             e, n, b = p[f"empty@{r:g}"], p[f"naive@{r:g}"], w["by_rate"][f"{r:g}"]
             met = ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in b["meets"].items())

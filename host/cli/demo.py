@@ -97,14 +97,14 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, timeout_s: float = 10.0,
     """
     from host.client import CommandRefused
     from host.sim.metrics import DEFAULT_DWELL_S, DEFAULT_WINDOW_M, TargetResult
-    from host.sim.truth import TruthClient, judge_move
+    from host.sim.truth import judge_move
     from host.stack.processes import Stack
 
     t_start = time.monotonic()
     rows: list[dict[str, Any]] = []
     trace: dict[str, list[float]] = {"t_s": [], "position_m": [], "target_m": [], "voltage_v": []}
     with Stack(lockstep=lockstep, seed=seed, config=config) as stack, stack.positioner() as axis, \
-            TruthClient(stack.truth_url) as truth:
+            stack.truth_client() as truth:
         info = stack.info()
         axis.set_param("telemetry.rate_hz", _TELEMETRY_HZ)
         # closed loop before the first target, as a move would switch it: the switch (a command

@@ -16,14 +16,29 @@ as ``origins`` and judge in ``frame="mark"`` a firmware that has referenced (its
 mark). The default frame stays ``powerup``.
 
 Time base: samples carry board time (the firmware's virtual clock in lock-step, the board's
-monotonic clock on the wall clock), and so does every figure. A segment starts at the board
-time of the newest sample drained just before the setpoint command is sent, so a settle time
-is over-estimated by at most one stream period plus the link latency (well under 1 ms on
-loopback): the judge errs against the controller, never for it.
+monotonic clock on the wall clock), and so does every figure. SPEC §6 counts a settle time
+from the setpoint change, and a segment starts at the latest board instant that cannot be
+after it:
+
+* on the wall clock (``TruthClient(..., wall_clock=True)``), the instant the client began
+  the command, mapped onto board time. Board and host read the same CLOCK_MONOTONIC, so
+  board time = host time - a constant offset; the client takes the offset as the smallest
+  (arrival - board time) of every sample it received, which is the true offset plus the
+  link's smallest latency (~50 us on loopback). The mapped instant is therefore early by
+  that latency, never late, and never before the newest sample drained first;
+* otherwise (lock-step, where board time is not the host's clock), the board time of the
+  newest sample drained just before the command is sent: early by up to one stream period
+  (0.5 ms) plus the link latency.
+
+Either way a settle time is over-estimated, never under-estimated: the judge errs against
+the controller, never for it. ``TruthClient.start_lead_s`` keeps how far the last segment's
+start lay after that newest sample, so a caller can give the older, more conservative figure
+too (``stickslip bench`` does).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
@@ -63,11 +78,15 @@ class TruthClient:
     raises :class:`TruthError` if it cannot. Use it as a context manager, or close it.
     ``origins``: each named frame's origin in the power-up frame (m,
     :func:`virtual_board.index.frame_origins`; :attr:`host.stack.processes.Stack.truth_origins`);
-    without it only ``powerup`` is known.
+    without it only ``powerup`` is known. ``wall_clock``: the board runs on the wall clock,
+    its time being ``clock()`` (CLOCK_MONOTONIC, s) less a constant, as a board process of a
+    :class:`~host.stack.processes.Stack` without ``lockstep`` does; only then
+    :meth:`board_time` maps an instant of ``clock`` onto board time (module docstring).
     """
 
     def __init__(self, url: str | None = None, *, link: Link[Any] | None = None, timeout_s: float = 0.5,
-                 retries: int = 5, origins: Mapping[str, float] | None = None) -> None:
+                 retries: int = 5, origins: Mapping[str, float] | None = None, wall_clock: bool = False,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if (url is None) == (link is None):
             raise ValueError("give exactly one of url or link")
         self.url = url or (link.name if link is not None else "")
@@ -85,6 +104,13 @@ class TruthClient:
         self._silent_wrap = 0
         self._last_silent_us = 0
         self._silent_s = 0.0  # the newest BOARD_SILENCE total, unwrapped (s)
+        self.wall_clock = wall_clock
+        self.clock = clock  #: the host clock board time is mapped from (s)
+        # smallest (arrival on clock - board time) seen (s): clock's offset plus the least latency
+        self._lag_min = math.inf
+        #: how far the last judged segment's start lay after the newest sample drained before
+        #: its command (s; 0 when it started at that sample): the judge's start, module docstring
+        self.start_lead_s = 0.0
         if link is None:
             try:
                 link = open_link(self.url)
@@ -113,6 +139,10 @@ class TruthClient:
             self._wrap += _US_WRAP
         self._last_us = us
         sample = TruthSample((us + self._wrap) * 1e-6, msg.values["position"], self._silent_s)
+        if self.wall_clock:
+            lag = self.clock() - sample.t_s
+            if lag < self._lag_min:
+                self._lag_min = lag
         self._pending.append(sample)
         self.latest = sample
         self.received += 1
@@ -129,6 +159,13 @@ class TruthClient:
             raise TruthError(f"observer link {self.url!r} failed: {exc}") from exc
         out, self._pending = self._pending, []
         return out
+
+    def board_time(self, t_s: float) -> float | None:
+        """The board time (s) of the instant ``t_s`` of this client's clock, early by the
+        link's smallest latency, never late; None unless ``wall_clock`` and a sample has arrived."""
+        if not self.wall_clock or self._lag_min == math.inf:
+            return None
+        return t_s - self._lag_min
 
     @property
     def silent_s(self) -> float:
@@ -169,9 +206,11 @@ def judge_move(
 ) -> TargetResult:
     """Judge one setpoint change on the ground truth, SPEC §6.
 
-    Drains the stream, starts a segment at the newest sample (its time and true position),
-    calls ``command()`` (which sends the setpoint; an exception it raises propagates, and
-    nothing is judged), then feeds every sample to a :class:`SegmentTracker` until the
+    Drains the stream, takes the start position from the newest sample, calls ``command()``
+    (which sends the setpoint; an exception it raises propagates, and nothing is judged),
+    starts the segment at the instant the call began (mapped onto board time on the wall
+    clock, else at that sample; module docstring), then feeds every later sample to a
+    :class:`SegmentTracker` until the
     segment ends: settled within ``window_m`` (m) for ``dwell_s`` (s), or its timeout
     2 d / v_max + 50 ms of board time, extended by the link's silent time since the segment
     began (``TruthSample.silent_s``: board time in which the firmware's commands were missing,
@@ -192,9 +231,14 @@ def judge_move(
         if not first:
             raise TruthError(f"no ground truth from {truth.url!r} within {stall_s:g} s")
         start = first[-1]
-    tracker = SegmentTracker(start.t_s, start.position_m - offset, target_m, window_m=window_m, dwell_s=dwell_s)
-    timeout, silent0 = tracker.timeout, start.silent_s
+    began = truth.board_time(truth.clock())
     command()
+    # the segment starts at the setpoint change (SPEC §6), never after it and never before
+    # the sample its start position is from; samples older than that start precede it
+    t0 = start.t_s if began is None or began < start.t_s else began
+    truth.start_lead_s = t0 - start.t_s
+    tracker = SegmentTracker(t0, start.position_m - offset, target_m, window_m=window_m, dwell_s=dwell_s)
+    timeout, silent0 = tracker.timeout, start.silent_s
     heard = time.monotonic()
     while True:
         samples = truth.poll()
@@ -202,6 +246,8 @@ def judge_move(
         if samples:
             heard = now
             for s in samples:
+                if s.t_s < t0:
+                    continue
                 tracker.timeout = timeout + (s.silent_s - silent0)
                 if tracker.update(s.t_s, s.position_m - offset):
                     return tracker.result()

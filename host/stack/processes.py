@@ -30,6 +30,7 @@ from host.stack.state import TOKEN_ENV, format_token, new_token
 
 if TYPE_CHECKING:
     from host.client import Positioner
+    from host.sim.truth import TruthClient
 
 __all__ = ["Stack", "StackError"]
 
@@ -239,6 +240,15 @@ class Stack:
         from host.client import Positioner
 
         return Positioner(self.host_url, token=self.token, **kwargs)
+
+    def truth_client(self, **kwargs: Any) -> TruthClient:
+        """A judge's observer on this stack's board (:class:`host.sim.truth.TruthClient`): on
+        the wall clock it maps a command's instant onto board time (``wall_clock``), so that
+        a settle counts from the setpoint change (SPEC §6); it knows the board's frames."""
+        from host.sim.truth import TruthClient
+
+        kwargs.setdefault("origins", self.truth_origins)
+        return TruthClient(self.truth_url, wall_clock=not self.lockstep, **kwargs)
 
     def client_env(self) -> dict[str, str]:
         """``os.environ`` plus ``STICKSLIP_PORT`` and ``STICKSLIP_TOKEN`` of this stack (for CLI children)."""
