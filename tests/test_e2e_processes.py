@@ -218,6 +218,40 @@ def test_client_moves_100nm_and_1mm(e2e: _Fixture) -> None:
         assert st.slip_events > 0  # it really stepped
 
 
+def test_the_wall_clock_judge_starts_before_the_command_acts(e2e: _Fixture) -> None:
+    """The judge's start on the wall clock is the command's instant mapped onto board time
+    (host/sim/truth.py). It must never be late: on every step, each true position that moved
+    by 3 nm or more from the start is later than the mapped instant, and the newest sample
+    before the command is never after it. Nor absurdly early: that would only cost the
+    controller settle time, but it is bounded by the truth's latency, so the median step
+    moves within 20 ms of it here (~1.5 ms on an idle machine)."""
+    with e2e.stack.positioner() as p, e2e.stack.truth_client() as truth:
+        if p.status().mode == Mode.IDLE:
+            p.set_mode("auto")
+        home = p.status().target_m
+        gaps, leads = [], []
+        for k in range(12):
+            target = home + (100e-9 if k % 2 == 0 else 0.0)
+            end = time.monotonic() + 0.03
+            while time.monotonic() < end:  # the last step settles; the judge keeps draining
+                truth.poll(0.005)
+            newest = truth.latest
+            began = truth.board_time(truth.clock())
+            assert newest is not None and began is not None
+            p.move_to(target)
+            moved = None
+            end = time.monotonic() + 0.5
+            while moved is None and time.monotonic() < end:
+                moved = next((s.t_s for s in truth.poll(0.005) if abs(s.position_m - newest.position_m) >= 3e-9),
+                             None)
+            assert moved is not None, f"step {k} never moved 3 nm on truth"
+            gaps.append(moved - began)
+            leads.append(began - newest.t_s)
+        assert min(gaps) > 0.0, gaps  # the motion never precedes the segment's start
+        assert min(leads) >= 0.0, leads  # nor does the start precede the sample it starts from
+        assert sorted(gaps)[len(gaps) // 2] < 20e-3, gaps
+
+
 def test_stop_estop_refuses_a_move_then_clear(e2e: _Fixture) -> None:
     with e2e.stack.positioner() as p:
         if p.status().mode == Mode.IDLE:  # run alone, the stack is fresh: a stop then stays IDLE
