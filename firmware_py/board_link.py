@@ -261,10 +261,6 @@ class StreamBoardPort(LinkBoardPort):
         self.commands_refused = 0
         self.anchors_asked = 0
 
-    def fileno(self) -> int | None:
-        """The board link's descriptor, for timing the samples' arrivals (None: it has none)."""
-        return self.peer.link.fileno()
-
     def wait_first_sample(self, timeout_s: float) -> bool:
         """Block (at start-up only) until the first streamed sample arrives; False if none
         came within ``timeout_s`` (the board does not stream: lock-step, or no sample rate)."""

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import random
-import select
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterable
@@ -154,13 +153,6 @@ class WallClock(TickSource):
     timer slack is set to this (Linux ``PR_SET_TIMERSLACK``; None: left at the OS default,
     50 us), so that a sleep ends closer to when it was asked to (``slack_set`` says whether
     it took).
-
-    :meth:`watch` times the arrivals on a file descriptor (the board link's, streamed
-    samples: :mod:`firmware_py.sample_lock`): the sleep of each wait then also wakes when
-    the descriptor becomes readable, and :attr:`arrival_ns` says when, in this clock's
-    time. The descriptor is never read here (the control tick reads it); a wait that finds it
-    readable already (data came while the tick worked) records its own start, a bound
-    (:attr:`arrival_bound`), and nothing more wakes it.
     """
 
     def __init__(self, tick_hz: float = 1_000.0, spin_ns: int = 200_000, timer_slack_ns: int | None = None) -> None:
@@ -172,48 +164,11 @@ class WallClock(TickSource):
         self.spin_ns = int(spin_ns)
         self.slack_set = _set_timer_slack(timer_slack_ns) if timer_slack_ns is not None else False
         self._origin = time.perf_counter_ns()
-        self._watch_fd: int | None = None
-        #: when the watched descriptor became readable during the last wait (ns, this
-        #: clock), or None (not watching, or nothing arrived before the deadline)
-        self.arrival_ns: int | None = None
-        #: the last arrival was found at the wait's start: it came no later than that
-        self.arrival_bound = False
-
-    def watch(self, fd: int | None) -> None:
-        """Time arrivals on ``fd`` in every wait from now on (None: stop; class docstring)."""
-        self._watch_fd = fd
-        self.arrival_ns = None
-        self.arrival_bound = False
 
     def now_ns(self) -> int:
         return time.perf_counter_ns() - self._origin
 
     def wait_until(self, deadline_ns: int) -> int:
-        fd = self._watch_fd
-        if fd is not None:
-            return self._wait_watching(deadline_ns, fd)
-        remaining = deadline_ns - self.now_ns()
-        if remaining > self.spin_ns:
-            time.sleep((remaining - self.spin_ns) * 1e-9)
-        now = self.now_ns()
-        while now < deadline_ns:
-            now = self.now_ns()
-        return now
-
-    def _wait_watching(self, deadline_ns: int, fd: int) -> int:
-        now = self.now_ns()
-        self.arrival_ns = None
-        self.arrival_bound = False
-        try:
-            ready = select.select([fd], [], [], 0.0)[0]
-            if ready:  # it came while the tick worked: no later than now
-                self.arrival_ns, self.arrival_bound = now, True
-            elif deadline_ns - now > self.spin_ns:
-                ready = select.select([fd], [], [], (deadline_ns - now - self.spin_ns) * 1e-9)[0]
-                if ready:
-                    self.arrival_ns = now = self.now_ns()
-        except (OSError, ValueError):  # the link closed under us: the control tick reports it
-            self._watch_fd = None
         remaining = deadline_ns - self.now_ns()
         if remaining > self.spin_ns:
             time.sleep((remaining - self.spin_ns) * 1e-9)

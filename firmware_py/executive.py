@@ -3,9 +3,7 @@
 Contract
 --------
 * **Time base.** A :class:`~firmware_py.clocks.TickSource` of period P (integer ns). Slot k
-  is scheduled at S_k = k * P + O, O the schedule's offset: 0 unless :meth:`Executive.shift`
-  moved it (the wall-clock tick locked to the board's sample clock,
-  :mod:`firmware_py.sample_lock`), by at most P / 8 a call.
+  is scheduled at S_k = k * P (the source's origin is slot 0).
 * **Tasks.** Registered with a name, a callable ``fn(t_s)``, a period in ticks N >= 1, a
   phase 0 <= phi < N and a priority (lower number runs first; ties run in registration
   order). A task is *released* at the slots k with k % N == phi. In an executed slot the
@@ -189,8 +187,6 @@ class Executive:
         self.ticks_run = 0
         self.overruns = 0
         self.missed_ticks = 0
-        #: the schedule's offset O (ns): S_k = k P + O (module contract)
-        self.offset_ns = 0
 
     def add_task(
         self, name: str, fn: Callable[[float], None], period_ticks: int = 1, priority: int = 0, phase: int = 0,
@@ -216,14 +212,6 @@ class Executive:
                                  stats, int(budget) or (1 << 62)))
         self._tasks.sort(key=lambda t: (t.priority, t.order))
         return stats
-
-    def shift(self, ns: int) -> None:
-        """Move the schedule of the slots not yet started by ``ns`` (+ later, - earlier):
-        |ns| <= P / 8, so that no interval between two ticks changes by more than that
-        (ValueError otherwise)."""
-        if abs(ns) > self.clock.period_ns // 8:
-            raise ValueError(f"shift {ns!r} ns: an integer within +-{self.clock.period_ns // 8} (P / 8)")
-        self.offset_ns += int(ns)
 
     @property
     def task_stats(self) -> tuple[TaskStats, ...]:
@@ -255,7 +243,7 @@ class Executive:
         k = self._slot
         end = k + int(n_slots)
         while k < end:
-            due = k * period + self.offset_ns
+            due = k * period
             actual = wait_until(due)
             late = actual - due
             if late >= period:
@@ -268,7 +256,7 @@ class Executive:
                 self._slot = k
                 if k >= end:
                     break
-                late = actual - k * period - self.offset_ns
+                late = actual - k * period
             if late <= 0:  # on time (always, on a virtual clock without jitter): record(0), inlined
                 counts[0] += 1
                 lateness.count += 1
@@ -311,11 +299,10 @@ class Executive:
             k += 1
             self._slot = k
             finished = now_ns()
-            nxt = k * period + self.offset_ns
-            if finished > nxt:
+            if finished > k * period:
                 self.overruns += 1
                 if self.on_overrun is not None:
-                    self.on_overrun(OverrunEvent(k - 1, finished - nxt, 0))
+                    self.on_overrun(OverrunEvent(k - 1, finished - k * period, 0))
 
     def stats(self) -> ExecutiveStats:
         """A snapshot of all counters."""

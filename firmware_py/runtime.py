@@ -40,11 +40,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from firmware_py.clocks import TickSource, WallClock
+from firmware_py.clocks import TickSource
 from firmware_py.executive import Executive, ExecutiveStats
 from firmware_py.firmware import Firmware
 from firmware_py.host_server import FirmwareServer
-from firmware_py.sample_lock import SampleLock
 from firmware_py.timing import MissedTickWatch
 from protocol.errors import LinkError
 from protocol.links.base import Link
@@ -189,16 +188,6 @@ class FirmwareRuntime:
                 post(t_s, firmware.drive)
 
             self.executive.add_task("board_out", board_out, period_ticks=1, priority=1)
-        #: the tick's phase lock to the board's sample clock (firmware_py/sample_lock.py), or
-        #: None: lock-step, a board that is asked for each sample, a link without a
-        #: descriptor, a tick too fast for it
-        self.sample_lock: SampleLock | None = None
-        self._last_start_ns: int | None = None  # the last tick's start (ns), for the lock
-        fd = getattr(firmware.board, "fileno", lambda: None)() if post is not None else None
-        if fd is not None and isinstance(clock, WallClock) and SampleLock.enabled_for(clock.period_ns):
-            self.sample_lock = SampleLock(clock.period_ns)
-            clock.watch(fd)
-            self.executive.add_task("sample_lock", self._lock_phase, period_ticks=1, priority=-20)
         accept_every = max(1, round(0.02 / clock.period_s))
         self.executive.add_task("accept", self._accept, period_ticks=accept_every, priority=20)
         #: called with the missed fraction of a 1 s window above 5 % (``stickslip up`` warns)
@@ -208,21 +197,6 @@ class FirmwareRuntime:
         house_every = max(1, round(0.05 / clock.period_s))
         self.executive.add_task("housekeeping", self._housekeeping, period_ticks=house_every, priority=30,
                                 phase=house_every // 2)
-
-    def _lock_phase(self, t_s: float) -> None:
-        """First in every tick: when did the sample arrive after the last tick's start (the
-        tick source timed it during its wait), and move the schedule by what the lock says."""
-        clock, lock = self.clock, self.sample_lock
-        assert isinstance(clock, WallClock) and lock is not None
-        start = round(t_s * 1e9)
-        last, self._last_start_ns = self._last_start_ns, start
-        arrival = clock.arrival_ns
-        if last is None or arrival is None or not 0 <= arrival - last < clock.period_ns:
-            lock.update(None)  # none came, or the wait spanned missed slots
-            return
-        move = lock.update(arrival - last, clock.arrival_bound)
-        if move:
-            self.executive.shift(move)
 
     def _housekeeping(self, t_s: float) -> None:
         if self._collect:

@@ -24,8 +24,7 @@ VALUE_MAX = (1 << 48) - 1
 
 #: the runtime's task names and their wire ids
 _TASK_IDS = {"control": TimingTask.CONTROL, "board_out": TimingTask.BOARD_OUT, "host": TimingTask.HOST,
-             "accept": TimingTask.ACCEPT, "housekeeping": TimingTask.HOUSEKEEPING, "host_in": TimingTask.HOST_IN,
-             "sample_lock": TimingTask.SAMPLE_LOCK}
+             "accept": TimingTask.ACCEPT, "housekeeping": TimingTask.HOUSEKEEPING, "host_in": TimingTask.HOST_IN}
 
 
 def task_id(name: str) -> TimingTask:

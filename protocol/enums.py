@@ -165,6 +165,5 @@ class TimingTask(IntEnum):
     ACCEPT = 3  #: new host connections
     HOUSEKEEPING = 4  #: garbage collection out of the tick, the missed-tick watch
     HOST_IN = 5  #: the tick's first host messages, read before control (a setpoint acts in that tick)
-    SAMPLE_LOCK = 6  #: first in a tick: locks the tick's phase to the board's sample clock (streamed samples)
     OTHER = 254  #: a task without a name of its own here
     EXECUTIVE = 255  #: the row is about the executive as a whole, not one task

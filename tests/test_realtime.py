@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import re
 import select
 import signal
 import subprocess
@@ -86,7 +85,6 @@ def test_live_timing_is_consistent_and_a_fine_step_is_reached_on_truth(stack: St
     assert truth.latest is not None and abs(truth.latest.position_m - 100e-9) <= 5e-9, truth.latest
     assert slips1 == slips0
     period_s = 1.0 / RATE
-    assert stack.firmware.ready["sample_lock"] == "0"  # 5 kHz: the lock runs at 2 kHz and slower
     for tm in (t0, t1):
         names = [t.name for t in tm.tasks]
         assert names == ["host_in", "control", "board_out", "host", "accept", "housekeeping"]
@@ -104,27 +102,6 @@ def test_live_timing_is_consistent_and_a_fine_step_is_reached_on_truth(stack: St
         assert 0.0 <= tm.missed_fraction < 1.0
     # counters only grow; ticks and missed together follow the schedule's slots
     assert t1.ticks > t0.ticks and t1.missed_ticks >= t0.missed_ticks and t1.overruns >= t0.overruns
-
-
-def test_the_tick_lock_counts_every_tick_and_moves_within_its_steps() -> None:
-    """The firmware's phase lock to the board's sample clock (firmware_py/sample_lock.py)
-    runs on a streaming stack at 2 kHz; its counters agree with the tick count (each tick
-    observes once: an arrival timed, bounded, or none), it saw the board's samples, and the
-    schedule moved by at most its 1 % of a period a tick. Invariants, not microseconds."""
-    stack = Stack(tick_hz=2_000.0)
-    with stack, stack.positioner() as axis:
-        assert stack.firmware is not None and stack.firmware.ready["sample_lock"] == "1"
-        axis.move_to(100e-9).wait(timeout=5)
-        time.sleep(0.3)
-    log = stack.logs["firmware"]
-    m = re.search(r"firmware: sample lock over (\d+) ticks: (\d+) arrivals timed, (\d+) bounded, "
-                  r"(\d+) missing; the schedule moved ([-+\d.]+) us \(([\d.]+) us in all\)", log)
-    assert m is not None, log[-800:]
-    ticks, timed, bounded, missing = (int(m.group(i)) for i in range(1, 5))
-    shifted_us, moved_us = float(m.group(5)), float(m.group(6))
-    assert timed + bounded + missing == ticks
-    assert timed + bounded > 0.5 * ticks  # the board streams one sample a tick
-    assert abs(shifted_us) <= moved_us <= ticks * 500.0 / 100 + 1e-6  # 5 us a tick at most
 
 
 def test_a_stopped_firmware_comes_back_without_a_burst(stack: Stack) -> None:

@@ -233,8 +233,7 @@ def cmd_firmware(args: argparse.Namespace) -> int:
     for line in report.refused:
         logging.getLogger("firmware").warning("%s", line)
     _ready(f"FIRMWARE_READY host={listener.url} tick_hz={tick:g} lockstep={int(args.lockstep)} "
-           f"kp={kp:.6g} ki={ki:.6g} board_io={board_io} sample_lock={int(runtime.sample_lock is not None)} "
-           f"{report.line()}")
+           f"kp={kp:.6g} ki={ki:.6g} board_io={board_io} {report.line()}")
     try:
         stats = runtime.run(stop)
     finally:
@@ -243,12 +242,5 @@ def cmd_firmware(args: argparse.Namespace) -> int:
           f"lateness p50 {stats.lateness_p50_ns / 1e3:.1f} us p99 {stats.lateness_p99_ns / 1e3:.1f} us "
           f"max {stats.lateness_max_ns / 1e3:.1f} us, "
           f"{runtime.firmware.status().counters.board_timeouts} board timeouts", file=sys.stderr)
-    lock = runtime.sample_lock
-    if lock is not None:
-        print(f"firmware: sample lock over {runtime.executive.ticks_run} ticks: {lock.timed} arrivals timed, "
-              f"{lock.bounded} bounded, {lock.missing} missing; "
-              f"the schedule moved {lock.shifted_ns / 1e3:+.1f} us ({lock.moved_ns / 1e3:.1f} us in all); "
-              f"last arrival {lock.last_phase_ns / 1e3:.1f} us after its tick (target {lock.target_ns / 1e3:.0f})",
-              file=sys.stderr)
     return 0
 

@@ -94,12 +94,6 @@ class Link(ABC, Generic[U]):
         if log.isEnabledFor(logging.DEBUG):
             log.debug("%s tx seq=%d %s", self.name, msg.seq, msg)
 
-    def fileno(self) -> int | None:
-        """The descriptor a reader may wait on for this link's arrivals (``select``), or None
-        where there is none (in-process, CAN): e.g. a tick source timing them
-        (:meth:`firmware_py.clocks.WallClock.watch`). Reading it is the link's own business."""
-        return None
-
     @contextlib.contextmanager
     def batch(self) -> Iterator[None]:
         """Send the frames sent inside this block together, in one write where the

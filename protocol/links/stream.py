@@ -156,9 +156,6 @@ class SerialLink(StreamLink):
         # select and timeout objects, ~4x the cost, on the per-tick path of the firmware
         self._tty = self._fd is not None and os.isatty(self._fd) and not os.get_blocking(self._fd)
 
-    def fileno(self) -> int | None:
-        return None if self._closed else self._fd
-
     def _write(self, data: bytes) -> None:
         if not self._tty:
             self.port.write(data)
@@ -252,9 +249,6 @@ class SocketLink(StreamLink):
         #: queue for ever, and the peer would never learn it was dropped)
         self._abort = False
 
-    def fileno(self) -> int | None:
-        return None if self._closed else self.sock.fileno()
-
     def send(self, msg: Message) -> None:
         if len(self._out) > OUT_SOFT_BYTES and BY_NAME[msg.name].reliability is Reliability.TELEMETRY:
             self.stats.tx_dropped += 1  # latest wins: a slow reader loses samples, not the loop
@@ -336,9 +330,6 @@ class PtyMasterLink(StreamLink):
         super().__init__(name or pty.name)
         self.pty = pty
         os.set_blocking(pty.master_fd, False)
-
-    def fileno(self) -> int | None:
-        return None if self._closed else self.pty.master_fd
 
     def tx_backlog(self) -> int:
         """Bytes written here that the peer has not read yet (the slave's input queue)."""
