@@ -366,6 +366,38 @@ def test_samples_before_the_segment_s_start_are_not_judged() -> None:
     assert stream.start_lead_s == pytest.approx(0.4e-3, abs=1e-12)
 
 
+def test_a_stream_that_never_passes_the_segment_s_start_is_a_stall() -> None:
+    """Samples that all precede the segment's start (a mapping gone wrong, a board whose
+    stream lags) advance no segment, so they cannot keep a judge waiting for ever: after
+    ``stall_s`` of them it raises TruthError, as for a silent stream."""
+
+    class Stream:  # what judge_move uses of a TruthClient, scripted: every sample before t0
+        url = "fake"
+        start_lead_s = 0.0
+        latest: TruthSample | None = TruthSample(1.0e-3, 0.0)
+        polls = 0
+
+        def origin(self, frame: str) -> float:
+            return 0.0
+
+        def clock(self) -> float:
+            return 0.0
+
+        def board_time(self, t_s: float) -> float:
+            return 10.0  # far after every sample below
+
+        def poll(self, timeout_s: float = 0.0) -> list[TruthSample]:
+            self.polls += 1
+            assert self.polls < 5_000, "the judge kept waiting on samples before its segment's start"
+            return [TruthSample(1.0e-3 + self.polls * 0.5e-3, 0.0)]
+
+    stream = Stream()
+    t = time.monotonic()
+    with pytest.raises(TruthError, match="silent for 0.05 s"):
+        judge_move(stream, lambda: None, 50e-9, poll_s=0.001, stall_s=0.05)  # type: ignore[arg-type]
+    assert stream.polls > 1 and time.monotonic() - t < 5.0
+
+
 def test_a_wall_clock_board_counts_the_firmware_s_silence_past_its_threshold() -> None:
     """A gap between two firmware commands longer than T = max(2 ms, 4 sample periods) is
     silent time, less T / 2 (virtual_board/observer.py): summed on the observer port, sent in BOARD_SILENCE

@@ -218,8 +218,9 @@ def judge_move(
     judge adds the stalls it injects. What the extension was is :attr:`TruthClient.silent_s`
     after the call less before it. ``on_poll()`` runs between polls (every ``poll_s``
     s of wall time: telemetry, the firmware's status). Raises :class:`TruthError` if no
-    sample arrives for ``stall_s`` s of wall time (a stopped board or firmware: board time
-    stands still, so the segment would never time out). ``frame``: the frame ``target_m`` is
+    sample of the segment (none from before its start) arrives for ``stall_s`` s of wall
+    time (a stopped board or firmware: board time stands still, so the segment would never
+    time out). ``frame``: the frame ``target_m`` is
     in (``powerup``, the default: an unreferenced firmware's; ``mark``: a referenced one's;
     :meth:`TruthClient.origin`).
     """
@@ -243,14 +244,16 @@ def judge_move(
     while True:
         samples = truth.poll()
         now = time.monotonic()
-        if samples:
+        fed = False  # a sample of the segment arrived (one from before its start is none)
+        for s in samples:
+            if s.t_s < t0:
+                continue
+            fed = True
+            tracker.timeout = timeout + (s.silent_s - silent0)
+            if tracker.update(s.t_s, s.position_m - offset):
+                return tracker.result()
+        if fed:
             heard = now
-            for s in samples:
-                if s.t_s < t0:
-                    continue
-                tracker.timeout = timeout + (s.silent_s - silent0)
-                if tracker.update(s.t_s, s.position_m - offset):
-                    return tracker.result()
         elif now - heard > stall_s:
             raise TruthError(f"ground truth from {truth.url!r} silent for {stall_s:g} s "
                              f"(board time {tracker.t0:.6f} s + {(truth.latest or start).t_s - tracker.t0:.3f} s)")
