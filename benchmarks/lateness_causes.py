@@ -1,7 +1,7 @@
 """Why the wall-clock firmware's ticks are late (issue 11, acceptance 2): a per-tick trace.
 
     python benchmarks/lateness_causes.py [--tick-hz 2000] [--seconds 4] [--threshold-us 100]
-                                         [--repeats 1] [--json FILE]
+                                         [--repeats 1] [--fifo PRIO] [--json FILE]
 
 Runs the same process stack and moves as ``stickslip bench --only wallclock`` (its
 ``firmware_run``), with a tracing shim in the firmware process only: a ``sitecustomize``
@@ -142,6 +142,8 @@ def main() -> int:
     ap.add_argument("--threshold-us", type=float, default=100.0)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--json", default=None, metavar="FILE")
+    ap.add_argument("--fifo", type=int, default=0, metavar="PRIO",
+                    help="board and firmware SCHED_FIFO at PRIO (as stickslip bench --fifo; 0: SCHED_OTHER)")
     a = ap.parse_args()
     if not (100.0 <= a.tick_hz <= 20_000.0) or a.seconds <= 0 or a.repeats < 1 or a.threshold_us <= 0:
         ap.error("--tick-hz in [100, 20000], --seconds > 0, --repeats >= 1, --threshold-us > 0")
@@ -157,7 +159,7 @@ def main() -> int:
             prefix = str(Path(tmp) / f"trace{rep}")
             os.environ["LATENESS_TRACE"] = prefix
             load0 = os.getloadavg()[0]
-            bench = firmware_run(a.tick_hz, a.seconds)
+            bench = firmware_run(a.tick_hz, a.seconds, ("--fifo", str(a.fifo)) if a.fifo else ())
             files = sorted(Path(tmp).glob(f"trace{rep}.*"))
             if not files:
                 print("no trace written (did the firmware exit normally?)", file=sys.stderr)
