@@ -330,29 +330,37 @@ def test_the_mapping_is_the_least_lag_and_never_late() -> None:
             client.close()
 
 
+class _ScriptedStream:
+    """What judge_move uses of a TruthClient, for scripted streams: a wall-clock client whose
+    command instant maps onto board time ``mapped_s``; ``poll`` is each test's own."""
+
+    url = "fake"
+    start_lead_s = 0.0
+    mapped_s = 0.0
+
+    def origin(self, frame: str) -> float:
+        return 0.0
+
+    def clock(self) -> float:
+        return 0.0
+
+    def board_time(self, t_s: float) -> float:
+        return self.mapped_s
+
+
 def test_samples_before_the_segment_s_start_are_not_judged() -> None:
     """A sample taken before the mapped start (in flight when the command began) is not
     part of the segment: a stage that was already in the window when it was taken does not
     give a settle time before the setpoint change."""
 
-    class Stream:  # what judge_move uses of a TruthClient, scripted
-        url = "fake"
-        start_lead_s = 0.0
+    class Stream(_ScriptedStream):
+        mapped_s = 1.4e-3  # the command's instant on the board
 
         def __init__(self) -> None:
             self.latest: TruthSample | None = None
             self.batches = [[TruthSample(1.0e-3, 0.0)],
                             [TruthSample(1.2e-3, 50e-9)],  # in flight: taken before the command
                             [TruthSample(1.5e-3 + k * 0.5e-3, 50e-9) for k in range(20)]]
-
-        def origin(self, frame: str) -> float:
-            return 0.0
-
-        def clock(self) -> float:
-            return 0.0
-
-        def board_time(self, t_s: float) -> float:
-            return 1.4e-3  # the command's instant on the board
 
         def poll(self, timeout_s: float = 0.0) -> list[TruthSample]:
             out = self.batches.pop(0) if self.batches else []
@@ -371,20 +379,10 @@ def test_a_stream_that_never_passes_the_segment_s_start_is_a_stall() -> None:
     stream lags) advance no segment, so they cannot keep a judge waiting for ever: after
     ``stall_s`` of them it raises TruthError, as for a silent stream."""
 
-    class Stream:  # what judge_move uses of a TruthClient, scripted: every sample before t0
-        url = "fake"
-        start_lead_s = 0.0
+    class Stream(_ScriptedStream):  # every sample before the segment's start
+        mapped_s = 10.0  # far after every sample below
         latest: TruthSample | None = TruthSample(1.0e-3, 0.0)
         polls = 0
-
-        def origin(self, frame: str) -> float:
-            return 0.0
-
-        def clock(self) -> float:
-            return 0.0
-
-        def board_time(self, t_s: float) -> float:
-            return 10.0  # far after every sample below
 
         def poll(self, timeout_s: float = 0.0) -> list[TruthSample]:
             self.polls += 1

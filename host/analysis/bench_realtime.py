@@ -209,13 +209,14 @@ def rate_ratios(runs: dict[str, list[dict[str, Any]]], rate: float,
         [max(e["missed_fraction"], 1.0 / max(1, e["ticks"] + e["missed_ticks"])) for e in empty])
     p99_over_naive = ratio_summary([f["p99_us"] for f in fw], [max(n["p99_us"], 1e-3) for n in naive])
     missed = statistics.median(f["missed_fraction"] for f in fw)
-    settles = [f["settle_ms_median"] for f in fw if not math.isnan(f["settle_ms_median"])]
-    settle = statistics.median(settles) if settles else float("nan")
-    older = [f.get("settle_from_sample_ms_median", math.nan) for f in fw]
-    older = [x for x in older if not math.isnan(x)]
+    def median_of(key: str) -> float:  # over the runs that reached a fine step
+        values = [f[key] for f in fw if not math.isnan(f[key])]
+        return statistics.median(values) if values else float("nan")
+
+    settle = median_of("settle_ms_median")
     return {
         "missed_fraction": missed, "settle_ms_median": settle,
-        "settle_from_sample_ms_median": statistics.median(older) if older else float("nan"),
+        "settle_from_sample_ms_median": median_of("settle_from_sample_ms_median"),
         "missed_over_empty": missed_over_empty, "missed_fraction_over_empty": fraction_over_empty,
         "p99_over_naive": p99_over_naive,
         "meets": {"missed_over_empty": fraction_over_empty["median"] <= TARGETS["missed_over_empty"],
