@@ -21,7 +21,8 @@ links close. The tick source decides wall clock or lock-step; nothing here reads
 
 :meth:`FirmwareRuntime.realtime` prepares the process for a shared machine (SPEC §3.1):
 optional CPU pinning, ``gc.freeze()`` after start-up with the automatic collector off (the
-``housekeeping`` task collects, 90-140 us every 50 ms measured, at the lowest priority), SCHED_FIFO
+``housekeeping`` task collects every 50 ms at the lowest priority: the youngest generation,
+every 10th time the middle one, every 100th all of them), SCHED_FIFO
 when asked and permitted, and otherwise, when asked, a short SCHED_OTHER time slice (Linux
 >= 6.12's EEVDF scheduler: a task with a shorter slice gets an earlier virtual deadline,
 so its wake-up takes a CPU from a longer-slice task sooner; no privilege needed); what was
@@ -163,6 +164,10 @@ def set_sched_slice(slice_ns: int) -> int:
 #: chunk it runs in while it waits for the board's output to reach 0 V
 _SHUTDOWN_MIN_SLOTS = 8
 _SHUTDOWN_CHUNK_SLOTS = 4
+#: the housekeeping task's collections (every 50 ms): the middle generation every this many,
+#: all generations every this many (the youngest on the others)
+GC_MIDDLE_EVERY = 10
+GC_FULL_EVERY = 100
 
 
 class FirmwareRuntime:
@@ -194,13 +199,20 @@ class FirmwareRuntime:
         self.on_late: Callable[[float], None] | None = None
         self.watch = MissedTickWatch(self.executive, window_slots=max(1, round(1.0 / clock.period_s)))
         self._collect = False
+        self._gc_calls = 0
         house_every = max(1, round(0.05 / clock.period_s))
         self.executive.add_task("housekeeping", self._housekeeping, period_ticks=house_every, priority=30,
                                 phase=house_every // 2)
 
     def _housekeeping(self, t_s: float) -> None:
         if self._collect:
-            gc.collect()  # everything from start-up is frozen: this walks only what is new (90-140 us measured at load 3-4)
+            # everything from start-up is frozen; of what is new, the youngest generation each
+            # call, the middle one every 10th and all every 100th (5 s). A full collection
+            # each call walked everything that survived since start-up: the task took 120 us
+            # on average at 2 kHz (42 us so; 33 us with no collection) and 240-260 us at
+            # 5 kHz, longer than a tick there (BENCHMARKS.md, 2026-12-24 late)
+            self._gc_calls = n = self._gc_calls + 1
+            gc.collect(2 if n % GC_FULL_EVERY == 0 else 1 if n % GC_MIDDLE_EVERY == 0 else 0)
         late = self.watch.check()
         if late is not None and self.on_late is not None:
             self.on_late(late)

@@ -694,6 +694,38 @@ def test_realtime_reports_what_the_os_refused(monkeypatch: pytest.MonkeyPatch) -
         assert rt.executive.task_stats[-1].name == "housekeeping" and rt.executive.task_stats[-1].calls == 2
 
 
+def test_the_housekeeping_collects_the_young_generation_and_all_of_them_every_100th(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A full collection every 50 ms walked everything that survived since start-up (120 us
+    on average at 2 kHz, 240-260 us at 5 kHz: more than a tick). Now the youngest
+    generation each call, the middle one every 10th, all every 100th; and a reference cycle
+    made after the freeze is still freed by the next call."""
+    import gc
+    import weakref
+
+    from firmware_py.runtime import GC_FULL_EVERY, GC_MIDDLE_EVERY
+
+    class Node:
+        other: object = None
+
+    with _bare_runtime() as rt:
+        rt.realtime()
+        a, b = Node(), Node()
+        a.other, b.other = b, a
+        alive = weakref.ref(a)
+        del a, b
+        rt._housekeeping(0.0)
+        assert alive() is None  # the cycle was garbage, and the young collection freed it
+        asked: list[int] = []
+        monkeypatch.setattr(gc, "collect", lambda generation=2: asked.append(generation) or 0)
+        for _ in range(2 * GC_FULL_EVERY - 1):
+            rt._housekeeping(0.0)
+        # calls 2 .. 200 of the runtime: full at 100 and 200, the middle one at the other tenths
+        assert asked.count(2) == 2 and asked[GC_FULL_EVERY - 2] == 2 and asked[-1] == 2
+        assert asked.count(1) == 2 * GC_FULL_EVERY // GC_MIDDLE_EVERY - 2
+        assert asked.count(0) == len(asked) - asked.count(1) - 2
+
+
 def test_realtime_asks_for_a_short_slice_only_while_sched_other(monkeypatch: pytest.MonkeyPatch) -> None:
     import firmware_py.runtime as runtime
 
