@@ -65,8 +65,8 @@ __all__ = ["FirmwareServer", "HostSession", "HOST_MESSAGES_PER_TICK", "HOST_MESS
 #: second, far above any client's need, and bounded work per tick.
 HOST_MESSAGES_PER_TICK = 8
 #: of those, read before the control tick at most (each connection up to 2, in turn):
-#: :meth:`FirmwareServer.tick_before_control`. Two take a pipelined GET_STATUS + MOVE_ABS,
-#: so a setpoint acts in the tick it arrived before; read after control it waited a whole
+#: :meth:`FirmwareServer.tick_before_control`. Two take a pipelined GET_STATUS + MOVE_ABS
+#: (a client that reads the state before its move), so a setpoint acts in the tick it arrived before; read after control it waited a whole
 #: tick more (0.5 ms at 2 kHz, BENCHMARKS.md "Real-time firmware"). Few, so flooding
 #: clients delay the control tick by four messages' handling at most (~0.1 ms each)
 HOST_MESSAGES_BEFORE_CONTROL = 4
@@ -102,6 +102,8 @@ _NEEDS: dict[str, Access] = {
 _OBSERVER_PARAMS = frozenset(p.id for p in PARAMS.values() if p.name.startswith("telemetry."))
 #: commands that start motion the commanding client owns (stopped if it is lost)
 _OWNED_MOTION = frozenset({"MOVE_ABS", "MOVE_REL", "OPEN_LOOP_SAWTOOTH", "OPEN_LOOP_STEPS", "REFERENCE"})
+#: commands whose ACK is preceded by MOVE_STARTED
+_STARTS_A_MOVE = frozenset({"MOVE_ABS", "MOVE_REL"})
 _MOVING_PHASES = (Phase.COARSE, Phase.OPEN_SAWTOOTH, Phase.REFERENCE)
 
 SessionHandler = Callable[["HostSession", Message], HandlerResult]
@@ -335,6 +337,7 @@ class FirmwareServer:
     def _guard(self, s: HostSession, name: str, fn: SessionHandler) -> Handler:
         need = _NEEDS[name]
         owned = name in _OWNED_MOTION
+        started = name in _STARTS_A_MOVE
         by_param = name == "SET_PARAM"  # telemetry.* writes need only an observer
 
         def handler(msg: Message) -> HandlerResult:
@@ -345,9 +348,22 @@ class FirmwareServer:
             result = fn(s, msg)
             if owned and (result is None or result is _OK):
                 self._move_owner = s
+                if started:
+                    self._move_started(s, msg.seq)
             return result
 
         return handler
+
+    def _move_started(self, s: HostSession, seq: int) -> None:
+        """MOVE_STARTED for the accepted move command ``seq``, ahead of its ACK (in the same
+        write: the pass is batched): the target and the moves done before it, the client's
+        baseline for "this move is done" without a status read."""
+        st = self.firmware.status()
+        try:
+            s.peer.send("MOVE_STARTED", ref_seq=seq, moves_done=st.counters.moves_completed & 0xFFFF,
+                        target=_pos(st.target_m, st.position_m))
+        except (LinkClosed, LinkError) as exc:  # the ACK's send will fail too: the pass closes the session
+            log.warning("%s: MOVE_STARTED not sent: %s", s.name, exc)
 
     def _allow(self, s: HostSession, need: Access) -> ErrorCode:
         if s.doomed:  # a wrong token: refused until the connection is closed

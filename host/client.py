@@ -78,7 +78,7 @@ __all__ = [
 #: such as 0.0010001046000000001
 _POSITION_DIGITS = 10
 
-#: the modes a motion command is accepted in (a move is pipelined behind its status there)
+#: the modes a motion command is accepted in (a move is sent alone there: MOVE_STARTED answers it)
 _CLOSED_LOOP_MODES = frozenset({Mode.FINE, Mode.COARSE, Mode.AUTO})
 
 #: what a refusal means, for the message of :class:`CommandRefused`
@@ -488,6 +488,8 @@ class Positioner:
         self.clock = clock
         self.sleep = sleep
         self.last_status: Status | None = None
+        #: the last MOVE_STARTED: (ref_seq, moves done before it, target m), None before one
+        self.last_move_started: tuple[int, int, float] | None = None
         #: this connection's access (SESSION_STATE), and whether it holds the engineering level
         self.access = Access.NONE
         self.engineering = False
@@ -520,6 +522,7 @@ class Positioner:
             "TELEMETRY_AUX": self._on_telemetry,
             "HEARTBEAT": self._on_heartbeat,
             "SESSION_STATE": self._on_session,
+            "MOVE_STARTED": self._on_move_started,
         }
         self._peer = Peer(self._link, role=Role.HOST, node_id=node_id, handlers=self.handlers)
         try:
@@ -554,6 +557,11 @@ class Positioner:
             self.control_lost = "control of the axis was taken over by another client"
         elif self.access is Access.CONTROLLER:
             self.control_lost = ""
+        return None
+
+    def _on_move_started(self, msg: Message) -> HandlerResult:
+        v = msg.values
+        self.last_move_started = (v["ref_seq"], v["moves_done"], v["target"])
         return None
 
     def take_control(self, *, take_over: bool = False) -> None:
@@ -665,41 +673,59 @@ class Positioner:
             st = self.status()
         return st
 
-    def _status_then(self, name: str, **values: Any) -> Status:
-        """Send the motion command ``name`` and return the status from just before it.
+    def _start_move(self, name: str, **values: Any) -> tuple[float, int, Status | None]:
+        """Send the move command ``name`` (MOVE_ABS, MOVE_REL); return its target (m), the
+        moves done before it, and the status read on the way (None when none was).
 
-        When the last status this client read shows a closed-loop mode (FINE, COARSE, AUTO),
-        the command is pipelined behind GET_STATUS: the firmware serves its host link in
-        order, so the status is still the state before the command, and the two round trips
-        overlap. That saves one round trip per move, ~1 ms on a process stack (BENCHMARKS.md,
-        "One round trip per move"). Otherwise (no status read yet, or IDLE or OPEN_LOOP last
-        time) it reads the status first: in a closed-loop mode (or OPEN_LOOP, which refuses
-        the command BAD_MODE) it sends the command; in IDLE it switches to AUTO, and then the
-        status and the command go pipelined. A stale guess costs a round trip, nothing else: a
-        firmware found in IDLE has NACKed the command BAD_MODE (its ``last_error`` says so),
-        and it is sent again the slow way."""
+        The firmware answers an accepted move with MOVE_STARTED (target, moves done before
+        it) right before the ACK, so once the last status this client read shows a
+        closed-loop mode (FINE, COARSE, AUTO) the command goes alone: no status read in the
+        move's path. A status read there cost the 100 nm step 0.3-0.4 ms of settle on the
+        2-core process stack (BENCHMARKS.md, 2026-12-24 late: the client's CPU next to the
+        firmware's and the board's). Otherwise (no status read yet, or IDLE or OPEN_LOOP
+        last time) the status comes first and IDLE is switched to AUTO. A stale guess costs
+        a round trip, nothing else: a firmware found in IDLE has NACKed the command BAD_MODE,
+        and it is sent again the slow way. A retransmitted command is ACKed without
+        MOVE_STARTED: then the status after it is the baseline (a move it shows done
+        already counts as done)."""
         last = self.last_status
         guessed = last is not None and last.mode in _CLOSED_LOOP_MODES
-        if not guessed:
-            st = self.status()
-            if st.mode != Mode.IDLE:
-                self._command(name, **values)
-                return st
-            self.set_mode(Mode.AUTO)
-        sent: list[int] = []
-        try:
-            st = self._status(after_send=lambda: sent.append(self._peer.command_nowait(name, **values)))
-        except PositionerError:
-            if sent:  # the command is out, unanswered: never let a later wait retransmit it
-                self._peer.sender.reset()
-            raise
-        try:
-            self._answered(name, lambda: self._peer.wait_answer(sent[0], name, timeout=self.timeout))
-        except CommandRefused as exc:
-            if exc.code is not ErrorCode.BAD_MODE or st.mode != Mode.IDLE or not guessed:
-                raise
-            return self._status_then(name, **values)  # last_status is IDLE now: the slow way
-        return st
+        st = None if guessed else self.status()
+        acked: list[Message] = []
+        while True:
+            if st is not None and st.mode == Mode.IDLE:
+                self.set_mode(Mode.AUTO)
+            self.last_move_started = None
+            try:
+                self._answered(name, lambda: acked.append(self._peer.command(name, timeout=self.timeout, **values)))
+                break
+            except CommandRefused as exc:
+                if exc.code is not ErrorCode.BAD_MODE or not guessed:
+                    raise
+                guessed = False  # the guess was stale: the slow way, once
+                st = self.status()
+                if st.mode != Mode.IDLE:
+                    raise
+        started = self.last_move_started
+        if started is not None and started[0] == acked[0]["ref_seq"]:
+            return started[2], started[1], st
+        after = self.status()
+        done = after.moves_done
+        if not after.moving and after.on_target:
+            done = (done - 1) & 0xFFFF  # it ended before this read: counted as done
+        return after.target_m, done, st
+
+    def _from(self, target_m: float) -> float:
+        """Where a move to ``target_m`` sent now starts, for its expected time (call before
+        sending it): of the last position read and the last targets known (the last status's,
+        the last MOVE_STARTED's) the farthest from ``target_m``: the stage is at one of them or
+        between them. ``target_m`` itself when none is known."""
+        last = self.last_status
+        known = [last.position_m, last.target_m] if last is not None else []
+        if self.last_move_started is not None:
+            known.append(self.last_move_started[2])
+        points = [p for p in known if math.isfinite(p)]
+        return max(points, key=lambda p: abs(target_m - p)) if points else target_m
 
     def move_to(self, target: float | str) -> MoveStatus:
         """Start an absolute move; returns at once (call ``.wait()``). In IDLE the firmware
@@ -707,8 +733,9 @@ class Positioner:
         t = _length(target, "target")
         if not math.isfinite(t) or abs(t) > 0.2:
             raise InvalidArgument(f"target {target!r} outside +-200 mm")
-        st = self._status_then("MOVE_ABS", position=t)
-        return MoveStatus(self, t, t - st.position_m, st.moves_done)
+        start = self._from(t)
+        _, done, st = self._start_move("MOVE_ABS", position=t)
+        return MoveStatus(self, t, t - (st.position_m if st is not None else start), done)
 
     def move_by(self, distance: float | str) -> MoveStatus:
         """Start a move relative to the present target; returns at once. In IDLE the
@@ -716,9 +743,8 @@ class Positioner:
         d = _length(distance, "distance")
         if not math.isfinite(d) or abs(d) > 0.2:
             raise InvalidArgument(f"distance {distance!r} outside +-200 mm")
-        st = self._status_then("MOVE_REL", distance=d)
-        base = st.target_m if st.mode != Mode.IDLE else st.position_m
-        return MoveStatus(self, base + d, d, st.moves_done)
+        target, done, _ = self._start_move("MOVE_REL", distance=d)
+        return MoveStatus(self, target, d, done)
 
     # ------------------------------------------------------------------ referencing
     def reference(self, direction: int | str = "both", search_range: float | str | None = None, *,

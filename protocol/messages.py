@@ -488,9 +488,11 @@ _TABLE: tuple[MessageSpec, ...] = (
     MessageSpec(12, "CLEAR_BOARD_FAULT", F2B, CMD, (), "Clear latched board faults (WATCHDOG, SENSOR)."),
     # ---- firmware commands (host -> firmware) -------------------------------------------
     MessageSpec(13, "MOVE_ABS", H2F, CMD, (_position("position", "absolute target"),),
-                "Move to an absolute position (modes FINE, COARSE, AUTO)."),
+                "Move to an absolute position (modes FINE, COARSE, AUTO). Answered by MOVE_STARTED then ACK, "
+                "or by NACK."),
     MessageSpec(14, "MOVE_REL", H2F, CMD, (_position("distance", "signed distance from the present target"),),
-                "Move by a distance relative to the present target."),
+                "Move by a distance relative to the present target. Answered by MOVE_STARTED then ACK, or by "
+                "NACK."),
     MessageSpec(15, "STOP", H2F, CMD, (), "Stop the move and hold the present position."),
     MessageSpec(16, "ESTOP", H2F, CMD, (),
                 "Emergency stop: ramp the output to 0 V at safety.stop_ramp_rate and latch ESTOP/FAULT."),
@@ -580,6 +582,14 @@ _TABLE: tuple[MessageSpec, ...] = (
         Field("clients", "u8", doc="host connections the firmware serves now"),
     ), "This connection's access, sent after each change: the answer to SESSION, control granted by a "
        "first command, or control taken over by another client (TAKEN_OVER)."),
+    MessageSpec(40, "MOVE_STARTED", F2H, TLM, (
+        Field("ref_seq", "u8", doc="sequence number of the MOVE_ABS or MOVE_REL it answers"),
+        Field("moves_done", "u16", doc="moves completed before this one, modulo 65536 (STATUS_COUNTERS.moves_done)"),
+        _position("target", "the move's absolute target"),
+    ), "Sent right before the ACK of an accepted MOVE_ABS or MOVE_REL: the move's target and the count of moves "
+       "done before it, so that a client needs no status read to start a move (the move is done once "
+       "STATUS_COUNTERS.moves_done has passed this count, MOVING is clear and ON_TARGET set). A retransmitted "
+       "command is ACKed again without it."),
     # ---- open-loop stepping by a count (attocube stepu/stepd, SmarAct step) -------------------
     MessageSpec(34, "OPEN_LOOP_STEPS", H2F, CMD, (
         Field("amplitude", "i16", "V", 0.01, -150.0, 150.0,

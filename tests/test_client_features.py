@@ -72,12 +72,12 @@ def test_step_runs_exactly_count_periods_then_0v(count: int, frequency: str) -> 
             axis.step(5, "200V")
 
 
-def test_a_move_is_pipelined_behind_its_status_and_a_stale_mode_costs_one_round_trip() -> None:
-    """``move_to``/``move_by`` send the command right behind GET_STATUS once a status has
-    shown a closed-loop mode (one round trip per move instead of two); from IDLE, or when
-    the firmware has left the mode behind the client's back, the status comes first, IDLE is
-    switched to AUTO, and then the status and the move go pipelined. Every move judged on the
-    board's true position."""
+def test_a_move_goes_alone_answered_by_move_started_and_a_stale_mode_costs_one_round_trip() -> None:
+    """``move_to``/``move_by`` send the command alone once a status has shown a closed-loop
+    mode: the firmware answers MOVE_STARTED (target, moves done before it) then ACK, so no
+    status read is in the move's path; from IDLE, or when the firmware has left the mode
+    behind the client's back, the status comes first and IDLE is switched to AUTO. Every
+    move judged on the board's true position."""
     from protocol.enums import ErrorCode, Mode
 
     with SimulatedAxis(seed=4) as sim:
@@ -98,31 +98,38 @@ def test_a_move_is_pipelined_behind_its_status_and_a_stale_mode_costs_one_round_
         peer.link.send_encoded, peer._dispatch = rec_send_encoded, rec_dispatch
 
         def moved(start) -> list[str]:  # type: ignore[no-untyped-def]
-            """The traffic of one move_* call, its status replies folded into STATUS."""
+            """The traffic of one move_* call, up to its ACK."""
             del events[:]
-            start().wait(timeout=2)
+            move = start()
             first = events.index("rx ACK") + 1
-            return [e for e in events[:first] if e not in ("rx STATUS_TARGET", "rx STATUS_COUNTERS")]
+            traffic = events[:first]
+            move.wait(timeout=2)
+            return traffic
 
         assert axis.status().mode == Mode.IDLE
         del events[:]
         axis.move_to("100nm").wait(timeout=2)  # from IDLE: the status first, then AUTO, then the move
         assert events[:2] == ["tx GET_STATUS", "rx STATUS"]
         move = events.index("tx MOVE_ABS")
-        assert events.count("tx MOVE_ABS") == 1 and events.index("tx SET_MODE") < move - 1
-        assert events[move - 1] == "tx GET_STATUS"  # after AUTO: the status and the move pipelined
+        assert events.count("tx MOVE_ABS") == 1 and events.index("tx SET_MODE") < move
+        assert events[move:move + 3] == ["tx MOVE_ABS", "rx MOVE_STARTED", "rx ACK"]
         assert abs(sim.true_position_m - 100e-9) <= WINDOW_M
-        assert moved(lambda: axis.move_to("-250nm")) == ["tx GET_STATUS", "tx MOVE_ABS", "rx STATUS", "rx ACK"]
+        assert moved(lambda: axis.move_to("-250nm")) == ["tx MOVE_ABS", "rx MOVE_STARTED", "rx ACK"]
         assert abs(sim.true_position_m + 250e-9) <= WINDOW_M
-        assert moved(lambda: axis.move_by("40nm")) == ["tx GET_STATUS", "tx MOVE_REL", "rx STATUS", "rx ACK"]
-        assert abs(sim.true_position_m + 210e-9) <= WINDOW_M  # from the target the pipelined status had
+        m = axis.move_by("40nm")  # its target is MOVE_STARTED's: -250 nm + 40 nm
+        assert m.target_m == pytest.approx(-210e-9, abs=0.1e-9) and m.distance_m == pytest.approx(40e-9)
+        m.wait(timeout=2)
+        assert abs(sim.true_position_m + 210e-9) <= WINDOW_M
+        assert moved(lambda: axis.move_by("-40nm")) == ["tx MOVE_REL", "rx MOVE_STARTED", "rx ACK"]
+        assert abs(sim.true_position_m + 250e-9) <= WINDOW_M
         assert axis.status().last_error == ErrorCode.OK
 
         sim.stack.firmware.set_mode(Mode.IDLE)  # behind the client's back
         del events[:]
         axis.move_to("300nm").wait(timeout=2)
-        assert [e for e in events if e.startswith("tx")][:6] == [  # (then the wait's polls)
-            "tx GET_STATUS", "tx MOVE_ABS", "tx GET_STATUS", "tx SET_MODE", "tx GET_STATUS", "tx MOVE_ABS"]
+        assert [e for e in events if e.startswith("tx")][:4] == [  # (then the wait's polls)
+            "tx MOVE_ABS", "tx GET_STATUS", "tx SET_MODE", "tx MOVE_ABS"]
+
         assert events.count("tx MOVE_ABS") == 2 and "rx NACK" in events
         assert abs(sim.true_position_m - 300e-9) <= WINDOW_M
         st = axis.status()

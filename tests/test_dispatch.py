@@ -85,7 +85,7 @@ def test_required_sets_follow_the_table() -> None:
     assert required(Direction.FW_TO_BOARD) == {"DRIVE_DC", "DRIVE_SAWTOOTH", "DRIVE_STOP", "ADVANCE",
                                                "GET_BOARD_STATUS", "CLEAR_BOARD_FAULT"}
     assert required(Direction.BOARD_TO_FW) == {"HEARTBEAT"}
-    assert required(Direction.FW_TO_HOST) == {"HEARTBEAT", "TELEMETRY", "TELEMETRY_AUX", "SESSION_STATE"}
+    assert required(Direction.FW_TO_HOST) == {"HEARTBEAT", "TELEMETRY", "TELEMETRY_AUX", "SESSION_STATE", "MOVE_STARTED"}
     assert required(Direction.BOARD_TO_OBSERVER) == {"BOARD_TRUTH", "BOARD_SILENCE"}  # simulation only
     assert "GET_STATUS" in required(Direction.HOST_TO_FW) and "IDENTIFY" not in required(Direction.HOST_TO_FW)
     assert {"BOARD_SAMPLE", "BOARD_STATUS", "BOARD_COUNTERS", "BOARD_INDEX", "STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "PARAM_VALUE", "TIMING",

@@ -243,9 +243,10 @@ def test_safety_parameters_need_the_engineering_level() -> None:
 
 def test_a_pipelined_status_and_move_are_answered_in_one_write_on_tcp() -> None:
     """The host task answers everything it takes from one connection in one pass as one
-    write on a byte stream: a client that sends MOVE_ABS right behind GET_STATUS (the Python
-    client does) is woken once, for the three status replies and the ACK together. The
-    firmware is ticked by hand, so both frames are in before the pass."""
+    write on a byte stream: a client that sends MOVE_ABS right behind GET_STATUS (a client
+    that reads the state before its move) is woken once, for the three status replies,
+    MOVE_STARTED and the ACK together. The firmware is ticked by hand, so both frames are in
+    before the pass."""
     import socket
     import threading
     import time
@@ -313,7 +314,7 @@ def test_a_pipelined_status_and_move_are_answered_in_one_write_on_tcp() -> None:
             for w in writes:  # (a heartbeat may share the tick: it is written after the pass)
                 got = Deframer(decode_frame).feed(w)
                 names.append([m.name for m in got])
-            assert ["STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "ACK"] in names  # four frames, one write
+            assert ["STATUS", "STATUS_TARGET", "STATUS_COUNTERS", "MOVE_STARTED", "ACK"] in names  # five frames, one write
         finally:
             if p is not None:
                 p.close()
