@@ -65,9 +65,10 @@ __all__ = ["FirmwareServer", "HostSession", "HOST_MESSAGES_PER_TICK", "HOST_MESS
 #: second, far above any client's need, and bounded work per tick.
 HOST_MESSAGES_PER_TICK = 8
 #: of those, read before the control tick at most (each connection up to 2, in turn):
-#: :meth:`FirmwareServer.tick_before_control`. Two take a pipelined GET_STATUS + MOVE_ABS
-#: (a client that reads the state before its move), so a setpoint acts in the tick it arrived before; read after control it waited a whole
-#: tick more (0.5 ms at 2 kHz, BENCHMARKS.md "Real-time firmware"). Few, so flooding
+#: :meth:`FirmwareServer.tick_before_control`. Two take a pipelined GET_STATUS + MOVE_ABS (a
+#: client that reads the state before its move), so a setpoint acts in the tick it arrived
+#: before; read after control it waited a whole tick more (0.5 ms at 2 kHz, BENCHMARKS.md
+#: "Real-time firmware"). Few, so flooding
 #: clients delay the control tick by four messages' handling at most (~0.1 ms each)
 HOST_MESSAGES_BEFORE_CONTROL = 4
 #: host connections served at once; one more is closed at once (and logged)

@@ -210,7 +210,7 @@ class FirmwareRuntime:
             # call, the middle one every 10th and all every 100th (5 s). A full collection
             # each call walked everything that survived since start-up: the task took 120 us
             # on average at 2 kHz (42 us so; 33 us with no collection) and 240-260 us at
-            # 5 kHz, longer than a tick there (BENCHMARKS.md, 2026-12-24 late)
+            # 5 kHz, longer than a tick there (BENCHMARKS.md, "MOVE_STARTED ...; the collector")
             self._gc_calls = n = self._gc_calls + 1
             gc.collect(2 if n % GC_FULL_EVERY == 0 else 1 if n % GC_MIDDLE_EVERY == 0 else 0)
         late = self.watch.check()

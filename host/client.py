@@ -681,7 +681,7 @@ class Positioner:
         it) right before the ACK, so once the last status this client read shows a
         closed-loop mode (FINE, COARSE, AUTO) the command goes alone: no status read in the
         move's path. A status read there cost the 100 nm step 0.3-0.4 ms of settle on the
-        2-core process stack (BENCHMARKS.md, 2026-12-24 late: the client's CPU next to the
+        2-core process stack (BENCHMARKS.md, "MOVE_STARTED": the client's CPU next to the
         firmware's and the board's). Otherwise (no status read yet, or IDLE or OPEN_LOOP
         last time) the status comes first and IDLE is switched to AUTO. A stale guess costs
         a round trip, nothing else: a firmware found in IDLE has NACKed the command BAD_MODE,

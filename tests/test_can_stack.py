@@ -100,7 +100,15 @@ def test_host_firmware_board_as_three_nodes_on_one_channel() -> None:
         assert st.on_target and st.mode == Mode.AUTO
         assert abs(_true_position(stack, 0) - 100 * NM) <= 10 * NM
 
-        st = p.move_to("1mm").wait(60)
+        p.last_move_started = None
+        status = p.status
+        calls: list[int] = []
+        p.status = lambda *a, **k: calls.append(1) or status(*a, **k)  # type: ignore[method-assign]
+        move = p.move_to("1mm")  # sent alone: MOVE_STARTED (its seq the ACK's) answered it over CAN too
+        p.status = status  # type: ignore[method-assign]
+        assert calls == []  # no status read: the fast path, not the fallback
+        assert p.last_move_started is not None and p.last_move_started[1:] == pytest.approx((1, 1e-3), abs=0.1 * NM)
+        st = move.wait(60)
         assert st.on_target and abs(st.position_m - 1e-3) <= 5 * NM, st
         assert st.slip_events > 5000  # it got there by stepping (~0.18 um per step)
         assert abs(_true_position(stack, 0) - 1e-3) <= 10 * NM
