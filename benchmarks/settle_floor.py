@@ -25,16 +25,15 @@ from __future__ import annotations
 import argparse
 import statistics
 
-from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
+from firmware_py.board_port import BoardPort, BoardSample, Drive
 from firmware_py.clocks import VirtualClock
 from firmware_py.executive import Executive
 from firmware_py.firmware import Firmware
 from host.analysis.gains import with_designed_gains
 from host.cli.stack import wall_delay_ticks
-from host.sim.lockstep import DirectBoardPort
+from host.sim.lockstep import DirectBoardPort, apply_drive
 from protocol.enums import ErrorCode, Mode
 from virtual_board import BoardConfig, VirtualBoard
-from virtual_board.errors import DriveRefused
 
 STEP_M = 100e-9
 STEP_S = 15e-3
@@ -57,15 +56,7 @@ class RecordingPort(BoardPort):
         # the drive acts from the present instant, as in DirectBoardPort (without its read:
         # an extra noise draw would change the run); then the integration to t_s in pieces
         # of sub_s (exact piecewise: the same trajectory)
-        try:
-            if isinstance(drive, DriveSawtooth):
-                b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction, drive.lease_end)
-            elif isinstance(drive, DriveDC):
-                b.drive_dc(drive.volts, drive.ramp_s)
-        except DriveRefused:
-            pass  # a latched watchdog: the sample's fault bits tell the firmware
-        if isinstance(drive, DriveStop):
-            b.drive_stop(drive.ramp_rate_v_per_s)
+        apply_drive(b, drive)
         t = b.t_s
         while t + self.sub_s < t_s - 1e-12:
             t += self.sub_s

@@ -38,14 +38,14 @@ import statistics
 from collections.abc import Callable
 from typing import Any
 
-from firmware_py.board_port import BoardPort, BoardSample, Drive, DriveDC, DriveSawtooth, DriveStop
+from firmware_py.board_port import BoardPort, BoardSample, Drive
 from firmware_py.firmware import Firmware
 from host.cli.stack import DESIGNED_GAINS, WALL_TICK_HZ, wall_delay_ticks
+from host.sim.lockstep import apply_drive
 from host.sim.metrics import SegmentTracker
 from protocol.enums import ErrorCode, Mode
 from protocol.params import param
 from virtual_board import BoardConfig, VirtualBoard
-from virtual_board.errors import DriveRefused
 
 #: board time is its own clock: the firmware must not mix it with its tick time
 BOARD_EPOCH_S = 123.456
@@ -105,16 +105,7 @@ class EmulatedStreamPort(BoardPort):
                 self._apply(payload)
 
     def _apply(self, payload: Drive) -> None:
-        b = self.board
-        try:
-            if isinstance(payload, DriveSawtooth):
-                b.drive_sawtooth(payload.amplitude_v, payload.frequency_hz, payload.rise_fraction, payload.lease_end)
-            elif isinstance(payload, DriveDC):
-                b.drive_dc(payload.volts, payload.ramp_s)
-            elif isinstance(payload, DriveStop):
-                b.drive_stop(payload.ramp_rate_v_per_s)
-        except DriveRefused:
-            pass
+        apply_drive(self.board, payload)
 
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         self.run_until(t_s)

@@ -35,11 +35,27 @@ from virtual_board.board import DriveRefused
 from virtual_board.server import BoardServer
 from virtual_board.stage import stage_summary
 
-__all__ = ["LockstepStack", "connect_board", "build_lockstep", "run_moves", "DirectBoardPort", "Trace"]
+__all__ = ["LockstepStack", "connect_board", "build_lockstep", "run_moves", "DirectBoardPort", "Trace", "apply_drive"]
 
 #: Phase.FINE as a module constant: the monitor tests it every tick, and reading an Enum
 #: member through its class costs ~65 ns on Python 3.11
 _FINE = Phase.FINE
+
+
+def apply_drive(board: VirtualBoard, drive: Drive | None) -> None:
+    """Apply ``drive`` to ``board`` from its present instant, as a drive message would (no
+    integration, no sample). A drive the board refuses (its watchdog latched) is dropped:
+    the next sample's fault bits tell the firmware. For harnesses that wire a firmware to
+    a board without the protocol (``benchmarks/``); :class:`DirectBoardPort` inlines it."""
+    try:
+        if isinstance(drive, DriveSawtooth):
+            board.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction, drive.lease_end)
+        elif isinstance(drive, DriveDC):
+            board.drive_dc(drive.volts, drive.ramp_s)
+    except DriveRefused:
+        pass
+    if isinstance(drive, DriveStop):
+        board.drive_stop(drive.ramp_rate_v_per_s)
 
 
 class DirectBoardPort(BoardPort):
@@ -50,6 +66,7 @@ class DirectBoardPort(BoardPort):
 
     def exchange(self, t_s: float, drive: Drive | None) -> BoardSample:
         b = self.board
+        # apply_drive, inlined (the baseline's per-tick path)
         try:
             if isinstance(drive, DriveSawtooth):  # (the most frequent first: coarse ticks)
                 b.drive_sawtooth(drive.amplitude_v, drive.frequency_hz, drive.rise_fraction, drive.lease_end)
