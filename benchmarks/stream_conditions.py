@@ -23,6 +23,8 @@ seeded, in simulated time, and judges each step on the board's true position (SP
   model: a design question it answers).
 
 ``--phase-us`` fixes the board's sampling phase (us after the tick) instead of a random one.
+``--judge-us`` feeds the judge the truth between ticks as well (e.g. 50: the settle to 50 us,
+not to the tick).
 
 A condition list is cumulative, left to right: ``ideal``, ``phase``, ``phase+slat``, ...
 
@@ -159,6 +161,8 @@ def run(conditions: set[str], controller: str, seed: int, steps: int, args: argp
         port.post(t, fw.drive)
         return t
 
+    subs = max(1, round(T / (args.judge_us * 1e-6))) if args.judge_us else 1
+
     def truth() -> float:
         return board.contact.w + board.plant.x_sub()
 
@@ -172,10 +176,19 @@ def run(conditions: set[str], controller: str, seed: int, steps: int, args: argp
         t_cmd = tick()
         tr = SegmentTracker(t_cmd, truth(), target)
         assert fw.move_abs(target) is ErrorCode.OK  # the firmware's frame is the power-up one, as truth's
-        while True:
+        done = False
+        while not done:
             t = tick()
             if tr.update(t, truth()):
                 break
+            for j in range(1, subs):  # the judge's truth between ticks (--judge-us)
+                ts = t + j * T / subs
+                port.run_until(ts)
+                if board.t_s < ts:
+                    board.advance_to(ts)
+                if tr.update(ts, truth()):
+                    done = True
+                    break
         r = tr.result()
         out.append((r.overshoot_nm, r.settle_time_ms if r.reached and r.settle_time_ms is not None else float("inf"),
                     r.reached))
@@ -195,6 +208,8 @@ def main() -> None:
     ap.add_argument("--compute-us", type=float, default=80.0)
     ap.add_argument("--lateness-us", type=float, default=30.0)
     ap.add_argument("--spike-rate", type=float, default=0.02)
+    ap.add_argument("--judge-us", type=float, default=0.0,
+                    help="feed the judge the truth every this many us between ticks too (0: at the ticks only)")
     ap.add_argument("--phase-us", type=float, default=None, help="phase: this one (us after the tick), not a random one")
     ap.add_argument("--gains", type=lambda t: tuple(float(x) for x in t.split(",")), default=None, metavar="KP,KI",
                     help="fine.kp (V/m), fine.ki (1/s) (default: the stored 2 kHz wall-clock gains)")
