@@ -68,8 +68,8 @@ HOST_MESSAGES_PER_TICK = 8
 #: :meth:`FirmwareServer.tick_before_control`. Two take a pipelined GET_STATUS + MOVE_ABS (a
 #: client that reads the state before its move), so a setpoint acts in the tick it arrived
 #: before; read after control it waited a whole tick more (0.5 ms at 2 kHz, BENCHMARKS.md
-#: "Real-time firmware"). Few, so flooding
-#: clients delay the control tick by four messages' handling at most (~0.1 ms each)
+#: "Real-time firmware"). Few, so flooding clients delay the control tick by four messages'
+#: handling at most (~0.1 ms each)
 HOST_MESSAGES_BEFORE_CONTROL = 4
 #: host connections served at once; one more is closed at once (and logged)
 MAX_HOST_CLIENTS = 8

@@ -596,13 +596,16 @@ class Positioner:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _command(self, name: str, **values: Any) -> None:
-        self._answered(name, lambda: self._peer.command(name, timeout=self.timeout, **values))
+    def _command(self, name: str, **values: Any) -> Message:
+        """Send command ``name`` and return its ACK (a NACK raises :class:`CommandRefused`)."""
+        ack: Message = self._answered(name, lambda: self._peer.command(name, timeout=self.timeout, **values))
+        return ack
 
-    def _answered(self, name: str, wait: Callable[[], Any]) -> None:
-        """Run ``wait()`` (it waits for command ``name``'s ACK) and turn its errors into ours."""
+    def _answered(self, name: str, wait: Callable[[], Any]) -> Any:
+        """Run ``wait()`` (it waits for command ``name``'s ACK), return what it returns, and
+        turn its errors into ours."""
         try:
-            wait()
+            return wait()
         except NackError as exc:
             reason = ""
             if exc.code is ErrorCode.FAULT_ACTIVE:  # say which fault (the flags keep it)
@@ -691,13 +694,12 @@ class Positioner:
         last = self.last_status
         guessed = last is not None and last.mode in _CLOSED_LOOP_MODES
         st = None if guessed else self.status()
-        acked: list[Message] = []
         while True:
             if st is not None and st.mode == Mode.IDLE:
                 self.set_mode(Mode.AUTO)
             self.last_move_started = None
             try:
-                self._answered(name, lambda: acked.append(self._peer.command(name, timeout=self.timeout, **values)))
+                ack = self._command(name, **values)
                 break
             except CommandRefused as exc:
                 if exc.code is not ErrorCode.BAD_MODE or not guessed:
@@ -707,7 +709,7 @@ class Positioner:
                 if st.mode != Mode.IDLE:
                     raise
         started = self.last_move_started
-        if started is not None and started[0] == acked[0]["ref_seq"]:
+        if started is not None and started[0] == ack["ref_seq"]:
             return started[2], started[1], st
         after = self.status()
         done = after.moves_done
