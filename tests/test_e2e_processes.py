@@ -381,8 +381,12 @@ def test_cli_record_writes_a_csv_of_a_step_response(e2e: _Fixture) -> None:
     # before the move: the old target; after: old + 100 nm, reached and held
     assert abs(target[0] - base) < 1e-12
     assert abs(target[-1] - (base + 100e-9)) < 1e-12
-    tail = sorted(abs(xi - ti) for xi, ti, tt in zip(x, target, t, strict=True) if tt >= t[-1] - 0.2)
-    assert len(tail) >= 20
+    # "held": every sample from 0.2 s after the move's first sample on (the move comes at 0.1 s
+    # of the 1 s recording, so that is ~0.7 s of samples). Counted from the move, not back from
+    # the end: a hole in the stream's last 0.2 s on a loaded host left 18 samples there in CI
+    t_move = next(tt for tt, ti in zip(t, target, strict=True) if ti != target[0])
+    tail = sorted(abs(xi - ti) for xi, ti, tt in zip(x, target, t, strict=True) if tt >= t_move + 0.2)
+    assert len(tail) >= 20, (len(tail), ran_s, t_move)
     assert tail[len(tail) // 2] <= TOL_M, tail  # median: held on target
     # never far off: a fine range re-centring step (one sawtooth period, <= 180 nm) may
     # fall in this window when the +100 nm move ends at the edge of the fine reach
