@@ -183,6 +183,8 @@ def run(conditions: set[str], controller: str, seed: int, steps: int, args: argp
                 break
             for j in range(1, subs):  # the judge's truth between ticks (--judge-us)
                 ts = t + j * T / subs
+                if ts >= (k + 1) * T:  # a late tick: never past the next tick's earliest start
+                    break
                 port.run_until(ts)
                 if board.t_s < ts:
                     board.advance_to(ts)

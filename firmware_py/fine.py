@@ -37,28 +37,50 @@ the same dt_k, so P, I and the limiter stay on one time base (anti-windup as bel
 Loop delay (``fine.delay_comp``, on by default, both controllers). The loop above is
 designed for a sample taken when last tick's command has just been reached. On the wall
 clock a sample is older than the tick and a drive reaches the board later (a pty, a late
-process): extra delay D. With D = 2-3 ticks at 2 kHz the designed PI overshoots a 100 nm
-step by 25-42 nm, and from D = 5 it never settles (``simulate_step``). The board reports its
-output v_k at each sample, so the firmware knows how much of its own last command u_{k-1}
-the sample cannot show yet, d_k = u_{k-1} - v_k. The loop is fed
+process): extra delay. With 2-3 ticks of it at 2 kHz the designed PI overshoots a 100 nm
+step by 25-42 nm, and from 5 it never settles (``simulate_step``). The compensation is a
+Smith predictor: the loop is fed
 
-    y_hat_k = y_k + z_k,    z' = p (g d(t) - z)
+    y_hat_k = y_k + m(t_k) - m_act(s_k)
 
-z being the first-order model's response (g = ``fine.model_gain``, 0.947 nm/V; p =
-``fine.model_pole``, 5,132 rad/s: the feedforward's model) to d, ramped linearly from
-d_{k-1} to d_k over the real interval: the position the stage would have now had the board
-applied every command at once (a Smith predictor). In lock-step, and whenever the board has
-reached the last command, d_k = 0 (to the wire's 5 mV: ``DELAY_COMP_DEADBAND_V``), z stays 0
-and nothing changes; with jittered ticks (a sample before the ramp's end) or a change
-bigger than R T (ramped over more than a tick) it acts too. The loop then sees its command
-as a delay-free loop would, and only the model error (the plant's faster modes, a gain
-mismatch) is delayed: the step is the delay-free one shifted by the delay (100 nm at 2 kHz
-with the stored wall-clock gains: PI 2.1 ms + 0.5 ms per tick of delay, 2-DOF 0.8 ms +
-0.5 ms, overshoot < 0.6 nm up to 7 ticks). In the z-domain the loop gain becomes
-C(z) [z^-D P(z) + M(z) z^-1 (1 - z^-D)], M the model sampled with the ramp
-(:func:`host.analysis.loop_models.discrete_loop_response`). A prediction is as good as its
-model: on a stage 30 % stronger the same gains overshoot by 4-30 nm, which the design
-scores (docs/design.md §8).
+``m`` being the first-order model (g = ``fine.model_gain``, 0.947 nm/V; p =
+``fine.model_pole``, 5,132 rad/s: the feedforward's model) on the *ideal path*, the voltage
+the board would have output had each command acted at its own tick (ramped from the ideal
+path's voltage there to u_k over ramp_s, as the board ramps), and ``m_act(s_k)`` the same
+model on the path the board actually took, up to the instant s_k its sample was taken: the
+position the stage would have now without the delay. The firmware does not know s_k (a
+BOARD_SAMPLE carries no time), but the board reports its output v_k at each sample, and the
+ideal path says where that voltage was: the sample is *placed* on the path at the instant
+t_eq whose voltage is v_k (on the piece nearest the usual sample age, ``AGE_SMOOTHING``,
+when the path held v_k more than once; at the usual age on a flat stretch). ``m_act``
+follows the ideal path's voltages from the last sample's place to this one's over the real
+time between the two (``sample_t_s``: the tick at which the firmware took the sample in):
+at their own pace, the rest of the time held at the first vertex on the way (a drive that
+came late: the board sat at the end of its last ramp), or compressed when the time is
+shorter (a late ramp cut short by a drive on time). So a sample taken in the middle of a
+ramp counts as such: placed by its voltage, it is worth the part of the ramp already run.
+
+It replaced a prediction from the pending voltage d_k = u_{k-1} - v_k alone (the model's
+response to d, ramped linearly between samples; until 2026-12-25). That one is exact for
+samples at tick instants and a whole number of ticks of delay, and there the two agree: the
+design's z-domain model below, and every stored gain, are unchanged. But d_k mixes the
+command's voltage now with the board's at the sample: taken mid-ramp (the board's sample
+clock has its own phase), the sample made the loop end its transient ~3 V short, and the
+integrator closed the rest in ~0.6 ms (BENCHMARKS.md "A Smith predictor that places the
+sample on its ramp").
+
+In lock-step the board is on the ideal path at every sample (to the wire's 5 mV,
+``DELAY_COMP_DEADBAND_V``) and no sample has shown an age, so the prediction is exactly 0
+and the loop is bit for bit the one without it, jittered ticks included. With a sample D
+whole ticks old at the tick instants the loop gain becomes C(z) [z^-D P(z) + M(z) z^-1 (1 -
+z^-D)], M the model sampled with the ramp (:func:`host.analysis.loop_models.discrete_loop_response`):
+only the model error (the plant's faster modes, a gain mismatch) is delayed, and the step is
+the delay-free one shifted by the delay (100 nm at 2 kHz with the stored wall-clock gains:
+PI 2.1 ms + 0.5 ms per tick of delay, 2-DOF 0.8 ms + 0.5 ms, overshoot < 0.6 nm up to 7
+ticks). A prediction is as good as its model: on a stage 30 % stronger the same gains
+overshoot by 4-30 nm, which the design scores (docs/design.md §8). The ideal path keeps
+``PATH_VERTICES`` vertices whether the compensation is on or off, so switching it carries
+no stale state.
 ``error_m`` is the error the loop sees (with z).
 
 Anti-windup: conditional integration (clamping). Whenever the applied output differs
@@ -89,7 +111,7 @@ from protocol.enums import FineController
 from protocol.messages import VOLT_SCALE_V
 
 __all__ = ["FineConfig", "FineOutput", "PIController", "FineLoop", "rate_limit", "RATE_MARGIN", "MAX_DT_TICKS",
-           "DELAY_COMP_DEADBAND_V"]
+           "DELAY_COMP_DEADBAND_V", "PATH_VERTICES", "AGE_SMOOTHING"]
 
 #: the rate limiter uses this share of fine.rate_limit (DAC-quantisation margin)
 RATE_MARGIN = 0.999
@@ -98,6 +120,16 @@ RATE_MARGIN = 0.999
 #: wire carries volts in 5 mV steps (``protocol.messages.VOLT_SCALE_V``), and rounding is no
 #: delay (so the compensation leaves lock-step's ticks bit for bit as they were)
 DELAY_COMP_DEADBAND_V = VOLT_SCALE_V
+
+#: the delay compensation's ideal path keeps this many vertices (two a tick: ramp end and
+#: tick; 16 ticks, 8 ms at 2 kHz, 1.6 ms at 10 kHz: a sample older than that is placed at the
+#: path's oldest vertex)
+PATH_VERTICES = 32
+
+#: each sample placed on the ideal path moves the usual sample age this share of the way
+#: to its own (an exponential mean over ~4 samples: it only picks between two places a
+#: voltage was held, so it needs to follow the board's phase, not each sample's jitter)
+AGE_SMOOTHING = 0.25
 
 #: the interval a tick's limiter and integrator use is clamped to this many nominal ticks
 #: (a late tick gets its real interval; a stall or missed slots never a burst: see the module)
@@ -209,17 +241,36 @@ class FineLoop:
         self._ff_cmd = 0.0  # feedforward voltage being ramped to
         self._profile: list[float] = []
         self._offset_m = 0.0  # unreachable remainder left to the feedback (fallback profile)
-        # delay compensation: the model's response to the voltage still pending (m), and the
-        # pending voltage at the last sample (V)
+        # delay compensation (module: "Loop delay"): the ideal path, the voltage the board would
+        # have output had each command acted at its tick, as the vertices of a polyline (time s,
+        # voltage V, the model's x_sub m at that vertex), oldest first; its open tail ramps from
+        # the last vertex to _tail_v over _tail_ramp_s, then holds. _age_s: the smoothed age of
+        # the samples placed on it (s); _pred_m: the last tick's prediction z (m)
+        self._path_t: list[float] = [0.0]
+        self._path_v: list[float] = [0.0]
+        self._path_m: list[float] = [0.0]
+        self._tail_v = 0.0
+        self._tail_ramp_s = 0.0
+        self._age_s = 0.0
         self._pred_m = 0.0
-        self._pred_v = 0.0
+        # the model on the board's actual path, at the last fresh sample: its x_sub (m), the
+        # sample's board time (s; None: no sample placed yet), the ideal-path instant it was
+        # placed at (s) and its voltage (V)
+        self._act_m = 0.0
+        self._act_tb: float | None = None
+        self._act_teq = 0.0
+        self._act_v = 0.0
 
     def configure(self, config: FineConfig) -> None:
         """Take new gains/limits; a changed controller kind takes effect at the next start.
-        Switching the delay compensation on or off drops its prediction (it is not kept up
-        while off: switched on again, it starts from the board's output, not a stale z)."""
-        if config.delay_comp != self.config.delay_comp:
-            self._pred_m = self._pred_v = 0.0
+        The delay compensation's ideal path is kept whether it is on or off (it is the
+        commands' own history), so switching it on needs no warm-up and carries no stale state;
+        a new model (gain, pole) re-anchors the path at rest at its last vertex."""
+        if config.model_gain_m_per_v != self.config.model_gain_m_per_v or \
+                config.model_pole_rad_s != self.config.model_pole_rad_s:
+            self._path_t, self._path_v = self._path_t[-1:], self._path_v[-1:]
+            self._path_m = [config.model_gain_m_per_v * self._path_v[0]]
+            self._act_tb = None
         self.config = config
         self.pi.kp, self.pi.ki = config.kp_v_per_m, config.ki_per_s
         self.pi.integrator_limit_v = config.voltage_limit_v
@@ -250,7 +301,11 @@ class FineLoop:
         self._last_volts = board_v
         self._profile = []
         self._offset_m = 0.0
-        self._pred_m = self._pred_v = 0.0
+        self._path_t, self._path_v = [t_s], [board_v]
+        self._path_m = [self._model.gain_m_per_v * board_v]  # at rest at the present output
+        self._tail_v, self._tail_ramp_s = board_v, 0.0
+        self._age_s = self._pred_m = 0.0
+        self._act_tb = None
         if self.kind is _TWO_DOF:
             # model at rest at the present voltage, anchored so that r = hold_m now
             self._m = self._model.gain_m_per_v * board_v
@@ -281,14 +336,16 @@ class FineLoop:
         final_v = samples[-1] if samples else self._ff_cmd
         self._offset_m = 0.0 if exact else (target_m - self._x0) - self._model.gain_m_per_v * final_v
 
-    def update(self, t_s: float, position_m: float, board_v: float) -> FineOutput:
-        """One tick: sample ``position_m`` (m) and board output ``board_v`` (V) at ``t_s``."""
-        self.step(t_s, position_m, board_v)
+    def update(self, t_s: float, position_m: float, board_v: float, sample_t_s: float | None = None) -> FineOutput:
+        """One tick at ``t_s``: the sample's position ``position_m`` (m) and board output
+        ``board_v`` (V), taken (or taken in) at ``sample_t_s`` (s, None: at ``t_s``); a sample
+        given again with the same ``sample_t_s`` is the held one (no fresh sample this tick)."""
+        self.step(t_s, position_m, board_v, sample_t_s)
         out = self.last_output()
         assert out is not None
         return out
 
-    def step(self, t_s: float, position_m: float, board_v: float) -> float:
+    def step(self, t_s: float, position_m: float, board_v: float, sample_t_s: float | None = None) -> float:
         """:meth:`update` without building its :class:`FineOutput` (the firmware's per-tick
         form): returns the command (V); :attr:`ramp_s` and :attr:`saturated` are this
         step's, :meth:`last_output` builds the whole output on demand."""
@@ -311,19 +368,13 @@ class FineLoop:
             ref = self._x0 + self._m + self._offset_m  # reference_m
         else:
             ref = self.target_m
+        # the ideal path up to now (module: "Loop delay"), kept whether the compensation is on
+        # or not; then the prediction: where on it the sample lies
+        v_now, m_now = self._extend_path(t_s)
         if cfg.delay_comp:
-            # Delay compensation (module: "Loop delay"): the model's response to the part of
-            # the last command the board has not applied yet, ramped linearly between two
-            # samples over the real dt; zero when the board has reached it (lock-step)
-            pending_v = self._last_volts - board_v
-            if -DELAY_COMP_DEADBAND_V <= pending_v <= DELAY_COMP_DEADBAND_V:
-                pending_v = 0.0
-            z = self._pred_m
-            if pending_v != 0.0 or z != 0.0 or self._pred_v != 0.0:
-                z = self._model.advance(z, self._pred_v, pending_v, dt, dt)[0]
-                self._pred_m = z
-                position_m += z
-            self._pred_v = pending_v
+            z = self._prediction(t_s, board_v, v_now, m_now, t_s if sample_t_s is None else sample_t_s)
+            self._pred_m = z
+            position_m += z
         # the interval the integrator and the limiter use: real, clamped (module: "Why dt_k
         # is clamped"); max(0, min(dt, MAX_DT_TICKS T)), written out
         dt_max = MAX_DT_TICKS * tick_s
@@ -365,9 +416,149 @@ class FineLoop:
             ramp_s = 0.0
         self._last_volts = u
         self.ramp_s = ramp_s
+        self._tail_v, self._tail_ramp_s = u, ramp_s  # the ideal board ramps from v_now to u
         self.saturated = saturated
         self._last_parts = (p_v, i_v, ff, e, ref, rate_limited)
         return u
+
+    def _extend_path(self, t_s: float) -> tuple[float, float]:
+        """The ideal path carried on to ``t_s``: returns its (voltage V, model x_sub m) there,
+        and adds the vertices it passed (the tail's ramp end, ``t_s`` itself)."""
+        ts, vs, ms = self._path_t, self._path_v, self._path_m
+        t0, v0, m0 = ts[-1], vs[-1], ms[-1]
+        dt = t_s - t0
+        if dt <= 0.0:
+            return v0, m0  # a second step at the same instant: its command replaces the tail
+        model = self._model
+        vt, r = self._tail_v, self._tail_ramp_s
+        if r <= 0.0:  # a jump at t0 (rate limiter off)
+            if vt != v0:
+                ts.append(t0)
+                vs.append(vt)
+                ms.append(m0)
+            v, m = vt, model.ramp(m0, vt, 0.0, dt)
+        else:
+            slope = (vt - v0) / r
+            if dt < r:
+                v, m = v0 + slope * dt, model.ramp(m0, v0, slope, dt)
+            else:
+                m_r = model.ramp(m0, v0, slope, r)
+                if dt > r:
+                    ts.append(t0 + r)
+                    vs.append(vt)
+                    ms.append(m_r)
+                v, m = vt, model.ramp(m_r, vt, 0.0, dt - r)
+        ts.append(t_s)
+        vs.append(v)
+        ms.append(m)
+        extra = len(ts) - PATH_VERTICES
+        if extra > 0:
+            del ts[:extra], vs[:extra], ms[:extra]
+        return v, m
+
+    def _prediction(self, t_s: float, board_v: float, v_now: float, m_now: float, sample_t_s: float) -> float:
+        """The delay compensation's z (m) at ``t_s`` for a sample with the board at ``board_v``
+        taken at ``sample_t_s`` (board clock): the ideal path's model now less the model on
+        the board's actual path at the sample (module: "Loop delay"). 0 when the board is at
+        the ideal path's present voltage and no sample has shown an age (lock-step)."""
+        ts, vs = self._path_t, self._path_v
+        tol = DELAY_COMP_DEADBAND_V
+        age = self._age_s
+        n = len(ts)
+        t_eq = t_s - age
+        if v_now - tol <= board_v <= v_now + tol:
+            # at the present voltage: the sample is on the path's last flat stretch, at the
+            # usual age, but never before the stretch began
+            if age == 0.0:
+                self._act_m, self._act_tb, self._act_teq, self._act_v = m_now, sample_t_s, t_s, board_v
+                return 0.0
+            j = n - 1
+            while j > 0 and vs[j - 1] - tol <= board_v <= vs[j - 1] + tol:
+                j -= 1
+            t_eq = max(t_eq, ts[j])
+        else:
+            # the piece of the path whose voltages hold board_v, at the age closest to the
+            # usual one (a path that rises and falls back holds a voltage more than once)
+            found = False
+            score = 0.0
+            for i in range(n - 2, -1, -1):
+                t1 = ts[i + 1]
+                if found and (t_s - t1) - age > score:
+                    break  # older pieces are farther from the usual age still
+                va, vb = vs[i], vs[i + 1]
+                lo, hi = (va, vb) if va < vb else (vb, va)
+                if hi - lo > tol and lo - tol <= board_v <= hi + tol:
+                    f = (board_v - va) / (vb - va)
+                    f = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+                    tc = ts[i] + f * (t1 - ts[i])
+                    d = abs((t_s - tc) - age)
+                    if not found or d < score:
+                        found, score, t_eq = True, d, tc
+            if found:
+                self._age_s = age + AGE_SMOOTHING * ((t_s - t_eq) - age)
+        t_eq = ts[0] if t_eq < ts[0] else (t_s if t_eq > t_s else t_eq)
+        tb = self._act_tb
+        if tb is None or sample_t_s < tb:
+            # the first sample placed (or a board clock that went back): the board's path
+            # up to it taken as the ideal one, shifted
+            self._act_m = self._path_model(t_eq)
+        elif sample_t_s > tb:
+            self._act_m = self._replay(self._act_teq, t_eq, sample_t_s - tb, board_v)
+        else:
+            return m_now - self._act_m  # the sample of last tick again: the ideal path moved on
+        self._act_tb, self._act_teq, self._act_v = sample_t_s, t_eq, board_v
+        return m_now - self._act_m
+
+    def _path_model(self, t: float) -> float:
+        """The model's x_sub (m) on the ideal path at ``t`` (within the path)."""
+        ts, vs, ms = self._path_t, self._path_v, self._path_m
+        i = len(ts) - 2
+        while i > 0 and ts[i] > t:
+            i -= 1
+        if i < 0 or t <= ts[0]:
+            return ms[0]
+        span = ts[i + 1] - ts[i]
+        slope = (vs[i + 1] - vs[i]) / span if span > 0.0 else 0.0
+        return self._model.ramp(ms[i], vs[i], slope, t - ts[i])
+
+    def _replay(self, a: float, b: float, board_s: float, board_v: float) -> float:
+        """The actual-path model from the last fresh sample (placed at ``a`` on the ideal
+        path) to this one (placed at ``b``), ``board_s`` of board time later. The board plays
+        the ideal path's voltages between ``a`` and ``b``: at their own pace with the time
+        left over held at the first vertex on the way (a drive that reached the board late:
+        the board sat at the end of its last ramp meanwhile), or compressed when ``board_s``
+        is shorter (a late ramp cut short by a drive on time). A sample placed no later than
+        the last one (the board went back along the path: noise, or an ambiguous place) gets
+        the board's own two voltages, ramped linearly."""
+        model = self._model
+        m = self._act_m
+        if b <= a:
+            return model.ramp(m, self._act_v, (board_v - self._act_v) / board_s, board_s)
+        ts, vs = self._path_t, self._path_v
+        n = len(ts)
+        i = n - 2
+        while i > 0 and ts[i] > a:
+            i -= 1
+        k = board_s / (b - a)
+        hold = 0.0
+        if k > 1.0:
+            h = i if ts[i] >= a else i + 1
+            if h < n and ts[h] <= b:
+                k, hold = 1.0, board_s - (b - a)
+        while i < n - 1 and ts[i] < b:
+            t0, t1 = ts[i], ts[i + 1]
+            if hold > 0.0 and t0 >= a:
+                m = model.ramp(m, vs[i], 0.0, hold)  # the late drive's wait, at this vertex
+                hold = 0.0
+            lo = a if a > t0 else t0
+            hi = b if b < t1 else t1
+            if hi > lo:
+                slope = (vs[i + 1] - vs[i]) / (t1 - t0)
+                m = model.ramp(m, vs[i] + slope * (lo - t0), slope / k, (hi - lo) * k)
+            i += 1
+        if hold > 0.0:  # the vertex is b itself: the board waited there
+            m = model.ramp(m, vs[i] if i < n else vs[-1], 0.0, hold)
+        return m
 
     def last_output(self) -> FineOutput | None:
         """The :class:`FineOutput` of the last :meth:`step` (None before the first)."""

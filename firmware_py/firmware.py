@@ -251,6 +251,9 @@ class Firmware:
         self._t_first: float | None = None
         self._position: float | None = None
         self._board_v = 0.0
+        # when the last fresh sample was taken (lock-step) or taken in (streamed: the tick it
+        # arrived by), s: the fine loop's delay compensation times the board's path by it
+        self._board_t: float | None = None
         self._generator = GEN_IDLE  # GeneratorState value of the last sample
         self._periods: int | None = None  # periods the board has completed (running count)
         self._last_valid_t = 0.0  # (both set by the first tick)
@@ -833,6 +836,7 @@ class Firmware:
             self._generator = gen
             self._periods = periods = sample.periods
             self._board_v = volts
+            self._board_t = sample.t_s
             # Which sawtooth period is the board running? Only RUNNING and FINISHING have a
             # period in progress (PRE_RAMP is the board's DC ramp to 0 V: nothing has run).
             # A new one began if the generator has just started or a period completed since
@@ -1099,7 +1103,7 @@ class Firmware:
 
     def _fine_tick(self, t_s: float, x: float) -> Drive:
         fine = self._fine
-        volts = fine.step(t_s, x, self._board_v)  # telemetry builds the FineOutput if asked
+        volts = fine.step(t_s, x, self._board_v, self._board_t)  # telemetry builds the FineOutput if asked
         if fine.saturated:
             self._flags |= _Flag.SATURATED
             # the saturation clock runs only while the clamped stage has stopped closing in:

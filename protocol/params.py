@@ -61,9 +61,9 @@ _ROWS: tuple[Param, ...] = (
     Param(5, "fine.controller", "", "enum", 0, 1, 0, "fine controller", choices=("pi", "2dof")),
     Param(6, "fine.voltage_limit", "V", "float", 0.0, 150.0, 150.0, "fine output clamp |U|"),
     Param(7, "fine.delay_comp", "", "bool", 0, 1, 1,
-          "loop delay compensation (PI and 2-DOF): the loop sees the position plus the response of "
-          "the fine.model_gain / fine.model_pole model to the part of its last command the board has "
-          "not applied yet (last command - the board's output at the sample); 0: without"),
+          "loop delay compensation (PI and 2-DOF), a Smith predictor: the loop sees the position plus "
+          "the fine.model_gain / fine.model_pole model's motion from where the sample lies on the path of "
+          "its commands (placed there by the board's output at the sample) to now; 0: without"),
     # 2-DOF fine controller: the plant model its feedforward inverts (SPEC §2.1 defaults)
     Param(70, "fine.model_gain", "m/V", "float", 1e-11, 1e-7, 0.947e-9,
           "sub-step static gain x_sub/U of the feedforward model (also the fine reach: limit x gain)"),

@@ -365,10 +365,14 @@ def test_a_two_dof_setpoint_plans_without_numpy_in_the_tick() -> None:
     assert float(ff_final) == pytest.approx(100e-9 / 0.947e-9, abs=1e-9)
 
 
-def test_switching_the_delay_compensation_drops_its_prediction() -> None:
-    """The prediction z is not kept up while ``fine.delay_comp`` is 0; switched on again it
-    once started from the z of before (a stale bump). Now it starts from 0: with the board
-    at the last command, the loop sees the measured position, as a fresh loop does."""
+def test_switching_the_delay_compensation_carries_no_stale_prediction() -> None:
+    """The prediction z comes from the ideal path (the commands' own history, kept whether
+    ``fine.delay_comp`` is on or off) and from the model on the board's path up to the
+    sample. It once came from a state that was not kept up while off, and switched on again
+    it started from the z of before (a stale bump). Now: 3 ticks with the board not following
+    build z up; off, it is gone (the measured position itself); on again with the board
+    holding the last command, z is the stage's lag behind the model and decays to 0 as the
+    stage settles (the model's 195 us time constant), nothing left from before."""
     cfg = FineConfig(kp_v_per_m=5e8, ki_per_s=2000.0)
     loop = FineLoop(cfg, 5e-4)
     loop.start(0.0, 0.0, 0.0, 0.0)
@@ -376,14 +380,22 @@ def test_switching_the_delay_compensation_drops_its_prediction() -> None:
     t = 0.0
     for _ in range(3):  # the board never follows: 3 ticks of pending voltage build z up
         t += 5e-4
-        loop.step(t, 0.0, 0.0)
-    assert loop._pred_m > 10e-9
+        out = loop.update(t, 0.0, 0.0)
+    assert out.error_m < 100e-9 - 10e-9  # z > 10 nm: the loop counts the commands in flight
     loop.configure(replace(cfg, delay_comp=False))
-    loop.configure(cfg)
-    assert loop._pred_m == 0.0 and loop._pred_v == 0.0
     t += 5e-4
-    out = loop.update(t, 20e-9, loop.last_volts)  # the board has reached the last command
-    assert out.error_m == 100e-9 - 20e-9  # no z: the measured position itself
+    out = loop.update(t, 20e-9, 0.0)
+    assert out.error_m == 100e-9 - 20e-9  # off: the measured position itself
+    loop.configure(cfg)
+    zs = []
+    for _ in range(12):  # the board at the last command (the clamp, 150 V), held
+        t += 5e-4
+        out = loop.update(t, 20e-9, loop.last_volts)
+        assert out.volts == 150.0 and out.saturated
+        zs.append((100e-9 - 20e-9) - out.error_m)
+    assert 0.0 < zs[0] < 0.947e-9 * 150.0  # the lag: positive, less than the whole step
+    assert all(b < a for a, b in zip(zs, zs[1:], strict=False) if a > 1e-15), zs  # decaying
+    assert abs(zs[-1]) < 1e-13, zs  # settled: the measured position itself
 
 
 def test_substep_model_is_exact_for_ramps() -> None:
