@@ -514,7 +514,7 @@ def lockstep_part(repeats: int, targets_m: Sequence[float] = (1e-3,), seed: int 
 
 # ---------------------------------------------------------------------------- wall clock
 def wallclock_part(repeats: int, seconds: float, rates: Sequence[float] | None = None,
-                   extra_firmware: tuple[str, ...] = ()) -> dict[str, Any]:
+                   extra_firmware: tuple[str, ...] = (), isolate: bool = False) -> dict[str, Any]:
     """The real-time firmware process against the empty task and a naive sleep loop
     (:mod:`host.analysis.bench_realtime`), at ``rates`` (default 2, 5 and 10 kHz)."""
     from host.analysis import bench_realtime
@@ -522,17 +522,24 @@ def wallclock_part(repeats: int, seconds: float, rates: Sequence[float] | None =
 
     return bench_realtime.wallclock_part(repeats, seconds, tuple(rates or (2_000.0, 5_000.0, 10_000.0)),
                                          WALL_TICK_HZ, interleave=interleave, summary=summary,
-                                         ratio_summary=ratio_summary, extra_firmware=extra_firmware)
+                                         ratio_summary=ratio_summary, extra_firmware=extra_firmware,
+                                         isolate=isolate)
 
 
 # ---------------------------------------------------------------------------- all of it
 def run_bench(*, quick: bool = False, parts: Sequence[str] = PARTS, repeats: int | None = None,
               workload: Workload | None = None, command: str | None = None,
-              rates: Sequence[float] | None = None, extra_firmware: tuple[str, ...] = ()) -> dict[str, Any]:
+              rates: Sequence[float] | None = None, extra_firmware: tuple[str, ...] = (),
+              isolate: bool = False) -> dict[str, Any]:
     """Run the selected parts; ``quick`` shortens each (less precise, fewer repeats);
     ``repeats`` overrides every part's repeat count; ``workload`` replaces the sizes;
     ``rates``: the wall-clock part's tick rates (Hz); ``extra_firmware``: more firmware
-    arguments there (e.g. ``--fifo 10``)."""
+    arguments there (e.g. ``--fifo 10``); ``isolate``: the firmware there on a CPU of its own
+    (:func:`host.stack.processes.isolation_cpus`; ValueError on fewer than 2 CPUs)."""
+    if isolate and "wallclock" in parts:
+        from host.stack.processes import isolation_cpus
+
+        isolation_cpus()  # fewer than 2 CPUs: refused before any part runs
     if repeats is not None and (isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1):
         raise ValueError(f"repeats must be an integer >= 1, got {repeats!r}")
     unknown = [p for p in parts if p not in PARTS]
@@ -565,7 +572,7 @@ def run_bench(*, quick: bool = False, parts: Sequence[str] = PARTS, repeats: int
         elif name == "lockstep":
             rec.update(lockstep_part(n, wl.lockstep_targets_m))
         else:
-            rec.update(wallclock_part(n, wl.wallclock_s, rates, extra_firmware))
+            rec.update(wallclock_part(n, wl.wallclock_s, rates, extra_firmware, isolate))
         rec["loadavg_end"] = _loadavg()
         rec["cpu_shares"] = cpu_shares(part_ticks, cpu_ticks())
         rec["elapsed_s"] = round(time.perf_counter() - t_part, 3)

@@ -28,10 +28,12 @@ p99(naive@R). The top-level ratios are those at the default rate (``ratios_at_hz
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from functools import partial
 from typing import Any
 
@@ -49,8 +51,28 @@ def _percentile(values: Sequence[float], q: float) -> float:
     return s[min(len(s) - 1, max(0, int(round(q / 100.0 * len(s) + 0.5)) - 1))]
 
 
-def naive_sleep_loop(tick_hz: float, seconds: float) -> dict[str, float]:
-    """A ``time.sleep`` loop at ``tick_hz``: lateness (us) of each wake-up against its schedule."""
+@contextlib.contextmanager
+def _pinned(cpus: Sequence[int] | None) -> Iterator[None]:
+    """This process on ``cpus`` for the block (None: left alone), then back where it was."""
+    if cpus is None:
+        yield
+        return
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cpus)
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def naive_sleep_loop(tick_hz: float, seconds: float, cpu: int | None = None) -> dict[str, float]:
+    """A ``time.sleep`` loop at ``tick_hz``: lateness (us) of each wake-up against its schedule
+    (on CPU ``cpu`` alone when given: where an isolated firmware runs)."""
+    with _pinned(None if cpu is None else [cpu]):
+        return _naive_sleep_loop(tick_hz, seconds)
+
+
+def _naive_sleep_loop(tick_hz: float, seconds: float) -> dict[str, float]:
     period = 1.0 / tick_hz
     n = max(1, int(seconds * tick_hz))
     late: list[float] = []
@@ -64,14 +86,16 @@ def naive_sleep_loop(tick_hz: float, seconds: float) -> dict[str, float]:
     return {"ticks": n, "p50_us": _percentile(late, 50), "p99_us": _percentile(late, 99), "max_us": max(late)}
 
 
-def empty_task_run(tick_hz: float, seconds: float) -> dict[str, float]:
-    """The firmware's tick source running an empty task for ``seconds`` (in this process)."""
+def empty_task_run(tick_hz: float, seconds: float, cpu: int | None = None) -> dict[str, float]:
+    """The firmware's tick source running an empty task for ``seconds`` (in this process); with
+    ``cpu``, the isolated firmware's: on that CPU alone, with its longer spin."""
     from firmware_py.executive import Executive
-    from host.cli.stack import wall_tick_source
+    from host.cli.stack import WALL_SPIN_ISOLATED_NS, WALL_SPIN_NS, wall_tick_source
 
-    ex = Executive(wall_tick_source(tick_hz))
+    ex = Executive(wall_tick_source(tick_hz, WALL_SPIN_NS if cpu is None else WALL_SPIN_ISOLATED_NS))
     ex.add_task("empty", lambda t: None)
-    st = ex.run(max(1, int(seconds * tick_hz)))
+    with _pinned(None if cpu is None else [cpu]):
+        st = ex.run(max(1, int(seconds * tick_hz)))
     return {"ticks": st.ticks_run, "missed_ticks": st.missed_ticks,
             "missed_fraction": st.missed_ticks / max(1, st.ticks_run + st.missed_ticks),
             "p50_us": st.lateness_p50_ns / 1e3, "p99_us": st.lateness_p99_ns / 1e3, "max_us": st.lateness_max_ns / 1e3}
@@ -89,19 +113,28 @@ def _clear_if_faulted(axis: Any) -> None:
         pass
 
 
-def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...] = ()) -> dict[str, Any]:
-    """A process stack at ``tick_hz`` moving for about ``seconds`` (module docstring)."""
+def firmware_run(tick_hz: float, seconds: float, extra_firmware: tuple[str, ...] = (),
+                 isolate: bool = False) -> dict[str, Any]:
+    """A process stack at ``tick_hz`` moving for about ``seconds`` (module docstring); with
+    ``isolate``, the firmware on a CPU of its own and this process (the client, the judge)
+    with the board on the others."""
+    from host.stack.processes import Stack
+
+    # the board is the simulation's hardware: it runs at the firmware's scheduling class
+    extra_board = tuple(a for i, a in enumerate(extra_firmware) if a == "--fifo" or (i and extra_firmware[i - 1] == "--fifo"))
+    stack = Stack(tick_hz=tick_hz, extra_firmware=extra_firmware, extra_board=extra_board, isolate=isolate)
+    with _pinned(stack.isolation[1] if stack.isolation is not None else None):
+        return _firmware_run(stack, seconds)
+
+
+def _firmware_run(stack: Any, seconds: float) -> dict[str, Any]:
     from host.client import MoveFailed, PositionerError
     from host.sim.truth import judge_move
-    from host.stack.processes import Stack
 
     settles: list[float] = []
     from_sample: list[float] = []  # the same settles from the newest truth sample before the command
     reached = steps = coarse_failed = 0
-    # the board is the simulation's hardware: it runs at the firmware's scheduling class
-    extra_board = tuple(a for i, a in enumerate(extra_firmware) if a == "--fifo" or (i and extra_firmware[i - 1] == "--fifo"))
-    with Stack(tick_hz=tick_hz, extra_firmware=extra_firmware, extra_board=extra_board) as stack, stack.positioner() as axis, \
-            stack.truth_client() as truth:
+    with stack, stack.positioner() as axis, stack.truth_client() as truth:
         t0 = axis.timing()
         end = time.monotonic() + seconds
         for target in (0.5e-3, 0.0):
@@ -150,10 +183,16 @@ def default_rate(missed_by_rate: dict[float, float], limit: float = MISSED_LIMIT
 def wallclock_part(repeats: int, seconds: float, rates: Sequence[float], default_hz: float,
                    *, interleave: Callable[..., Any], summary: Callable[[Sequence[float]], dict[str, Any]],
                    ratio_summary: Callable[..., dict[str, Any]],
-                   extra_firmware: tuple[str, ...] = ()) -> dict[str, Any]:
+                   extra_firmware: tuple[str, ...] = (), isolate: bool = False) -> dict[str, Any]:
     """Run the part (module docstring); ``interleave``, ``summary``, ``ratio_summary`` are the
-    harness of :mod:`host.analysis.bench`."""
+    harness of :mod:`host.analysis.bench`. ``isolate``: every firmware on a CPU of its own
+    (``up --isolate``), and its baselines on that CPU alone, the empty task with the same
+    longer spin."""
+    from host.stack.processes import isolation_cpus
+
     runs: dict[str, list[dict[str, Any]]] = {}
+    iso = isolation_cpus() if isolate else None
+    cpu = iso[0] if iso is not None else None
 
     def path(name: str, fn: Callable[[], dict[str, Any]]) -> tuple[str, Callable[[], float]]:
         def run() -> float:
@@ -164,9 +203,9 @@ def wallclock_part(repeats: int, seconds: float, rates: Sequence[float], default
 
     paths = []
     for r in rates:  # each rate with its own baselines, side by side in every repeat
-        paths += [path(f"firmware@{r:g}", partial(firmware_run, r, seconds, extra_firmware)),
-                  path(f"empty@{r:g}", partial(empty_task_run, r, seconds)),
-                  path(f"naive@{r:g}", partial(naive_sleep_loop, r, seconds))]
+        paths += [path(f"firmware@{r:g}", partial(firmware_run, r, seconds, extra_firmware, isolate)),
+                  path(f"empty@{r:g}", partial(empty_task_run, r, seconds, cpu)),
+                  path(f"naive@{r:g}", partial(naive_sleep_loop, r, seconds, cpu))]
     interleave(paths, repeats)
     out_paths = {name: {k: summary([r[k] for r in rs]) for k in rs[0] if isinstance(rs[0][k], int | float)}
                  for name, rs in runs.items()}
@@ -181,7 +220,10 @@ def wallclock_part(repeats: int, seconds: float, rates: Sequence[float], default
         "what": "firmware@R: process stack (board streams samples over a pty) at tick R, a 0.5 mm move out and "
                 "back then 100 nm fine steps judged on truth, timing from GET_TIMING over the moves; empty@R: "
                 "the firmware's tick source with an empty task; naive@R: a time.sleep loop; both at R, "
-                "interleaved with the firmware runs",
+                "interleaved with the firmware runs"
+                + (f"; isolated: each firmware on CPU {iso[0]} alone (spin 150 us), the board and this process "
+                   f"on {iso[1]}, the baselines on CPU {iso[0]} alone" if iso is not None else ""),
+        "isolated": None if iso is None else {"firmware_cpu": iso[0], "other_cpus": iso[1]},
         "paths": out_paths,
         "missed_over_empty": headline["missed_over_empty"],
         "missed_fraction_over_empty": headline["missed_fraction_over_empty"],

@@ -102,7 +102,9 @@ def _rows(data: dict[str, Any]) -> list[tuple[str, str]]:
                                f"missed / empty x{_m(w['missed_fraction_over_empty'], '.2f')} (target <= 2); "
                                f"p99 / naive x{_m(w['p99_over_naive'], '.2f')} (target <= 0.25); proposed default "
                                f"{w['proposed_default_hz']} Hz; n={w['repeats']}, load "
-                               f"{_load(w['loadavg_start'])}->{_load(w['loadavg_end'])}, sched {','.join(w['sched'])}"))
+                               f"{_load(w['loadavg_start'])}->{_load(w['loadavg_end'])}, sched {','.join(w['sched'])}"
+                               + (f"; isolated: firmware on CPU {w['isolated']['firmware_cpu']} alone"
+                                  if w.get("isolated") else "")))
     notes = sorted({data[part]["note"] for part in data["parts"] if not data[part]["enough_repeats"]})
     rows.extend(("note", n) for n in notes)
     return rows
@@ -126,8 +128,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         if not all(100.0 <= r <= 20_000.0 for r in rates):
             raise CliError(f"--rates: {args.rates!r}: each rate in [100 Hz, 20 kHz]")
     extra = ("--fifo", str(args.fifo)) if args.fifo is not None else ()
-    data = run_bench(quick=args.quick, parts=tuple(args.only or _PARTS), repeats=args.repeats, command=command,
-                     rates=rates, extra_firmware=extra)
+    try:
+        data = run_bench(quick=args.quick, parts=tuple(args.only or _PARTS), repeats=args.repeats, command=command,
+                         rates=rates, extra_firmware=extra, isolate=args.isolate)
+    except ValueError as exc:
+        raise CliError(f"--isolate: {exc}") from None
     return emit(args, data, _rows(data))
 
 
@@ -141,5 +146,8 @@ def register(sub: Any) -> None:
                    help="wall clock: firmware tick rates to measure (default 2kHz,5kHz,10kHz)")
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="wall clock: run the firmware SCHED_FIFO at this priority (reported if refused)")
+    p.add_argument("--isolate", action="store_true",
+                   help="wall clock: each firmware on a CPU of its own with a 150 us spin (up --isolate), the "
+                        "board and the client on the others; its baselines on that CPU alone (needs 2 CPUs)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_bench)

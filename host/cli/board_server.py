@@ -19,7 +19,7 @@ import sys
 from typing import Any
 
 from host.cli.common import CliError
-from host.cli.stack import DEFAULT_SAMPLE_HZ, _fifo_priority, _load_config, _node_id, _ready, _Stop
+from host.cli.stack import DEFAULT_SAMPLE_HZ, _cpu_list, _fifo_priority, _load_config, _node_id, _ready, _Stop
 from host.units import parse_quantity
 from protocol.links.base import Link
 
@@ -55,6 +55,7 @@ def cmd_board(args: argparse.Namespace) -> int:
             raise CliError("--sample-hz: in lock-step the firmware's ADVANCE is the sample clock (give 0 or leave it)")
         if sample_hz and not 100.0 <= sample_hz <= 20_000.0:
             raise CliError(f"--sample-hz: {sample_hz:g} Hz outside [100 Hz, 20 kHz] (0: no stream)")
+    cpus = _cpu_list(args.cpu) if args.cpu else None  # bad input before any link is opened
     stop = _Stop()
     listen = args.listen or cfg.board_listen or "pty"
     logging.basicConfig(level=logging.WARNING, format="board: %(message)s", stream=sys.stderr)
@@ -92,8 +93,17 @@ def cmd_board(args: argparse.Namespace) -> int:
             _close_links(fixed, tcp)
             raise CliError(f"--truth: cannot listen on {args.truth!r}: {exc}") from None
     sched = _board_fifo(_fifo_priority(args.fifo))
+    if cpus is not None:
+        try:
+            os.sched_setaffinity(0, cpus)
+        except OSError as exc:  # a CPU this process may not use (a container's cpuset)
+            _close_links(fixed, tcp)
+            if truth is not None:
+                truth.close()
+            raise CliError(f"--cpu: cannot pin the board to {cpus}: {exc}") from None
     # the power-up position and the mark (stage frame, m): a judge's named frames (virtual_board/index.py)
     _ready(f"BOARD_READY url={url} lockstep={int(args.lockstep)} sample_hz={sample_hz:g} sched={sched}"
+           + (f" cpus={','.join(str(c) for c in sorted(os.sched_getaffinity(0)))}" if cpus is not None else "")
            + (f" truth={truth.url}" if truth is not None else "")
            + f" powerup_m={board.index.powerup_m!r} mark_m={board.index.reference_m!r}")
     try:

@@ -28,6 +28,7 @@ from host.cli.common import CliError
 from host.cli.stack import (
     LOCKSTEP_TICK_HZ,
     WALL_SLICE_US,
+    WALL_SPIN_NS,
     WALL_TICK_HZ,
     _cpu_list,
     _fifo_priority,
@@ -36,6 +37,7 @@ from host.cli.stack import (
     _node_id,
     _ready,
     _Stop,
+    spin_us_type,
     wall_delay_ticks,
     wall_tick_source,
 )
@@ -173,6 +175,9 @@ def cmd_firmware(args: argparse.Namespace) -> int:
     if args.lockstep and board_io == "stream":
         raise CliError("--board-io stream: in lock-step the firmware's ADVANCE drives the board's time")
     cpus = _cpu_list(args.cpu) if args.cpu else None
+    if args.spin_us is not None and args.lockstep:
+        raise CliError("--spin-us: the wall-clock tick source's; a lock-step firmware does not wait")
+    spin_ns = spin_us_type(tick, args.spin_us) if args.spin_us is not None else WALL_SPIN_NS
     fifo = _fifo_priority(args.fifo)
     slice_us = args.slice_us if args.slice_us is not None else (0.0 if args.lockstep else WALL_SLICE_US)
     if slice_us != 0.0 and not (math.isfinite(slice_us) and SLICE_MIN_NS <= slice_us * 1e3 <= SLICE_MAX_NS):
@@ -217,7 +222,7 @@ def cmd_firmware(args: argparse.Namespace) -> int:
     except BaseException:
         listener.close()
         raise
-    clock = VirtualClock(tick) if args.lockstep else wall_tick_source(tick)
+    clock = VirtualClock(tick) if args.lockstep else wall_tick_source(tick, spin_ns)
     runtime = FirmwareRuntime(firmware, clock, listener, node_id=node_id, token=token)
     if token is None and listener.tcp is not None:
         logging.getLogger("firmware").warning(
@@ -233,7 +238,8 @@ def cmd_firmware(args: argparse.Namespace) -> int:
     for line in report.refused:
         logging.getLogger("firmware").warning("%s", line)
     _ready(f"FIRMWARE_READY host={listener.url} tick_hz={tick:g} lockstep={int(args.lockstep)} "
-           f"kp={kp:.6g} ki={ki:.6g} board_io={board_io} {report.line()}")
+           f"kp={kp:.6g} ki={ki:.6g} board_io={board_io} spin_us={0 if args.lockstep else spin_ns / 1e3:g} "
+           f"{report.line()}")
     try:
         stats = runtime.run(stop)
     finally:

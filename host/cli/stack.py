@@ -48,6 +48,10 @@ LOCKSTEP_TICK_HZ = 20_000.0
 #: slack at 1 us a sleep ends ~10-60 us late, and a short spin leaves the CPU to the board
 #: process and the rest of a shared machine (measured: BENCHMARKS.md "Real-time firmware")
 WALL_SPIN_NS = 30_000
+#: the same, for a firmware on a CPU of its own (``up --isolate``, ``bench --isolate``): the
+#: spin then takes CPU time from nobody, and absorbs the sleep's late wake-ups (p99 130-160 us
+#: on this VM's hosts) that a 30 us spin cannot (BENCHMARKS.md "A CPU of its own")
+WALL_SPIN_ISOLATED_NS = 150_000
 #: the wall-clock firmware asks for this SCHED_OTHER time slice (us; ``firmware --slice-us``):
 #: on Linux >= 6.12 (EEVDF) a short slice lets its wake-ups take a CPU from the board process
 #: and the client (default slices 0.7-3 ms) sooner; it needs no privilege, unlike SCHED_FIFO.
@@ -117,12 +121,25 @@ def _load_config(args: argparse.Namespace) -> Any:
         raise CliError(str(exc)) from None
 
 
-def wall_tick_source(tick_hz: float) -> Any:
+def wall_tick_source(tick_hz: float, spin_ns: int = WALL_SPIN_NS) -> Any:
     """The wall-clock firmware's tick source: sleep with a 1 us timer slack, spin the last
-    :data:`WALL_SPIN_NS` (the benchmark's empty task and naive loop use the same one)."""
+    ``spin_ns`` (default :data:`WALL_SPIN_NS`; the benchmark's empty task uses the same one)."""
     from firmware_py.clocks import WallClock
 
-    return WallClock(tick_hz, spin_ns=WALL_SPIN_NS, timer_slack_ns=1_000)
+    return WallClock(tick_hz, spin_ns=spin_ns, timer_slack_ns=1_000)
+
+
+def spin_us_type(tick_hz: float, text: str | float) -> int:
+    """``--spin-us``: the tick source's spin before each deadline, us -> ns; 0 up to half the
+    tick period (a longer spin would leave the firmware no time to sleep)."""
+    try:
+        us = float(text)
+    except ValueError:
+        raise CliError(f"--spin-us: {text!r} is not a number of microseconds") from None
+    limit = 0.5e6 / tick_hz
+    if not (math.isfinite(us) and 0.0 <= us <= limit):
+        raise CliError(f"--spin-us: {us:g} outside [0, {limit:g}] us (half the {tick_hz:g} Hz tick)")
+    return round(us * 1e3)
 
 
 def wall_delay_ticks(tick_hz: float) -> int:
@@ -213,9 +230,16 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if args.can:
         return _up_can(args, tick)
     stop = _Stop()
+    if args.isolate and (args.can or args.lockstep):
+        raise CliError("--isolate: a wall-clock process stack only (not with --can or --lockstep)")
     rt = ("--fifo", str(args.fifo)) if args.fifo is not None else ()
-    stack = Stack(lockstep=args.lockstep, tick_hz=tick, seed=args.seed or 0, host_port=args.host_port,
-                  config=args.config, extra_board=rt, extra_firmware=rt)
+    try:
+        stack = Stack(lockstep=args.lockstep, tick_hz=tick, seed=args.seed or 0, host_port=args.host_port,
+                      config=args.config, extra_board=rt, extra_firmware=rt, isolate=args.isolate)
+    except ValueError as exc:
+        raise CliError(f"--isolate: {exc}") from None
+    if stack.isolation is not None:
+        os.sched_setaffinity(0, stack.isolation[1])  # this process (the supervisor) with the board
     try:
         stack.start()
     except StackError as exc:
@@ -317,6 +341,7 @@ def register(sub: Any) -> None:
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="run SCHED_FIFO at this priority (1-99) if the OS permits, 0: SCHED_OTHER; a refusal "
                         "is one warning line (default: SCHED_OTHER)")
+    p.add_argument("--cpu", default=None, metavar="N[,M...]", help="pin the board to these CPUs (default: any)")
     p.add_argument("--sample-hz", default=None,
                    help="wall clock: stream interferometer samples at this rate of the board's own clock "
                         f"(default {DEFAULT_SAMPLE_HZ:g} Hz; 0 = only on ADVANCE)")
@@ -340,6 +365,9 @@ def register(sub: Any) -> None:
                    help="stream: use the board's streamed samples, never wait on a round trip (wall-clock "
                         "default); advance: ask for each tick's sample and wait (lock-step default)")
     p.add_argument("--cpu", default=None, metavar="N[,M...]", help="pin the firmware to these CPUs (default: any)")
+    p.add_argument("--spin-us", default=None, metavar="US",
+                   help=f"wall clock: spin this last stretch before each tick instead of sleeping (default "
+                        f"{WALL_SPIN_NS / 1e3:g}; {WALL_SPIN_ISOLATED_NS / 1e3:g} for a firmware on a CPU of its own)")
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="run SCHED_FIFO at this priority (1-99) if the OS permits, 0: SCHED_OTHER; refused: "
                         "reported, SCHED_OTHER (default: SCHED_OTHER)")
@@ -364,5 +392,9 @@ def register(sub: Any) -> None:
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="run board and firmware SCHED_FIFO at this priority (1-99) if the OS permits, 0: "
                         "SCHED_OTHER; a refusal is logged (default: SCHED_OTHER; not with --can)")
+    p.add_argument("--isolate", action="store_true",
+                   help="wall clock: give the firmware a CPU of its own (the highest), with a "
+                        f"{WALL_SPIN_ISOLATED_NS / 1e3:g} us spin; the board and this process on the others "
+                        "(run your clients there too: taskset -c). Needs 2 CPUs; not with --can or --lockstep")
     p.add_argument("--config", help="TOML config file")
     p.set_defaults(func=_cmd_up)

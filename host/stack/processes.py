@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from host.client import Positioner
     from host.sim.truth import TruthClient
 
-__all__ = ["Stack", "StackError"]
+__all__ = ["Stack", "StackError", "isolation_cpus"]
 
 
 class StackError(RuntimeError):
@@ -58,6 +58,16 @@ def _parse_ready(line: str, tag: str) -> dict[str, str] | None:
     return out
 
 
+def isolation_cpus() -> tuple[int, list[int]]:
+    """The CPUs of an isolated stack: the firmware's (the highest this process may run on)
+    and the rest, for the board and the host. ValueError when this process may run on fewer
+    than two."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        raise ValueError(f"needs 2 CPUs, this process may run on {len(cpus)} ({cpus})")
+    return cpus[-1], cpus[:-1]
+
+
 class Stack:
     """Board + firmware processes connected by a pty; ``host_url`` is where hosts connect.
 
@@ -67,7 +77,10 @@ class Stack:
     ``extra_board`` / ``extra_firmware``: more command-line arguments for the children.
     ``token``: the firmware's access token (48 bits; default: a fresh random one, given to
     the firmware in ``$STICKSLIP_TOKEN``; ``None`` for none). Hosts present it:
-    :meth:`positioner`, :meth:`client_env`.
+    :meth:`positioner`, :meth:`client_env`. ``isolate`` (wall clock only): the firmware on a
+    CPU of its own (:func:`isolation_cpus`) with the longer spin of
+    :data:`host.cli.stack.WALL_SPIN_ISOLATED_NS`, the board on the others (:attr:`isolation`;
+    the caller's own process is not moved: pin it, and its clients, to the others too).
     """
 
     def __init__(
@@ -81,7 +94,12 @@ class Stack:
         extra_board: tuple[str, ...] = (),
         extra_firmware: tuple[str, ...] = (),
         token: int | None | Literal["new"] = "new",
+        isolate: bool = False,
     ) -> None:
+        if isolate and lockstep:
+            raise ValueError("a lock-step stack runs on a virtual clock: nothing to isolate")
+        self.isolation: tuple[int, list[int]] | None = isolation_cpus() if isolate else None
+        """(the firmware's CPU, the board's CPUs) of an isolated stack, else None."""
         self.token: int | None = new_token() if token == "new" else (token if isinstance(token, int) else None)
         self.lockstep = lockstep
         self.tick_hz = tick_hz
@@ -158,6 +176,13 @@ class Stack:
         try:
             board_args = ["board", "--listen", "pty", "--seed", str(self.seed), "--truth", "socket://127.0.0.1:0",
                           *self.extra_board]
+            fw_iso: list[str] = []
+            if self.isolation is not None:
+                from host.cli.stack import WALL_SPIN_ISOLATED_NS
+
+                fw_cpu, rest = self.isolation
+                board_args += ["--cpu", ",".join(str(c) for c in rest)]
+                fw_iso = ["--cpu", str(fw_cpu), "--spin-us", f"{WALL_SPIN_ISOLATED_NS / 1e3:g}"]
             if self.lockstep:
                 board_args.append("--lockstep")
             elif not any(a == "--sample-hz" for a in self.extra_board):
@@ -171,7 +196,7 @@ class Stack:
             # the firmware starts at once and reads the board's URL from its stdin (--board -):
             # the two processes' start-up (imports, ~0.5 s each) overlaps
             fw_args = ["firmware", "--board", "-", "--listen", f"socket://127.0.0.1:{self.host_port}",
-                       *self.extra_firmware]
+                       *fw_iso, *self.extra_firmware]
             if self.lockstep:
                 fw_args.append("--lockstep")
             if self.tick_hz is not None:
