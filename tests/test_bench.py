@@ -203,19 +203,28 @@ def test_the_wall_clock_part_compares_every_rate_with_its_own_baselines(monkeypa
     rec = {"sched": "SCHED_OTHER", "fine_steps": 10, "fine_reached": 10, "control_mean_us": 11.0,
            "stale_fraction": 0.01, "settle_ms_max": 7.0}
 
-    def firmware_run(r: float, seconds: float, extra: tuple[str, ...] = ()) -> dict[str, Any]:
+    where: list[tuple[str, Any]] = []  # (path, isolate / cpu) as each ran
+
+    def firmware_run(r: float, seconds: float, extra: tuple[str, ...] = (), isolate: bool = False) -> dict[str, Any]:
+        where.append(("firmware", isolate))
         m, p99, settle = fw[r]
         return {"ticks": 1000, "missed_ticks": m, "missed_fraction": m / (1000 + m), "p99_us": p99,
                 "settle_ms_median": settle, "settle_from_sample_ms_median": settle + 0.5, **rec}
 
-    def empty_task_run(r: float, seconds: float) -> dict[str, float]:
+    def empty_task_run(r: float, seconds: float, cpu: int | None = None) -> dict[str, float]:
+        where.append(("empty", cpu))
         m = base[r][0]
         return {"ticks": 1000, "missed_ticks": m, "missed_fraction": m / (1000 + m), "p99_us": 1.0}
 
     monkeypatch.setattr(br, "firmware_run", firmware_run)
     monkeypatch.setattr(br, "empty_task_run", empty_task_run)
-    monkeypatch.setattr(br, "naive_sleep_loop", lambda r, s: {"ticks": 1000, "p99_us": base[r][1]})
+    def naive_sleep_loop(r: float, seconds: float, cpu: int | None = None) -> dict[str, float]:
+        where.append(("naive", cpu))
+        return {"ticks": 1000, "p99_us": base[r][1]}
+
+    monkeypatch.setattr(br, "naive_sleep_loop", naive_sleep_loop)
     w = bench.wallclock_part(2, 0.01, (2_000.0, 10_000.0))
+    assert w["isolated"] is None and {x for _, x in where} == {False, None}
     assert set(w["paths"]) == {"firmware@2000", "empty@2000", "naive@2000",
                                "firmware@10000", "empty@10000", "naive@10000"}
     b2, b10 = w["by_rate"]["2000"], w["by_rate"]["10000"]
@@ -239,3 +248,10 @@ def test_the_wall_clock_part_compares_every_rate_with_its_own_baselines(monkeypa
                                                              "loadavg_start": [0.1], "loadavg_end": [0.2]}}))
     assert "p99 / naive x0.15" in rows["baselines 10 kHz"] and "settle_ms met" in rows["baselines 10 kHz"]
     assert "settle 2.00 ms median (worst run 7.00; 2.50 from the newest truth sample" in rows["firmware 10 kHz"]
+    # --isolate: every firmware run isolated, and its baselines on the firmware's CPU alone
+    monkeypatch.setattr(br.os, "sched_getaffinity", lambda pid: {0, 1, 2})
+    where.clear()
+    wi = bench.wallclock_part(1, 0.01, (2_000.0,), isolate=True)
+    assert wi["isolated"] == {"firmware_cpu": 2, "other_cpus": [0, 1]}
+    assert where == [("firmware", True), ("empty", 2), ("naive", 2)]
+    assert "isolated: each firmware on CPU 2 alone" in wi["what"]

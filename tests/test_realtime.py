@@ -29,7 +29,7 @@ import pytest
 
 from firmware_py.executive import Executive
 from host.cli.stack import wall_tick_source
-from host.sim.truth import TruthClient
+from host.sim.truth import TruthClient, judge_move
 from host.stack.processes import Stack
 
 pytestmark = pytest.mark.wallclock
@@ -180,3 +180,26 @@ def test_up_warns_in_one_line_when_ticks_are_missed(tmp_path: Path) -> None:
         for pipe in (proc.stdout, proc.stderr):
             if pipe is not None:
                 pipe.close()
+
+
+def test_an_isolated_stack_gives_the_firmware_a_cpu_of_its_own() -> None:
+    """``Stack(isolate=True)`` (``up --isolate``): the firmware pinned to the highest CPU this
+    process may use, with the 150 us spin, the board on the others, and the stack works: a
+    100 nm step ends on target on truth. A machine with one CPU (or a cpuset of one) refuses
+    it before anything starts."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        with pytest.raises(ValueError, match="needs 2 CPUs"):
+            Stack(isolate=True)
+        return
+    with Stack(isolate=True) as stack, stack.positioner() as axis, stack.truth_client() as truth:
+        assert stack.isolation == (cpus[-1], cpus[:-1])
+        assert stack.firmware is not None and stack.board is not None
+        assert os.sched_getaffinity(stack.firmware.proc.pid) == {cpus[-1]}
+        assert os.sched_getaffinity(stack.board.proc.pid) == set(cpus[:-1])
+        assert stack.firmware.ready["spin_us"] == "150" and stack.firmware.ready["cpus"] == str(cpus[-1])
+        axis.move_to(0.0).wait(timeout=10)
+        r = judge_move(truth, lambda: axis.move_to(100e-9), 100e-9)  # frames: both the power-up one
+        assert r.reached and abs(r.final_error_nm) <= 2.48, r
+    with pytest.raises(ValueError, match="lock-step"):
+        Stack(isolate=True, lockstep=True)

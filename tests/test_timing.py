@@ -551,6 +551,13 @@ def test_a_board_behind_its_sample_clock_still_reads_its_drives() -> None:
     (["firmware", "--fifo", "100", "--board", "/dev/null"], "--fifo"),
     (["firmware", "--slice-us", "50", "--board", "/dev/null"], "--slice-us"),
     (["firmware", "--slice-us", "nan", "--board", "/dev/null"], "--slice-us"),
+    (["firmware", "--spin-us", "300", "--board", "/dev/null"], "--spin-us"),  # over half the 500 us tick
+    (["firmware", "--spin-us", "-1", "--board", "/dev/null"], "--spin-us"),
+    (["firmware", "--spin-us", "x", "--board", "/dev/null"], "--spin-us"),
+    (["firmware", "--lockstep", "--spin-us", "30", "--board", "/dev/null"], "--spin-us"),
+    (["board", "--cpu", "99"], "--cpu"),
+    (["up", "--isolate", "--lockstep"], "--isolate"),
+    (["up", "--isolate", "--can", "virtual:x"], "--isolate"),
     (["up", "--fifo", "100"], "--fifo"),
     (["up", "--can", "virtual:x", "--fifo", "5"], "--fifo"),
 ])

@@ -223,6 +223,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
     _fifo_priority(args.fifo)  # a bad --fifo is bad input before any process starts
     if args.can and args.fifo:
         raise CliError("--fifo: not with --can (the CAN stack runs as threads of this process)")
+    if args.isolate and (args.can or args.lockstep):
+        raise CliError("--isolate: a wall-clock process stack only (not with --can or --lockstep)")
     running = running_stack()
     if running is not None:  # taking over would leave the first stack running unadvertised
         raise CliError(f"a stack is already up (pid {running.get('pid')}, host {running.get('host')}); stop it, "
@@ -230,8 +232,6 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if args.can:
         return _up_can(args, tick)
     stop = _Stop()
-    if args.isolate and (args.can or args.lockstep):
-        raise CliError("--isolate: a wall-clock process stack only (not with --can or --lockstep)")
     rt = ("--fifo", str(args.fifo)) if args.fifo is not None else ()
     try:
         stack = Stack(lockstep=args.lockstep, tick_hz=tick, seed=args.seed or 0, host_port=args.host_port,
