@@ -90,9 +90,9 @@ def empty_task_run(tick_hz: float, seconds: float, cpu: int | None = None) -> di
     """The firmware's tick source running an empty task for ``seconds`` (in this process); with
     ``cpu``, the isolated firmware's: on that CPU alone, with its longer spin."""
     from firmware_py.executive import Executive
-    from host.cli.stack import WALL_SPIN_ISOLATED_NS, WALL_SPIN_NS, wall_tick_source
+    from host.cli.stack import WALL_SPIN_NS, isolated_spin_ns, wall_tick_source
 
-    ex = Executive(wall_tick_source(tick_hz, WALL_SPIN_NS if cpu is None else WALL_SPIN_ISOLATED_NS))
+    ex = Executive(wall_tick_source(tick_hz, WALL_SPIN_NS if cpu is None else isolated_spin_ns(tick_hz)))
     ex.add_task("empty", lambda t: None)
     with _pinned(None if cpu is None else [cpu]):
         st = ex.run(max(1, int(seconds * tick_hz)))
@@ -221,7 +221,7 @@ def wallclock_part(repeats: int, seconds: float, rates: Sequence[float], default
                 "back then 100 nm fine steps judged on truth, timing from GET_TIMING over the moves; empty@R: "
                 "the firmware's tick source with an empty task; naive@R: a time.sleep loop; both at R, "
                 "interleaved with the firmware runs"
-                + (f"; isolated: each firmware on CPU {iso[0]} alone (spin 150 us), the board and this process "
+                + (f"; isolated: each firmware on CPU {iso[0]} alone (spin 150 us, at most half a tick), the board and this process "
                    f"on {iso[1]}, the baselines on CPU {iso[0]} alone" if iso is not None else ""),
         "isolated": None if iso is None else {"firmware_cpu": iso[0], "other_cpus": iso[1]},
         "paths": out_paths,

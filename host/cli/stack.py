@@ -129,6 +129,12 @@ def wall_tick_source(tick_hz: float, spin_ns: int = WALL_SPIN_NS) -> Any:
     return WallClock(tick_hz, spin_ns=spin_ns, timer_slack_ns=1_000)
 
 
+def isolated_spin_ns(tick_hz: float) -> int:
+    """The spin of a firmware on a CPU of its own: :data:`WALL_SPIN_ISOLATED_NS`, at most half
+    the tick period (the most ``--spin-us`` allows: the tick's work needs the rest)."""
+    return min(WALL_SPIN_ISOLATED_NS, int(0.5e9 / tick_hz))
+
+
 def spin_us_type(tick_hz: float, text: str | float) -> int:
     """``--spin-us``: the tick source's spin before each deadline, us -> ns; 0 up to half the
     tick period (a longer spin would leave the firmware no time to sleep)."""
@@ -394,7 +400,8 @@ def register(sub: Any) -> None:
                         "SCHED_OTHER; a refusal is logged (default: SCHED_OTHER; not with --can)")
     p.add_argument("--isolate", action="store_true",
                    help="wall clock: give the firmware a CPU of its own (the highest), with a "
-                        f"{WALL_SPIN_ISOLATED_NS / 1e3:g} us spin; the board and this process on the others "
+                        f"{WALL_SPIN_ISOLATED_NS / 1e3:g} us spin (at most half a tick); the board and this process "
+                        "on the others "
                         "(run your clients there too: taskset -c). Needs 2 CPUs; not with --can or --lockstep")
     p.add_argument("--config", help="TOML config file")
     p.set_defaults(func=_cmd_up)

@@ -79,7 +79,7 @@ class Stack:
     the firmware in ``$STICKSLIP_TOKEN``; ``None`` for none). Hosts present it:
     :meth:`positioner`, :meth:`client_env`. ``isolate`` (wall clock only): the firmware on a
     CPU of its own (:func:`isolation_cpus`) with the longer spin of
-    :data:`host.cli.stack.WALL_SPIN_ISOLATED_NS`, the board on the others (:attr:`isolation`;
+    :func:`host.cli.stack.isolated_spin_ns`, the board on the others (:attr:`isolation`;
     the caller's own process is not moved: pin it, and its clients, to the others too).
     """
 
@@ -178,11 +178,12 @@ class Stack:
                           *self.extra_board]
             fw_iso: list[str] = []
             if self.isolation is not None:
-                from host.cli.stack import WALL_SPIN_ISOLATED_NS
+                from host.cli.stack import WALL_TICK_HZ, isolated_spin_ns
 
                 fw_cpu, rest = self.isolation
                 board_args += ["--cpu", ",".join(str(c) for c in rest)]
-                fw_iso = ["--cpu", str(fw_cpu), "--spin-us", f"{WALL_SPIN_ISOLATED_NS / 1e3:g}"]
+                spin_ns = isolated_spin_ns(self.tick_hz or WALL_TICK_HZ)
+                fw_iso = ["--cpu", str(fw_cpu), "--spin-us", f"{spin_ns / 1e3:g}"]
             if self.lockstep:
                 board_args.append("--lockstep")
             elif not any(a == "--sample-hz" for a in self.extra_board):
