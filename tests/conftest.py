@@ -27,14 +27,16 @@ bytecode at the end (:func:`_share_bytecode`).
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -396,3 +398,17 @@ def _no_leaks(request: pytest.FixtureRequest) -> Iterator[None]:
         problems.append("python-can virtual channels: " + ", ".join(map(str, new_channels)))
     if problems:
         pytest.fail("test leaked " + "; ".join(problems), pytrace=False)
+
+
+@pytest.fixture
+def load_benchmark() -> Callable[[str], ModuleType]:
+    """A loader of a script under ``benchmarks/`` by its name (``"settle_floor"``): they are
+    scripts, not a package, and the tests that hold their figures import them this way."""
+    def load(name: str) -> ModuleType:
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        assert spec is not None and spec.loader is not None
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    return load

@@ -11,10 +11,9 @@ samples mid-ramp).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import random
 import statistics
-from pathlib import Path
+from collections.abc import Callable
 from types import ModuleType
 
 import pytest
@@ -116,23 +115,15 @@ def test_in_lock_step_the_prediction_is_zero_with_jittered_ticks() -> None:
     assert runs[0][1] >= 10  # jitter put samples mid-ramp
 
 
-def _stream_conditions() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "stream_conditions.py"
-    spec = importlib.util.spec_from_file_location("stream_conditions", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_a_streamed_step_settles_alike_at_every_phase_of_the_board_s_sample_clock() -> None:
+def test_a_streamed_step_settles_alike_at_every_phase_of_the_board_s_sample_clock(
+        load_benchmark: Callable[[str], ModuleType]) -> None:
     """The real firmware and board on the emulated stream (benchmarks/stream_conditions.py:
     the board samples on its own clock P us after the tick, 0-60 us of latency each way),
     the stored 2 kHz wall-clock gains, 100 nm steps judged on truth every 50 us. At a phase
     that samples before the drive arrives (P = 25 us) and one that samples mid-ramp (300 us)
     the median settle is the same to 0.2 ms, under 2.9 ms, and no step overshoots 3 nm. The
     pending-voltage prediction settled in 2.55 and 3.17 ms there."""
-    sc = _stream_conditions()
+    sc = load_benchmark("stream_conditions")
     assert DESIGNED_GAINS[(WALL_TICK_HZ, wall_delay_ticks(WALL_TICK_HZ))]  # the gains run() takes
     medians = {}
     for phase_us in (25.0, 300.0):

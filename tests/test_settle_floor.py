@@ -3,8 +3,7 @@ against the tick grid the judges see (issue 11's floor)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
+from collections.abc import Callable
 from types import ModuleType
 
 import pytest
@@ -12,17 +11,9 @@ import pytest
 from host.sim.lockstep import run_moves
 
 
-def _load() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "settle_floor.py"
-    spec = importlib.util.spec_from_file_location("settle_floor", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_the_tick_grid_figure_is_the_lock_step_judge_s_and_the_fine_record_is_never_later() -> None:
-    floor = _load()
+def test_the_tick_grid_figure_is_the_lock_step_judge_s_and_the_fine_record_is_never_later(
+        load_benchmark: Callable[[str], ModuleType]) -> None:
+    floor = load_benchmark("settle_floor")
     fine, grid = floor.run(2000.0, "pi", "lockstep", 4, 10e-6, 0)
     # recording between ticks does not change the run: its first step is the lock-step
     # judge's first target, to the tick (the same seed, pre-roll and board path)
@@ -35,8 +26,8 @@ def test_the_tick_grid_figure_is_the_lock_step_judge_s_and_the_fine_record_is_ne
     assert sum(g - f > 0.05 for f, g in zip(fine, grid, strict=True)) >= 2  # and here it is late (0.46 ms at most)
 
 
-def test_the_2dof_controller_s_floor_is_below_the_pi_s_at_2_khz() -> None:
-    floor = _load()
+def test_the_2dof_controller_s_floor_is_below_the_pi_s_at_2_khz(load_benchmark: Callable[[str], ModuleType]) -> None:
+    floor = load_benchmark("settle_floor")
     pi, _ = floor.run(2000.0, "pi", "lockstep", 2, 10e-6, 0)
     two, _ = floor.run(2000.0, "2dof", "lockstep", 2, 10e-6, 0)
     assert max(two) < min(pi) - 0.5  # feedforward: 1.3 ms against 2.4-2.7 ms
