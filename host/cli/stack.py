@@ -254,7 +254,10 @@ def _cmd_up(args: argparse.Namespace) -> int:
         info = stack.info() | {"pid": os.getpid()}
         path = write_state(info)
         print(f"stickslip up: host {stack.host_url}  (board {stack.board_url}, tick {info.get('tick_hz')} Hz, "
-              f"{'lock-step' if args.lockstep else 'wall clock'}); Ctrl-C stops", flush=True)
+              f"{'lock-step' if args.lockstep else 'wall clock'}"
+              + (f"; the firmware alone on CPU {stack.isolation[0]}, board and clients on "
+                 f"{','.join(str(c) for c in stack.isolation[1])}" if stack.isolation is not None else "")
+              + "); Ctrl-C stops", flush=True)
         print(f"stickslip up: clients of this user find the port and token in {path} (mode 0600); "
               f"elsewhere: --port {stack.host_url} with $STICKSLIP_TOKEN", flush=True)
         late = _LateRelay(stack)
