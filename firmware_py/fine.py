@@ -509,12 +509,19 @@ class FineLoop:
         self._act_tb, self._act_teq, self._act_v = sample_t_s, t_eq, board_v
         return m_now - self._act_m
 
-    def _path_model(self, t: float) -> float:
-        """The model's x_sub (m) on the ideal path at ``t`` (within the path)."""
-        ts, vs, ms = self._path_t, self._path_v, self._path_m
+    def _piece_at(self, t: float) -> int:
+        """The index i of the ideal path's piece [ts[i], ts[i+1]] that holds ``t`` (0 for an
+        instant before the path; -1 while the path is a single vertex)."""
+        ts = self._path_t
         i = len(ts) - 2
         while i > 0 and ts[i] > t:
             i -= 1
+        return i
+
+    def _path_model(self, t: float) -> float:
+        """The model's x_sub (m) on the ideal path at ``t`` (within the path)."""
+        ts, vs, ms = self._path_t, self._path_v, self._path_m
+        i = self._piece_at(t)
         if i < 0 or t <= ts[0]:
             return ms[0]
         span = ts[i + 1] - ts[i]
@@ -536,9 +543,7 @@ class FineLoop:
             return model.ramp(m, self._act_v, (board_v - self._act_v) / board_s, board_s)
         ts, vs = self._path_t, self._path_v
         n = len(ts)
-        i = n - 2
-        while i > 0 and ts[i] > a:
-            i -= 1
+        i = self._piece_at(a)
         k = board_s / (b - a)
         hold = 0.0
         if k > 1.0:

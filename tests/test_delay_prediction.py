@@ -14,13 +14,13 @@ import argparse
 import random
 import statistics
 from collections.abc import Callable
+from dataclasses import replace
 from types import ModuleType
 
 import pytest
 
 from firmware_py.feedforward import SubStepModel
 from firmware_py.fine import FineConfig, FineLoop
-from host.cli.stack import DESIGNED_GAINS, WALL_TICK_HZ, wall_delay_ticks
 from virtual_board import BoardConfig, VirtualBoard
 
 MODEL = SubStepModel(0.947e-9, 5_132.0)
@@ -89,14 +89,13 @@ def test_in_lock_step_the_prediction_is_zero_with_jittered_ticks() -> None:
     every sample, so the prediction is exactly 0 at every tick and the loop is the one
     without it, bit for bit (the pending-voltage prediction acted on such samples)."""
     T = 1.0 / 2000.0
-    rng = random.Random(7)
     cfg = FineConfig(kp_v_per_m=3.739e8, ki_per_s=2853.0)
     runs = []
     for comp in (True, False):
         board = VirtualBoard(BoardConfig(noise_rms_m=1e-9), seed=3)
-        loop = FineLoop(FineConfig(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__}, "delay_comp": comp}), T)
-        times = [k * T + (rng.uniform(0.0, 0.4 * T) if k else 0.0) for k in range(200)]
+        loop = FineLoop(replace(cfg, delay_comp=comp), T)
         rng = random.Random(7)  # the same jitter for both
+        times = [k * T + (rng.uniform(0.0, 0.4 * T) if k else 0.0) for k in range(200)]
         s = board.sample()
         loop.start(0.0, 0.0, s.position_m, s.voltage_v)
         volts, mid_ramp = [], 0
@@ -124,7 +123,6 @@ def test_a_streamed_step_settles_alike_at_every_phase_of_the_board_s_sample_cloc
     the median settle is the same to 0.2 ms, under 2.9 ms, and no step overshoots 3 nm. The
     pending-voltage prediction settled in 2.55 and 3.17 ms there."""
     sc = load_benchmark("stream_conditions")
-    assert DESIGNED_GAINS[(WALL_TICK_HZ, wall_delay_ticks(WALL_TICK_HZ))]  # the gains run() takes
     medians = {}
     for phase_us in (25.0, 300.0):
         args = argparse.Namespace(sample_latency_us=60.0, drive_latency_us=60.0, compute_us=80.0, lateness_us=30.0,

@@ -68,21 +68,17 @@ def _pinned(cpus: Sequence[int] | None) -> Iterator[None]:
 def naive_sleep_loop(tick_hz: float, seconds: float, cpu: int | None = None) -> dict[str, float]:
     """A ``time.sleep`` loop at ``tick_hz``: lateness (us) of each wake-up against its schedule
     (on CPU ``cpu`` alone when given: where an isolated firmware runs)."""
-    with _pinned(None if cpu is None else [cpu]):
-        return _naive_sleep_loop(tick_hz, seconds)
-
-
-def _naive_sleep_loop(tick_hz: float, seconds: float) -> dict[str, float]:
     period = 1.0 / tick_hz
     n = max(1, int(seconds * tick_hz))
     late: list[float] = []
-    t0 = time.perf_counter()
-    for k in range(1, n + 1):
-        due = t0 + k * period
-        d = due - time.perf_counter()
-        if d > 0:
-            time.sleep(d)
-        late.append(max(0.0, time.perf_counter() - due) * 1e6)
+    with _pinned(None if cpu is None else [cpu]):
+        t0 = time.perf_counter()
+        for k in range(1, n + 1):
+            due = t0 + k * period
+            d = due - time.perf_counter()
+            if d > 0:
+                time.sleep(d)
+            late.append(max(0.0, time.perf_counter() - due) * 1e6)
     return {"ticks": n, "p50_us": _percentile(late, 50), "p99_us": _percentile(late, 99), "max_us": max(late)}
 
 
